@@ -1,0 +1,321 @@
+"""The hybrid solve: one vector field, lock sets as array values, events that end a diffrax solve.
+
+A run is a fixed-length `lax.scan` over *phases*. Each phase is one `diffrax.diffeqsolve` in a
+fixed mode (which couplings are locked, and the slip direction of each slipping one), ended by
+the first transition event. The next phase starts from the traced event time and state in the new
+mode, so the whole run is one `jit` that `grad` and `vmap` pass through
+(`shared/notes/diffrax-notes.md` sections 0 and 4; `lax.while_loop` would not reverse-differentiate).
+
+**Friction in a phase.** A slipping coupling transmits the exact Coulomb torque
+`direction * T_dynamic` with the direction fixed for the phase, so the vector field is smooth
+inside a phase and there is no stiff tanh creep; a locked coupling is an exact constraint
+(`Network` lock rows) whose multiplier is the torque it carries. The remaining switches (contact
+onset, schedules) are smoothed by the systems that use this engine.
+
+**Events.** One scalar guard per phase, the minimum over couplings of
+- slipping: `direction * slip + slip_offset`, which crosses zero when the slip reaches zero;
+- locked: `T_static - |T_lock|`, which crosses zero at break-away.
+The root is found by bisection on the dense output; at the event, a slipping coupling locks if the
+torque the lock would carry is within static capacity (its speeds are projected onto the lock
+with a momentum-conserving impact, whose tiny energy loss enters the energy account), otherwise its
+slip reverses; a locked coupling breaks away in the direction of the torque it carried.
+
+**Gradients through an event** follow from the implicit function theorem on the guard
+(optimistix root find, diffrax), `dt*/dp = -(dg/dp + dg/dy dy/dp) / (dg/dt)`, and from starting
+the next phase at the traced `t*` and `y(t*)`, which carries the saltation terms. The discrete
+decisions (which coupling fired, lock or reverse) are piecewise constant in the parameters.
+
+If the phases run out before `t1`, or a solve fails, the run stops there and says so in
+`status`; the saved signals up to that time are kept (NaN after it).
+"""
+
+from __future__ import annotations
+
+import abc
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from ._network import (
+    Network,
+    constrained_accelerations,
+    free_forces,
+    kinetic_energy,
+    lock_velocity_reset,
+)
+
+NEVER = 1.0e6
+"""Time stamp (s) of an event that has not happened (finite, so gradients stay finite)."""
+
+EVENT_NONE, EVENT_LOCK, EVENT_BREAK, EVENT_REVERSE, EVENT_SYSTEM = 0, 1, 2, 3, 4
+EVENT_KINDS = {EVENT_LOCK: "lock", EVENT_BREAK: "break-away", EVENT_REVERSE: "slip reversal",
+               EVENT_SYSTEM: "stage"}
+
+STATUS_OK, STATUS_OUT_OF_PHASES, STATUS_SOLVER_FAILED = 0, 1, 2
+
+
+class State(eqx.Module):
+    """ODE state: angles (n,) rad, speeds (n,) rad/s, actuator states (na,), work (nw,) J."""
+
+    theta: jax.Array
+    omega: jax.Array
+    actuators: jax.Array
+    work: jax.Array
+
+
+class Mode(eqx.Module):
+    """Discrete state: lock flags (nc,) 1.0/0.0, slip directions (nc,) +-1, system stage."""
+
+    locks: jax.Array
+    directions: jax.Array
+    stage: jax.Array
+
+
+class Memory(eqx.Module):
+    """Event times the controllers may react to: last lock and break-away of each coupling (s)."""
+
+    lock_time: jax.Array
+    break_time: jax.Array
+    stage_time: jax.Array
+
+
+class AbstractSystem(eqx.Module):
+    """A network with its torque sources, friction capacities and actuators.
+
+    Subclasses implement the abstract methods; each takes `(t, y, mode, memory)` and must be
+    continuous in `t` and `y` within a phase.
+    """
+
+    network: eqx.AbstractVar[Network]
+
+    @abc.abstractmethod
+    def source_torques(self, t, y: State, mode: Mode, memory: Memory) -> jax.Array:
+        """Torques of the network's sources (nq,), N m."""
+
+    @abc.abstractmethod
+    def capacities(self, t, y: State, mode: Mode, memory: Memory) -> tuple[jax.Array, jax.Array]:
+        """Dynamic and static friction capacity of each coupling (nc,), N m, >= 0."""
+
+    @abc.abstractmethod
+    def actuator_rates(self, t, y: State, mode: Mode, memory: Memory) -> jax.Array:
+        """Time derivative of the actuator states (na,)."""
+
+    def stage_guard(self, t, y: State, mode: Mode, memory: Memory) -> jax.Array:
+        """Guard of system-specific stage changes (positive until the change). None by default."""
+        return jnp.asarray(jnp.inf)
+
+    def stage_transition(self, t, y: State, mode: Mode, memory: Memory):
+        """New `(y, mode)` when `stage_guard` fired. Identity by default."""
+        return y, mode
+
+
+class SolverConfig(eqx.Module):
+    """Solver settings: Tsit5 with a PID step-size controller.
+
+    `rtol`, `atol`: local error tolerances; `dt0`: first step (s); `max_steps`: steps per phase;
+    `n_phases`: the fixed number of phases (event transitions + 1) a run may use;
+    `slip_offset`: rad/s, how far past zero a slip guard fires (keeps the guard positive at the
+    start of a phase whose slip starts at zero); `event_tol`: s, root-find tolerance of an event.
+    """
+
+    rtol: float = eqx.field(static=True, default=1e-8)
+    atol: float = eqx.field(static=True, default=1e-8)
+    dt0: float = eqx.field(static=True, default=1e-4)
+    max_steps: int = eqx.field(static=True, default=20000)
+    n_phases: int = eqx.field(static=True, default=8)
+    slip_offset: float = eqx.field(static=True, default=1e-7)
+    event_tol: float = eqx.field(static=True, default=1e-12)
+
+
+class Evaluation(eqx.Module):
+    """Everything the model computes at one `(t, y, mode)`; the vector field is a part of it."""
+
+    accelerations: jax.Array
+    lock_torques: jax.Array
+    coupling_torques: jax.Array  # transmitted by each coupling: friction or lock torque, N m
+    slip: jax.Array
+    source_torques: jax.Array
+    dynamic_capacity: jax.Array
+    static_capacity: jax.Array
+    actuator_rates: jax.Array
+    work_rates: jax.Array
+    guards: jax.Array
+
+
+def work_names(net: Network) -> tuple[str, ...]:
+    """Names of the work accumulators: source work, damper and coupling dissipation (J)."""
+    return (tuple(f"work_{s}" for s in net.source_names)
+            + tuple(f"dissipated_{d}" for d in net.damper_names)
+            + tuple(f"dissipated_{c}" for c in net.coupling_names))
+
+
+def evaluate(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
+             slip_offset: float = 1e-7) -> Evaluation:
+    net = system.network
+    src = system.source_torques(t, y, mode, memory)
+    dyn, stat = system.capacities(t, y, mode, memory)
+    friction = mode.directions * dyn
+    force = free_forces(net, y.theta, y.omega, src, friction, mode.locks)
+    accel, lam = constrained_accelerations(net, force, mode.locks)
+    slip = net.coupling_weights @ y.omega
+    transmitted = jnp.where(mode.locks > 0, lam, friction)
+    power_sources = src * (net.source_weights @ y.omega)
+    power_dampers = net.damping * (net.damper_weights @ y.omega) ** 2
+    power_couplings = (1.0 - mode.locks) * friction * slip
+    work_rates = jnp.concatenate([power_sources, power_dampers, power_couplings])
+    guards = jnp.where(mode.locks > 0, stat - jnp.abs(lam), mode.directions * slip + slip_offset)
+    return Evaluation(accel, lam, transmitted, slip, src, dyn, stat,
+                      system.actuator_rates(t, y, mode, memory), work_rates, guards)
+
+
+def _vector_field(t, y: State, args) -> State:
+    system, mode, memory, offset = args
+    ev = evaluate(system, t, y, mode, memory, offset)
+    return State(y.omega, ev.accelerations, ev.actuator_rates, ev.work_rates)
+
+
+def _guard(t, y, args, **kwargs):
+    system, mode, memory, offset = args
+    ev = evaluate(system, t, y, mode, memory, offset)
+    return jnp.minimum(jnp.min(ev.guards), system.stage_guard(t, y, mode, memory))
+
+
+class HybridSolution(eqx.Module):
+    """A hybrid run on a time grid.
+
+    - `ts` (N,) s; `ys` a `State` with a leading N axis; `locks`, `directions` (N, nc);
+      `stages` (N,); NaN where the run did not reach.
+    - `event_times`, `event_coupling`, `event_kind` (n_phases,): one entry per phase end
+      (`EVENT_*` codes; coupling -1 for a system stage event, kind 0 when no event fired).
+    - `t_final`, `y_final`, `mode_final`, `memory_final`; `impact_loss` (J) lost in lock impacts.
+    - `status`: `STATUS_*`; `num_steps` (n_phases,) solver steps per phase.
+    """
+
+    ts: jax.Array
+    ys: State
+    locks: jax.Array
+    directions: jax.Array
+    stages: jax.Array
+    event_times: jax.Array
+    event_coupling: jax.Array
+    event_kind: jax.Array
+    t_final: jax.Array
+    y_final: State
+    mode_final: Mode
+    memory_final: Memory
+    impact_loss: jax.Array
+    status: jax.Array
+    num_steps: jax.Array
+
+
+def _transition(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory, fired,
+                offset):
+    """Mode change after a phase ended on its guard (`fired`); identity when not fired."""
+    net = system.network
+    ev = evaluate(system, t, y, mode, memory, offset)
+    stage_g = system.stage_guard(t, y, mode, memory)
+    coupling_first = jnp.min(ev.guards) <= stage_g
+    i = jnp.argmin(ev.guards)
+    onehot = jax.nn.one_hot(i, net.coupling_weights.shape[0])
+    was_locked = mode.locks[i] > 0
+    # Slipping coupling reached zero slip: lock if the lock can hold, else reverse.
+    trial_locks = jnp.maximum(mode.locks, onehot)
+    omega_locked, _ = lock_velocity_reset(net, y.omega, trial_locks * onehot)
+    y_trial = State(y.theta, omega_locked, y.actuators, y.work)
+    trial_mode = Mode(trial_locks, mode.directions, mode.stage)
+    ev_trial = evaluate(system, t, y_trial, trial_mode, memory, offset)
+    holds = jnp.abs(ev_trial.lock_torques[i]) <= ev_trial.static_capacity[i]
+    holds = holds & (ev_trial.static_capacity[i] > 0)
+    do_lock = fired & coupling_first & ~was_locked & holds
+    do_reverse = fired & coupling_first & ~was_locked & ~holds
+    do_break = fired & coupling_first & was_locked
+    do_stage = fired & ~coupling_first
+    new_dir_break = jnp.where(ev.lock_torques[i] >= 0, 1.0, -1.0)
+    locks = jnp.where(do_lock, trial_locks, jnp.where(do_break, mode.locks * (1 - onehot),
+                                                        mode.locks))
+    directions = jnp.where(do_reverse, mode.directions * (1 - 2 * onehot),
+                           jnp.where(do_break,
+                                     mode.directions * (1 - onehot) + new_dir_break * onehot,
+                                     mode.directions))
+    omega = jnp.where(do_lock, omega_locked, y.omega)
+    loss = jnp.where(do_lock, kinetic_energy(net, y.omega) - kinetic_energy(net, omega), 0.0)
+    y_new = State(y.theta, omega, y.actuators, y.work)
+    mode_new = Mode(locks, directions, mode.stage)
+    y_stage, mode_stage = system.stage_transition(t, y, mode, memory)
+    y_new = jax.tree.map(lambda a, b: jnp.where(do_stage, a, b), y_stage, y_new)
+    mode_new = jax.tree.map(lambda a, b: jnp.where(do_stage, a, b), mode_stage, mode_new)
+    loss = loss + jnp.where(do_stage, kinetic_energy(net, y.omega)
+                            - kinetic_energy(net, y_stage.omega), 0.0)
+    memory_new = Memory(
+        lock_time=jnp.where(do_lock & (onehot > 0), t, memory.lock_time),
+        break_time=jnp.where(do_break & (onehot > 0), t, memory.break_time),
+        stage_time=jnp.where(do_stage, t, memory.stage_time))
+    kind = jnp.where(do_lock, EVENT_LOCK, jnp.where(do_break, EVENT_BREAK, jnp.where(
+        do_reverse, EVENT_REVERSE, jnp.where(do_stage, EVENT_SYSTEM, EVENT_NONE))))
+    coupling = jnp.where(do_stage, -1, i)
+    return y_new, mode_new, memory_new, loss, kind, coupling
+
+
+def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
+                    config: SolverConfig | None = None) -> HybridSolution:
+    """Run `system` from `(t0, y0, mode0)` to `t1`, saving on the grid `ts` (see module doc)."""
+    config = SolverConfig() if config is None else config
+    nc = system.network.coupling_weights.shape[0]
+    ts = jnp.asarray(ts, jnp.float64)
+    t0 = jnp.asarray(t0, jnp.float64)
+    t1 = jnp.asarray(t1, jnp.float64)
+    offset = config.slip_offset
+    event = dfx.Event(_guard, optx.Bisection(rtol=config.event_tol, atol=config.event_tol),
+                      direction=False)
+    controller = dfx.PIDController(rtol=config.rtol, atol=config.atol)
+    nan_state = jax.tree.map(lambda a: jnp.full((ts.shape[0],) + a.shape, jnp.nan), y0)
+    memory0 = Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER))
+
+    def phase(carry, _):
+        t, y, mode, memory, grid, glocks, gdirs, gstage, loss, status = carry
+        running = (t < t1) & (status == STATUS_OK)
+        t_stop_req = jnp.where(running, t1, t)
+        sol = dfx.diffeqsolve(
+            dfx.ODETerm(_vector_field), dfx.Tsit5(), t, t_stop_req, config.dt0, y,
+            args=(system, mode, memory, offset),
+            saveat=dfx.SaveAt(ts=jnp.clip(ts, t, t_stop_req), t1=True),
+            stepsize_controller=controller, event=event, max_steps=config.max_steps,
+            throw=False)
+        ok = dfx.is_okay(sol.result)
+        fired = dfx.is_event(sol.result) & running
+        t_end = sol.ts[-1]
+        y_end = jax.tree.map(lambda a: a[-1], sol.ys)
+        in_phase = (ts >= t) & ((ts < t_end) | ((t_end >= t1) & (ts <= t1))) & running & ok
+        ys_grid = jax.tree.map(lambda a: a[:-1], sol.ys)
+        grid = jax.tree.map(
+            lambda new, old: jnp.where(in_phase.reshape((-1,) + (1,) * (new.ndim - 1)), new,
+                                       old), ys_grid, grid)
+        glocks = jnp.where(in_phase[:, None], mode.locks, glocks)
+        gdirs = jnp.where(in_phase[:, None], mode.directions, gdirs)
+        gstage = jnp.where(in_phase, mode.stage, gstage)
+        y_new, mode_new, memory_new, dloss, kind, coupling = _transition(
+            system, t_end, y_end, mode, memory, fired, offset)
+        status_new = jnp.where(running & ~ok, STATUS_SOLVER_FAILED, status)
+        keep = running & ok
+        t_next = jnp.where(keep, t_end, t)
+        y_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), y_new, y)
+        mode_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), mode_new, mode)
+        memory_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), memory_new, memory)
+        loss = loss + jnp.where(keep, dloss, 0.0)
+        out = (jnp.where(fired, t_end, NEVER), jnp.where(fired, coupling, -1),
+               jnp.where(fired, kind, EVENT_NONE), sol.stats["num_steps"])
+        return (t_next, y_next, mode_next, memory_next, grid, glocks, gdirs, gstage, loss,
+                status_new), out
+
+    init = (t0, y0, mode0, memory0, nan_state, jnp.full((ts.shape[0], nc), jnp.nan),
+            jnp.full((ts.shape[0], nc), jnp.nan), jnp.full(ts.shape[0], jnp.nan),
+            jnp.asarray(0.0), jnp.asarray(STATUS_OK))
+    final, (etimes, ecoupling, ekind, nsteps) = jax.lax.scan(phase, init, None,
+                                                             length=config.n_phases)
+    t_f, y_f, mode_f, memory_f, grid, glocks, gdirs, gstage, loss, status = final
+    status = jnp.where((status == STATUS_OK) & (t_f < t1), STATUS_OUT_OF_PHASES, status)
+    return HybridSolution(ts, grid, glocks, gdirs, gstage, etimes, ecoupling, ekind, t_f, y_f,
+                          mode_f, memory_f, loss, status, nsteps)

@@ -1,0 +1,229 @@
+"""Lumped torsional networks: coordinates, springs, dampers, torque sources and lockable couplings.
+
+A network is the paper's modelling language made explicit. It has rotational coordinates with
+inertias, and elements that act on *ratio-weighted combinations* of coordinates, `w . theta`:
+
+- a spring stores `K (w . theta)^2 / 2` (a shaft; a gear pair is a ratio inside `w`);
+- a damper dissipates `C (w . omega)^2` (a damper to ground has one non-zero weight);
+- a torque source `u` contributes the generalised force `w u` (engine, road load);
+- a coupling (wet clutch, cone clutch, dog clutch) has slip speed `w . omega`, transmits a friction
+  torque `T` as the generalised force `-w T` while it slips, and when locked holds `w . omega = 0`
+  exactly, through a Lagrange multiplier: the torque it carries.
+
+Topology (names, which coordinate a lock eliminates) is static Python structure; every number is
+a traced JAX array, so stiffness, damping, inertia and ratios can be differentiated and batched.
+Lock flags are array values, not Python branches: one compiled function serves every lock set,
+and vmapped lanes may be in different states.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._custom_types import Array, Float
+
+
+class Network(eqx.Module):
+    """A lumped torsional network (see the module docstring).
+
+    **Fields** (n coordinates, ns springs, nd dampers, nq sources, nc couplings):
+
+    - `coordinates`: names of the n rotational coordinates (static).
+    - `inertia`: (n,) kg m^2, the inertia lumped on each coordinate (> 0).
+    - `spring_weights` (ns, n), `stiffness` (ns,) N m/rad.
+    - `damper_weights` (nd, n), `damping` (nd,) N m s/rad.
+    - `source_weights` (nq, n): generalised force of unit source torques.
+    - `coupling_weights` (nc, n): slip speed of each coupling is `coupling_weights @ omega`.
+    - `coupling_eliminates`: for each coupling, the index of the coordinate that locking it
+      removes (static; used to build the constrained coordinates of a lock set).
+    """
+
+    coordinates: tuple[str, ...] = eqx.field(static=True)
+    spring_names: tuple[str, ...] = eqx.field(static=True)
+    damper_names: tuple[str, ...] = eqx.field(static=True)
+    source_names: tuple[str, ...] = eqx.field(static=True)
+    coupling_names: tuple[str, ...] = eqx.field(static=True)
+    coupling_eliminates: tuple[int, ...] = eqx.field(static=True)
+    inertia: Float[Array, "n"]
+    spring_weights: Float[Array, "ns n"]
+    stiffness: Float[Array, "ns"]
+    damper_weights: Float[Array, "nd n"]
+    damping: Float[Array, "nd"]
+    source_weights: Float[Array, "nq n"]
+    coupling_weights: Float[Array, "nc n"]
+
+    @property
+    def size(self) -> int:
+        return len(self.coordinates)
+
+    def index(self, name: str) -> int:
+        return self.coordinates.index(name)
+
+
+class NetworkBuilder:
+    """Declare a network element by element, by coordinate name (plain Python, done once).
+
+    Weights are given as `{coordinate: coefficient}` and may be traced JAX scalars.
+    """
+
+    def __init__(self, coordinates: list[tuple[str, object]]):
+        self.coordinates = [c for c, _ in coordinates]
+        self.inertia = [i for _, i in coordinates]
+        if len(set(self.coordinates)) != len(self.coordinates):
+            raise ValueError("network coordinates must have distinct names")
+        self._springs: list = []
+        self._dampers: list = []
+        self._sources: list = []
+        self._couplings: list = []
+
+    def _row(self, weights: dict[str, object]) -> jax.Array:
+        row = jnp.zeros(len(self.coordinates))
+        for name, w in weights.items():
+            if name not in self.coordinates:
+                raise ValueError(f"unknown coordinate {name!r}; have {self.coordinates}")
+            row = row.at[self.coordinates.index(name)].add(w)
+        return row
+
+    def spring(self, name: str, stiffness, weights: dict[str, object]) -> NetworkBuilder:
+        self._springs.append((name, stiffness, self._row(weights)))
+        return self
+
+    def damper(self, name: str, damping, weights: dict[str, object]) -> NetworkBuilder:
+        self._dampers.append((name, damping, self._row(weights)))
+        return self
+
+    def source(self, name: str, weights: dict[str, object]) -> NetworkBuilder:
+        self._sources.append((name, self._row(weights)))
+        return self
+
+    def coupling(self, name: str, weights: dict[str, object], eliminates: str) -> NetworkBuilder:
+        """A lockable coupling with slip speed `sum(w * omega)`; locking it eliminates `eliminates`.
+
+        Write the weights as driving side positive, driven side negative, so that a positive
+        friction torque (opposing a positive slip) is transmitted from driving to driven.
+        """
+        if eliminates not in weights:
+            raise ValueError(f"coupling {name}: eliminated coordinate {eliminates} has no weight")
+        self._couplings.append((name, self.coordinates.index(eliminates), self._row(weights)))
+        return self
+
+    def build(self) -> Network:
+        def stack(rows, width):
+            return jnp.stack(rows) if rows else jnp.zeros((0, width))
+        n = len(self.coordinates)
+        eliminated = [c[1] for c in self._couplings]
+        if len(set(eliminated)) != len(eliminated):
+            raise ValueError("each coupling must eliminate a different coordinate")
+        return Network(
+            coordinates=tuple(self.coordinates),
+            spring_names=tuple(s[0] for s in self._springs),
+            damper_names=tuple(d[0] for d in self._dampers),
+            source_names=tuple(s[0] for s in self._sources),
+            coupling_names=tuple(c[0] for c in self._couplings),
+            coupling_eliminates=tuple(eliminated),
+            inertia=jnp.stack([jnp.asarray(i, jnp.float64) for i in self.inertia]),
+            spring_weights=stack([s[2] for s in self._springs], n),
+            stiffness=jnp.stack([jnp.asarray(s[1], jnp.float64) for s in self._springs])
+            if self._springs else jnp.zeros(0),
+            damper_weights=stack([d[2] for d in self._dampers], n),
+            damping=jnp.stack([jnp.asarray(d[1], jnp.float64) for d in self._dampers])
+            if self._dampers else jnp.zeros(0),
+            source_weights=stack([s[1] for s in self._sources], n),
+            coupling_weights=stack([c[2] for c in self._couplings], n),
+        )
+
+
+def stiffness_matrix(net: Network) -> Float[Array, "n n"]:
+    """K = W_s^T diag(k) W_s, in N m/rad (symmetric)."""
+    return net.spring_weights.T @ (net.stiffness[:, None] * net.spring_weights)
+
+
+def damping_matrix(net: Network) -> Float[Array, "n n"]:
+    """C = W_d^T diag(c) W_d, in N m s/rad (symmetric)."""
+    return net.damper_weights.T @ (net.damping[:, None] * net.damper_weights)
+
+
+def free_forces(net: Network, theta, omega, source_torques, coupling_torques, locks):
+    """Generalised forces of springs, dampers, sources and slipping couplings (N m), shape (n,).
+
+    A locked coupling's friction input is ignored: the lock carries the whole torque.
+    """
+    spring = net.spring_weights.T @ (net.stiffness * (net.spring_weights @ theta))
+    damper = net.damper_weights.T @ (net.damping * (net.damper_weights @ omega))
+    slipping_torque = (1.0 - locks) * coupling_torques
+    return (-spring - damper + net.source_weights.T @ source_torques
+            - net.coupling_weights.T @ slipping_torque)
+
+
+def constrained_accelerations(net: Network, force, locks):
+    """Accelerations (rad/s^2) and lock torques (N m) for generalised `force` and `locks`.
+
+    Solves M a = force - W_c^T lam with W_c a = 0 on the locked rows. The Schur complement
+    S = W_c M^-1 W_c^T is masked so that unlocked rows read lam = 0: one nc x nc solve serves
+    every lock set. The multiplier is the exact torque the lock carries, in the sense of the
+    coupling's friction torque (the paper's T_avg, eqs 23-25: with an exact constraint both of
+    its estimates coincide).
+    """
+    locks = jnp.asarray(locks, jnp.float64)
+    minv = 1.0 / net.inertia
+    W = net.coupling_weights
+    schur = (W * minv) @ W.T
+    masked = locks[:, None] * schur * locks[None, :] + jnp.diag(1.0 - locks)
+    lam = jnp.linalg.solve(masked, locks * (W @ (minv * force)))
+    accel = minv * (force - W.T @ lam)
+    return accel, lam
+
+
+def network_accelerations(net: Network, theta, omega, source_torques, coupling_torques, locks):
+    """Generalised accelerations (n,) in rad/s^2 and lock torques (nc,) in N m."""
+    force = free_forces(net, theta, omega, source_torques, coupling_torques, locks)
+    return constrained_accelerations(net, force, locks)
+
+
+def lock_velocity_reset(net: Network, omega, locks):
+    """Momentum-conserving projection of speeds onto the lock set (a plastic impact).
+
+    Returns speeds with `W_c omega = 0` on locked rows and the angular impulse (N m s) each lock
+    absorbed. Rows already at zero slip are left unchanged.
+    """
+    locks = jnp.asarray(locks, jnp.float64)
+    minv = 1.0 / net.inertia
+    W = net.coupling_weights
+    schur = (W * minv) @ W.T
+    masked = locks[:, None] * schur * locks[None, :] + jnp.diag(1.0 - locks)
+    impulse = jnp.linalg.solve(masked, locks * (W @ omega))
+    return omega - minv * (W.T @ impulse), impulse
+
+
+def constrained_basis(net: Network, locked: tuple[int, ...]) -> Float[Array, "n dof"]:
+    """Basis N (n, n - m) of the speeds allowed by the (static) lock set `locked`.
+
+    Each locked coupling eliminates its `coupling_eliminates` coordinate, which is solved from
+    the lock equations; N is differentiable in the network's values.
+    """
+    n = net.size
+    dep = [net.coupling_eliminates[i] for i in locked]
+    ind = [j for j in range(n) if j not in dep]
+    if not locked:
+        return jnp.eye(n)
+    W = net.coupling_weights[np.array(locked)]
+    w_dep = W[:, np.array(dep)]
+    w_ind = W[:, np.array(ind)]
+    solved = -jnp.linalg.solve(w_dep, w_ind)  # theta_dep = solved @ theta_ind
+    basis = jnp.zeros((n, len(ind)))
+    basis = basis.at[np.array(ind), np.arange(len(ind))].set(1.0)
+    basis = basis.at[np.array(dep), :].set(solved)
+    return basis
+
+
+def kinetic_energy(net: Network, omega):
+    """Sum of I omega^2 / 2 in J."""
+    return 0.5 * jnp.sum(net.inertia * omega**2)
+
+
+def elastic_energy(net: Network, theta):
+    """Sum of K (w . theta)^2 / 2 over springs, in J."""
+    return 0.5 * jnp.sum(net.stiffness * (net.spring_weights @ theta) ** 2)

@@ -1,0 +1,26 @@
+"""The complete parameter set of the model, one pytree."""
+
+from __future__ import annotations
+
+import equinox as eqx
+
+from ._driveline import Driveline
+from ._engine import EngineMap
+from ._vehicle import Vehicle
+
+
+class Params(eqx.Module):
+    """All physical parameters: `driveline` (Tables 2-3), `vehicle` (eq. 21), `engine` (Fig. 2).
+
+    A pytree of float64 leaves: `jax.grad` and `jax.vmap` act on any of them. Change a value
+    with `eqx.tree_at(lambda p: p.driveline.K9, params, 25e3)` or `dctjax.with_overrides`.
+    """
+
+    driveline: Driveline = eqx.field(default_factory=Driveline)
+    vehicle: Vehicle = eqx.field(default_factory=Vehicle)
+    engine: EngineMap = eqx.field(default_factory=EngineMap)
+
+
+def paper_parameters() -> Params:
+    """The paper's parameter set (Tables 1-3) completed with parameters.md where it is silent."""
+    return Params()
