@@ -30,7 +30,6 @@ class WetClutch(Parameters):
     mu_static: Scalar = parameter(0.14, "-", _P3 + " (mu_S/mu_D ~ 1.17; low)")
     piston_area: Scalar = parameter(6.0e-3, "m^2", _P3 + " (typical annular piston; low)")
     return_spring_force: Scalar = parameter(700.0, "N", _P3 + " (F_RS at X0; low)")
-    max_pressure: Scalar = parameter(10.0, "bar", _P3 + " (line pressure; low)")
     pressure_lag: Scalar = parameter(0.010, "s", _P3 + " (first-order lag tau ~ 10 ms; low)")
     contact_smoothing: Scalar = parameter(
         0.02, "bar", "estimate: width of the smoothed kiss-point onset; 2 % of p_kiss, well "

@@ -165,6 +165,10 @@ def rigid_speeds(d: Driveline, engine_speed, locks) -> Float[Array, "14"]:
         wheel = engine_speed / (g1 * g3)
         free = d.C2 / (d.C2 + d.C4) * engine_speed
         return jnp.stack([engine_speed] * 5 + [free, free, g4 * wheel, wheel] + [wheel] * 5)
+    if locks == STATE_LOCKS[2]:
+        wheel = engine_speed / (g1 * g3)
+        gear2 = g2 * g4 * wheel
+        return jnp.stack([engine_speed] * 5 + [gear2, gear2, g4 * wheel, wheel] + [wheel] * 5)
     if locks == STATE_LOCKS[4]:
         # 4th gear: the CL1 line is open but still meshed (S1 stays closed), so it turns with
         # the wheels at the 3rd-gear ratio.
@@ -172,4 +176,4 @@ def rigid_speeds(d: Driveline, engine_speed, locks) -> Float[Array, "14"]:
         line1 = g1 * g3 * wheel
         return jnp.stack([engine_speed] * 3 + [line1, line1, engine_speed, engine_speed,
                                                g4 * wheel, wheel] + [wheel] * 5)
-    raise ValueError("rigid_speeds: locks must be State 1 (1, 0, 0) or State 4 (0, 1, 1)")
+    raise ValueError(f"rigid_speeds: locks must be those of State 1, 2 or 4, got {locks}")

@@ -118,7 +118,10 @@ class SolverConfig(eqx.Module):
     `rtol`, `atol`: local error tolerances; `dt0`: first step (s); `max_steps`: steps per phase;
     `n_phases`: the fixed number of phases (event transitions + 1) a run may use;
     `slip_offset`: rad/s, how far past zero a slip guard fires (keeps the guard positive at the
-    start of a phase whose slip starts at zero); `event_tol`: s, root-find tolerance of an event.
+    start of a phase whose slip starts at zero); `event_rtol`, `event_atol`: the bisection
+    stops when the bracket is below `event_atol + event_rtol * t` (s) and the guard below
+    `event_atol` (N m or rad/s). The guard's own round-off is ~1e-9, so `event_atol` must stay
+    above that; with guard slopes of 1e2-1e5 per s the event time is then within ~1e-9 s.
     """
 
     rtol: float = eqx.field(static=True, default=1e-8)
@@ -127,7 +130,8 @@ class SolverConfig(eqx.Module):
     max_steps: int = eqx.field(static=True, default=20000)
     n_phases: int = eqx.field(static=True, default=8)
     slip_offset: float = eqx.field(static=True, default=1e-7)
-    event_tol: float = eqx.field(static=True, default=1e-12)
+    event_rtol: float = eqx.field(static=True, default=1e-12)
+    event_atol: float = eqx.field(static=True, default=1e-6)
 
 
 class Evaluation(eqx.Module):
@@ -149,7 +153,8 @@ def work_names(net: Network) -> tuple[str, ...]:
     """Names of the work accumulators: source work, damper and coupling dissipation (J)."""
     return (tuple(f"work_{s}" for s in net.source_names)
             + tuple(f"dissipated_{d}" for d in net.damper_names)
-            + tuple(f"dissipated_{c}" for c in net.coupling_names))
+            + tuple(f"dissipated_{c}" for c in net.coupling_names)
+            + ("dissipated_lock_impacts",))
 
 
 def evaluate(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
@@ -165,7 +170,9 @@ def evaluate(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
     power_sources = src * (net.source_weights @ y.omega)
     power_dampers = net.damping * (net.damper_weights @ y.omega) ** 2
     power_couplings = (1.0 - mode.locks) * friction * slip
-    work_rates = jnp.concatenate([power_sources, power_dampers, power_couplings])
+    # The last accumulator (lock impacts) changes only at events (see `_transition`).
+    work_rates = jnp.concatenate([power_sources, power_dampers, power_couplings,
+                                  jnp.zeros(1)])
     guards = jnp.where(mode.locks > 0, stat - jnp.abs(lam), mode.directions * slip + slip_offset)
     return Evaluation(accel, lam, transmitted, slip, src, dyn, stat,
                       system.actuator_rates(t, y, mode, memory), work_rates, guards)
@@ -191,7 +198,8 @@ class HybridSolution(eqx.Module):
     - `event_times`, `event_coupling`, `event_kind` (n_phases,): one entry per phase end
       (`EVENT_*` codes; coupling -1 for a system stage event, kind 0 when no event fired).
     - `t_final`, `y_final`, `mode_final`, `memory_final`; `impact_loss` (J) lost in lock impacts.
-    - `status`: `STATUS_*`; `num_steps` (n_phases,) solver steps per phase.
+    - `status`: `STATUS_*`; `num_steps` (n_phases,) solver steps per phase; `solver_results`
+      (n_phases,) the diffrax result code of each phase (`diffrax.RESULTS`; 0 = successful).
     """
 
     ts: jax.Array
@@ -209,6 +217,7 @@ class HybridSolution(eqx.Module):
     impact_loss: jax.Array
     status: jax.Array
     num_steps: jax.Array
+    solver_results: jax.Array
 
 
 def _transition(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory, fired,
@@ -249,6 +258,7 @@ def _transition(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
     mode_new = jax.tree.map(lambda a, b: jnp.where(do_stage, a, b), mode_stage, mode_new)
     loss = loss + jnp.where(do_stage, kinetic_energy(net, y.omega)
                             - kinetic_energy(net, y_stage.omega), 0.0)
+    y_new = State(y_new.theta, y_new.omega, y_new.actuators, y_new.work.at[-1].add(loss))
     memory_new = Memory(
         lock_time=jnp.where(do_lock & (onehot > 0), t, memory.lock_time),
         break_time=jnp.where(do_break & (onehot > 0), t, memory.break_time),
@@ -268,7 +278,7 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
     t0 = jnp.asarray(t0, jnp.float64)
     t1 = jnp.asarray(t1, jnp.float64)
     offset = config.slip_offset
-    event = dfx.Event(_guard, optx.Bisection(rtol=config.event_tol, atol=config.event_tol),
+    event = dfx.Event(_guard, optx.Bisection(rtol=config.event_rtol, atol=config.event_atol),
                       direction=False)
     controller = dfx.PIDController(rtol=config.rtol, atol=config.atol)
     nan_state = jax.tree.map(lambda a: jnp.full((ts.shape[0],) + a.shape, jnp.nan), y0)
@@ -281,15 +291,16 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
         sol = dfx.diffeqsolve(
             dfx.ODETerm(_vector_field), dfx.Tsit5(), t, t_stop_req, config.dt0, y,
             args=(system, mode, memory, offset),
-            saveat=dfx.SaveAt(ts=jnp.clip(ts, t, t_stop_req), t1=True),
+            saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=jnp.clip(ts, t, t_stop_req)),
+                                     dfx.SubSaveAt(t1=True)]),
             stepsize_controller=controller, event=event, max_steps=config.max_steps,
             throw=False)
         ok = dfx.is_okay(sol.result)
         fired = dfx.is_event(sol.result) & running
-        t_end = sol.ts[-1]
-        y_end = jax.tree.map(lambda a: a[-1], sol.ys)
+        t_end = sol.ts[1][-1]
+        y_end = jax.tree.map(lambda a: a[-1], sol.ys[1])
         in_phase = (ts >= t) & ((ts < t_end) | ((t_end >= t1) & (ts <= t1))) & running & ok
-        ys_grid = jax.tree.map(lambda a: a[:-1], sol.ys)
+        ys_grid = sol.ys[0]
         grid = jax.tree.map(
             lambda new, old: jnp.where(in_phase.reshape((-1,) + (1,) * (new.ndim - 1)), new,
                                        old), ys_grid, grid)
@@ -306,16 +317,17 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
         memory_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), memory_new, memory)
         loss = loss + jnp.where(keep, dloss, 0.0)
         out = (jnp.where(fired, t_end, NEVER), jnp.where(fired, coupling, -1),
-               jnp.where(fired, kind, EVENT_NONE), sol.stats["num_steps"])
+               jnp.where(fired, kind, EVENT_NONE), sol.stats["num_steps"],
+               jnp.where(running, sol.result._value, 0))
         return (t_next, y_next, mode_next, memory_next, grid, glocks, gdirs, gstage, loss,
                 status_new), out
 
     init = (t0, y0, mode0, memory0, nan_state, jnp.full((ts.shape[0], nc), jnp.nan),
             jnp.full((ts.shape[0], nc), jnp.nan), jnp.full(ts.shape[0], jnp.nan),
             jnp.asarray(0.0), jnp.asarray(STATUS_OK))
-    final, (etimes, ecoupling, ekind, nsteps) = jax.lax.scan(phase, init, None,
+    final, (etimes, ecoupling, ekind, nsteps, results) = jax.lax.scan(phase, init, None,
                                                              length=config.n_phases)
     t_f, y_f, mode_f, memory_f, grid, glocks, gdirs, gstage, loss, status = final
     status = jnp.where((status == STATUS_OK) & (t_f < t1), STATUS_OUT_OF_PHASES, status)
     return HybridSolution(ts, grid, glocks, gdirs, gstage, etimes, ecoupling, ekind, t_f, y_f,
-                          mode_f, memory_f, loss, status, nsteps)
+                          mode_f, memory_f, loss, status, nsteps, results)

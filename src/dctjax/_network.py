@@ -227,3 +227,31 @@ def kinetic_energy(net: Network, omega):
 def elastic_energy(net: Network, theta):
     """Sum of K (w . theta)^2 / 2 over springs, in J."""
     return 0.5 * jnp.sum(net.stiffness * (net.spring_weights @ theta) ** 2)
+
+
+def quasi_static_angles(net: Network, locked: tuple[int, ...], force) -> jax.Array:
+    """Angles (rad) at which `force` (at the current speeds) leaves no elastic acceleration.
+
+    With the lock set `locked` (static indices), find theta on the lock manifold such that the
+    accelerations lie in the span of the rigid-body modes: every shaft is pre-twisted to carry
+    its share of the load, so a run starting there shows no start-up ringing. Solves
+    `K_r q + M_r R a = N^T force`, `R^T M_r q = 0` in the constrained coordinates `theta = N q`,
+    with R the rigid-body modes (null space of the springs). R is found by an eigen-decomposition
+    held constant for differentiation, then projected differentiably onto the exact null space,
+    so the angles are differentiable in stiffness, damping, inertia and ratios.
+    """
+    basis = constrained_basis(net, locked)
+    dof = basis.shape[1]
+    mass = basis.T @ (net.inertia[:, None] * basis)
+    stiff = basis.T @ stiffness_matrix(net) @ basis
+    springs = net.spring_weights @ basis
+    gram = jax.lax.stop_gradient(springs.T @ springs)
+    eigval, eigvec = jnp.linalg.eigh(gram)
+    rigid = eigval < 1e-10 * jnp.max(eigval)
+    null_projector = jnp.eye(dof) - jnp.linalg.pinv(springs) @ springs
+    rigid_modes = null_projector @ (eigvec * rigid)
+    system = jnp.block([[stiff, mass @ rigid_modes],
+                        [rigid_modes.T @ mass, jnp.diag(1.0 - rigid.astype(stiff.dtype))]])
+    rhs = jnp.concatenate([basis.T @ force, jnp.zeros(dof)])
+    q = jnp.linalg.solve(system, rhs)[:dof]
+    return basis @ q

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import equinox as eqx
 
+from ._clutch import WetClutch
 from ._driveline import Driveline
 from ._engine import EngineMap
 from ._vehicle import Vehicle
 
 
 class Params(eqx.Module):
-    """All physical parameters: `driveline` (Tables 2-3), `vehicle` (eq. 21), `engine` (Fig. 2).
+    """All physical parameters: `driveline` (Tables 2-3), `vehicle` (eq. 21), `engine` (Fig. 2),
+    `clutch1`, `clutch2` (eq. 22; the same values for both, parameters.md section 3).
 
     A pytree of float64 leaves: `jax.grad` and `jax.vmap` act on any of them. Change a value
     with `eqx.tree_at(lambda p: p.driveline.K9, params, 25e3)` or `dctjax.with_overrides`.
@@ -19,6 +21,8 @@ class Params(eqx.Module):
     driveline: Driveline = eqx.field(default_factory=Driveline)
     vehicle: Vehicle = eqx.field(default_factory=Vehicle)
     engine: EngineMap = eqx.field(default_factory=EngineMap)
+    clutch1: WetClutch = eqx.field(default_factory=WetClutch)
+    clutch2: WetClutch = eqx.field(default_factory=WetClutch)
 
 
 def paper_parameters() -> Params:

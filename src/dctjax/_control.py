@@ -1,0 +1,127 @@
+"""The four-phase clutch-to-clutch shift controller of the paper's Figure 5, as a schedule.
+
+Phases (paper, "Transmission control"): (1) shift preparation: CL1 down to the slip point, CL2
+filled to the kiss point; (2) torque phase (~50 ms, throttle held): CL1 ramps out while CL2 ramps
+in; (3) inertia phase: throttle to zero, CL2 pulls the engine down to the CL2 speed; it ends on the
+CL2 lock-up *event*, not at a fixed time; (4) lock-up: CL2 to maximum, throttle restored.
+
+Commands are continuous, piecewise-linear functions of time (steps are 2 ms ramps), so the lagged
+pressures are C1 and every event guard stays continuous; each knot time and level is a traced
+leaf, so gradients with respect to the schedule exist. Default levels and timings are
+`shared/notes/parameters.md` section 4 (timings from the paper's text; levels calibrated there
+from the section 3 clutch values).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ._custom_types import Scalar
+from ._parameter import NONNEGATIVE, Parameters, check_value, parameter
+
+_P4 = "parameters.md s.4"
+
+
+class ShiftSchedule(Parameters):
+    """Pressure (bar) and throttle (fraction) commands of a 3rd-to-4th clutch-to-clutch upshift.
+
+    Times are absolute (s). Phase 4 is timed from the CL2 lock-up event.
+    """
+
+    throttle: Scalar = parameter(0.20, "-", _P4 + " (theta_0 = 20 %; low)", (0.0, 1.0, True))
+    inertia_throttle: Scalar = parameter(0.0, "-", "paper: throttle to zero in the inertia phase", (0.0, 1.0, True))
+    throttle_lag: Scalar = parameter(0.020, "s", "parameters.md s.2 (first-order lag ~20 ms; low)")
+    max_pressure: Scalar = parameter(10.0, "bar", "parameters.md s.3 (line pressure p_max; low)")
+    t_prep: Scalar = parameter(0.95, "s", _P4 + " (start of shift preparation)", NONNEGATIVE)
+    prep_duration: Scalar = parameter(0.05, "s", _P4 + " (CL1 ramp to the slip point)")
+    cl1_slip_pressure: Scalar = parameter(2.6, "bar", _P4 + " (T_S,CL1 ~ 1.15 T_E; low)", NONNEGATIVE)
+    cl1_release_pressure: Scalar = parameter(
+        1.17, "bar", "estimate: CL1 ramps to its kiss point (zero torque) over the torque phase, "
+        "then exhausts. parameters.md s.4 ramps to 0 bar, which with the s.3 clutch values "
+        "leaves CL1 without capacity 55 % into the torque phase: it slips after ~14 ms and the "
+        "engine flares", NONNEGATIVE)
+    t_fill: Scalar = parameter(1.00, "s", _P4 + " (CL2 fill starts)", NONNEGATIVE)
+    fill_pulse_pressure: Scalar = parameter(3.0, "bar", _P4 + " (optional fill pulse; low)", NONNEGATIVE)
+    fill_pulse_duration: Scalar = parameter(0.020, "s", _P4 + " (fill pulse; low)")
+    cl2_kiss_pressure: Scalar = parameter(1.17, "bar", _P4 + " (hold p_kiss; derived s.3)", NONNEGATIVE)
+    t_torque: Scalar = parameter(1.10, "s", _P4 + " (torque phase starts; paper)", NONNEGATIVE)
+    torque_duration: Scalar = parameter(0.050, "s", _P4 + " (torque phase ~50 ms; paper)")
+    cl2_torque_pressure: Scalar = parameter(2.65, "bar", _P4 + " (T_D ~ T_E at the end of the torque phase; low)", NONNEGATIVE)
+    cl2_inertia_pressure: Scalar = parameter(5.85, "bar", _P4 + " (T_D ~ 230 N m, ~250 ms inertia phase; low)", NONNEGATIVE)
+    inertia_ramp: Scalar = parameter(0.015, "s", _P4 + " (10-20 ms ramp; low)")
+    throttle_cut: Scalar = parameter(0.010, "s", _P4 + " (throttle to zero in ~10 ms; low)")
+    lockup_ramp: Scalar = parameter(0.020, "s", _P4 + " (CL2 to p_max in ~20 ms; low)")
+    throttle_recovery: Scalar = parameter(0.050, "s", _P4 + " (throttle back over ~50 ms; assumed)")
+    edge: Scalar = parameter(0.002, "s", "estimate: rise time that replaces command steps, keeps guards continuous")
+
+    def __check_init__(self):
+        if isinstance(self.t_prep, jax.core.Tracer):
+            return
+        pmax = float(self.max_pressure)
+        for name in ("cl1_slip_pressure", "cl1_release_pressure", "fill_pulse_pressure", "cl2_kiss_pressure",
+                     "cl2_torque_pressure", "cl2_inertia_pressure"):
+            check_value(f"ShiftSchedule.{name}", getattr(self, name), (0.0, pmax, True), ())
+        order = [("t_prep + prep_duration", self.t_prep + self.prep_duration, "t_torque"),
+                 ("t_fill + fill_pulse_duration", self.t_fill + self.fill_pulse_duration,
+                  "t_torque")]
+        for left, value, right in order:
+            if float(value) > float(getattr(self, right)):
+                raise ValueError(f"ShiftSchedule: phases out of order, {left} = {float(value):g} s "
+                                 f"must be <= {right} = {float(getattr(self, right)):g} s")
+
+    @property
+    def t_inertia(self) -> Scalar:
+        """Start of the inertia phase (s): end of the torque-phase ramps."""
+        return self.t_torque + self.torque_duration
+
+
+def _ramp(t, start, duration):
+    """0 before `start`, 1 after `start + duration`, linear between."""
+    return jnp.clip((t - start) / duration, 0.0, 1.0)
+
+
+def clutch1_command(s: ShiftSchedule, t) -> Scalar:
+    """CL1 pressure command (bar): closed, ramp to the slip point, ramp out in the torque phase."""
+    return (s.max_pressure
+            + (s.cl1_slip_pressure - s.max_pressure) * _ramp(t, s.t_prep, s.prep_duration)
+            + (s.cl1_release_pressure - s.cl1_slip_pressure)
+            * _ramp(t, s.t_torque, s.torque_duration)
+            - s.cl1_release_pressure * _ramp(t, s.t_inertia, s.edge))
+
+
+def _clutch2_base(s: ShiftSchedule, t) -> Scalar:
+    return (s.fill_pulse_pressure * _ramp(t, s.t_fill, s.edge)
+            + (s.cl2_kiss_pressure - s.fill_pulse_pressure)
+            * _ramp(t, s.t_fill + s.fill_pulse_duration, s.edge)
+            + (s.cl2_torque_pressure - s.cl2_kiss_pressure) * _ramp(t, s.t_torque, s.torque_duration)
+            + (s.cl2_inertia_pressure - s.cl2_torque_pressure) * _ramp(t, s.t_inertia, s.inertia_ramp))
+
+
+def clutch2_command(s: ShiftSchedule, t, t_lock) -> Scalar:
+    """CL2 pressure command (bar): fill, torque-phase ramp, inertia level, to p_max after lock-up.
+
+    `t_lock` is the CL2 lock-up event time (s; a large value before it happens).
+    """
+    base = _clutch2_base(s, t)
+    at_lock = _clutch2_base(s, t_lock)
+    lockup = at_lock + (s.max_pressure - at_lock) * _ramp(t, t_lock, s.lockup_ramp)
+    return jnp.where(t >= t_lock, jnp.maximum(base, lockup), base)
+
+
+def _throttle_base(s: ShiftSchedule, t) -> Scalar:
+    return s.throttle + (s.inertia_throttle - s.throttle) * _ramp(t, s.t_inertia, s.throttle_cut)
+
+
+def throttle_command(s: ShiftSchedule, t, t_lock) -> Scalar:
+    """Throttle command (fraction): held, cut in the inertia phase, restored after lock-up."""
+    base = _throttle_base(s, t)
+    at_lock = _throttle_base(s, t_lock)
+    restored = at_lock + (s.throttle - at_lock) * _ramp(t, t_lock, s.throttle_recovery)
+    return jnp.where(t >= t_lock, restored, base)
+
+
+def cruise_schedule(throttle: float = 0.2) -> ShiftSchedule:
+    """A schedule that never shifts: CL1 closed, CL2 open, constant throttle."""
+    far = 1.0e3
+    return ShiftSchedule(throttle=throttle, t_prep=far, t_fill=far, t_torque=far + 0.1)

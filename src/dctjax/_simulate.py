@@ -1,0 +1,171 @@
+"""Scenarios and `simulate`: one jit-compiled hybrid run with signals and the energy account."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._control import ShiftSchedule, cruise_schedule
+from ._custom_types import Scalar
+from ._hybrid import NEVER, HybridSolution, Memory, Mode, SolverConfig, evaluate, \
+    simulate_hybrid, work_names
+from ._network import elastic_energy, kinetic_energy
+from ._parameter import Parameters, parameter
+from ._params import Params
+from ._powertrain import initial_state, make_powertrain
+
+
+class Scenario(Parameters):
+    """What to simulate: initial state, speed, horizon and the control schedule.
+
+    `name`, `state` (initial powertrain state, 1 or 2), `t_end` (s) and `output_interval` (s)
+    are static (they set the shapes of the result); `engine_speed` (rad/s) and the schedule's
+    values are traced.
+    """
+
+    name: str = eqx.field(static=True, default="custom")
+    state: int = eqx.field(static=True, default=1)
+    t_end: float = eqx.field(static=True, default=1.0)
+    output_interval: float = eqx.field(static=True, default=1e-3)
+    engine_speed: Scalar = parameter(300.0, "rad/s", "paper, Numerical simulations (Figs 6-8, 10)")
+    schedule: ShiftSchedule = eqx.field(default_factory=ShiftSchedule)
+
+    def __check_init__(self):
+        if self.state not in (1, 2):
+            raise ValueError(f"Scenario.state: allowed values 1, 2 (initial powertrain state), "
+                             f"got {self.state!r}")
+        if not (self.t_end > 0 and np.isfinite(self.t_end)):
+            raise ValueError(f"Scenario.t_end: allowed range > 0 s, got {self.t_end!r}")
+        if not (0 < self.output_interval <= self.t_end):
+            raise ValueError(f"Scenario.output_interval: allowed range (0, t_end], got "
+                             f"{self.output_interval!r}")
+
+
+def cruise_scenario() -> Scenario:
+    """3rd gear, State 1, constant 20 % throttle from 300 rad/s for 1 s (foundation check)."""
+    return Scenario(name="cruise", state=1, t_end=1.0, schedule=cruise_schedule(0.2))
+
+
+def clutch_shift_scenario() -> Scenario:
+    """3rd-to-4th clutch-to-clutch upshift from 300 rad/s, S2 engaged from the start (State 2).
+
+    The paper's Figure 5 timeline moved 0.9 s earlier (the 0.95 s of steady driving before the
+    shift preparation adds nothing but cost): preparation 0.05 s, CL2 fill 0.10 s, torque phase
+    0.20 s; the run ends 0.5 s after the expected lock-up so the 7.4 Hz shuffle is seen.
+    """
+    schedule = ShiftSchedule(t_prep=0.05, t_fill=0.10, t_torque=0.20)
+    return Scenario(name="clutch-shift", state=2, t_end=1.0, schedule=schedule)
+
+
+SCENARIOS = {"cruise": cruise_scenario, "clutch-shift": clutch_shift_scenario}
+
+
+class Result(eqx.Module):
+    """A simulation on its output grid (N points); NaN past `t_final` if the run stopped early.
+
+    Signals: `theta`, `omega`, `accelerations` (N, 14) rad, rad/s, rad/s^2; `actuators` (N, 3);
+    `locks`, `directions` (N, 3); `lock_torques`, `coupling_torques` (N, 3) N m (the torque each
+    of CL1, CL2, S2 transmits: friction while slipping, lock torque while locked);
+    `slip` (N, 3) rad/s; `source_torques` (N, 2) = (T_E, T_V) N m; `static_capacity` (N, 3).
+    Energy (J): `work` (N, nw) accumulated source work and dissipation (`work_names`),
+    `kinetic`, `elastic` (N,), `energy_residual` (N,): stored - initial stored - source work +
+    dissipation, which is zero for an exact solution.
+    """
+
+    ts: jax.Array
+    theta: jax.Array
+    omega: jax.Array
+    accelerations: jax.Array
+    actuators: jax.Array
+    locks: jax.Array
+    directions: jax.Array
+    lock_torques: jax.Array
+    coupling_torques: jax.Array
+    slip: jax.Array
+    source_torques: jax.Array
+    static_capacity: jax.Array
+    work: jax.Array
+    kinetic: jax.Array
+    elastic: jax.Array
+    energy_residual: jax.Array
+    hybrid: HybridSolution
+    work_names: tuple[str, ...] = eqx.field(static=True)
+
+    @property
+    def valid(self) -> jax.Array:
+        return self.ts <= self.hybrid.t_final
+
+
+def output_grid(scenario: Scenario) -> np.ndarray:
+    n = int(round(scenario.t_end / scenario.output_interval)) + 1
+    return np.linspace(0.0, scenario.t_end, n)
+
+
+@eqx.filter_jit
+def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Result:
+    system = make_powertrain(params, scenario.schedule)
+    net = system.network
+    nc = len(net.coupling_names)
+    t0 = jnp.asarray(0.0)
+    memory0 = Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER))
+    y0, mode0 = initial_state(system, scenario.state, scenario.engine_speed, t0, memory0)
+    ts = jnp.asarray(output_grid(scenario))
+    sol = simulate_hybrid(system, y0, mode0, t0, scenario.t_end, ts, config)
+    valid = ts <= sol.t_final
+    # Evaluate the model on the grid; past t_final use the final state (then mask), so that no
+    # NaN enters a derivative.
+    ys = jax.tree.map(lambda g, f: jnp.where(valid.reshape((-1,) + (1,) * f.ndim), g, f),
+                      sol.ys, sol.y_final)
+    locks = jnp.where(valid[:, None], sol.locks, sol.mode_final.locks)
+    dirs = jnp.where(valid[:, None], sol.directions, sol.mode_final.directions)
+    stages = jnp.where(valid, sol.stages, sol.mode_final.stage).astype(sol.mode_final.stage.dtype)
+    # Memory on the grid: an event is known from its time on.
+    memory = sol.memory_final
+
+    def at(t, y, lk, dr, st):
+        mem = Memory(jnp.where(memory.lock_time <= t, memory.lock_time, NEVER),
+                     jnp.where(memory.break_time <= t, memory.break_time, NEVER),
+                     jnp.where(memory.stage_time <= t, memory.stage_time, NEVER))
+        return evaluate(system, t, y, Mode(lk, dr, st), mem)
+
+    ev = jax.vmap(at)(ts, ys, locks, dirs, stages)
+    kin = jax.vmap(lambda w: kinetic_energy(net, w))(ys.omega)
+    ela = jax.vmap(lambda th: elastic_energy(net, th))(ys.theta)
+    n_src = len(net.source_names)
+    stored0 = kinetic_energy(net, y0.omega) + elastic_energy(net, y0.theta)
+    residual = (kin + ela - stored0 - jnp.sum(ys.work[:, :n_src], axis=1)
+                + jnp.sum(ys.work[:, n_src:], axis=1))
+
+    def mask(x):
+        return jnp.where(valid.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.nan)
+
+    return Result(ts, mask(ys.theta), mask(ys.omega), mask(ev.accelerations), mask(ys.actuators),
+                  mask(locks), mask(dirs), mask(ev.lock_torques), mask(ev.coupling_torques),
+                  mask(ev.slip), mask(ev.source_torques), mask(ev.static_capacity),
+                  mask(ys.work), mask(kin), mask(ela), mask(residual), sol, work_names(net))
+
+
+def simulate(scenario: Scenario | str = "cruise", params: Params | None = None,
+             config: SolverConfig | None = None) -> Result:
+    """Simulate a scenario (a `Scenario` or the name of one in `SCENARIOS`).
+
+    jit-compiled once per scenario structure (initial state, horizon, output grid) and solver
+    config; every parameter and schedule value is traced, so `jax.grad` and `jax.vmap` apply
+    (differentiate `_simulate`-backed functions such as `final_vehicle_speed`).
+    """
+    if isinstance(scenario, str):
+        if scenario not in SCENARIOS:
+            raise ValueError(f"scenario: allowed names {sorted(SCENARIOS)}, got {scenario!r}")
+        scenario = SCENARIOS[scenario]()
+    params = Params() if params is None else params
+    config = SolverConfig() if config is None else config
+    return _simulate(params, scenario, config)
+
+
+def replace(module, **changes):
+    """`dataclasses.replace` for parameter modules (re-validates the new values)."""
+    return dataclasses.replace(module, **changes)
