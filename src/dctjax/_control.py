@@ -42,7 +42,10 @@ class ShiftSchedule(Parameters):
         "leaves CL1 without capacity 55 % into the torque phase: it slips after ~14 ms and the "
         "engine flares", NONNEGATIVE)
     t_fill: Scalar = parameter(1.00, "s", _P4 + " (CL2 fill starts)", NONNEGATIVE)
-    fill_pulse_pressure: Scalar = parameter(3.0, "bar", _P4 + " (optional fill pulse; low)", NONNEGATIVE)
+    fill_pulse_pressure: Scalar = parameter(
+        1.17, "bar", "estimate: no fill pulse (= kiss pressure). parameters.md s.4 offers an "
+        "optional 3 bar, 20 ms pulse to speed piston travel; the lag actuation model has no "
+        "piston travel, so a pulse would only put a ~70 N m torque spike on CL2", NONNEGATIVE)
     fill_pulse_duration: Scalar = parameter(0.020, "s", _P4 + " (fill pulse; low)")
     cl2_kiss_pressure: Scalar = parameter(1.17, "bar", _P4 + " (hold p_kiss; derived s.3)", NONNEGATIVE)
     t_torque: Scalar = parameter(1.10, "s", _P4 + " (torque phase starts; paper)", NONNEGATIVE)

@@ -11,8 +11,16 @@ import numpy as np
 
 from ._control import ShiftSchedule, cruise_schedule
 from ._custom_types import Scalar
-from ._hybrid import NEVER, HybridSolution, Memory, Mode, SolverConfig, evaluate, \
-    simulate_hybrid, work_names
+from ._hybrid import (
+    NEVER,
+    HybridSolution,
+    Memory,
+    Mode,
+    SolverConfig,
+    evaluate,
+    simulate_hybrid,
+    work_names,
+)
 from ._network import elastic_energy, kinetic_energy
 from ._parameter import Parameters, parameter
 from ._params import Params
