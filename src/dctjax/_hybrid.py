@@ -75,11 +75,24 @@ class Mode(eqx.Module):
 
 
 class Memory(eqx.Module):
-    """Event times the controllers may react to: last lock and break-away of each coupling (s)."""
+    """Event times the controllers may react to: last lock and break-away of each coupling (s),
+    and the speeds (n,) rad/s of the rotating frame in which the solver holds the angles.
+
+    Inside a solve `State.theta` is `theta - frame_speed * t`: absolute angles grow by hundreds
+    of radians, and a relative tolerance on them would allow twist errors of ~1e-6 rad (N m on
+    the stiff shafts); in the frame they stay small. `simulate_hybrid` converts in and out, so
+    callers always see true angles; `angles` gives them inside a system's methods.
+    """
 
     lock_time: jax.Array
     break_time: jax.Array
     stage_time: jax.Array
+    frame_speed: jax.Array
+
+
+def angles(t, y: "State", memory: Memory) -> jax.Array:
+    """True angles (rad) of a solver state at time t."""
+    return y.theta + memory.frame_speed * t
 
 
 class AbstractSystem(eqx.Module):
@@ -113,10 +126,22 @@ class AbstractSystem(eqx.Module):
 
 
 class SolverConfig(eqx.Module):
-    """Solver settings: Tsit5 with a PID step-size controller.
+    """Solver settings: an explicit Runge-Kutta method (`solver`, a diffrax class name) with a
+    PID step-size controller.
+
+    The default is Bosh3: on this model the step is limited by the stability of the ~2 kHz shaft
+    modes, not by accuracy (the step count is the same at rtol 1e-6 and 1e-10), and near that
+    limit Tsit5 and Dopri5 are anti-dissipative on the imaginary axis: the nearly undamped
+    free-wheel mode (K5, zeta ~ 3e-4) grew to 3 N m (Tsit5) and 1.3 N m (Dopri5) at rtol 1e-8,
+    against 0.08 N m with Bosh3, which also took fewer, cheaper steps (9.1 k vs 12.7 k for the
+    1 s cruise; measured 2026-12-14).
 
     `rtol`, `atol`: local error tolerances; `dt0`: first step (s); `max_steps`: steps per phase;
     `n_phases`: the fixed number of phases (event transitions + 1) a run may use;
+    `angle_weight`: the angles' share of the error norm is multiplied by this, i.e. their
+    absolute tolerance is `atol / angle_weight` rad: shaft twists are ~1e-4 rad and the stiff
+    shafts (K5 = 8.7e5 N m/rad) turn a 1e-8 rad error into 1e-2 N m, which step after step
+    excites the nearly undamped 2 kHz modes (zeta ~ 3e-4) to N m amplitudes;
     `slip_offset`: rad/s, how far past zero a slip guard fires (keeps the guard positive at the
     start of a phase whose slip starts at zero); `event_rtol`, `event_atol`: the bisection
     stops when the bracket is below `event_atol + event_rtol * t` (s) and the guard below
@@ -130,6 +155,8 @@ class SolverConfig(eqx.Module):
     max_steps: int = eqx.field(static=True, default=20000)
     n_phases: int = eqx.field(static=True, default=8)
     slip_offset: float = eqx.field(static=True, default=1e-7)
+    solver: str = eqx.field(static=True, default="Bosh3")
+    angle_weight: float = eqx.field(static=True, default=100.0)
     event_rtol: float = eqx.field(static=True, default=1e-12)
     event_atol: float = eqx.field(static=True, default=1e-6)
 
@@ -163,7 +190,7 @@ def evaluate(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
     src = system.source_torques(t, y, mode, memory)
     dyn, stat = system.capacities(t, y, mode, memory)
     friction = mode.directions * dyn
-    force = free_forces(net, y.theta, y.omega, src, friction, mode.locks)
+    force = free_forces(net, angles(t, y, memory), y.omega, src, friction, mode.locks)
     accel, lam = constrained_accelerations(net, force, mode.locks)
     slip = net.coupling_weights @ y.omega
     transmitted = jnp.where(mode.locks > 0, lam, friction)
@@ -181,7 +208,8 @@ def evaluate(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
 def _vector_field(t, y: State, args) -> State:
     system, mode, memory, offset = args
     ev = evaluate(system, t, y, mode, memory, offset)
-    return State(y.omega, ev.accelerations, ev.actuator_rates, ev.work_rates)
+    return State(y.omega - memory.frame_speed, ev.accelerations, ev.actuator_rates,
+                 ev.work_rates)
 
 
 def _guard(t, y, args, **kwargs):
@@ -232,7 +260,9 @@ def _transition(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
     was_locked = mode.locks[i] > 0
     # Slipping coupling reached zero slip: lock if the lock can hold, else reverse.
     trial_locks = jnp.maximum(mode.locks, onehot)
-    omega_locked, _ = lock_velocity_reset(net, y.omega, trial_locks * onehot)
+    # Project onto the whole new lock set: correcting only the new lock would move inertias it
+    # shares with locks already held, leaving them a small permanent slip.
+    omega_locked, _ = lock_velocity_reset(net, y.omega, trial_locks)
     y_trial = State(y.theta, omega_locked, y.actuators, y.work)
     trial_mode = Mode(trial_locks, mode.directions, mode.stage)
     ev_trial = evaluate(system, t, y_trial, trial_mode, memory, offset)
@@ -262,7 +292,7 @@ def _transition(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
     memory_new = Memory(
         lock_time=jnp.where(do_lock & (onehot > 0), t, memory.lock_time),
         break_time=jnp.where(do_break & (onehot > 0), t, memory.break_time),
-        stage_time=jnp.where(do_stage, t, memory.stage_time))
+        stage_time=jnp.where(do_stage, t, memory.stage_time), frame_speed=memory.frame_speed)
     kind = jnp.where(do_lock, EVENT_LOCK, jnp.where(do_break, EVENT_BREAK, jnp.where(
         do_reverse, EVENT_REVERSE, jnp.where(do_stage, EVENT_SYSTEM, EVENT_NONE))))
     coupling = jnp.where(do_stage, -1, i)
@@ -280,16 +310,25 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
     offset = config.slip_offset
     event = dfx.Event(_guard, optx.Bisection(rtol=config.event_rtol, atol=config.event_atol),
                       direction=False)
-    controller = dfx.PIDController(rtol=config.rtol, atol=config.atol)
+    weight = config.angle_weight
+
+    def norm(err):
+        if isinstance(err, State):
+            err = State(err.theta * weight, err.omega, err.actuators, err.work)
+        return optx.rms_norm(err)
+
+    controller = dfx.PIDController(rtol=config.rtol, atol=config.atol, norm=norm)
     nan_state = jax.tree.map(lambda a: jnp.full((ts.shape[0],) + a.shape, jnp.nan), y0)
-    memory0 = Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER))
+    frame = jax.lax.stop_gradient(y0.omega)
+    memory0 = Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER), frame)
+    y0 = State(y0.theta - frame * t0, y0.omega, y0.actuators, y0.work)
 
     def phase(carry, _):
         t, y, mode, memory, grid, glocks, gdirs, gstage, loss, status = carry
         running = (t < t1) & (status == STATUS_OK)
         t_stop_req = jnp.where(running, t1, t)
         sol = dfx.diffeqsolve(
-            dfx.ODETerm(_vector_field), dfx.Tsit5(), t, t_stop_req, config.dt0, y,
+            dfx.ODETerm(_vector_field), getattr(dfx, config.solver)(), t, t_stop_req, config.dt0, y,
             args=(system, mode, memory, offset),
             saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=jnp.clip(ts, t, t_stop_req)),
                                      dfx.SubSaveAt(t1=True)]),
@@ -329,5 +368,7 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
                                                              length=config.n_phases)
     t_f, y_f, mode_f, memory_f, grid, glocks, gdirs, gstage, loss, status = final
     status = jnp.where((status == STATUS_OK) & (t_f < t1), STATUS_OUT_OF_PHASES, status)
+    grid = State(grid.theta + frame * ts[:, None], grid.omega, grid.actuators, grid.work)
+    y_f = State(y_f.theta + frame * t_f, y_f.omega, y_f.actuators, y_f.work)
     return HybridSolution(ts, grid, glocks, gdirs, gstage, etimes, ecoupling, ekind, t_f, y_f,
                           mode_f, memory_f, loss, status, nsteps, results)

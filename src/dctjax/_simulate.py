@@ -119,7 +119,8 @@ def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Resul
     net = system.network
     nc = len(net.coupling_names)
     t0 = jnp.asarray(0.0)
-    memory0 = Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER))
+    memory0 = Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER),
+                     jnp.zeros(net.size))
     y0, mode0 = initial_state(system, scenario.state, scenario.engine_speed, t0, memory0)
     ts = jnp.asarray(output_grid(scenario))
     sol = simulate_hybrid(system, y0, mode0, t0, scenario.t_end, ts, config)
@@ -137,7 +138,8 @@ def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Resul
     def at(t, y, lk, dr, st):
         mem = Memory(jnp.where(memory.lock_time <= t, memory.lock_time, NEVER),
                      jnp.where(memory.break_time <= t, memory.break_time, NEVER),
-                     jnp.where(memory.stage_time <= t, memory.stage_time, NEVER))
+                     jnp.where(memory.stage_time <= t, memory.stage_time, NEVER),
+                     jnp.zeros_like(memory.frame_speed))  # grid angles are true angles
         return evaluate(system, t, y, Mode(lk, dr, st), mem)
 
     ev = jax.vmap(at)(ts, ys, locks, dirs, stages)
