@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 OUT ?= out
 
-.PHONY: demo test bench lint clean
+.PHONY: demo test clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -24,11 +24,8 @@ demo: $(VENV)/.installed-run
 
 ## test: ruff, then the whole default test suite (slow studies excluded: make test PYTEST_ARGS="-m slow")
 test: $(VENV)/.installed-test
-	$(BIN)/ruff check src tests benchmarks calibration optimise
+	$(BIN)/ruff check src tests
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
-
-bench: $(VENV)/.installed-test
-	$(BIN)/python -m benchmarks.run
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache
