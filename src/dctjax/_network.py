@@ -167,14 +167,18 @@ def constrained_accelerations(net: Network, force, locks):
     coupling's friction torque (the paper's T_avg, eqs 23-25: with an exact constraint both of
     its estimates coincide).
     """
-    locks = jnp.asarray(locks, jnp.float64)
     minv = 1.0 / net.inertia
+    lam = _masked_lock_solve(net, locks, net.coupling_weights @ (minv * force))
+    return minv * (force - net.coupling_weights.T @ lam), lam
+
+
+def _masked_lock_solve(net: Network, locks, rhs):
+    """Solve (W M^-1 W^T) x = rhs on the locked rows, x = 0 on the others (one nc x nc solve)."""
+    locks = jnp.asarray(locks, jnp.float64)
     W = net.coupling_weights
-    schur = (W * minv) @ W.T
+    schur = (W / net.inertia) @ W.T
     masked = locks[:, None] * schur * locks[None, :] + jnp.diag(1.0 - locks)
-    lam = jnp.linalg.solve(masked, locks * (W @ (minv * force)))
-    accel = minv * (force - W.T @ lam)
-    return accel, lam
+    return jnp.linalg.solve(masked, locks * rhs)
 
 
 def network_accelerations(net: Network, theta, omega, source_torques, coupling_torques, locks):
@@ -189,13 +193,8 @@ def lock_velocity_reset(net: Network, omega, locks):
     Returns speeds with `W_c omega = 0` on locked rows and the angular impulse (N m s) each lock
     absorbed. Rows already at zero slip are left unchanged.
     """
-    locks = jnp.asarray(locks, jnp.float64)
-    minv = 1.0 / net.inertia
-    W = net.coupling_weights
-    schur = (W * minv) @ W.T
-    masked = locks[:, None] * schur * locks[None, :] + jnp.diag(1.0 - locks)
-    impulse = jnp.linalg.solve(masked, locks * (W @ omega))
-    return omega - minv * (W.T @ impulse), impulse
+    impulse = _masked_lock_solve(net, locks, net.coupling_weights @ omega)
+    return omega - (net.coupling_weights.T @ impulse) / net.inertia, impulse
 
 
 def constrained_basis(net: Network, locked: tuple[int, ...]) -> Float[Array, "n dof"]:
