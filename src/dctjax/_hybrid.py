@@ -132,16 +132,12 @@ class SolverConfig(eqx.Module):
     The default is Bosh3: on this model the step is limited by the stability of the ~2 kHz shaft
     modes, not by accuracy (the step count is the same at rtol 1e-6 and 1e-10), and near that
     limit Tsit5 and Dopri5 are anti-dissipative on the imaginary axis: the nearly undamped
-    free-wheel mode (K5, zeta ~ 3e-4) grew to 3 N m (Tsit5) and 1.3 N m (Dopri5) at rtol 1e-8,
-    against 0.08 N m with Bosh3, which also took fewer, cheaper steps (9.1 k vs 12.7 k for the
-    1 s cruise; measured 2026-12-14).
+    free-wheel mode (K5, zeta ~ 3e-4) grew to 4.1 N m (Tsit5) and 1.7 N m (Dopri5) at rtol 1e-8,
+    against 0.08 N m with Bosh3, which also took fewer, cheaper steps (10.4 k vs 15.4 k Tsit5
+    and 14.5 k Dopri5 for the 1 s cruise; measured 2026-12-14).
 
     `rtol`, `atol`: local error tolerances; `dt0`: first step (s); `max_steps`: steps per phase;
     `n_phases`: the fixed number of phases (event transitions + 1) a run may use;
-    `angle_weight`: the angles' share of the error norm is multiplied by this, i.e. their
-    absolute tolerance is `atol / angle_weight` rad: shaft twists are ~1e-4 rad and the stiff
-    shafts (K5 = 8.7e5 N m/rad) turn a 1e-8 rad error into 1e-2 N m, which step after step
-    excites the nearly undamped 2 kHz modes (zeta ~ 3e-4) to N m amplitudes;
     `slip_offset`: rad/s, how far past zero a slip guard fires (keeps the guard positive at the
     start of a phase whose slip starts at zero); `event_rtol`, `event_atol`: the bisection
     stops when the bracket is below `event_atol + event_rtol * t` (s) and the guard below
@@ -156,7 +152,6 @@ class SolverConfig(eqx.Module):
     n_phases: int = eqx.field(static=True, default=8)
     slip_offset: float = eqx.field(static=True, default=1e-7)
     solver: str = eqx.field(static=True, default="Bosh3")
-    angle_weight: float = eqx.field(static=True, default=100.0)
     event_rtol: float = eqx.field(static=True, default=1e-12)
     event_atol: float = eqx.field(static=True, default=1e-6)
 
@@ -225,7 +220,8 @@ class HybridSolution(eqx.Module):
       `stages` (N,); NaN where the run did not reach.
     - `event_times`, `event_coupling`, `event_kind` (n_phases,): one entry per phase end
       (`EVENT_*` codes; coupling -1 for a system stage event, kind 0 when no event fired).
-    - `t_final`, `y_final`, `mode_final`, `memory_final`; `impact_loss` (J) lost in lock impacts.
+    - `t_final`, `y_final`, `mode_final`, `memory_final` (lock-impact losses are the last
+      work accumulator, `y_final.work[-1]`).
     - `status`: `STATUS_*`; `num_steps` (n_phases,) solver steps per phase; `solver_results`
       (n_phases,) the diffrax result code of each phase (`diffrax.RESULTS`; 0 = successful).
     """
@@ -242,7 +238,6 @@ class HybridSolution(eqx.Module):
     y_final: State
     mode_final: Mode
     memory_final: Memory
-    impact_loss: jax.Array
     status: jax.Array
     num_steps: jax.Array
     solver_results: jax.Array
@@ -296,7 +291,7 @@ def _transition(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
     kind = jnp.where(do_lock, EVENT_LOCK, jnp.where(do_break, EVENT_BREAK, jnp.where(
         do_reverse, EVENT_REVERSE, jnp.where(do_stage, EVENT_SYSTEM, EVENT_NONE))))
     coupling = jnp.where(do_stage, -1, i)
-    return y_new, mode_new, memory_new, loss, kind, coupling
+    return y_new, mode_new, memory_new, kind, coupling
 
 
 def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
@@ -310,21 +305,14 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
     offset = config.slip_offset
     event = dfx.Event(_guard, optx.Bisection(rtol=config.event_rtol, atol=config.event_atol),
                       direction=False)
-    weight = config.angle_weight
-
-    def norm(err):
-        if isinstance(err, State):
-            err = State(err.theta * weight, err.omega, err.actuators, err.work)
-        return optx.rms_norm(err)
-
-    controller = dfx.PIDController(rtol=config.rtol, atol=config.atol, norm=norm)
+    controller = dfx.PIDController(rtol=config.rtol, atol=config.atol)
     nan_state = jax.tree.map(lambda a: jnp.full((ts.shape[0],) + a.shape, jnp.nan), y0)
     frame = jax.lax.stop_gradient(y0.omega)
     memory0 = Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER), frame)
     y0 = State(y0.theta - frame * t0, y0.omega, y0.actuators, y0.work)
 
     def phase(carry, _):
-        t, y, mode, memory, grid, glocks, gdirs, gstage, loss, status = carry
+        t, y, mode, memory, grid, glocks, gdirs, gstage, status = carry
         running = (t < t1) & (status == STATUS_OK)
         t_stop_req = jnp.where(running, t1, t)
         sol = dfx.diffeqsolve(
@@ -346,7 +334,7 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
         glocks = jnp.where(in_phase[:, None], mode.locks, glocks)
         gdirs = jnp.where(in_phase[:, None], mode.directions, gdirs)
         gstage = jnp.where(in_phase, mode.stage, gstage)
-        y_new, mode_new, memory_new, dloss, kind, coupling = _transition(
+        y_new, mode_new, memory_new, kind, coupling = _transition(
             system, t_end, y_end, mode, memory, fired, offset)
         status_new = jnp.where(running & ~ok, STATUS_SOLVER_FAILED, status)
         keep = running & ok
@@ -354,21 +342,20 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
         y_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), y_new, y)
         mode_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), mode_new, mode)
         memory_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), memory_new, memory)
-        loss = loss + jnp.where(keep, dloss, 0.0)
         out = (jnp.where(fired, t_end, NEVER), jnp.where(fired, coupling, -1),
                jnp.where(fired, kind, EVENT_NONE), sol.stats["num_steps"],
                jnp.where(running, sol.result._value, 0))
-        return (t_next, y_next, mode_next, memory_next, grid, glocks, gdirs, gstage, loss,
+        return (t_next, y_next, mode_next, memory_next, grid, glocks, gdirs, gstage,
                 status_new), out
 
     init = (t0, y0, mode0, memory0, nan_state, jnp.full((ts.shape[0], nc), jnp.nan),
             jnp.full((ts.shape[0], nc), jnp.nan), jnp.full(ts.shape[0], jnp.nan),
-            jnp.asarray(0.0), jnp.asarray(STATUS_OK))
+            jnp.asarray(STATUS_OK))
     final, (etimes, ecoupling, ekind, nsteps, results) = jax.lax.scan(phase, init, None,
                                                              length=config.n_phases)
-    t_f, y_f, mode_f, memory_f, grid, glocks, gdirs, gstage, loss, status = final
+    t_f, y_f, mode_f, memory_f, grid, glocks, gdirs, gstage, status = final
     status = jnp.where((status == STATUS_OK) & (t_f < t1), STATUS_OUT_OF_PHASES, status)
     grid = State(grid.theta + frame * ts[:, None], grid.omega, grid.actuators, grid.work)
     y_f = State(y_f.theta + frame * t_f, y_f.omega, y_f.actuators, y_f.work)
     return HybridSolution(ts, grid, glocks, gdirs, gstage, etimes, ecoupling, ekind, t_f, y_f,
-                          mode_f, memory_f, loss, status, nsteps, results)
+                          mode_f, memory_f, status, nsteps, results)

@@ -59,9 +59,6 @@ class Network(eqx.Module):
     def size(self) -> int:
         return len(self.coordinates)
 
-    def index(self, name: str) -> int:
-        return self.coordinates.index(name)
-
 
 class NetworkBuilder:
     """Declare a network element by element, by coordinate name (plain Python, done once).

@@ -9,7 +9,7 @@ from ._clutch import dynamic_torque, pressure_rate, static_torque
 from ._control import ShiftSchedule, clutch1_command, clutch2_command, throttle_command
 from ._dct import STATE_LOCKS, dct_network, rigid_speeds
 from ._engine import engine_torque
-from ._hybrid import AbstractSystem, Memory, Mode, State, evaluate
+from ._hybrid import AbstractSystem, Memory, Mode, State, evaluate, work_names
 from ._network import Network, free_forces, quasi_static_angles
 from ._params import Params
 from ._vehicle import road_load
@@ -81,8 +81,8 @@ def initial_state(system: DctPowertrain, state: int, engine_speed, t0, memory: M
     net = system.network
     slip = net.coupling_weights @ omega
     mode = Mode(locks, jnp.where(slip >= 0, 1.0, -1.0), jnp.asarray(0))
-    n_work = len(net.source_names) + len(net.damper_names) + len(net.coupling_names) + 1
-    y = State(jnp.zeros(net.size), omega, system.commands(t0, memory), jnp.zeros(n_work))
+    y = State(jnp.zeros(net.size), omega, system.commands(t0, memory),
+              jnp.zeros(len(work_names(net))))
     ev = evaluate(system, t0, y, mode, memory)
     friction = mode.directions * ev.dynamic_capacity
     force = free_forces(net, jnp.zeros(net.size), omega, ev.source_torques, friction, locks)

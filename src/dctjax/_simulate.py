@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -175,7 +173,3 @@ def simulate(scenario: Scenario | str = "cruise", params: Params | None = None,
     config = SolverConfig() if config is None else config
     return _simulate(params, scenario, config)
 
-
-def replace(module, **changes):
-    """`dataclasses.replace` for parameter modules (re-validates the new values)."""
-    return dataclasses.replace(module, **changes)
