@@ -23,6 +23,7 @@ from ._engine import EngineMap as EngineMap  # noqa: E402
 from ._engine import engine_torque as engine_torque
 from ._modes import natural_frequencies as natural_frequencies  # noqa: E402,E501
 from ._modes import network_modes as network_modes
+from ._modes import shuffle_frequency as shuffle_frequency
 from ._network import Network as Network  # noqa: E402
 from ._network import NetworkBuilder as NetworkBuilder
 from ._network import constrained_accelerations as constrained_accelerations

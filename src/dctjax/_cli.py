@@ -10,6 +10,11 @@ import sys
 import numpy as np
 
 
+def _print_summary(metrics: dict) -> None:
+    print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, (list, dict))},
+                     indent=2))
+
+
 def _run(args) -> int:
     from ._overrides import load_toml, parse_assignment, with_overrides
     from ._params import Params
@@ -32,8 +37,7 @@ def _run(args) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     metrics = run_and_write(scenario, params, args.out)
-    print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, (list, dict))},
-                     indent=2))
+    _print_summary(metrics)
     return 0 if metrics["status"] == "ok" else 1
 
 
@@ -77,8 +81,7 @@ def _demo(args) -> int:
         out = os.path.join(args.out, name)
         print(f"== {name} -> {out}")
         metrics = run_and_write(SCENARIOS[name](), Params(), out)
-        print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, (list, dict))},
-                         indent=2))
+        _print_summary(metrics)
         status |= metrics["status"] != "ok"
     return int(status)
 

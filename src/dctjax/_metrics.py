@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._hybrid import EVENT_BREAK, EVENT_LOCK, NEVER
+from ._modes import shuffle_frequency
 from ._powertrain import CL1, CL2
 
 
@@ -120,7 +121,7 @@ def scenario_metrics(result, params, scenario) -> dict:
     acc = np.asarray(vehicle_acceleration(result, params))
     w = (ts >= t_torque) & (ts <= min(t_lock + 0.2, ts[last]))
     dt = float(ts[1] - ts[0])
-    period = 1.0 / 7.4
+    period = 1.0 / shuffle_frequency(params, 4)   # 4th-gear shuffle of this parameter set
     freq, amp = _shuffle(ts, np.asarray(result.omega[:, 0]), t_lock + float(s.lockup_ramp)
                          + 0.05, ts[last])
     locked = t_lock < NEVER

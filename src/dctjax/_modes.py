@@ -43,3 +43,12 @@ def natural_frequencies(params, state: int) -> tuple[Float[Array, "dof"], Float[
     locked = tuple(int(i) for i in np.flatnonzero(np.array(STATE_LOCKS[state])))
     freq, shapes, _ = network_modes(dct_network(_driveline_of(params)), locked)
     return freq, shapes
+
+
+def shuffle_frequency(params, state: int) -> float:
+    """Frequency (Hz) of the shuffle mode of State 1-4: the elastic mode in which the two
+    tyre-and-half-vehicle inertias (theta13, theta15) swing most in phase. The 2.31 Hz mode, in
+    which they swing in anti-phase, is excluded by that measure."""
+    freq, shapes = (np.asarray(x) for x in natural_frequencies(params, state))
+    in_phase = np.where(freq > 0, (shapes[11] + shapes[13]) ** 2, 0.0)
+    return float(freq[np.argmax(in_phase)])

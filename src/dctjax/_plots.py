@@ -1,17 +1,80 @@
-"""Figures of a shift like the paper's Figure 5 (control signals) and Figure 6(a) (speeds, slips)."""
+"""Figures: speeds, shaft torques, energy account; for a shift, the paper's Figure 5 (control
+signals) and Figure 6(a) (speeds, slips, output torque)."""
 
 from __future__ import annotations
 
 import os
 
+import jax
 import numpy as np
 
+from ._dct import COORDINATE_LABELS
 
-def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[str]:
+
+def _pyplot():
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    return plt
 
+
+def _save(fig, out: str, name: str) -> str:
+    path = os.path.join(out, name)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    _pyplot().close(fig)
+    return path
+
+
+def plot_common(out: str, cols: dict[str, np.ndarray], params, marks=()) -> list[str]:
+    """Speeds of the main elements, shaft torques and the energy account (PNG files)."""
+    plt = _pyplot()
+    t = cols["time"]
+    d = params.driveline
+    g1, g2, g3 = float(d.gamma1), float(d.gamma2), float(d.gamma3)
+    fig, ax = plt.subplots(figsize=(9, 5))
+    for name in ("theta1", "theta3", "theta4", "theta7", "theta8A"):
+        ax.plot(t, cols[f"{name}_dot"], label=COORDINATE_LABELS[name])
+    wheel = cols["theta13_dot"]
+    ax.plot(t, wheel * g1 * g3, "k--", lw=0.8, label="wheel x 3rd-gear ratio")
+    ax.plot(t, wheel * g2 * g3, "k:", lw=0.8, label="wheel x 4th-gear ratio")
+    for tm, label in marks:
+        ax.axvline(tm, color="grey", lw=0.6)
+        ax.text(tm, ax.get_ylim()[1], label, rotation=90, va="top", fontsize=7)
+    ax.set(xlabel="time (s)", ylabel="speed (rad/s)", title="Speeds of the main elements")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    files = [_save(fig, out, "speeds.png")]
+
+    fig, ax = plt.subplots(figsize=(9, 5))
+    for name, label in (("K2", "K2 flywheel-drum"), ("K3", "K3 input shaft 1"),
+                        ("K5", "K5 input shaft 2"), ("K7", "K7 output (final drive)"),
+                        ("K9", "K9 tyre 1")):
+        ax.plot(t, cols[f"shaft_{name}"], label=label)
+    ax.set(xlabel="time (s)", ylabel="torque (N m)", title="Shaft torques")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    files.append(_save(fig, out, "shaft_torques.png"))
+
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 7), sharex=True,
+                                 gridspec_kw={"height_ratios": [3, 1]})
+    a1.plot(t, cols["work_T_E"], label="engine work")
+    a1.plot(t, -cols["work_T_V"], label="road load work")
+    diss = [k for k in cols if k.startswith("dissipated_")]
+    a1.plot(t, sum(cols[k] for k in diss), label="dissipated (dampers, clutches, impacts)")
+    a1.plot(t, cols["kinetic_energy"] - cols["kinetic_energy"][0], label="kinetic energy change")
+    a1.plot(t, cols["elastic_energy"] - cols["elastic_energy"][0], label="elastic energy change")
+    a1.set(ylabel="energy (J)", title="Energy account")
+    a1.legend(fontsize=8)
+    a1.grid(alpha=0.3)
+    a2.plot(t, cols["energy_residual"], color="k")
+    a2.set(xlabel="time (s)", ylabel="residual (J)")
+    a2.grid(alpha=0.3)
+    files.append(_save(fig, out, "energy.png"))
+    return files
+
+
+def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[str]:
+    plt = _pyplot()
     from ._control import clutch1_command, clutch2_command, throttle_command
 
     t = cols["time"]
@@ -21,7 +84,6 @@ def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[st
     phases = [(float(s.t_prep), "1 prep"), (float(s.t_torque), "2 torque"),
               (float(s.t_torque) + metrics.get("torque_phase_s", 0.0), "3 inertia"),
               (t_lock, "4 lock-up")]
-    files = []
 
     def mark(ax):
         for tm, label in phases:
@@ -30,25 +92,26 @@ def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[st
                 ax.text(tm, 1.0, label, transform=ax.get_xaxis_transform(), rotation=90,
                         va="top", ha="right", fontsize=7)
 
+    # One vectorised evaluation of the commands instead of an eager call per sample.
+    commands = jax.jit(jax.vmap(lambda x: (clutch1_command(s, x),
+                                           clutch2_command(s, x, t_lock_j),
+                                           throttle_command(s, x, t_lock_j))))
+    cmd1, cmd2, cmd_th = (np.asarray(c) for c in commands(t))
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    a1.plot(t, [float(clutch1_command(s, x)) for x in t], "C0--", lw=0.8, label="CL1 command")
-    a1.plot(t, [float(clutch2_command(s, x, t_lock_j)) for x in t], "C1--", lw=0.8,
-            label="CL2 command")
+    a1.plot(t, cmd1, "C0--", lw=0.8, label="CL1 command")
+    a1.plot(t, cmd2, "C1--", lw=0.8, label="CL2 command")
     a1.plot(t, cols["p_CL1"], "C0", label="CL1 pressure")
     a1.plot(t, cols["p_CL2"], "C1", label="CL2 pressure")
     a1.set(ylabel="pressure (bar)", title="Figure 5: clutch pressures and throttle")
     a1.legend(fontsize=8)
     a2.plot(t, 100 * cols["throttle"], "C2", label="throttle")
-    a2.plot(t, [100 * float(throttle_command(s, x, t_lock_j)) for x in t], "C2--", lw=0.8,
-            label="throttle command")
+    a2.plot(t, 100 * cmd_th, "C2--", lw=0.8, label="throttle command")
     a2.set(xlabel="time (s)", ylabel="throttle (%)")
     a2.legend(fontsize=8)
     for ax in (a1, a2):
         mark(ax)
         ax.grid(alpha=0.3)
-    files.append(os.path.join(out, "fig5_control.png"))
-    fig.savefig(files[-1], dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    files = [_save(fig, out, "fig5_control.png")]
 
     fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 10), sharex=True)
     g2 = float(params.driveline.gamma2)
@@ -76,7 +139,5 @@ def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[st
     for ax in (a1, a2, a3):
         mark(ax)
         ax.grid(alpha=0.3)
-    files.append(os.path.join(out, "fig6a_speeds.png"))
-    fig.savefig(files[-1], dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    files.append(_save(fig, out, "fig6a_speeds.png"))
     return files

@@ -8,9 +8,10 @@ import os
 
 import numpy as np
 
-from ._dct import COORDINATE_LABELS, COORDINATES, LOCKS
+from ._dct import COORDINATES, LOCKS
 from ._hybrid import EVENT_KINDS, STATUS_OK, STATUS_OUT_OF_PHASES
 from ._network import Network
+from ._plots import plot_common, plot_shift
 from ._powertrain import ACTUATORS, make_powertrain
 
 
@@ -101,64 +102,6 @@ def write_json(path: str, data: dict) -> None:
         json.dump(data, f, indent=2)
 
 
-def plot_common(out: str, cols: dict[str, np.ndarray], params, marks=()) -> list[str]:
-    """Speeds of the main elements, shaft torques and the energy account (PNG files)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    t = cols["time"]
-    d = params.driveline
-    g1, g2, g3 = float(d.gamma1), float(d.gamma2), float(d.gamma3)
-    files = []
-    fig, ax = plt.subplots(figsize=(9, 5))
-    for name in ("theta1", "theta3", "theta4", "theta7", "theta8A"):
-        ax.plot(t, cols[f"{name}_dot"], label=COORDINATE_LABELS[name])
-    wheel = cols["theta13_dot"]
-    ax.plot(t, wheel * g1 * g3, "k--", lw=0.8, label="wheel x 3rd-gear ratio")
-    ax.plot(t, wheel * g2 * g3, "k:", lw=0.8, label="wheel x 4th-gear ratio")
-    for tm, label in marks:
-        ax.axvline(tm, color="grey", lw=0.6)
-        ax.text(tm, ax.get_ylim()[1], label, rotation=90, va="top", fontsize=7)
-    ax.set(xlabel="time (s)", ylabel="speed (rad/s)", title="Speeds of the main elements")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    files.append(os.path.join(out, "speeds.png"))
-    fig.savefig(files[-1], dpi=120, bbox_inches="tight")
-    plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(9, 5))
-    for name, label in (("K2", "K2 flywheel-drum"), ("K3", "K3 input shaft 1"),
-                        ("K5", "K5 input shaft 2"), ("K7", "K7 output (final drive)"),
-                        ("K9", "K9 tyre 1")):
-        ax.plot(t, cols[f"shaft_{name}"], label=label)
-    ax.set(xlabel="time (s)", ylabel="torque (N m)", title="Shaft torques")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    files.append(os.path.join(out, "shaft_torques.png"))
-    fig.savefig(files[-1], dpi=120, bbox_inches="tight")
-    plt.close(fig)
-
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 7), sharex=True,
-                                 gridspec_kw={"height_ratios": [3, 1]})
-    a1.plot(t, cols["work_T_E"], label="engine work")
-    a1.plot(t, -cols["work_T_V"], label="road load work")
-    diss = [k for k in cols if k.startswith("dissipated_")]
-    a1.plot(t, sum(cols[k] for k in diss), label="dissipated (dampers, clutches, impacts)")
-    a1.plot(t, cols["kinetic_energy"] - cols["kinetic_energy"][0], label="kinetic energy change")
-    a1.plot(t, cols["elastic_energy"] - cols["elastic_energy"][0], label="elastic energy change")
-    a1.set(ylabel="energy (J)", title="Energy account")
-    a1.legend(fontsize=8)
-    a1.grid(alpha=0.3)
-    a2.plot(t, cols["energy_residual"], color="k")
-    a2.set(xlabel="time (s)", ylabel="residual (J)")
-    a2.grid(alpha=0.3)
-    files.append(os.path.join(out, "energy.png"))
-    fig.savefig(files[-1], dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    return files
-
-
 def run_and_write(scenario, params, out: str) -> dict:
     """Simulate `scenario` and write `out/metrics.json`, `out/signals.csv` and the figures."""
     from ._metrics import scenario_metrics
@@ -171,12 +114,10 @@ def run_and_write(scenario, params, out: str) -> dict:
     metrics["status"] = status_text(result)
     metrics["events"] = events(result)
     metrics["energy_account_J"] = energy_account(result)
-    write_json(os.path.join(out, "metrics.json"), metrics)
     write_csv(os.path.join(out, "signals.csv"), cols)
     marks = [(e["t"], e["name"]) for e in metrics["events"]]
     files = plot_common(out, cols, params, marks)
     if scenario.name != "cruise":
-        from ._plots import plot_shift
         files += plot_shift(out, cols, params, scenario, metrics)
     metrics["figures"] = files
     write_json(os.path.join(out, "metrics.json"), metrics)
