@@ -20,7 +20,7 @@ T2 and T3 into three exact segments [0, T2], [T2, T3], [T3, t_end]; each is one
 `simulate_hybrid` call that starts from the previous segment's final state and mode. The step
 sources are the system's discrete stage: `mode.stage` = number of steps already applied
 (0, 1, 2), constant within a segment. At each segment start the mode is made consistent with the
-new forces (`consistent_mode`): a locked clutch that cannot hold the torque it now has to carry
+new forces (`simulate_hybrid` calls `consistent_mode`): a locked clutch that cannot hold the torque it now has to carry
 breaks away, and slip directions follow the sign of the slip. The segments run in one `lax.scan`
 inside one jit, so a single segment body is compiled.
 
@@ -38,14 +38,13 @@ import numpy as np
 from ._hybrid import (
     EVENT_KINDS,
     EVENT_NONE,
-    NEVER,
     AbstractSystem,
     Memory,
     Mode,
     SolverConfig,
     State,
-    evaluate,
     simulate_hybrid,
+    work_names,
 )
 from ._network import Network, NetworkBuilder, kinetic_energy
 
@@ -124,54 +123,14 @@ class CoupledClutches(AbstractSystem):
         return jnp.zeros(0)
 
 
-def _fresh_memory(nc: int) -> Memory:
-    return Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER), jnp.zeros(4))
-
-
-def consistent_mode(system: AbstractSystem, t, y: State, mode: Mode) -> Mode:
-    """Make `mode` consistent with the forces at `(t, y)`: the mode at a segment start.
-
-    - a slipping coupling's direction becomes the sign of its slip (kept where the slip is 0);
-    - a locked coupling whose lock torque exceeds its static capacity breaks away, in the
-      direction of the torque it carried;
-    - a slipping coupling with exactly zero slip locks if the lock would hold (static capacity
-      > 0 and lock torque within it).
-
-    The couplings are visited one at a time, `nc` sweeps, re-evaluating after each change, so a
-    lock set settles the way an event iteration would. Speeds are not changed.
-    """
-    net = system.network
-    nc = net.coupling_weights.shape[0]
-    memory = _fresh_memory(nc)
-    slip = net.coupling_weights @ y.omega
-    directions = jnp.where(slip > 0, 1.0, jnp.where(slip < 0, -1.0, mode.directions))
-    mode = Mode(mode.locks, directions, mode.stage)
-    for _ in range(nc):
-        for i in range(nc):
-            ev = evaluate(system, t, y, mode, memory)
-            locked = mode.locks[i] > 0
-            breaks = locked & (jnp.abs(ev.lock_torques[i]) > ev.static_capacity[i])
-            trial = Mode(mode.locks.at[i].set(1.0), mode.directions, mode.stage)
-            ev_trial = evaluate(system, t, y, trial, memory)
-            holds = (~locked & (slip[i] == 0) & (ev_trial.static_capacity[i] > 0)
-                     & (jnp.abs(ev_trial.lock_torques[i]) <= ev_trial.static_capacity[i]))
-            locks = mode.locks.at[i].set(jnp.where(breaks, 0.0,
-                                                   jnp.where(holds, 1.0, mode.locks[i])))
-            break_dir = jnp.where(ev.lock_torques[i] >= 0, 1.0, -1.0)
-            dirs = mode.directions.at[i].set(jnp.where(breaks, break_dir, mode.directions[i]))
-            mode = Mode(locks, dirs, mode.stage)
-    return mode
-
-
 def initial_state(system: CoupledClutches) -> tuple[State, Mode]:
     """t = 0: angles 0 rad, w = (10, 0, 0, 0) rad/s, work 0 J, stage 0, consistent locks."""
     net = system.network
-    n_work = len(net.source_names) + len(net.damper_names) + len(net.coupling_names) + 1
     nc = len(net.coupling_names)
     omega = jnp.zeros(net.size).at[0].set(10.0)
-    y0 = State(jnp.zeros(net.size), omega, jnp.zeros(0), jnp.zeros(n_work))
-    mode0 = Mode(jnp.zeros(nc), jnp.ones(nc), jnp.asarray(0))
-    return y0, consistent_mode(system, 0.0, y0, mode0)
+    y0 = State(jnp.zeros(net.size), omega, jnp.zeros(0), jnp.zeros(len(work_names(net))))
+    # All open; `simulate_hybrid` locks what holds at t0 (`consistent_mode`).
+    return y0, Mode(jnp.zeros(nc), jnp.ones(nc), jnp.asarray(0))
 
 
 class CoupledClutchesRun(eqx.Module):
@@ -203,8 +162,8 @@ def _run(system: CoupledClutches, ts, t_end, config: SolverConfig) -> CoupledClu
     def segment(carry, x):
         y, mode = carry
         stage, ta, tb = x
-        mode = consistent_mode(system, ta, y, Mode(mode.locks, mode.directions, stage))
-        sol = simulate_hybrid(system, y, mode, ta, tb, ts, config)
+        sol = simulate_hybrid(system, y, Mode(mode.locks, mode.directions, stage), ta, tb, ts,
+                              config)
         out = (sol.ys.omega, sol.ys.work, sol.event_times, sol.event_kind, sol.event_coupling,
                sol.status, sol.t_final, sol.num_steps)
         return (sol.y_final, sol.mode_final), out

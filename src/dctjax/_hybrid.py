@@ -90,6 +90,11 @@ class Memory(eqx.Module):
     frame_speed: jax.Array
 
 
+def fresh_memory(nc: int, n: int) -> Memory:
+    """Memory before any event: no lock, break-away or stage yet, a frame at rest."""
+    return Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER), jnp.zeros(n))
+
+
 def angles(t, y: "State", memory: Memory) -> jax.Array:
     """True angles (rad) of a solver state at time t."""
     return y.theta + memory.frame_speed * t
@@ -213,6 +218,40 @@ def _guard(t, y, args, **kwargs):
     return jnp.minimum(jnp.min(ev.guards), system.stage_guard(t, y, mode, memory))
 
 
+def consistent_mode(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory) -> Mode:
+    """Make `mode` consistent with the forces at `(t, y)`: run at the start of every solve.
+
+    - a slipping coupling's direction becomes the sign of its slip (kept where the slip is 0);
+    - a locked coupling whose lock torque exceeds its static capacity breaks away, in the
+      direction of the torque it carried;
+    - a slipping coupling with exactly zero slip locks if the lock would hold (static capacity
+      > 0 and lock torque within it).
+
+    The couplings are visited one at a time, `nc` sweeps, re-evaluating after each change, so a
+    lock set settles the way an event iteration would. Speeds are not changed.
+    """
+    net = system.network
+    nc = net.coupling_weights.shape[0]
+    slip = net.coupling_weights @ y.omega
+    directions = jnp.where(slip > 0, 1.0, jnp.where(slip < 0, -1.0, mode.directions))
+    mode = Mode(mode.locks, directions, mode.stage)
+    for _ in range(nc):
+        for i in range(nc):
+            ev = evaluate(system, t, y, mode, memory)
+            locked = mode.locks[i] > 0
+            breaks = locked & (jnp.abs(ev.lock_torques[i]) > ev.static_capacity[i])
+            trial = Mode(mode.locks.at[i].set(1.0), mode.directions, mode.stage)
+            ev_trial = evaluate(system, t, y, trial, memory)
+            holds = (~locked & (slip[i] == 0) & (ev_trial.static_capacity[i] > 0)
+                     & (jnp.abs(ev_trial.lock_torques[i]) <= ev_trial.static_capacity[i]))
+            locks = mode.locks.at[i].set(jnp.where(breaks, 0.0,
+                                                   jnp.where(holds, 1.0, mode.locks[i])))
+            break_dir = jnp.where(ev.lock_torques[i] >= 0, 1.0, -1.0)
+            dirs = mode.directions.at[i].set(jnp.where(breaks, break_dir, mode.directions[i]))
+            mode = Mode(locks, dirs, mode.stage)
+    return mode
+
+
 class HybridSolution(eqx.Module):
     """A hybrid run on a time grid.
 
@@ -296,7 +335,10 @@ def _transition(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
 
 def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
                     config: SolverConfig | None = None) -> HybridSolution:
-    """Run `system` from `(t0, y0, mode0)` to `t1`, saving on the grid `ts` (see module doc)."""
+    """Run `system` from `(t0, y0, mode0)` to `t1`, saving on the grid `ts` (see module doc).
+
+    `mode0` is first made consistent with the forces at t0 (`consistent_mode`).
+    """
     config = SolverConfig() if config is None else config
     nc = system.network.coupling_weights.shape[0]
     ts = jnp.asarray(ts, jnp.float64)
@@ -309,6 +351,9 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
     nan_state = jax.tree.map(lambda a: jnp.full((ts.shape[0],) + a.shape, jnp.nan), y0)
     frame = jax.lax.stop_gradient(y0.omega)
     memory0 = Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER), frame)
+    # A lock that no longer holds (or a slip direction that does not match) at t0 would never
+    # fire an event; start from the mode the forces at t0 imply.
+    mode0 = consistent_mode(system, t0, y0, mode0, fresh_memory(nc, y0.omega.shape[0]))
     y0 = State(y0.theta - frame * t0, y0.omega, y0.actuators, y0.work)
 
     def phase(carry, _):

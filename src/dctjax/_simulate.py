@@ -16,6 +16,7 @@ from ._hybrid import (
     Mode,
     SolverConfig,
     evaluate,
+    fresh_memory,
     simulate_hybrid,
     work_names,
 )
@@ -117,8 +118,7 @@ def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Resul
     net = system.network
     nc = len(net.coupling_names)
     t0 = jnp.asarray(0.0)
-    memory0 = Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER),
-                     jnp.zeros(net.size))
+    memory0 = fresh_memory(nc, net.size)
     y0, mode0 = initial_state(system, scenario.state, scenario.engine_speed, t0, memory0)
     ts = jnp.asarray(output_grid(scenario))
     sol = simulate_hybrid(system, y0, mode0, t0, scenario.t_end, ts, config)
