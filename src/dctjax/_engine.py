@@ -39,8 +39,8 @@ class EngineMap(Parameters):
     - `torque`: (nt, ns) N m.
     """
 
-    speeds: Float[Array, "ns"] = parameter(_SPEEDS, "rad/s", _SRC, NONNEGATIVE, shape=None)
-    throttles: Float[Array, "nt"] = parameter(_THROTTLES, "-", _SRC, (0.0, 1.0, True), shape=None)
+    speeds: Float[Array, " ns"] = parameter(_SPEEDS, "rad/s", _SRC, NONNEGATIVE, shape=None)
+    throttles: Float[Array, " nt"] = parameter(_THROTTLES, "-", _SRC, (0.0, 1.0, True), shape=None)
     torque: Float[Array, "nt ns"] = parameter(_TORQUE, "N m", _SRC, FINITE, shape=None)
 
     def __check_init__(self):
@@ -78,7 +78,7 @@ def _pchip_slopes(x, y):
     return jnp.concatenate([first[..., None], inner, last[..., None]], axis=-1)
 
 
-def pchip(x: Float[Array, "m"], y: Float[Array, "... m"], xq: Scalar) -> Float[Array, "..."]:
+def pchip(x: Float[Array, " m"], y: Float[Array, "... m"], xq: Scalar) -> Float[Array, "..."]:
     """Monotone cubic Hermite interpolation of y(x) at `xq`, end values held outside."""
     xq = jnp.clip(xq, x[0], x[-1])
     slopes = _pchip_slopes(x, y)

@@ -32,7 +32,7 @@ def network_modes(net: Network, locked: tuple[int, ...]):
     return freq, shapes, rigid
 
 
-def natural_frequencies(params, state: int) -> tuple[Float[Array, "dof"], Float[Array, "14 dof"]]:
+def natural_frequencies(params, state: int) -> tuple[Float[Array, " dof"], Float[Array, "14 dof"]]:
     """Undamped natural frequencies (Hz, rigid-body modes as 0) and mode shapes of State 1-4.
 
     `params` is a `Params` or `Driveline`. The shapes are columns in `COORDINATES` order,

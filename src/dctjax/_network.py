@@ -47,11 +47,11 @@ class Network(eqx.Module):
     source_names: tuple[str, ...] = eqx.field(static=True)
     coupling_names: tuple[str, ...] = eqx.field(static=True)
     coupling_eliminates: tuple[int, ...] = eqx.field(static=True)
-    inertia: Float[Array, "n"]
+    inertia: Float[Array, " n"]
     spring_weights: Float[Array, "ns n"]
-    stiffness: Float[Array, "ns"]
+    stiffness: Float[Array, " ns"]
     damper_weights: Float[Array, "nd n"]
-    damping: Float[Array, "nd"]
+    damping: Float[Array, " nd"]
     source_weights: Float[Array, "nq n"]
     coupling_weights: Float[Array, "nc n"]
 
