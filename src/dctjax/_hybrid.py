@@ -345,8 +345,11 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
     t0 = jnp.asarray(t0, jnp.float64)
     t1 = jnp.asarray(t1, jnp.float64)
     offset = config.slip_offset
-    event = dfx.Event(_guard, optx.Bisection(rtol=config.event_rtol, atol=config.event_atol),
-                      direction=False)
+    # flip=True: the guard falls through zero (direction=False), so it is positive at the lower
+    # end. Stating it skips Bisection's bracket check, which under vmap would also run for lanes
+    # without an event (diffrax root-finds the whole batch if any lane fired) and raise there.
+    event = dfx.Event(_guard, optx.Bisection(rtol=config.event_rtol, atol=config.event_atol,
+                                             flip=True), direction=False)
     controller = dfx.PIDController(rtol=config.rtol, atol=config.atol)
     nan_state = jax.tree.map(lambda a: jnp.full((ts.shape[0],) + a.shape, jnp.nan), y0)
     frame = jax.lax.stop_gradient(y0.omega)
