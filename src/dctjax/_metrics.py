@@ -69,14 +69,29 @@ def torque_hole(result, params, schedule, reference_window=0.05):
     return jnp.max(drop), jnp.sum(drop) * dt
 
 
-def shift_cost(result, params, schedule):
-    """RMS jerk over the shift (m/s^3) plus torque-hole area (N m s): a scalar to minimise."""
+def shift_cost(result, params, window, reference_window=0.05):
+    """RMS vehicle jerk (m/s^3) plus torque-hole area (N m s) over a fixed `window` (s, s).
+
+    `window` is plain floats, not traced: a window that moved with the parameters (say from
+    the torque-phase start to the lock-up event) would make the cost jump each time a grid point
+    entered or left it. The torque level is the mean output torque over `reference_window` s
+    before the window. A smooth scalar to minimise with respect to the schedule.
+    """
+    start, end = window
     ts = result.ts
-    t_torque, _, t_lock = shift_times(result, schedule)
-    w = _window(ts, t_torque, t_lock + 0.2)
-    jerk = vehicle_jerk(result, params)
-    rms = jnp.sqrt(jnp.sum(w * jerk**2) / jnp.sum(w))
-    return rms + torque_hole(result, params, schedule)[1]
+    dt = ts[1] - ts[0]
+    w = _window(ts, start, end)
+    ref = _window(ts, start - reference_window, start)
+    tq = output_torque(result, params)
+    level = jnp.sum(ref * tq) / jnp.sum(ref)
+    area = jnp.sum(jnp.maximum(level - tq, 0.0) * w) * dt
+    rms = jnp.sqrt(jnp.sum(w * vehicle_jerk(result, params) ** 2) / jnp.sum(w))
+    return rms + area
+
+
+def cost_window(scenario) -> tuple[float, float]:
+    """The fixed cost window of a shift scenario: from the nominal shift preparation to the end."""
+    return float(scenario.schedule.t_prep), float(scenario.t_end)
 
 
 def _shuffle(ts, signal, start, end):
@@ -139,7 +154,7 @@ def scenario_metrics(result, params, scenario) -> dict:
         "clutch2_energy_J": float(work["dissipated_CL2"]),
         "post_shift_frequency_hz": freq,
         "post_shift_amplitude_radps": amp,
-        "shift_cost": float(shift_cost(result, params, s)),
+        "shift_cost": float(shift_cost(result, params, cost_window(scenario))),
     })
     if locked:
         sel = (ts >= t_lock + 0.1) & (ts <= t_lock + 0.1 + period)
