@@ -1,0 +1,152 @@
+"""The 3rd-to-4th clutch-to-clutch shift (clutch-shift issue): phases, stick-slip, smoothing, vmap."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dctjax
+from dctjax._clutch import clamp_force
+from dctjax._hybrid import EVENT_BREAK, EVENT_LOCK, SolverConfig, fresh_memory, simulate_hybrid
+from dctjax._metrics import cost_window, scenario_metrics, shift_cost
+from dctjax._powertrain import CL1, CL2, DctPowertrain, initial_state, make_powertrain
+from dctjax._simulate import clutch_shift_scenario, simulate
+
+
+@pytest.fixture(scope="module")
+def shift(params):
+    scenario = clutch_shift_scenario()
+    result = simulate(scenario, params)
+    return scenario, result, scenario_metrics(result, params, scenario)
+
+
+def test_shift_phases_and_lockup(shift, params):
+    _, r, m = shift
+    print({k: m[k] for k in ("torque_phase_s", "inertia_phase_s", "cl2_lock_s",
+                             "engine_speed_after_lockup_radps", "engine_speed_4th_ratio_radps",
+                             "post_shift_frequency_hz", "energy_residual_rel")})
+    assert int(r.hybrid.status) == 0
+    assert 0.040 <= m["torque_phase_s"] <= 0.060
+    assert 0.200 <= m["inertia_phase_s"] <= 0.300
+    kinds = list(zip(np.asarray(r.hybrid.event_coupling), np.asarray(r.hybrid.event_kind),
+                     strict=True))
+    assert (CL2, EVENT_LOCK) in kinds
+    # Engine speed after lock-up, averaged over one shuffle period, on the 4th-gear ratio.
+    assert abs(m["engine_speed_after_lockup_radps"] / m["engine_speed_4th_ratio_radps"] - 1) < 0.01
+    f4 = dctjax.shuffle_frequency(params, 4)
+    assert abs(m["post_shift_frequency_hz"] / f4 - 1) < 0.10
+
+
+def test_shift_energy_account_includes_clutches(shift):
+    _, r, m = shift
+    names = list(r.work_names)
+    assert float(r.work[-1, names.index("dissipated_CL2")]) > 1000.0   # CL2 slips 76 rad/s
+    assert float(r.work[-1, names.index("dissipated_CL1")]) >= 0.0
+    assert m["energy_residual_rel"] < 1e-4
+
+
+class _PressureDip(DctPowertrain):
+    """Test rig: CL1's pressure command dips from 10 bar to `dip` bar and comes back."""
+
+    dip: jax.Array = eqx.field(default=1.8)
+
+    def commands(self, t, memory):
+        def ramp(a, d):
+            return jnp.clip((t - a) / d, 0.0, 1.0)
+        p1 = 10.0 + (self.dip - 10.0) * ramp(0.05, 0.03) + (10.0 - self.dip) * ramp(0.12, 0.03)
+        return jnp.stack([p1, jnp.zeros(()), jnp.asarray(self.schedule.throttle)])
+
+
+def test_stick_slip_breakaway_and_relock_exact(params):
+    base = make_powertrain(params, dctjax._control.cruise_schedule(0.2))
+    system = _PressureDip(base.network, base.params, base.schedule)
+    memory = fresh_memory(3, 14)
+    y0, mode0 = initial_state(system, 1, 300.0, 0.0, memory)
+    ts = jnp.linspace(0.0, 0.4, 401)
+    sol = jax.jit(simulate_hybrid, static_argnums=(6,))(system, y0, mode0, 0.0, 0.4, ts,
+                                                         SolverConfig())
+    events = [(float(t), int(c), int(k)) for t, c, k in zip(
+        sol.event_times, sol.event_coupling, sol.event_kind, strict=True) if k]
+    print(events)
+    # Capacity falls below the ~67 N m CL1 carries once the lagged pressure is under 2.3 bar.
+    assert events[0][1:] == (CL1, EVENT_BREAK) and 0.05 < events[0][0] < 0.12
+    relock = [e for e in events if e[1:] == (CL1, EVENT_LOCK)]
+    assert relock and relock[-1][0] > 0.12
+    net = system.network
+    slip = np.asarray(sol.ys.omega @ net.coupling_weights[CL1])
+    locked = np.asarray(sol.locks[:, CL1]) == 1.0
+    assert np.max(slip[~locked]) > 1.0                # it really slipped (engine flare)
+    # While stuck, the slip is exactly held by the lock, not a small creep.
+    assert np.max(np.abs(slip[locked])) < 1e-9
+
+
+@pytest.fixture(scope="module")
+def smoothing_runs(params):
+    """Shift metrics at contact smoothing 0.02, 0.01 and 0.005 bar (one compiled function)."""
+    scenario = clutch_shift_scenario()
+    run = jax.jit(lambda p: simulate(scenario, p))
+    values = []
+    for scale in (0.02, 0.01, 0.005):
+        p = eqx.tree_at(lambda p: (p.clutch1.contact_smoothing, p.clutch2.contact_smoothing),
+                        params, (jnp.asarray(scale), jnp.asarray(scale)))
+        values.append(scenario_metrics(run(p), p, scenario))
+    for k in values[0]:
+        if isinstance(values[0][k], float):
+            a, b, c = (v[k] for v in values)
+            print(f"{k}: {a:.8g} {b:.8g} {c:.8g}  changes {abs(b - a):.3e} {abs(c - b):.3e}")
+    return values
+
+
+@pytest.mark.parametrize("key", ["cl2_lock_s", "shift_duration_s", "torque_hole_area_Nms",
+                                 "clutch2_energy_J", "shift_cost"])
+def test_smoothing_scale_converges(smoothing_runs, key):
+    a, b, c = (v[key] for v in smoothing_runs)
+    assert abs(c - b) < abs(b - a)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "known defect: the torque phase ends in a CL1 chatter (break-away, re-lock, break-away "
+    "within 1.7 ms) whose first break-away is nearly grazing, so its time moves 3.3e-5 s, then "
+    "7.8e-5 s as the smoothing halves; CL2 lock-up and the shift duration do converge"))
+@pytest.mark.parametrize("key", ["torque_phase_s", "inertia_phase_s"])
+def test_smoothing_scale_converges_phase_split(smoothing_runs, key):
+    a, b, c = (v[key] for v in smoothing_runs)
+    assert abs(c - b) < abs(b - a)
+
+
+def test_smoothed_onset_tends_to_the_sharp_one(params):
+    """eq. 22: clamp force A_p (p - p_kiss) above the kiss point, 0 below, as the width -> 0."""
+    c = params.clutch2
+    sharp = float(c.piston_area) * 1e5 * (2.0 - float(dctjax._clutch.kiss_pressure(c)))
+    errors = []
+    for s in (0.02, 0.01, 0.005):
+        cs = eqx.tree_at(lambda c: c.contact_smoothing, c, jnp.asarray(s))
+        errors.append(abs(float(clamp_force(cs, 2.0)) - sharp))
+        assert float(clamp_force(cs, 0.5)) < 1e-6 * sharp
+    assert errors[0] < 1e-6 * sharp
+
+
+def test_vmap_over_inertia_phase_pressure_equals_loop(params):
+    """One compiled vmapped call gives the loop's results, to the solver's tolerance.
+
+    Batched lanes do not take bit-identical steps (diffrax#692; here lock-up times agree to
+    ~1e-7 s, costs built on jerk to ~1e-6), so the comparison is at the accuracy the solver
+    promises (rtol 1e-8 on the states), not at round-off.
+    """
+    scenario = clutch_shift_scenario()
+    pressures = jnp.linspace(4.5, 7.0, 8)
+    window = cost_window(scenario)
+
+    def run(p2):
+        sc = eqx.tree_at(lambda s: s.schedule.cl2_inertia_pressure, scenario, p2)
+        r = simulate(sc, params)
+        t_lock = dctjax._metrics.event_time(r, CL2, EVENT_LOCK)
+        return jnp.stack([t_lock, r.omega[-1, 0], shift_cost(r, params, window)])
+
+    batched = jax.jit(jax.vmap(run))(pressures)
+    one = jax.jit(run)
+    looped = jnp.stack([one(p) for p in pressures])
+    np.testing.assert_allclose(batched[:, :2], looped[:, :2], rtol=1e-6)
+    np.testing.assert_allclose(batched[:, 2], looped[:, 2], rtol=1e-5)
+    assert bool(jnp.all(jnp.diff(batched[:, 0]) < 0))   # more pressure, earlier lock-up
