@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 OUT ?= out
 
-.PHONY: demo test clean
+.PHONY: demo test bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -24,8 +24,12 @@ demo: $(VENV)/.installed-run
 
 ## test: ruff, then the whole default test suite (slow studies excluded: make test PYTEST_ARGS="-m slow")
 test: $(VENV)/.installed-test
-	$(BIN)/ruff check src tests
+	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+## bench: speed, gradient cost, Monte-Carlo throughput, work-precision (benchmarks/results.json)
+bench: $(VENV)/.installed-test
+	$(BIN)/python -m benchmarks.run
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

@@ -1,0 +1,238 @@
+"""Benchmarks of dctjax against what a user would pick instead, all figures from one run.
+
+    python -m benchmarks.run [--quick] [--out benchmarks/results.json]
+
+Study: the `clutch-shift` scenario (3rd-to-4th clutch-to-clutch upshift, 1 s, events: CL1
+break-away / re-lock / slip reversal, CL2 lock-up). The issue's `baseline` study (synchroniser
+and shift, 1.6 s) needs the synchroniser, which is not built yet; Monte-Carlo is therefore over
+the inertia-phase CL2 pressure instead of the chamfer alignment.
+
+1. Forward: dctjax after compile against scipy `solve_ivp` (RK45 with terminal event functions
+   for the same guards, restarted in the new mode by the same transition function; the
+   right-hand side is dctjax's own vector field, jit-compiled and called from numpy), at the
+   same rtol/atol, and with the paper's max step 1e-5 s. Steps, right-hand-side evaluations and
+   the largest deviation of the engine speed between the trajectories are reported.
+2. Compile time of the forward solve and of its gradient.
+3. Gradient of the shift cost with respect to all schedule parameters: time against one forward
+   solve and against finite differences (P + 1 forward solves).
+4. Monte-Carlo: simulations per second with vmap over N lanes against a Python loop.
+5. Work-precision: error against a tight reference (rtol 1e-11) and time, rtol 1e-3 ... 1e-8.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import resource
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+from scipy.integrate import solve_ivp
+
+import dctjax  # noqa: F401  (float64)
+from dctjax._hybrid import (
+    SolverConfig,
+    _guard,
+    _transition,
+    _vector_field,
+    fresh_memory,
+)
+from dctjax._metrics import cost_window, shift_cost
+from dctjax._params import Params
+from dctjax._powertrain import initial_state, make_powertrain
+from dctjax._simulate import clutch_shift_scenario, output_grid, simulate
+
+
+def _time(f, *args, repeat=3):
+    best = np.inf
+    for _ in range(repeat):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def scipy_hybrid(params, scenario, rtol, atol, max_step=np.inf, n_phases=16):
+    """The same hybrid model, integrated phase by phase by scipy's RK45 with events.
+
+    Returns the engine speed on the output grid, steps, right-hand-side evaluations and the
+    integration time (s), which excludes compiling the jitted right-hand side, guard and
+    transition (they are called once first).
+    """
+    system = make_powertrain(params, scenario.schedule)
+    net = system.network
+    memory = fresh_memory(3, net.size)
+    y0, mode = initial_state(system, scenario.state, scenario.engine_speed, 0.0, memory)
+    frame = y0.omega
+    memory = eqx.tree_at(lambda m: m.frame_speed, memory, frame)
+    flat0, unravel = ravel_pytree(y0)
+    # Mode and memory travel as one flat array too: flat arguments keep the per-call dispatch of
+    # the jitted functions small (pytree arguments cost ~0.2 ms a call here).
+    _, unravel_mm = ravel_pytree((mode, memory))
+
+    def args_of(m):
+        md, mm = unravel_mm(m)
+        return (system, eqx.tree_at(lambda q: q.stage, md, md.stage.astype(jnp.int32)), mm, 1e-7)
+
+    rhs = jax.jit(lambda t, x, m: ravel_pytree(_vector_field(t, unravel(x), args_of(m)))[0])
+    guard = jax.jit(lambda t, x, m: _guard(t, unravel(x), args_of(m)))
+
+    def _step(t, x, m):
+        _, md, mm, _ = args_of(m)
+        y, md, mm, _, _ = _transition(system, t, unravel(x), md, mm, jnp.asarray(True), 1e-7)
+        return ravel_pytree(y)[0], ravel_pytree((md, mm))[0]
+    transition = jax.jit(_step)
+    ts = output_grid(scenario)
+    t, x = 0.0, np.asarray(flat0)
+    m = np.asarray(ravel_pytree((mode, memory))[0])
+    jax.block_until_ready((rhs(t, x, m), guard(t, x, m), transition(t, x, m)))
+    start = time.perf_counter()
+    omega1 = np.full(ts.shape, np.nan)
+    nfev = steps = 0
+    for _ in range(n_phases):
+        def ev(tt, xx, m=m):
+            return float(guard(tt, xx, m))
+        ev.terminal, ev.direction = True, -1
+        sol = solve_ivp(lambda tt, xx, m=m: np.asarray(rhs(tt, xx, m)),
+                        (t, scenario.t_end), x, method="RK45", rtol=rtol, atol=atol,
+                        max_step=max_step, events=ev, dense_output=True)
+        nfev += sol.nfev
+        steps += len(sol.t) - 1
+        t_stop = sol.t[-1]
+        sel = (ts >= t) & (ts <= t_stop)
+        if sel.any():
+            omega1[sel] = sol.sol(ts[sel])[net.size]       # omega[0] follows theta in State
+        if sol.status != 1:
+            break
+        x_new, m_new = transition(t_stop, sol.y[:, -1], m)
+        t, x, m = t_stop, np.asarray(x_new), np.asarray(m_new)
+    return omega1, steps, nfev, time.perf_counter() - start
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="tiny sizes (smoke run)")
+    ap.add_argument("--out", default="benchmarks/results.json")
+    args = ap.parse_args(argv)
+    params = Params()
+    scenario = clutch_shift_scenario()
+    if args.quick:
+        scenario = dataclasses.replace(scenario, t_end=0.3)
+    config = SolverConfig()
+    res: dict = {"study": scenario.name, "t_end_s": scenario.t_end, "rtol": config.rtol,
+                 "atol": config.atol, "solver": config.solver, "device": str(jax.devices()[0])}
+
+    # 1-2. Forward and compile.
+    fwd = eqx.filter_jit(lambda p, s: simulate(s, p, config))
+    t0 = time.perf_counter()
+    r = jax.block_until_ready(fwd(params, scenario))
+    first = time.perf_counter() - t0
+    t_fwd = _time(fwd, params, scenario)
+    res["forward_s"] = t_fwd
+    res["forward_compile_s"] = first - t_fwd
+    res["forward_steps"] = int(np.sum(np.asarray(r.hybrid.num_steps)))
+    ours = np.asarray(r.omega[:, 0])
+    w, steps, nfev, dt = scipy_hybrid(params, scenario, config.rtol, config.atol)
+    res["scipy"] = {"time_s": dt, "steps": steps, "rhs_evaluations": nfev,
+                    "ratio_to_dctjax": dt / t_fwd,
+                    "max_engine_speed_deviation_radps": float(np.nanmax(np.abs(w - ours)))}
+    if not args.quick:
+        # The paper's max step 1e-5 s: 1e5 steps per simulated second at ~1 ms a step here, so
+        # it is timed over the first `short` s (steady driving, no event) and scaled to t_end.
+        short = 0.02
+        sc_short = dataclasses.replace(scenario, t_end=short)
+        _, steps, nfev, dt = scipy_hybrid(params, sc_short, config.rtol, config.atol, 1e-5)
+        res["scipy_max_step_1e-5"] = {
+            "time_s": dt * scenario.t_end / short, "steps": int(steps * scenario.t_end / short),
+            "rhs_evaluations": int(nfev * scenario.t_end / short),
+            "ratio_to_dctjax": dt * scenario.t_end / short / t_fwd,
+            "note": f"timed over the first {short} s and scaled to {scenario.t_end} s"}
+
+    # 3. Gradient of the shift cost with respect to all schedule parameters.
+    arrs, static = eqx.partition(scenario.schedule, eqx.is_inexact_array)
+    x0, unravel = ravel_pytree(arrs)
+    window = cost_window(scenario)
+
+    def cost(x):
+        sc = eqx.tree_at(lambda s: s.schedule, scenario, eqx.combine(unravel(x), static))
+        return shift_cost(simulate(sc, params, config), params, window)
+
+    cost_j, grad_j = jax.jit(cost), jax.jit(jax.grad(cost))
+    jax.block_until_ready(cost_j(x0))
+    t0 = time.perf_counter()
+    jax.block_until_ready(grad_j(x0))
+    first = time.perf_counter() - t0
+    t_grad = _time(grad_j, x0)
+    t_cost = _time(cost_j, x0)
+    n_par = int(x0.shape[0])
+    res["gradient"] = {"parameters": n_par, "time_s": t_grad, "compile_s": first - t_grad,
+                       "ratio_to_forward": t_grad / t_cost,
+                       "finite_differences_s": (n_par + 1) * t_cost,
+                       "speedup_vs_finite_differences": (n_par + 1) * t_cost / t_grad}
+
+    # 4. Monte-Carlo throughput.
+    def one(p2):
+        sc = eqx.tree_at(lambda s: s.schedule.cl2_inertia_pressure, scenario, p2)
+        return simulate(sc, params, config).omega[-1, 0]
+
+    single = jax.jit(one)
+    jax.block_until_ready(single(5.85))
+    t_single = _time(single, 5.85)
+    mc = {}
+    for n in ((1, 4) if args.quick else (1, 16, 64, 256)):
+        batch = jax.jit(jax.vmap(one))
+        xs = jnp.linspace(5.0, 6.5, n)
+        jax.block_until_ready(batch(xs))
+        t_b = _time(batch, xs, repeat=1 if n >= 64 else 3)
+        mc[str(n)] = {"vmap_s": t_b, "vmap_sims_per_s": n / t_b,
+                      "loop_sims_per_s": 1.0 / t_single, "ratio": (n / t_b) * t_single}
+    res["monte_carlo"] = mc
+    res["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+    # 5. Work-precision.
+    ref = simulate(scenario, params, SolverConfig(rtol=1e-11, atol=1e-11, max_steps=200000))
+    wp = []
+    for tol in ((1e-4, 1e-8) if args.quick else (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8)):
+        cfg = SolverConfig(rtol=tol, atol=tol)
+        f = eqx.filter_jit(lambda p, s, cfg=cfg: simulate(s, p, cfg))
+        rr = jax.block_until_ready(f(params, scenario))
+        err = float(np.nanmax(np.abs(np.asarray(rr.omega) - np.asarray(ref.omega))))
+        wp.append({"rtol": tol, "time_s": _time(f, params, scenario),
+                   "steps": int(np.sum(np.asarray(rr.hybrid.num_steps))),
+                   "max_speed_error_radps": err, "status": int(rr.hybrid.status)})
+    res["work_precision"] = wp
+
+    print(f"study {res['study']} ({res['t_end_s']} s), {res['solver']} rtol=atol={config.rtol}, "
+          f"{res['device']}")
+    print(f"forward            {t_fwd * 1e3:9.1f} ms  steps {res['forward_steps']}  "
+          f"compile {res['forward_compile_s']:.1f} s")
+    for label in ("scipy", "scipy_max_step_1e-5"):
+        if label in res:
+            s = res[label]
+            print(f"{label:<19}{s['time_s'] * 1e3:9.1f} ms  steps {s['steps']}  rhs "
+                  f"{s['rhs_evaluations']}  ratio {s['ratio_to_dctjax']:.1f}x  "
+                  + (f"max |dw1| {s['max_engine_speed_deviation_radps']:.2e} rad/s"
+                     if "note" not in s else s["note"]))
+    g = res["gradient"]
+    print(f"gradient ({g['parameters']} params) {g['time_s'] * 1e3:.1f} ms = "
+          f"{g['ratio_to_forward']:.1f} forward; FD {g['finite_differences_s'] * 1e3:.0f} ms "
+          f"({g['speedup_vs_finite_differences']:.1f}x slower); compile {g['compile_s']:.1f} s")
+    for n, m in mc.items():
+        print(f"vmap N={n:>4}: {m['vmap_sims_per_s']:8.2f} sims/s vs loop "
+              f"{m['loop_sims_per_s']:.2f} sims/s  ratio {m['ratio']:.2f}")
+    print(f"peak RSS {res['peak_rss_MiB']:.0f} MiB")
+    for w in wp:
+        print(f"rtol {w['rtol']:.0e}: {w['time_s'] * 1e3:8.1f} ms  steps {w['steps']:6d}  "
+              f"max speed error {w['max_speed_error_radps']:.2e} rad/s  status {w['status']}")
+    with open(args.out, "w") as f:
+        json.dump(res, f, indent=2)
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,16 @@
+"""The benchmark script runs end to end with tiny sizes (its figures come from `make bench`)."""
+
+import json
+
+from benchmarks.run import main
+
+
+def test_benchmarks_quick(tmp_path):
+    out = tmp_path / "results.json"
+    res = main(["--quick", "--out", str(out)])
+    saved = json.loads(out.read_text())
+    assert saved["forward_steps"] == res["forward_steps"] > 0
+    # The scipy trajectory of the same hybrid model must agree, or its timing means nothing.
+    assert res["scipy"]["max_engine_speed_deviation_radps"] < 1e-3
+    assert res["gradient"]["parameters"] == 21
+    assert all(w["status"] == 0 for w in res["work_precision"])
