@@ -2,9 +2,13 @@
 
 import json
 
+import pytest
 from benchmarks.run import main
 
 
+# About 4-5 min on the 2-core CI machine (it compiles forward, scipy's RHS, the gradient, vmap
+# and two tolerances), which took the default run to 13 min; run it with -m slow.
+@pytest.mark.slow
 def test_benchmarks_quick(tmp_path):
     out = tmp_path / "results.json"
     res = main(["--quick", "--out", str(out)])
