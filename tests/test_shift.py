@@ -55,7 +55,7 @@ class _PressureDip(DctPowertrain):
         def ramp(a, d):
             return jnp.clip((t - a) / d, 0.0, 1.0)
         p1 = 10.0 + (self.dip - 10.0) * ramp(0.05, 0.03) + (10.0 - self.dip) * ramp(0.12, 0.03)
-        return jnp.stack([p1, jnp.zeros(()), jnp.asarray(self.schedule.throttle)])
+        return jnp.stack([p1, jnp.zeros(()), jnp.asarray(self.schedule.throttle), jnp.zeros(())])
 
 
 def test_stick_slip_breakaway_and_relock_exact(params):

@@ -1,4 +1,4 @@
-"""Command line: `dctjax simulate | modes | params | demo`."""
+"""Command line: `dctjax simulate | reproduce | modes | params | demo`."""
 
 from __future__ import annotations
 
@@ -83,7 +83,17 @@ def _demo(args) -> int:
         metrics = run_and_write(SCENARIOS[name](), Params(), out)
         _print_summary(metrics)
         status |= metrics["status"] != "ok"
+    print(f"== the paper's four studies -> {args.out}")
+    status |= _reproduce(args)
     return int(status)
+
+
+def _reproduce(args) -> int:
+    from ._reproduce import reproduce
+
+    metrics = reproduce(args.out)
+    print(open(os.path.join(args.out, "comparison.md")).read())
+    return int(any(m["status"] != "ok" for m in metrics.values()))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,6 +106,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="override a parameter or scenario value (repeatable)")
     p.add_argument("--config", help="TOML file of overrides ([driveline] K9 = 2.5e4 ...)")
     p.set_defaults(func=_run)
+    p = sub.add_parser("reproduce", help="the paper's four studies and a comparison table")
+    p.add_argument("--out", default="out")
+    p.set_defaults(func=_reproduce)
     p = sub.add_parser("modes", help="natural frequencies of a powertrain state")
     p.add_argument("--state", type=int, required=True)
     p.add_argument("--json", action="store_true")

@@ -33,6 +33,7 @@ class ShiftSchedule(Parameters):
     inertia_throttle: Scalar = parameter(0.0, "-", "paper: throttle to zero in the inertia phase", (0.0, 1.0, True))
     throttle_lag: Scalar = parameter(0.020, "s", "parameters.md s.2 (first-order lag ~20 ms; low)")
     max_pressure: Scalar = parameter(10.0, "bar", "parameters.md s.3 (line pressure p_max; low)")
+    t_sync: Scalar = parameter(0.70, "s", _P4 + " (S2 solenoid opens; paper; Fig. 10 case 0.90)", NONNEGATIVE)
     t_prep: Scalar = parameter(0.95, "s", _P4 + " (start of shift preparation)", NONNEGATIVE)
     prep_duration: Scalar = parameter(0.05, "s", _P4 + " (CL1 ramp to the slip point)")
     cl1_slip_pressure: Scalar = parameter(2.6, "bar", _P4 + " (T_S,CL1 ~ 1.15 T_E; low)", NONNEGATIVE)
@@ -50,7 +51,12 @@ class ShiftSchedule(Parameters):
     cl2_kiss_pressure: Scalar = parameter(1.17, "bar", _P4 + " (hold p_kiss; derived s.3)", NONNEGATIVE)
     t_torque: Scalar = parameter(1.10, "s", _P4 + " (torque phase starts; paper)", NONNEGATIVE)
     torque_duration: Scalar = parameter(0.050, "s", _P4 + " (torque phase ~50 ms; paper)")
-    cl2_torque_pressure: Scalar = parameter(2.65, "bar", _P4 + " (T_D ~ T_E at the end of the torque phase; low)", NONNEGATIVE)
+    cl2_torque_pressure: Scalar = parameter(
+        3.1, "bar", "estimate: CL2 leads. parameters.md s.4 commands 2.65 bar (T_D ~ T_E); "
+        "after the 10 ms pressure lag that delivers only ~0.8 T_E when CL1 exhausts, so CL1 "
+        "breaks away forwards, re-locks and chatters near grazing (measured: break, lock, "
+        "break within 1.7 ms). 3.1 bar delivers ~1.05 T_E at the end of the torque phase, so "
+        "CL1 breaks away once, backwards, as the inertia phase begins", NONNEGATIVE)
     cl2_inertia_pressure: Scalar = parameter(5.85, "bar", _P4 + " (T_D ~ 230 N m, ~250 ms inertia phase; low)", NONNEGATIVE)
     inertia_ramp: Scalar = parameter(0.015, "s", _P4 + " (10-20 ms ramp; low)")
     throttle_cut: Scalar = parameter(0.010, "s", _P4 + " (throttle to zero in ~10 ms; low)")
@@ -124,7 +130,12 @@ def throttle_command(s: ShiftSchedule, t, t_lock) -> Scalar:
     return jnp.where(t >= t_lock, restored, base)
 
 
+def synchroniser_command(s: ShiftSchedule, t) -> Scalar:
+    """S2 solenoid command (0 closed, 1 open to supply): opens at `t_sync` and stays open."""
+    return _ramp(t, s.t_sync, s.edge)
+
+
 def cruise_schedule(throttle: float = 0.2) -> ShiftSchedule:
-    """A schedule that never shifts: CL1 closed, CL2 open, constant throttle."""
+    """A schedule that never shifts: CL1 closed, CL2 open, S2 in neutral, constant throttle."""
     far = 1.0e3
-    return ShiftSchedule(throttle=throttle, t_prep=far, t_fill=far, t_torque=far + 0.1)
+    return ShiftSchedule(throttle=throttle, t_sync=far, t_prep=far, t_fill=far, t_torque=far + 0.1)

@@ -114,6 +114,7 @@ def dct_network(d: Driveline) -> Network:
     b.damper("C10", d.C10, {"theta14": 1.0, "theta15": -1.0})         # eqs 12-13
     b.source("T_E", {"theta1": 1.0})                                   # eq 1
     b.source("T_V", {"theta13": -0.5, "theta15": -0.5})                # eqs 11, 13
+    b.source("T_I", {"theta8A": 1.0 / g2, "theta9": -1.0})             # eq 29, chamfer drive on S2
     b.coupling("CL1", {"theta3": 1.0, "theta4": -1.0}, eliminates="theta4")   # eqs 16-17
     b.coupling("CL2", {"theta3": 1.0, "theta7": -1.0}, eliminates="theta7")   # eqs 3, 5, 18
     b.coupling("S2", {"theta8A": 1.0 / g2, "theta9": -1.0}, eliminates="theta9")  # eqs 6-7, 28
@@ -144,26 +145,29 @@ def powertrain_accelerations(params, theta, omega, torques, locks):
     """
     net = dct_network(_driveline_of(params))
     torques = jnp.asarray(torques, jnp.float64)
-    source = jnp.stack([torques[0], torques[4]])
+    # The paper's T_S2 is the whole synchroniser torque; the network's chamfer drive T_I is 0.
+    source = jnp.stack([torques[0], torques[4], jnp.zeros(())])
     coupling = torques[1:4]
     return network_accelerations(net, jnp.asarray(theta, jnp.float64),
                                  jnp.asarray(omega, jnp.float64), source, coupling,
                                  jnp.asarray(locks, jnp.float64))
 
 
-def rigid_speeds(d: Driveline, engine_speed, locks) -> Float[Array, "14"]:
+def rigid_speeds(d: Driveline, engine_speed, locks, cone_drag=0.0) -> Float[Array, "14"]:
     """Speeds (rad/s) of a steady drive in the gear that `locks` selects, from `engine_speed`.
 
     The lines rigidly joined to the wheels turn at the ratio speeds. A line that no lock joins
     to them free-wheels at its viscous balance: the CL2/gear-2 line of State 1 turns at
-    C2/(C2 + C4) of the CL1-plate speed (parameters.md section 7b). Only States 1 and 4 (one
-    clutch closed) are supported.
+    C2/(C2 + C4) of the CL1-plate speed (parameters.md section 7b), or, with the open S2
+    cone's viscous drag `cone_drag` (N m s/rad, eq. 26 line 1) between gear 2 and the hub,
+    (C2 w_E + c w_hub / g2) / (C2 + C4 + c / g2^2). States 1, 2 and 4 are supported.
     """
     g1, g2, g3, g4 = d.gamma1, d.gamma2, d.gamma3, d.gamma4
     locks = tuple(float(x) for x in locks)
     if locks == STATE_LOCKS[1]:
         wheel = engine_speed / (g1 * g3)
-        free = d.C2 / (d.C2 + d.C4) * engine_speed
+        free = ((d.C2 * engine_speed + cone_drag * g4 * wheel / g2)
+                / (d.C2 + d.C4 + cone_drag / g2**2))
         return jnp.stack([engine_speed] * 5 + [free, free, g4 * wheel, wheel] + [wheel] * 5)
     if locks == STATE_LOCKS[2]:
         wheel = engine_speed / (g1 * g3)

@@ -153,8 +153,8 @@ class SolverConfig(eqx.Module):
     rtol: float = eqx.field(static=True, default=1e-8)
     atol: float = eqx.field(static=True, default=1e-8)
     dt0: float = eqx.field(static=True, default=1e-4)
-    max_steps: int = eqx.field(static=True, default=20000)
-    n_phases: int = eqx.field(static=True, default=8)
+    max_steps: int = eqx.field(static=True, default=60000)
+    n_phases: int = eqx.field(static=True, default=24)
     slip_offset: float = eqx.field(static=True, default=1e-7)
     solver: str = eqx.field(static=True, default="Bosh3")
     event_rtol: float = eqx.field(static=True, default=1e-12)
@@ -257,8 +257,9 @@ class HybridSolution(eqx.Module):
 
     - `ts` (N,) s; `ys` a `State` with a leading N axis; `locks`, `directions` (N, nc);
       `stages` (N,); NaN where the run did not reach.
-    - `event_times`, `event_coupling`, `event_kind` (n_phases,): one entry per phase end
-      (`EVENT_*` codes; coupling -1 for a system stage event, kind 0 when no event fired).
+    - `event_times`, `event_coupling`, `event_kind`, `event_stage` (n_phases,): one entry per
+      phase end (`EVENT_*` codes; coupling -1 for a system stage event, kind 0 when no event
+      fired; `event_stage` the system stage after the event).
     - `t_final`, `y_final`, `mode_final`, `memory_final` (lock-impact losses are the last
       work accumulator, `y_final.work[-1]`).
     - `status`: `STATUS_*`; `num_steps` (n_phases,) solver steps per phase; `solver_results`
@@ -273,6 +274,7 @@ class HybridSolution(eqx.Module):
     event_times: jax.Array
     event_coupling: jax.Array
     event_kind: jax.Array
+    event_stage: jax.Array
     t_final: jax.Array
     y_final: State
     mode_final: Mode
@@ -391,7 +393,7 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
         mode_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), mode_new, mode)
         memory_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), memory_new, memory)
         out = (jnp.where(fired, t_end, NEVER), jnp.where(fired, coupling, -1),
-               jnp.where(fired, kind, EVENT_NONE), sol.stats["num_steps"],
+               jnp.where(fired, kind, EVENT_NONE), mode_new.stage, sol.stats["num_steps"],
                jnp.where(running, sol.result._value, 0))
         return (t_next, y_next, mode_next, memory_next, grid, glocks, gdirs, gstage,
                 status_new), out
@@ -399,11 +401,11 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
     init = (t0, y0, mode0, memory0, nan_state, jnp.full((ts.shape[0], nc), jnp.nan),
             jnp.full((ts.shape[0], nc), jnp.nan), jnp.full(ts.shape[0], jnp.nan),
             jnp.asarray(STATUS_OK))
-    final, (etimes, ecoupling, ekind, nsteps, results) = jax.lax.scan(phase, init, None,
-                                                             length=config.n_phases)
+    final, (etimes, ecoupling, ekind, estage, nsteps, results) = jax.lax.scan(
+        phase, init, None, length=config.n_phases)
     t_f, y_f, mode_f, memory_f, grid, glocks, gdirs, gstage, status = final
     status = jnp.where((status == STATUS_OK) & (t_f < t1), STATUS_OUT_OF_PHASES, status)
     grid = State(grid.theta + frame * ts[:, None], grid.omega, grid.actuators, grid.work)
     y_f = State(y_f.theta + frame * t_f, y_f.omega, y_f.actuators, y_f.work)
-    return HybridSolution(ts, grid, glocks, gdirs, gstage, etimes, ecoupling, ekind, t_f, y_f,
+    return HybridSolution(ts, grid, glocks, gdirs, gstage, etimes, ecoupling, ekind, estage, t_f, y_f,
                           mode_f, memory_f, status, nsteps, results)

@@ -10,9 +10,10 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ._hybrid import EVENT_BREAK, EVENT_LOCK, NEVER
+from . import _synchroniser as sy
+from ._hybrid import EVENT_BREAK, EVENT_LOCK, EVENT_SYSTEM, NEVER
 from ._modes import shuffle_frequency
-from ._powertrain import CL1, CL2
+from ._powertrain import BACK, CL1, CL2, CONTACT_FLANK, CONTACT_SLIP, IMPULSE
 
 
 def vehicle_acceleration(result, params):
@@ -21,9 +22,26 @@ def vehicle_acceleration(result, params):
     return r * 0.5 * (result.accelerations[:, 11] + result.accelerations[:, 13])
 
 
+JERK_INTERVAL = 1.0e-3
+"""s: jerk is the difference quotient of vehicle acceleration over this interval (on outputs finer
+than it, the grid is subsampled), so jerk figures do not depend on the output interval."""
+
+
 def vehicle_jerk(result, params):
-    """m/s^3, (N,), central differences of the exact vehicle acceleration."""
-    return jnp.gradient(vehicle_acceleration(result, params), result.ts)
+    """m/s^3, (N,), central differences of the exact vehicle acceleration over ~1 ms.
+
+    On a grid finer than `JERK_INTERVAL` the difference spans `round(1 ms / dt)` points either
+    side, so it reads the same on every output interval.
+    """
+    acc = vehicle_acceleration(result, params)
+    k = max(1, int(round(JERK_INTERVAL / result.output_interval)))
+    if k == 1:
+        return jnp.gradient(acc, result.ts)
+    pad_a = jnp.concatenate([jnp.full(k, acc[0]), acc, jnp.full(k, acc[-1])])
+    pad_t = jnp.concatenate([result.ts[0] - jnp.zeros(k), result.ts, result.ts[-1] + jnp.zeros(k)])
+    fwd, bwd = pad_a[2 * k:], pad_a[:-2 * k]
+    span = pad_t[2 * k:] - pad_t[:-2 * k]
+    return (fwd - bwd) / span
 
 
 def output_torque(result, params):
@@ -40,11 +58,41 @@ def event_time(result, coupling: int, kind: int, after=0.0):
     return jnp.min(jnp.where(hit, h.event_times, NEVER))
 
 
+def stage_time(result, stage: int, after=0.0):
+    """Time (s) the synchroniser first entered `stage` at or after `after` (NEVER if it did not).
+
+    Differentiable: event times are traced (implicit function theorem on the stage guard).
+    """
+    h = result.hybrid
+    hit = (h.event_kind == EVENT_SYSTEM) & (h.event_stage == stage) & (h.event_times >= after)
+    return jnp.min(jnp.where(hit, h.event_times, NEVER))
+
+
+def engagement_time(result, schedule):
+    """Synchroniser engagement time (s): from the solenoid command to the S2 lock."""
+    return stage_time(result, sy.LOCKED) - schedule.t_sync
+
+
+def sync_lock_impulse(result):
+    """Angular impulse (N m s) S2 absorbed when the dog teeth locked (the indexing impulse)."""
+    last = jnp.max(jnp.where(result.valid, jnp.arange(result.ts.shape[0]), 0))
+    return result.actuators[last, IMPULSE]
+
+
 def shift_times(result, schedule):
-    """(torque-phase start, inertia-phase start = CL1 break-away, CL2 lock-up), s."""
+    """(torque-phase start, inertia-phase start = CL1 break-away, CL2 lock-up), s.
+
+    The inertia phase starts at the last CL1 break-away before CL2 lock-up (after it CL1 slips
+    for good); earlier ones are stick-slip: micro-slips of CL1 near its slip point, or the
+    synchroniser's lock impulse meeting the reduced CL1 capacity (the paper's Figure 10).
+    """
     t_torque = schedule.t_torque
-    t_break = event_time(result, CL1, EVENT_BREAK, after=schedule.t_prep)
     t_lock = event_time(result, CL2, EVENT_LOCK, after=t_torque)
+    h = result.hybrid
+    hit = ((h.event_coupling == CL1) & (h.event_kind == EVENT_BREAK)
+           & (h.event_times >= schedule.t_prep) & (h.event_times < t_lock))
+    t_break = jnp.max(jnp.where(hit, h.event_times, -NEVER))
+    t_break = jnp.where(jnp.any(hit), t_break, NEVER)
     return t_torque, t_break, t_lock
 
 
@@ -52,19 +100,26 @@ def _window(ts, start, end):
     return ((ts >= start) & (ts <= end)).astype(ts.dtype)
 
 
-def torque_hole(result, params, schedule, reference_window=0.05):
+REFERENCE_WINDOW = 0.2
+"""s: the pre-shift torque level is averaged over this long, more than one 3rd-gear shuffle
+period (0.16 s), so that a shuffle left ringing by the synchroniser averages out."""
+
+
+def torque_hole(result, params, schedule, reference_window=REFERENCE_WINDOW):
     """Depth (N m) and area (N m s) of the output torque below its pre-shift level.
 
-    The level is the mean over `reference_window` s before the torque phase; the hole is
-    measured from the torque-phase start to CL2 lock-up.
+    The level is the mean over `reference_window` s before the shift preparation starts (the
+    torque the driver had before the shift began); the hole is measured from the shift
+    preparation to CL2 lock-up, so that a dip from CL1 stick-slip in the preparation (the
+    paper's Figure 10) counts too.
     """
     ts = result.ts
     dt = ts[1] - ts[0]
     tq = output_torque(result, params)
-    t_torque, _, t_lock = shift_times(result, schedule)
-    ref = _window(ts, t_torque - reference_window, t_torque)
+    _, _, t_lock = shift_times(result, schedule)
+    ref = _window(ts, schedule.t_prep - reference_window, schedule.t_prep)
     level = jnp.sum(ref * tq) / jnp.sum(ref)
-    w = _window(ts, t_torque, t_lock)
+    w = _window(ts, schedule.t_prep, t_lock)
     drop = jnp.maximum(level - tq, 0.0) * w
     return jnp.max(drop), jnp.sum(drop) * dt
 
@@ -147,15 +202,19 @@ def scenario_metrics(result, params, scenario) -> dict:
         "cl2_lock_s": t_lock if locked else float("nan"),
         "torque_hole_Nm": depth,
         "torque_hole_area_Nms": area,
-        "peak_jerk_mps3": float(np.max(np.abs(jerk[w]))),
-        "rms_jerk_mps3": float(np.sqrt(np.mean(jerk[w] ** 2))),
-        "vdv": float((np.sum(acc[w] ** 4) * dt) ** 0.25),
+        "peak_jerk_mps3": float(np.max(np.abs(jerk[w]))) if w.any() else float("nan"),
+        "rms_jerk_mps3": float(np.sqrt(np.mean(jerk[w] ** 2))) if w.any() else float("nan"),
+        "vdv": float((np.sum(acc[w] ** 4) * dt) ** 0.25) if w.any() else float("nan"),
         "clutch1_energy_J": float(work["dissipated_CL1"]),
         "clutch2_energy_J": float(work["dissipated_CL2"]),
         "post_shift_frequency_hz": freq,
         "post_shift_amplitude_radps": amp,
         "shift_cost": float(shift_cost(result, params, cost_window(scenario))),
     })
+    t_cl1_early = float(event_time(result, CL1, EVENT_BREAK, after=s.t_prep))
+    m["cl1_stick_slip_s"] = t_cl1_early if t_cl1_early < t_break else float("nan")
+    if scenario.state == 1:
+        m.update(synchroniser_metrics(result, scenario))
     if locked:
         sel = (ts >= t_lock + 0.1) & (ts <= t_lock + 0.1 + period)
         eng = float(np.mean(np.asarray(result.omega[sel, 0])))
@@ -164,3 +223,44 @@ def scenario_metrics(result, params, scenario) -> dict:
         m["engine_speed_after_lockup_radps"] = eng
         m["engine_speed_4th_ratio_radps"] = wheel * float(d.gamma2 * d.gamma4)
     return m
+
+
+def synchroniser_metrics(result, scenario) -> dict:
+    """Stage durations, lock impulse, sleeve back-travel and the outcome of the S2 engagement."""
+    s = scenario.schedule
+    t_sync = float(s.t_sync)
+    t = {k: float(stage_time(result, k, after=t_sync)) for k in range(1, 6)}
+    nan = float("nan")
+
+    def span(a, b):
+        return b - a if a < NEVER and b < NEVER else nan
+
+    last = int(np.flatnonzero(np.asarray(result.valid))[-1])
+    acts = np.asarray(result.actuators[last])
+    locked = t[sy.LOCKED] < NEVER
+    chamfer = t[sy.INDEXING] < NEVER
+    stages = np.asarray(result.hybrid.stages)
+    final_stage = int(stages[last])
+    if locked and t[sy.RING_UNBLOCK] >= NEVER:
+        outcome = "premature unblocking and clash"
+    elif locked:
+        outcome = "engaged"
+    elif final_stage == sy.SPEED_SYNC:
+        outcome = "block-out (cone cannot synchronise)"
+    else:
+        outcome = f"not engaged (in {sy.STAGE_NAMES[final_stage]} at the end)"
+    flank = float(acts[CONTACT_FLANK])
+    return {
+        "sync_outcome": outcome,
+        "first_free_fly_s": span(t_sync, t[sy.SPEED_SYNC]),
+        "speed_sync_s": span(t[sy.SPEED_SYNC], t[sy.RING_UNBLOCK]),
+        "ring_unblock_s": span(t[sy.RING_UNBLOCK], t[sy.SECOND_FREE_FLY]),
+        "free_fly_s": span(t[sy.SECOND_FREE_FLY], t[sy.INDEXING] if chamfer else t[sy.LOCKED]),
+        "indexing_s": span(t[sy.INDEXING], t[sy.LOCKED]) if chamfer else (0.0 if locked else nan),
+        "sync_engagement_s": span(t_sync, t[sy.LOCKED]),
+        "sync_lock_s": t[sy.LOCKED] if locked else nan,
+        "sync_lock_impulse_Nms": float(acts[IMPULSE]) if locked else nan,
+        "sleeve_max_backtravel_mm": float(acts[BACK]) * 1e3,
+        "contact_flank": {1.0: "positive", -1.0: "negative"}.get(flank, "none (tooth gap)"),
+        "indexing_relative_speed_radps": float(acts[CONTACT_SLIP]) if (locked or chamfer) else nan,
+    }

@@ -7,12 +7,14 @@ import equinox as eqx
 from ._clutch import WetClutch
 from ._driveline import Driveline
 from ._engine import EngineMap
+from ._synchroniser import Synchroniser
 from ._vehicle import Vehicle
 
 
 class Params(eqx.Module):
     """All physical parameters: `driveline` (Tables 2-3), `vehicle` (eq. 21), `engine` (Fig. 2),
-    `clutch1`, `clutch2` (eq. 22; the same values for both, parameters.md section 3).
+    `clutch1`, `clutch2` (eq. 22; the same values for both, parameters.md section 3),
+    `synchroniser` (S2, eqs 26-29, Table 1 and parameters.md section 5).
 
     A pytree of float64 leaves: `jax.grad` and `jax.vmap` act on any of them. Change a value
     with `eqx.tree_at(lambda p: p.driveline.K9, params, 25e3)` or `dctjax.with_overrides`.
@@ -23,6 +25,7 @@ class Params(eqx.Module):
     engine: EngineMap = eqx.field(default_factory=EngineMap)
     clutch1: WetClutch = eqx.field(default_factory=WetClutch)
     clutch2: WetClutch = eqx.field(default_factory=WetClutch)
+    synchroniser: Synchroniser = eqx.field(default_factory=Synchroniser)
 
 
 def paper_parameters() -> Params:

@@ -1,5 +1,6 @@
 """Figures: speeds, shaft torques, energy account; for a shift, the paper's Figure 5 (control
-signals) and Figure 6(a) (speeds, slips, output torque)."""
+signals) and Figure 6(a) (speeds, slips, output torque); for a synchroniser study, Figures
+6(b), 8 and 4(b)."""
 
 from __future__ import annotations
 
@@ -141,3 +142,92 @@ def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[st
         ax.grid(alpha=0.3)
     files.append(_save(fig, out, "fig6a_speeds.png"))
     return files
+
+
+_STAGE_LETTERS = "abcdef"
+
+
+def _stage_marks(ax, metrics: dict, t_sync: float):
+    """Mark the synchroniser stages (a)-(f) as in the paper's Figure 6(b)."""
+    starts = metrics.get("sync_stage_starts", {})
+    keys = [(t_sync, "a free fly")] + [(starts.get(k), f"{_STAGE_LETTERS[i + 1]} {k}")
+                                       for i, k in enumerate(("speed synchronisation",
+                                                              "ring unblocking",
+                                                              "second free fly", "indexing",
+                                                              "locked"))]
+    for tm, label in keys:
+        if tm is not None and np.isfinite(tm):
+            ax.axvline(tm, color="grey", lw=0.6, ls="--")
+            ax.text(tm, 1.0, label, transform=ax.get_xaxis_transform(), rotation=90,
+                    va="top", ha="right", fontsize=7)
+
+
+def sync_window(metrics: dict, t_sync: float) -> tuple[float, float]:
+    end = metrics.get("sync_lock_s", float("nan"))
+    end = end if np.isfinite(end) else t_sync + 0.2
+    return t_sync - 0.02, end + 0.03
+
+
+def plot_synchroniser(out: str, cols: dict, params, scenario, metrics: dict) -> list[str]:
+    """Figure 6(b) (synchroniser speeds and slip, stages a-f), the sleeve displacement (one
+    curve of Figure 8) and Figure 4(b) (chamber pressures)."""
+    plt = _pyplot()
+    t = cols["time"]
+    t_sync = float(scenario.schedule.t_sync)
+    lo, hi = sync_window(metrics, t_sync)
+    sel = (t >= lo) & (t <= hi)
+    g2 = float(params.driveline.gamma2)
+    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    a1.plot(t[sel], cols["theta7_dot"][sel], label="CL2")
+    a1.plot(t[sel], cols["theta8A_dot"][sel], label="gear 2")
+    a1.plot(t[sel], cols["theta9_dot"][sel] * g2, label="sleeve 2 (S2 hub) x gamma2")
+    a1.plot(t[sel], cols["theta3_dot"][sel], label="clutch drum")
+    a1.set(ylabel="speed (rad/s)", title=f"Figure 6(b): synchroniser engagement ({scenario.name})")
+    a1.legend(fontsize=8)
+    a2.plot(t[sel], cols["slip_S2"][sel], "C3", label="S2 slip theta8A'/gamma2 - theta9' (eq. 28)")
+    a2.set(ylabel="slip (rad/s)")
+    a2.legend(fontsize=8)
+    a3.plot(t[sel], cols["T_S2"][sel], "C4", label="S2 cone / chamfer friction or lock torque")
+    a3.plot(t[sel], cols["T_I"][sel], "C5", label="chamfer drive T_I (eq. 29)")
+    a3.set(xlabel="time (s)", ylabel="torque (N m)")
+    a3.legend(fontsize=8)
+    for ax in (a1, a2, a3):
+        _stage_marks(ax, metrics, t_sync)
+        ax.grid(alpha=0.3)
+    files = [_save(fig, out, "fig6b_synchroniser.png")]
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.plot(t[sel], 1e3 * cols["sleeve_x"][sel], "k")
+    ax.set(xlabel="time (s)", ylabel="sleeve displacement (mm)",
+           title=f"Figure 8: sleeve displacement ({scenario.name}, "
+                 f"{metrics.get('contact_flank', '?')} flank)")
+    _stage_marks(ax, metrics, t_sync)
+    ax.grid(alpha=0.3)
+    files.append(_save(fig, out, "fig8_sleeve.png"))
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.plot(t[sel], cols["p_A"][sel], label="active chamber A")
+    ax.plot(t[sel], cols["p_B"][sel], label="idle chamber B (back-pressure)")
+    ax.set(xlabel="time (s)", ylabel="pressure (bar)", title="Figure 4(b): actuator pressures")
+    ax.legend(fontsize=8)
+    _stage_marks(ax, metrics, t_sync)
+    ax.grid(alpha=0.3)
+    files.append(_save(fig, out, "fig4b_pressures.png"))
+    return files
+
+
+def plot_flanks(out: str, runs: list[tuple[str, dict, dict, float]]) -> str:
+    """Figure 8: sleeve displacement of several studies (name, cols, metrics, t_sync)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for name, cols, metrics, t_sync in runs:
+        t = cols["time"]
+        lo, hi = sync_window(metrics, t_sync)
+        sel = (t >= lo) & (t <= hi)
+        ax.plot(t[sel] - t_sync, 1e3 * cols["sleeve_x"][sel],
+                label=f"{name} ({metrics.get('contact_flank', '?')} flank)")
+    ax.set(xlabel="time from synchroniser start (s)", ylabel="sleeve displacement (mm)",
+           title="Figure 8: sleeve displacement for both chamfer flanks")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, out, "fig8_flanks.png")

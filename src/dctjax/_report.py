@@ -8,10 +8,11 @@ import os
 
 import numpy as np
 
+from . import _synchroniser as sy
 from ._dct import COORDINATES, LOCKS
-from ._hybrid import EVENT_KINDS, STATUS_OK, STATUS_OUT_OF_PHASES
+from ._hybrid import EVENT_KINDS, EVENT_SYSTEM, STATUS_OK, STATUS_OUT_OF_PHASES
 from ._network import Network
-from ._plots import plot_common, plot_shift
+from ._plots import plot_common, plot_shift, plot_synchroniser
 from ._powertrain import ACTUATORS, make_powertrain
 
 
@@ -36,6 +37,7 @@ def signals(result, params, scenario) -> dict[str, np.ndarray]:
         cols[f"lock_{name}"] = _np(result.locks[:, i])
     cols["T_E"] = _np(result.source_torques[:, 0])
     cols["T_V"] = _np(result.source_torques[:, 1])
+    cols["T_I"] = _np(result.source_torques[:, 2])
     for i, name in enumerate(("T_C1", "T_C2", "T_S2")):
         cols[name] = _np(result.coupling_torques[:, i])
     for i, name in enumerate(LOCKS):
@@ -43,6 +45,12 @@ def signals(result, params, scenario) -> dict[str, np.ndarray]:
         cols[f"slip_{name}"] = _np(result.slip[:, i])
     for i, name in enumerate(ACTUATORS):
         cols[name] = _np(result.actuators[:, i])
+    # Chamber pressures from the sleeve speed of each stage (quasi-steady flow).
+    s = params.synchroniser
+    x_dot = np.gradient(cols["sleeve_x"], cols["time"])
+    p_a, p_b = sy.chamber_pressures(s, x_dot, cols["valve"])
+    cols["p_A"], cols["p_B"] = _np(p_a), _np(p_b)
+    cols["sync_stage"] = _np(result.hybrid.stages)
     for name, tq in zip(net.spring_names, spring_torques(net, result.theta).T, strict=True):
         cols[f"shaft_{name}"] = tq
     for i, name in enumerate(result.work_names):
@@ -57,11 +65,20 @@ def events(result) -> list[dict]:
     """The state changes of a run, `[{"t": s, "name": "CL2 lock"}, ...]`."""
     h = result.hybrid
     out = []
-    for t, c, k in zip(_np(h.event_times), _np(h.event_coupling), _np(h.event_kind), strict=True):
+    previous = None
+    for t, c, k, st in zip(_np(h.event_times), _np(h.event_coupling), _np(h.event_kind),
+                           _np(h.event_stage), strict=True):
         if k == 0:
             continue
-        who = LOCKS[int(c)] if c >= 0 else "S2 stage"
-        out.append({"t": float(t), "name": f"{who} {EVENT_KINDS[int(k)]}"})
+        if k == EVENT_SYSTEM:
+            name = ("S2 roof apex crossed (flank change)" if previous == st == sy.INDEXING
+                    else f"S2 {sy.STAGE_NAMES[int(st)]}")
+        else:
+            name = f"{LOCKS[int(c)]} {EVENT_KINDS[int(k)]}"
+            if int(c) == 2 and previous is not None and previous < sy.LOCKED:
+                name = f"S2 ({sy.STAGE_NAMES[int(st)]}) {EVENT_KINDS[int(k)]}"
+        previous = int(st)
+        out.append({"t": float(t), "name": name})
     return out
 
 
@@ -102,8 +119,11 @@ def write_json(path: str, data: dict) -> None:
         json.dump(data, f, indent=2)
 
 
-def run_and_write(scenario, params, out: str) -> dict:
-    """Simulate `scenario` and write `out/metrics.json`, `out/signals.csv` and the figures."""
+def run_and_write(scenario, params, out: str, keep: dict | None = None) -> dict:
+    """Simulate `scenario` and write `out/metrics.json`, `out/signals.csv` and the figures.
+
+    If `keep` is a dict, the signal columns are left in it under "cols" (for combined figures).
+    """
     from ._metrics import scenario_metrics
     from ._simulate import simulate
 
@@ -119,6 +139,13 @@ def run_and_write(scenario, params, out: str) -> dict:
     files = plot_common(out, cols, params, marks)
     if scenario.name != "cruise":
         files += plot_shift(out, cols, params, scenario, metrics)
+    if scenario.state == 1 and "sync_outcome" in metrics:
+        metrics["sync_stage_starts"] = {
+            e["name"].removeprefix("S2 "): e["t"] for e in reversed(metrics["events"])
+            if e["name"].removeprefix("S2 ") in sy.STAGE_NAMES}
+        files += plot_synchroniser(out, cols, params, scenario, metrics)
     metrics["figures"] = files
     write_json(os.path.join(out, "metrics.json"), metrics)
+    if keep is not None:
+        keep["cols"] = cols
     return metrics

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -29,16 +31,21 @@ from ._powertrain import initial_state, make_powertrain
 class Scenario(Parameters):
     """What to simulate: initial state, speed, horizon and the control schedule.
 
-    `name`, `state` (initial powertrain state, 1 or 2), `t_end` (s) and `output_interval` (s)
-    are static (they set the shapes of the result); `engine_speed` (rad/s) and the schedule's
-    values are traced.
+    `name`, `state` (initial powertrain state, 1 or 2), `t_end` (s), `output_interval` (s) and
+    `max_phases` (the hybrid solve's fixed number of phases, events + 1, when no `SolverConfig`
+    is given) are static (they set the shapes of the result); `engine_speed` (rad/s),
+    `chamfer_alignment` (rad) and the schedule's values are traced.
     """
 
     name: str = eqx.field(static=True, default="custom")
     state: int = eqx.field(static=True, default=1)
     t_end: float = eqx.field(static=True, default=1.0)
     output_interval: float = eqx.field(static=True, default=1e-3)
+    max_phases: int = eqx.field(static=True, default=24)
     engine_speed: Scalar = parameter(300.0, "rad/s", "paper, Numerical simulations (Figs 6-8, 10)")
+    chamfer_alignment: Scalar = parameter(
+        0.0, "rad", "uncertain input: angle of a sleeve tooth from the dog-roof apex at the end "
+        "of ring unblocking (wrapped to one 9 deg pitch; _synchroniser)", (-np.pi, np.pi, True))
     schedule: ShiftSchedule = eqx.field(default_factory=ShiftSchedule)
 
     def __check_init__(self):
@@ -50,6 +57,51 @@ class Scenario(Parameters):
         if not (0 < self.output_interval <= self.t_end):
             raise ValueError(f"Scenario.output_interval: allowed range (0, t_end], got "
                              f"{self.output_interval!r}")
+
+
+PITCH = 2.0 * np.pi / 40.0
+"""rad: tooth pitch of the default synchroniser (N_C = 40), the unit of the study alignments."""
+
+
+def synchroniser_study(name: str, engine_speed: float = 300.0, t_sync: float = 0.70,
+                       alignment: float = 0.125 * PITCH) -> Scenario:
+    """One of the paper's studies: State 1 in 3rd from `engine_speed`, S2 engaged from `t_sync`,
+    then the Figure 5 clutch-to-clutch shift from 1.1 s, to 1.8 s (the paper shows 1.6 s; the
+    0.2 s more give the post-shift shuffle two more periods to be measured).
+
+    `max_phases` is 192: after the S2 lock the S2 line rings at its 632 Hz mode (zeta 3.6e-4
+    with Table 3's damping), and once CL1 is down at its slip point (1.0 s) it micro-slips on
+    each cycle, two events a cycle (about 110 events in the baseline).
+
+    `alignment` (rad) is `Scenario.chamfer_alignment`. The paper "predefines" the flank at
+    indexing; here the flank follows from the alignment after unblocking and the relative
+    rotation in the second free fly, and the defaults were picked from a 16-point scan at
+    300 rad/s (`notebooks/01_paper_reproduction.ipynb`): 0.125 pitch meets the positive flank,
+    0.3125 pitch the negative one.
+    """
+    return Scenario(name=name, state=1, t_end=1.8, output_interval=5e-4, max_phases=192,
+                    engine_speed=engine_speed, chamfer_alignment=alignment,
+                    schedule=ShiftSchedule(t_sync=t_sync))
+
+
+def baseline_scenario() -> Scenario:
+    """Figure 6: 300 rad/s, synchroniser from 0.7 s, shift from 1.1 s, positive flank."""
+    return synchroniser_study("baseline")
+
+
+def negative_flank_scenario() -> Scenario:
+    """Figures 7-8: as baseline, the sleeve meets the negative chamfer flank."""
+    return synchroniser_study("negative-flank", alignment=0.3125 * PITCH)
+
+
+def high_speed_scenario() -> Scenario:
+    """Figure 9: as baseline from 400 rad/s."""
+    return synchroniser_study("high-speed", engine_speed=400.0)
+
+
+def late_sync_scenario() -> Scenario:
+    """Figure 10: the synchroniser starts 200 ms later (0.9 s), into the shift preparation."""
+    return synchroniser_study("late-sync", t_sync=0.90)
 
 
 def cruise_scenario() -> Scenario:
@@ -68,7 +120,11 @@ def clutch_shift_scenario() -> Scenario:
     return Scenario(name="clutch-shift", state=2, t_end=1.0, schedule=schedule)
 
 
-SCENARIOS = {"cruise": cruise_scenario, "clutch-shift": clutch_shift_scenario}
+SCENARIOS = {"cruise": cruise_scenario, "clutch-shift": clutch_shift_scenario,
+             "baseline": baseline_scenario, "negative-flank": negative_flank_scenario,
+             "high-speed": high_speed_scenario, "late-sync": late_sync_scenario}
+STUDIES = ("baseline", "negative-flank", "high-speed", "late-sync")
+"""The paper's four studies (Figures 6-10), all with the same compiled structure."""
 
 
 class Result(eqx.Module):
@@ -77,7 +133,8 @@ class Result(eqx.Module):
     Signals: `theta`, `omega`, `accelerations` (N, 14) rad, rad/s, rad/s^2; `actuators` (N, 3);
     `locks`, `directions` (N, 3); `lock_torques`, `coupling_torques` (N, 3) N m (the torque each
     of CL1, CL2, S2 transmits: friction while slipping, lock torque while locked);
-    `slip` (N, 3) rad/s; `source_torques` (N, 2) = (T_E, T_V) N m; `static_capacity` (N, 3).
+    `slip` (N, 3) rad/s; `source_torques` (N, 3) = (T_E, T_V, T_I) N m (T_I: the S2 chamfer
+    drive); `static_capacity` (N, 3).
     Energy (J): `work` (N, nw) accumulated source work and dissipation (`work_names`),
     `kinetic`, `elastic` (N,), `energy_residual` (N,): stored - initial stored - source work +
     dissipation, which is zero for an exact solution.
@@ -101,6 +158,7 @@ class Result(eqx.Module):
     energy_residual: jax.Array
     hybrid: HybridSolution
     work_names: tuple[str, ...] = eqx.field(static=True)
+    output_interval: float = eqx.field(static=True, default=1e-3)
 
     @property
     def valid(self) -> jax.Array:
@@ -114,7 +172,7 @@ def output_grid(scenario: Scenario) -> np.ndarray:
 
 @eqx.filter_jit
 def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Result:
-    system = make_powertrain(params, scenario.schedule)
+    system = make_powertrain(params, scenario.schedule, scenario.chamfer_alignment)
     net = system.network
     nc = len(net.coupling_names)
     t0 = jnp.asarray(0.0)
@@ -154,7 +212,8 @@ def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Resul
     return Result(ts, mask(ys.theta), mask(ys.omega), mask(ev.accelerations), mask(ys.actuators),
                   mask(locks), mask(dirs), mask(ev.lock_torques), mask(ev.coupling_torques),
                   mask(ev.slip), mask(ev.source_torques), mask(ev.static_capacity),
-                  mask(ys.work), mask(kin), mask(ela), mask(residual), sol, work_names(net))
+                  mask(ys.work), mask(kin), mask(ela), mask(residual), sol, work_names(net),
+                  scenario.output_interval)
 
 
 def simulate(scenario: Scenario | str = "cruise", params: Params | None = None,
@@ -170,6 +229,8 @@ def simulate(scenario: Scenario | str = "cruise", params: Params | None = None,
             raise ValueError(f"scenario: allowed names {sorted(SCENARIOS)}, got {scenario!r}")
         scenario = SCENARIOS[scenario]()
     params = Params() if params is None else params
-    config = SolverConfig() if config is None else config
-    return _simulate(params, scenario, config)
+    config = SolverConfig(n_phases=scenario.max_phases) if config is None else config
+    # The name is static but changes nothing in the computation: drop it, so that studies of
+    # the same structure share one compiled function.
+    return _simulate(params, dataclasses.replace(scenario, name=""), config)
 
