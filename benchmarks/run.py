@@ -2,21 +2,20 @@
 
     python -m benchmarks.run [--quick] [--out benchmarks/results.json]
 
-Study: the `clutch-shift` scenario (3rd-to-4th clutch-to-clutch upshift, 1 s, events: CL1
-break-away / re-lock / slip reversal, CL2 lock-up). The issue's `baseline` study (synchroniser
-and shift, 1.6 s) needs the synchroniser, which is not built yet; Monte-Carlo is therefore over
-the inertia-phase CL2 pressure instead of the chamfer alignment.
-
-1. Forward: dctjax after compile against scipy `solve_ivp` (RK45 with terminal event functions
-   for the same guards, restarted in the new mode by the same transition function; the
-   right-hand side is dctjax's own vector field, jit-compiled and called from numpy), at the
-   same rtol/atol, and with the paper's max step 1e-5 s. Steps, right-hand-side evaluations and
-   the largest deviation of the engine speed between the trajectories are reported.
+1. Forward: the `baseline` study (synchroniser from 0.7 s and the clutch-to-clutch shift, 1.8 s,
+   about 110 events) with dctjax after compile, against scipy `solve_ivp` (RK45 with terminal
+   event functions for the same guards, restarted in the new mode by the same transition
+   function; the right-hand side is dctjax's own vector field, jit-compiled and called from
+   numpy), at the same rtol/atol, and with the paper's max step 1e-5 s. Steps, right-hand-side
+   evaluations and the largest deviation of the engine speed between the trajectories.
 2. Compile time of the forward solve and of its gradient.
-3. Gradient of the shift cost with respect to all schedule parameters: time against one forward
-   solve and against finite differences (P + 1 forward solves).
-4. Monte-Carlo: simulations per second with vmap over N lanes against a Python loop.
-5. Work-precision: error against a tight reference (rtol 1e-11) and time, rtol 1e-3 ... 1e-8.
+3. Gradient of the shift cost with respect to all schedule parameters, on the `clutch-shift`
+   scenario (the cost and its FD check are defined there): time against one forward solve and
+   against finite differences (P + 1 forward solves).
+4. Monte-Carlo: simulations per second with vmap over N chamfer alignments (the synchroniser
+   engagement, 0 to 0.86 s) against a Python loop; peak memory.
+5. Work-precision on `clutch-shift`: error against a tight reference (rtol 1e-11) and time,
+   rtol 1e-3 ... 1e-8.
 """
 
 from __future__ import annotations
@@ -45,7 +44,13 @@ from dctjax._hybrid import (
 from dctjax._metrics import cost_window, shift_cost
 from dctjax._params import Params
 from dctjax._powertrain import initial_state, make_powertrain
-from dctjax._simulate import clutch_shift_scenario, output_grid, simulate
+from dctjax._simulate import (
+    SCENARIOS,
+    clutch_shift_scenario,
+    output_grid,
+    simulate,
+    synchroniser_study,
+)
 
 
 def _time(f, *args, repeat=3):
@@ -57,15 +62,16 @@ def _time(f, *args, repeat=3):
     return best
 
 
-def scipy_hybrid(params, scenario, rtol, atol, max_step=np.inf, n_phases=16):
+def scipy_hybrid(params, scenario, rtol, atol, max_step=np.inf):
     """The same hybrid model, integrated phase by phase by scipy's RK45 with events.
 
     Returns the engine speed on the output grid, steps, right-hand-side evaluations and the
     integration time (s), which excludes compiling the jitted right-hand side, guard and
     transition (they are called once first).
     """
-    system = make_powertrain(params, scenario.schedule)
+    system = make_powertrain(params, scenario.schedule, scenario.chamfer_alignment)
     net = system.network
+    n_phases = scenario.max_phases
     memory = fresh_memory(3, net.size)
     y0, mode = initial_state(system, scenario.state, scenario.engine_speed, 0.0, memory)
     frame = y0.omega
@@ -120,12 +126,17 @@ def main(argv=None):
     ap.add_argument("--out", default="benchmarks/results.json")
     args = ap.parse_args(argv)
     params = Params()
-    scenario = clutch_shift_scenario()
+    study = SCENARIOS["baseline"]()
+    engagement = dataclasses.replace(synchroniser_study("engagement"), t_end=0.86,
+                                     max_phases=24)
+    shift = clutch_shift_scenario()
     if args.quick:
-        scenario = dataclasses.replace(scenario, t_end=0.3)
-    config = SolverConfig()
-    res: dict = {"study": scenario.name, "t_end_s": scenario.t_end, "rtol": config.rtol,
+        study = dataclasses.replace(engagement, t_end=0.75)
+        shift = dataclasses.replace(shift, t_end=0.3)
+    config = SolverConfig(n_phases=study.max_phases)
+    res: dict = {"study": study.name, "t_end_s": study.t_end, "rtol": config.rtol,
                  "atol": config.atol, "solver": config.solver, "device": str(jax.devices()[0])}
+    scenario = study
 
     # 1-2. Forward and compile.
     fwd = eqx.filter_jit(lambda p, s: simulate(s, p, config))
@@ -154,6 +165,9 @@ def main(argv=None):
             "note": f"timed over the first {short} s and scaled to {scenario.t_end} s"}
 
     # 3. Gradient of the shift cost with respect to all schedule parameters.
+    scenario = shift
+    config = SolverConfig(n_phases=shift.max_phases)
+    res["gradient_study"] = shift.name
     arrs, static = eqx.partition(scenario.schedule, eqx.is_inexact_array)
     x0, unravel = ravel_pytree(arrs)
     window = cost_window(scenario)
@@ -175,18 +189,22 @@ def main(argv=None):
                        "finite_differences_s": (n_par + 1) * t_cost,
                        "speedup_vs_finite_differences": (n_par + 1) * t_cost / t_grad}
 
-    # 4. Monte-Carlo throughput.
-    def one(p2):
-        sc = eqx.tree_at(lambda s: s.schedule.cl2_inertia_pressure, scenario, p2)
-        return simulate(sc, params, config).omega[-1, 0]
+    # 4. Monte-Carlo throughput over the chamfer alignment.
+    mc_config = SolverConfig(n_phases=engagement.max_phases)
+    pitch = 2 * np.pi / 40
+
+    def one(a):
+        sc = eqx.tree_at(lambda s: s.chamfer_alignment, engagement, a)
+        r = simulate(sc, params, mc_config)
+        return r.omega[-1, 0], r.actuators[-1, 8]
 
     single = jax.jit(one)
-    jax.block_until_ready(single(5.85))
-    t_single = _time(single, 5.85)
+    jax.block_until_ready(single(0.1 * pitch))
+    t_single = _time(single, 0.1 * pitch)
     mc = {}
     for n in ((1, 4) if args.quick else (1, 16, 64, 256)):
         batch = jax.jit(jax.vmap(one))
-        xs = jnp.linspace(5.0, 6.5, n)
+        xs = jnp.linspace(-0.5, 0.5, n, endpoint=False) * pitch
         jax.block_until_ready(batch(xs))
         t_b = _time(batch, xs, repeat=1 if n >= 64 else 3)
         mc[str(n)] = {"vmap_s": t_b, "vmap_sims_per_s": n / t_b,
@@ -195,7 +213,7 @@ def main(argv=None):
     res["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
     # 5. Work-precision.
-    ref = simulate(scenario, params, SolverConfig(rtol=1e-11, atol=1e-11, max_steps=200000))
+    ref = simulate(scenario, params, SolverConfig(rtol=1e-11, atol=1e-11, max_steps=400000))
     wp = []
     for tol in ((1e-4, 1e-8) if args.quick else (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8)):
         cfg = SolverConfig(rtol=tol, atol=tol)
@@ -208,7 +226,8 @@ def main(argv=None):
     res["work_precision"] = wp
 
     print(f"study {res['study']} ({res['t_end_s']} s), {res['solver']} rtol=atol={config.rtol}, "
-          f"{res['device']}")
+          f"{res['device']}; gradient and work-precision on {res['gradient_study']}, "
+          "Monte-Carlo over chamfer alignment (engagement, 0.86 s)")
     print(f"forward            {t_fwd * 1e3:9.1f} ms  steps {res['forward_steps']}  "
           f"compile {res['forward_compile_s']:.1f} s")
     for label in ("scipy", "scipy_max_step_1e-5"):

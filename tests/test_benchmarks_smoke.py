@@ -16,5 +16,5 @@ def test_benchmarks_quick(tmp_path):
     assert saved["forward_steps"] == res["forward_steps"] > 0
     # The scipy trajectory of the same hybrid model must agree, or its timing means nothing.
     assert res["scipy"]["max_engine_speed_deviation_radps"] < 1e-3
-    assert res["gradient"]["parameters"] == 21
+    assert res["gradient"]["parameters"] == 22
     assert all(w["status"] == 0 for w in res["work_precision"])

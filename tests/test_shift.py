@@ -1,10 +1,14 @@
-"""The 3rd-to-4th clutch-to-clutch shift (clutch-shift issue): phases, stick-slip, smoothing, vmap."""
+"""The 3rd-to-4th clutch-to-clutch shift (clutch-shift issue): phases, stick-slip, smoothing,
+vmap, gradients."""
+
+import dataclasses
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.flatten_util import ravel_pytree
 
 import dctjax
 from dctjax._clutch import clamp_force
@@ -105,12 +109,9 @@ def test_smoothing_scale_converges(smoothing_runs, key):
     assert abs(c - b) < abs(b - a)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known defect: the torque phase ends in a CL1 chatter (break-away, re-lock, break-away "
-    "within 1.7 ms) whose first break-away is nearly grazing, so its time moves 3.3e-5 s, then "
-    "7.8e-5 s as the smoothing halves; CL2 lock-up and the shift duration do converge"))
 @pytest.mark.parametrize("key", ["torque_phase_s", "inertia_phase_s"])
 def test_smoothing_scale_converges_phase_split(smoothing_runs, key):
+    """With CL2 leading (cl2_torque_pressure) CL1 breaks away once, transversally."""
     a, b, c = (v[key] for v in smoothing_runs)
     assert abs(c - b) < abs(b - a)
 
@@ -150,3 +151,41 @@ def test_vmap_over_inertia_phase_pressure_equals_loop(params):
     np.testing.assert_allclose(batched[:, :2], looped[:, :2], rtol=1e-6)
     np.testing.assert_allclose(batched[:, 2], looped[:, 2], rtol=1e-5)
     assert bool(jnp.all(jnp.diff(batched[:, 0]) < 0))   # more pressure, earlier lock-up
+
+
+def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(params):
+    """jax.grad of RMS jerk + torque-hole area against central FD, every schedule parameter.
+
+    At rtol = atol = 1e-10 on a 0.6 s horizon (the lock-up at 0.506 s and 0.1 s of clunk are
+    inside it): at the default 1e-8 the cost carries ~1e-5 of step-sequence noise, which swamps
+    FD of the weaker parameters. Relative agreement 1e-3 is asked of every parameter whose
+    derivative FD resolves, that is above 1e-6 of the cost per unit of the parameter (below
+    that the solver noise over the FD step decides, and both must then be that small).
+    """
+    scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
+    config = SolverConfig(rtol=1e-10, atol=1e-10)
+    window = cost_window(scenario)
+    arrs, static = eqx.partition(scenario.schedule, eqx.is_inexact_array)
+    x0, unravel = ravel_pytree(arrs)
+    names = [f.name for f in dataclasses.fields(scenario.schedule)
+             if eqx.is_inexact_array(getattr(scenario.schedule, f.name))]
+
+    def cost(x):
+        sc = eqx.tree_at(lambda s: s.schedule, scenario, eqx.combine(unravel(x), static))
+        return shift_cost(simulate(sc, params, config), params, window)
+
+    f = jax.jit(cost)
+    grad = np.asarray(jax.jit(jax.grad(cost))(x0))
+    c0 = float(f(x0))
+    steps = 1e-3 * np.maximum(np.abs(np.asarray(x0)), 1e-2)
+    fd = np.array([(float(f(x0.at[i].add(h))) - float(f(x0.at[i].add(-h)))) / (2 * h)
+                   for i, h in enumerate(steps)])
+    floor = 1e-6 * abs(c0) / np.maximum(np.abs(np.asarray(x0)), 1e-2)
+    for n, g, d, fl in zip(names, grad, fd, floor, strict=True):
+        print(f"{n:24s} grad {g:+.6e}  fd {d:+.6e}  rel {abs(g - d) / max(abs(d), fl):.1e}")
+    assert np.all(np.isfinite(grad))
+    assert np.all(np.abs(grad - fd) <= 1e-3 * np.maximum(np.abs(fd), floor))
+    # The parameters that move the lock-up time are among those resolved.
+    for n in ("cl2_inertia_pressure", "inertia_throttle", "t_torque"):
+        i = names.index(n)
+        assert abs(fd[i]) > floor[i]

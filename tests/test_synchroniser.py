@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from dctjax import _synchroniser as sy
-from dctjax._hybrid import EVENT_BREAK
+from dctjax._hybrid import EVENT_BREAK, SolverConfig
 from dctjax._metrics import engagement_time, scenario_metrics, stage_time, sync_lock_impulse
 from dctjax._powertrain import CL1
 from dctjax._simulate import SCENARIOS, STUDIES, simulate, synchroniser_study
@@ -162,7 +162,7 @@ def test_study_energy_residual(studies, name):
 
 def _engagement(alignment=0.125 * np.pi / 20):
     return dataclasses.replace(synchroniser_study("engagement", alignment=alignment),
-                               t_end=0.86, max_phases=24)
+                               t_end=0.86, max_phases=64)
 
 
 def test_weak_cone_reports_premature_unblocking(params):
@@ -179,32 +179,41 @@ def test_weak_cone_reports_premature_unblocking(params):
     assert abs(m["indexing_relative_speed_radps"]) > 20.0
 
 
-def _outputs(scenario, params):
-    r = simulate(scenario, params)
-    return jnp.stack([engagement_time(r, scenario.schedule), sync_lock_impulse(r)])
-
-
 def test_gradients_of_engagement_match_fd(params):
-    """d(engagement time, lock impulse)/d(t_sync, supply pressure) against central FD."""
+    """d(engagement time, lock impulse)/d(t_sync, supply pressure) against central FD.
+
+    At rtol 1e-10: the lock impulse follows the relative speed at the lock, on which the K5
+    ringing (1.96 kHz) rides, and at rtol 1e-8 its FD scatter by 5 % with the step.
+    d/d(t_sync) of both is nearly 0 (a later start shifts the whole engagement; what remains is
+    the slow drift of the vehicle), below what FD can resolve; they are checked on the scale
+    of the function (1e-2 of its value per second), and d(lock time)/d(t_sync) ~ 1 to 1e-2.
+    """
     scenario = _engagement()
+    config = SolverConfig(rtol=1e-10, atol=1e-10, n_phases=scenario.max_phases)
 
     def f(x):
         sc = eqx.tree_at(lambda s: s.schedule.t_sync, scenario, x[0])
         p = eqx.tree_at(lambda p: p.synchroniser.supply_pressure, params, x[1])
-        return _outputs(sc, p)
+        r = simulate(sc, p, config)
+        return jnp.stack([engagement_time(r, sc.schedule), sync_lock_impulse(r),
+                          stage_time(r, sy.LOCKED)])
 
     x0 = jnp.asarray([0.70, 20.0])
     jac = np.asarray(jax.jit(jax.jacrev(f))(x0))
     fj = jax.jit(f)
-    steps = np.array([1e-4, 1e-2])
+    steps = np.array([1e-4, 1e-3])
     fd = np.stack([(np.asarray(fj(x0.at[i].add(steps[i]))) - np.asarray(fj(x0.at[i].add(-steps[i]))))
                    / (2 * steps[i]) for i in range(2)], axis=1)
-    print("jacobian", jac, "fd", fd, sep="\n")
+    value = np.asarray(fj(x0))
+    print("value", value, "jacobian", jac, "fd", fd, sep="\n")
     assert np.all(np.isfinite(jac))
-    # Relative 1e-2 where the derivative is resolved by FD; d(engagement)/d(t_sync) is close
-    # to 0 (a later start shifts the whole engagement), compared on the scale of its partner.
-    scale = np.maximum(np.abs(fd), 1e-2 * np.abs(fd).max(axis=1, keepdims=True))
-    assert np.all(np.abs(jac - fd) <= 1e-2 * scale)
+    # Supply pressure: relative 1e-2.
+    np.testing.assert_allclose(jac[:2, 1], fd[:2, 1], rtol=1e-2)
+    # Start time: the lock time moves with it one for one.
+    np.testing.assert_allclose(jac[2, 0], fd[2, 0], rtol=1e-2)
+    assert abs(jac[2, 0] - 1.0) < 1e-2
+    for k in range(2):
+        assert abs(jac[k, 0] - fd[k, 0]) <= 1e-2 * abs(value[k]) / 1.0
 
 
 def test_vmap_over_16_alignments_shows_both_flanks(params):

@@ -9,6 +9,9 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
+from ._clutch import WetClutch as WetClutch  # noqa: E402
+from ._control import ShiftSchedule as ShiftSchedule  # noqa: E402
+from ._control import cruise_schedule as cruise_schedule
 from ._dct import COORDINATE_LABELS as COORDINATE_LABELS  # noqa: E402
 from ._dct import COORDINATES as COORDINATES
 from ._dct import LOCKS as LOCKS
@@ -21,6 +24,17 @@ from ._dct import state_locks as state_locks
 from ._driveline import Driveline as Driveline  # noqa: E402
 from ._engine import EngineMap as EngineMap  # noqa: E402
 from ._engine import engine_torque as engine_torque
+from ._hybrid import SolverConfig as SolverConfig  # noqa: E402
+from ._metrics import engagement_time as engagement_time  # noqa: E402
+from ._metrics import output_torque as output_torque
+from ._metrics import scenario_metrics as scenario_metrics
+from ._metrics import shift_cost as shift_cost
+from ._metrics import shift_times as shift_times
+from ._metrics import stage_time as stage_time
+from ._metrics import sync_lock_impulse as sync_lock_impulse
+from ._metrics import torque_hole as torque_hole
+from ._metrics import vehicle_acceleration as vehicle_acceleration
+from ._metrics import vehicle_jerk as vehicle_jerk
 from ._modes import natural_frequencies as natural_frequencies  # noqa: E402,E501
 from ._modes import network_modes as network_modes
 from ._modes import shuffle_frequency as shuffle_frequency
@@ -32,6 +46,18 @@ from ._network import network_accelerations as network_accelerations
 from ._parameter import parameter_table as parameter_table  # noqa: E402
 from ._params import Params as Params  # noqa: E402
 from ._params import paper_parameters as paper_parameters
+from ._reproduce import reproduce as reproduce  # noqa: E402
+from ._simulate import SCENARIOS as SCENARIOS  # noqa: E402
+from ._simulate import STUDIES as STUDIES
+from ._simulate import Result as Result
+from ._simulate import Scenario as Scenario
+from ._simulate import baseline_scenario as baseline_scenario
+from ._simulate import clutch_shift_scenario as clutch_shift_scenario
+from ._simulate import cruise_scenario as cruise_scenario
+from ._simulate import simulate as simulate
+from ._simulate import synchroniser_study as synchroniser_study
+from ._synchroniser import STAGE_NAMES as STAGE_NAMES  # noqa: E402
+from ._synchroniser import Synchroniser as Synchroniser
 from ._vehicle import Vehicle as Vehicle  # noqa: E402,E501
 from ._vehicle import road_load as road_load
 from ._vehicle import vehicle_speed as vehicle_speed
