@@ -13,7 +13,7 @@ from jax.flatten_util import ravel_pytree
 import dctjax
 from dctjax._clutch import clamp_force
 from dctjax._hybrid import EVENT_BREAK, EVENT_LOCK, SolverConfig, fresh_memory, simulate_hybrid
-from dctjax._metrics import cost_window, scenario_metrics, shift_cost
+from dctjax._metrics import cost_window, scenario_metrics, shift_cost, shift_times
 from dctjax._powertrain import CL1, CL2, DctPowertrain, initial_state, make_powertrain
 from dctjax._simulate import clutch_shift_scenario, simulate
 
@@ -111,9 +111,14 @@ def test_smoothing_scale_converges(smoothing_runs, key):
 
 @pytest.mark.parametrize("key", ["torque_phase_s", "inertia_phase_s"])
 def test_smoothing_scale_converges_phase_split(smoothing_runs, key):
-    """With CL2 leading (cl2_torque_pressure) CL1 breaks away once, transversally."""
+    """With CL2 leading (cl2_torque_pressure) CL1 breaks away once, transversally.
+
+    Measured: the torque phase moves 1.6e-7 s and 1.7e-7 s as the smoothing halves, the
+    scatter of the event location (bisection to SolverConfig.event_atol = 1e-6); so the
+    check is: successively smaller changes, or both below 1e-6 s.
+    """
     a, b, c = (v[key] for v in smoothing_runs)
-    assert abs(c - b) < abs(b - a)
+    assert abs(c - b) < abs(b - a) or max(abs(c - b), abs(b - a)) < 1e-6
 
 
 def test_smoothed_onset_tends_to_the_sharp_one(params):
@@ -154,38 +159,67 @@ def test_vmap_over_inertia_phase_pressure_equals_loop(params):
 
 
 def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(params):
-    """jax.grad of RMS jerk + torque-hole area against central FD, every schedule parameter.
+    """jax.grad of RMS jerk + torque-hole area against finite differences, every schedule
+    parameter.
 
-    At rtol = atol = 1e-10 on a 0.6 s horizon (the lock-up at 0.506 s and 0.1 s of clunk are
-    inside it): at the default 1e-8 the cost carries ~1e-5 of step-sequence noise, which swamps
-    FD of the weaker parameters. Relative agreement 1e-3 is asked of every parameter whose
-    derivative FD resolves, that is above 1e-6 of the cost per unit of the parameter (below
-    that the solver noise over the FD step decides, and both must then be that small).
+    Settings: rtol = atol = 1e-10 and event_atol 1e-8 on a 0.6 s horizon (the lock-up at
+    0.506 s and 0.1 s of its clunk are inside); at the defaults the event location alone puts
+    ~1e-6 of noise on the cost. FD: central, h = 1e-3 |x|, shrunk where the lock-up would move
+    by more than 20 us (jerk is sampled on the 1 ms grid, so the cost has a kink each time the
+    lock-up crosses a grid point); a parameter at the lower end of its range (inertia_throttle
+    = 0) gets the second-order forward difference, since x - h is not a valid schedule there.
+    Tolerance: 1e-3 relative, or FD's own error bound 3 noise / h where that is larger. The
+    noise is measured as the cost change from max_pressure, t_prep and prep_duration, which
+    act on the run only through the step-size controller (CL1 is locked while they act), and
+    diffrax does not differentiate step sizes. The test prints which parameters FD resolves
+    to 1e-3.
     """
     scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
-    config = SolverConfig(rtol=1e-10, atol=1e-10)
+    config = SolverConfig(rtol=1e-10, atol=1e-10, event_atol=1e-8)
     window = cost_window(scenario)
-    arrs, static = eqx.partition(scenario.schedule, eqx.is_inexact_array)
+    schedule = scenario.schedule
+    arrs, static = eqx.partition(schedule, eqx.is_inexact_array)
     x0, unravel = ravel_pytree(arrs)
-    names = [f.name for f in dataclasses.fields(scenario.schedule)
-             if eqx.is_inexact_array(getattr(scenario.schedule, f.name))]
+    fields = [f for f in dataclasses.fields(schedule)
+              if eqx.is_inexact_array(getattr(schedule, f.name))]
+    names = [f.name for f in fields]
+    lower = np.array([f.metadata["bounds"][0] for f in fields])
 
-    def cost(x):
+    def run(x):
         sc = eqx.tree_at(lambda s: s.schedule, scenario, eqx.combine(unravel(x), static))
-        return shift_cost(simulate(sc, params, config), params, window)
+        r = simulate(sc, params, config)
+        return shift_cost(r, params, window), shift_times(r, sc.schedule)[2]
 
-    f = jax.jit(cost)
-    grad = np.asarray(jax.jit(jax.grad(cost))(x0))
-    c0 = float(f(x0))
-    steps = 1e-3 * np.maximum(np.abs(np.asarray(x0)), 1e-2)
-    fd = np.array([(float(f(x0.at[i].add(h))) - float(f(x0.at[i].add(-h)))) / (2 * h)
-                   for i, h in enumerate(steps)])
-    floor = 1e-6 * abs(c0) / np.maximum(np.abs(np.asarray(x0)), 1e-2)
-    for n, g, d, fl in zip(names, grad, fd, floor, strict=True):
-        print(f"{n:24s} grad {g:+.6e}  fd {d:+.6e}  rel {abs(g - d) / max(abs(d), fl):.1e}")
+    f = jax.jit(run)
+    grad = np.asarray(jax.jit(jax.grad(lambda x: run(x)[0]))(x0))
+    c0, _ = (float(v) for v in f(x0))
+    x = np.asarray(x0)
+
+    def difference(i, h):
+        if x[i] - h < lower[i]:
+            (c1, t1), (c2, t2) = f(x0.at[i].add(h)), f(x0.at[i].add(2 * h))
+            return (-3 * c0 + 4 * float(c1) - float(c2)) / (2 * h), abs(float(t1 - t2))
+        (cp, tp), (cm, tm) = f(x0.at[i].add(h)), f(x0.at[i].add(-h))
+        return (float(cp) - float(cm)) / (2 * h), abs(float(tp - tm)) / 2
+
+    steps = 1e-3 * np.maximum(np.abs(x), 1e-2)
+    fd = np.empty_like(x)
+    for i in range(x.size):
+        fd[i], moved = difference(i, steps[i])
+        if moved > 2e-5:
+            steps[i] *= 2e-5 / moved
+            fd[i], _ = difference(i, steps[i])
+    quiet = [names.index(n) for n in ("max_pressure", "t_prep", "prep_duration")]
+    noise = max(abs(fd[i]) * 2 * steps[i] for i in quiet)
+    bound = np.maximum(1e-3 * np.abs(fd), 3 * noise / steps)
+    print(f"cost {c0:.6f}, FD noise {noise:.1e}")
+    for n, g, d, b in zip(names, grad, fd, bound, strict=True):
+        print(f"{n:24s} grad {g:+.6e}  fd {d:+.6e}  diff {abs(g - d):.1e}  bound {b:.1e}"
+              + ("  (1e-3 relative)" if b == 1e-3 * abs(d) else "  (FD error bound)"))
     assert np.all(np.isfinite(grad))
-    assert np.all(np.abs(grad - fd) <= 1e-3 * np.maximum(np.abs(fd), floor))
-    # The parameters that move the lock-up time are among those resolved.
-    for n in ("cl2_inertia_pressure", "inertia_throttle", "t_torque"):
+    assert noise < 1e-8 * abs(c0)
+    assert np.all(np.abs(grad - fd) <= bound)
+    # The parameters that move the lock-up time are checked to 1e-3 relative.
+    for n in ("cl2_inertia_pressure", "inertia_throttle", "t_torque", "torque_duration"):
         i = names.index(n)
-        assert abs(fd[i]) > floor[i]
+        assert bound[i] == 1e-3 * abs(fd[i])

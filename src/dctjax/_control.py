@@ -5,8 +5,8 @@ filled to the kiss point; (2) torque phase (~50 ms, throttle held): CL1 ramps ou
 in; (3) inertia phase: throttle to zero, CL2 pulls the engine down to the CL2 speed; it ends on the
 CL2 lock-up *event*, not at a fixed time; (4) lock-up: CL2 to maximum, throttle restored.
 
-Commands are continuous, piecewise-linear functions of time (steps are 2 ms ramps), so the lagged
-pressures are C1 and every event guard stays continuous; each knot time and level is a traced
+Commands are C2 functions of time: each ramp is a smootherstep over its duration (steps are
+2 ms ramps), so the lagged pressures are C3 and every event guard stays smooth; each knot time and level is a traced
 leaf, so gradients with respect to the schedule exist. Default levels and timings are
 `shared/notes/parameters.md` section 4 (timings from the paper's text; levels calibrated there
 from the section 3 clutch values).
@@ -86,8 +86,15 @@ class ShiftSchedule(Parameters):
 
 
 def _ramp(t, start, duration):
-    """0 before `start`, 1 after `start + duration`, linear between."""
-    return jnp.clip((t - start) / duration, 0.0, 1.0)
+    """0 before `start`, 1 after `start + duration`, a C2 smootherstep between.
+
+    A linear ramp would put a kink into the vector field at each knot; the step-size
+    controller then meets a local error that depends on where the knot falls between steps,
+    and since diffrax does not differentiate the step sizes, gradients and finite differences
+    of a knot time (t_fill, the lock-up ramp) disagreed by 0.7 %. With C2 knots they agree.
+    """
+    s = jnp.clip((t - start) / duration, 0.0, 1.0)
+    return s**3 * (10.0 + s * (6.0 * s - 15.0))
 
 
 def clutch1_command(s: ShiftSchedule, t) -> Scalar:
