@@ -148,6 +148,8 @@ class SolverConfig(eqx.Module):
     stops when the bracket is below `event_atol + event_rtol * t` (s) and the guard below
     `event_atol` (N m or rad/s). The guard's own round-off is ~1e-9, so `event_atol` must stay
     above that; with guard slopes of 1e2-1e5 per s the event time is then within ~1e-9 s.
+    `checkpoints`: reverse-mode checkpoints per phase (`diffrax.RecursiveCheckpointAdjoint`;
+    None: diffrax's default, O(log max_steps) memory with recomputation).
     """
 
     rtol: float = eqx.field(static=True, default=1e-8)
@@ -159,6 +161,7 @@ class SolverConfig(eqx.Module):
     solver: str = eqx.field(static=True, default="Bosh3")
     event_rtol: float = eqx.field(static=True, default=1e-12)
     event_atol: float = eqx.field(static=True, default=1e-6)
+    checkpoints: int | None = eqx.field(static=True, default=None)
 
 
 class Evaluation(eqx.Module):
@@ -371,6 +374,7 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
             saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=jnp.clip(ts, t, t_stop_req)),
                                      dfx.SubSaveAt(t1=True)]),
             stepsize_controller=controller, event=event, max_steps=config.max_steps,
+            adjoint=dfx.RecursiveCheckpointAdjoint(checkpoints=config.checkpoints),
             throw=False)
         ok = dfx.is_okay(sol.result)
         fired = dfx.is_event(sol.result) & running
