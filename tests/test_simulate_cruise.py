@@ -64,8 +64,11 @@ def test_no_startup_ringing(cruise, params):
     _, r = cruise
     from dctjax._report import spring_torques
     net = dctjax.dct_network(params.driveline)
-    tq = spring_torques(net, r.theta)
-    t = np.asarray(r.ts)
+    # Start-up ringing shows in the first 0.2 s; over the whole second the free-wheel line's
+    # lagged response to the accelerating engine (time constant ~0.4 s) is not a quadratic.
+    first = np.asarray(r.ts) <= 0.2
+    tq = spring_torques(net, r.theta)[first]
+    t = np.asarray(r.ts)[first]
     for name, col in zip(net.spring_names, tq.T, strict=True):
         trend = np.polyval(np.polyfit(t, col, 2), t)
         # A start away from equilibrium rings at 6-2000 Hz with amplitudes of the load itself
