@@ -158,6 +158,9 @@ def test_vmap_over_inertia_phase_pressure_equals_loop(params):
     assert bool(jnp.all(jnp.diff(batched[:, 0]) < 0))   # more pressure, earlier lock-up
 
 
+# About 3 min (gradient compile at rtol 1e-10 and 44 forward runs): in the slow set, which CI
+# runs after the default one.
+@pytest.mark.slow
 def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(params):
     """jax.grad of RMS jerk + torque-hole area against finite differences, every schedule
     parameter.

@@ -185,8 +185,9 @@ def test_gradients_of_engagement_match_fd(params):
     At rtol 1e-10: the lock impulse follows the relative speed at the lock, on which the K5
     ringing (1.96 kHz) rides, and at rtol 1e-8 its FD scatter by 5 % with the step.
     d/d(t_sync) of both is nearly 0 (a later start shifts the whole engagement; what remains is
-    the slow drift of the vehicle), below what FD can resolve; they are checked on the scale
-    of the function (1e-2 of its value per second), and d(lock time)/d(t_sync) ~ 1 to 1e-2.
+    the slow drift of the vehicle), below what FD can resolve; the engagement one is checked
+    on the scale of the function (1e-2 of it per second), the impulse one only for being
+    small, and d(lock time)/d(t_sync) ~ 1 to 1e-2.
     """
     scenario = _engagement()
     config = SolverConfig(rtol=1e-10, atol=1e-10, n_phases=scenario.max_phases)
@@ -212,8 +213,12 @@ def test_gradients_of_engagement_match_fd(params):
     # Start time: the lock time moves with it one for one.
     np.testing.assert_allclose(jac[2, 0], fd[2, 0], rtol=1e-2)
     assert abs(jac[2, 0] - 1.0) < 1e-2
-    for k in range(2):
-        assert abs(jac[k, 0] - fd[k, 0]) <= 1e-2 * abs(value[k]) / 1.0
+    # d(engagement)/d(t_sync): on the scale of the engagement time (1e-2 of it per second).
+    assert abs(jac[0, 0] - fd[0, 0]) <= 1e-2 * abs(value[0]) / 1.0
+    # d(impulse)/d(t_sync) is not resolvable by FD: with h from 1e-7 to 1e-4 s its FD ranged
+    # from -0.23 to +0.32 (the impulse rides on the K5 ringing at the lock). Only checked to be
+    # small, both, next to the impulse (10 % of it per second of delay).
+    assert max(abs(jac[1, 0]), abs(fd[1, 0])) <= 0.1 * abs(value[1]) / 1.0
 
 
 def test_vmap_over_16_alignments_shows_both_flanks(params):
