@@ -178,7 +178,7 @@ class DctPowertrain(AbstractSystem):
         slip = net.coupling_weights[S2] @ y.omega
         d = mode.directions[S2]
         psi = self._psi(t, y, memory)
-        x_dot, _ = self._sleeve(y, mode)
+        x_dot, force = self._sleeve(y, mode)
         # Premature unblocking: the ring chamfer torque beats the cone torque for any force.
         cone_per_n = sy.cone_torque(s, 1.0)
         chamfer_per_n = sy.indexing_torque(s, 1.0, 1.0, 1.0)
@@ -187,7 +187,7 @@ class DctPowertrain(AbstractSystem):
         trial = Mode(mode.locks.at[S2].set(1.0), mode.directions, mode.stage)
         ev = evaluate(self, t, y, trial, memory)
         sticks = jnp.abs(ev.lock_torques[S2]) <= sy.cone_static_torque(
-            s, jnp.maximum(self._sleeve(y, mode)[1], 0.0))
+            s, jnp.maximum(force, 0.0))
         # Unblocking starts held on the ring chamfer if its friction band can carry the torque.
         # The cone event leaves a slip of the order of the event tolerance; it is projected to
         # exactly zero (a momentum-conserving correction), so that the new phase's slip guard

@@ -142,6 +142,14 @@ def cone_static_torque(s: Synchroniser, force) -> Scalar:
     return s.cone_static_friction * force * s.cone_radius / jnp.sin(_rad(s.cone_angle))
 
 
+def _chamfer_factors(s: Synchroniser):
+    """eq. 29's factors: (1 - mu tan b)/(mu + tan b) advancing, (1 + mu tan b)/(tan b - mu)
+    receding."""
+    tb = jnp.tan(_rad(s.chamfer_angle))
+    mu = s.chamfer_friction
+    return (1.0 - mu * tb) / (mu + tb), (1.0 + mu * tb) / (tb - mu)
+
+
 def indexing_torque(s: Synchroniser, force, flank, sleeve_direction) -> Scalar:
     """Chamfer torque T_I (N m) of eq. 29 for sleeve force `force` (N).
 
@@ -149,10 +157,7 @@ def indexing_torque(s: Synchroniser, force, flank, sleeve_direction) -> Scalar:
     Friction on the chamfer opposes the sliding: it reduces the torque while the sleeve
     advances and increases it while the sleeve is pushed back.
     """
-    tb = jnp.tan(_rad(s.chamfer_angle))
-    mu = s.chamfer_friction
-    advancing = (1.0 - mu * tb) / (mu + tb)       # eq. 29 lines 1 and 3
-    receding = (1.0 + mu * tb) / (tb - mu)        # eq. 29 lines 2 and 4
+    advancing, receding = _chamfer_factors(s)    # eq. 29 lines 1, 3 and 2, 4
     factor = jnp.where(sleeve_direction >= 0, advancing, receding)
     return flank * force * s.chamfer_radius * factor
 
@@ -170,10 +175,7 @@ def chamfer_torque_parts(s: Synchroniser, force) -> tuple[Scalar, Scalar]:
     is a Coulomb friction on the relative rotation: the chamfer holds the sleeve (stick) while
     the torque it must carry stays within `mean +- half`.
     """
-    tb = jnp.tan(_rad(s.chamfer_angle))
-    mu = s.chamfer_friction
-    advancing = (1.0 - mu * tb) / (mu + tb)
-    receding = (1.0 + mu * tb) / (tb - mu)
+    advancing, receding = _chamfer_factors(s)
     scale = force * s.chamfer_radius
     return 0.5 * scale * (advancing + receding), 0.5 * scale * (receding - advancing)
 
