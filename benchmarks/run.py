@@ -11,9 +11,14 @@
 2. Compile time of the forward solve and of its gradient.
 3. Gradient of the shift cost with respect to all schedule parameters, on the `clutch-shift`
    scenario (the cost and its FD check are defined there): time against one forward solve and
-   against finite differences (P + 1 forward solves).
+   against finite differences (P + 1 forward solves); reverse mode (`jax.grad`, diffrax's
+   recursive checkpointing) and forward mode (`jax.jacfwd` with `SolverConfig(adjoint=
+   "forward")`, one pass carrying P tangents).
 4. Monte-Carlo: simulations per second with vmap over N chamfer alignments (the synchroniser
-   engagement, 0 to 0.86 s) against a Python loop; peak memory.
+   engagement, 0 to 0.86 s) against a Python loop of single runs at the default settings; the
+   batch uses short phases (`MC_CONFIG`: at most `max_steps` steps or `save_window` output
+   points a phase), so that lanes whose events differ in number do not queue their long
+   phases one after another; peak memory.
 5. Work-precision on `clutch-shift`: error against a tight reference (rtol 1e-11) and time,
    rtol 1e-3 ... 1e-8.
 """
@@ -51,6 +56,10 @@ from dctjax._simulate import (
     simulate,
     synchroniser_study,
 )
+
+# Monte-Carlo batches: phases of at most 64 output points (32 ms) or 500 steps, so lanes stay
+# in step; 80 phases cover 0.86 s (27 windows) plus the ~10 events of an engagement.
+MC_CONFIG = SolverConfig(n_phases=80, max_steps=500, save_window=64)
 
 
 def _time(f, *args, repeat=3):
@@ -188,27 +197,46 @@ def main(argv=None):
                        "ratio_to_forward": t_grad / t_cost,
                        "finite_differences_s": (n_par + 1) * t_cost,
                        "speedup_vs_finite_differences": (n_par + 1) * t_cost / t_grad}
+    fwd_config = SolverConfig(n_phases=shift.max_phases, adjoint="forward")
+
+    def cost_fwd(x):
+        sc = eqx.tree_at(lambda s: s.schedule, scenario, eqx.combine(unravel(x), static))
+        return shift_cost(simulate(sc, params, fwd_config), params, window)
+
+    jac_j = jax.jit(jax.jacfwd(cost_fwd))
+    t0 = time.perf_counter()
+    g_fwd = jax.block_until_ready(jac_j(x0))
+    first = time.perf_counter() - t0
+    t_jac = _time(jac_j, x0)
+    g_rev = np.asarray(grad_j(x0))
+    res["gradient_forward_mode"] = {
+        "time_s": t_jac, "compile_s": first - t_jac, "ratio_to_forward": t_jac / t_cost,
+        "max_rel_difference_to_reverse": float(np.max(np.abs(np.asarray(g_fwd) - g_rev)
+                                                      / np.maximum(np.abs(g_rev), 1e-12)))}
 
     # 4. Monte-Carlo throughput over the chamfer alignment.
-    mc_config = SolverConfig(n_phases=engagement.max_phases)
+    single_config = SolverConfig(n_phases=engagement.max_phases)
     pitch = 2 * np.pi / 40
 
-    def one(a):
+    def one(a, cfg=single_config):
         sc = eqx.tree_at(lambda s: s.chamfer_alignment, engagement, a)
-        r = simulate(sc, params, mc_config)
-        return r.omega[-1, 0], r.actuators[-1, 8]
+        r = simulate(sc, params, cfg)
+        return r.omega[-1, 0], r.actuators[-1, 8], r.hybrid.status
 
     single = jax.jit(one)
     jax.block_until_ready(single(0.1 * pitch))
     t_single = _time(single, 0.1 * pitch)
-    mc = {}
+    mc = {"config": {"max_steps": MC_CONFIG.max_steps, "save_window": MC_CONFIG.save_window,
+                     "n_phases": MC_CONFIG.n_phases}}
     for n in ((1, 4) if args.quick else (1, 16, 64, 256)):
-        batch = jax.jit(jax.vmap(one))
+        batch = jax.jit(jax.vmap(lambda a: one(a, MC_CONFIG)))
         xs = jnp.linspace(-0.5, 0.5, n, endpoint=False) * pitch
         jax.block_until_ready(batch(xs))
         t_b = _time(batch, xs, repeat=1 if n >= 64 else 3)
+        status = np.asarray(batch(xs)[2])
         mc[str(n)] = {"vmap_s": t_b, "vmap_sims_per_s": n / t_b,
-                      "loop_sims_per_s": 1.0 / t_single, "ratio": (n / t_b) * t_single}
+                      "loop_sims_per_s": 1.0 / t_single, "ratio": (n / t_b) * t_single,
+                      "all_ok": bool(np.all(status == 0))}
     res["monte_carlo"] = mc
     res["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
@@ -241,9 +269,17 @@ def main(argv=None):
     print(f"gradient ({g['parameters']} params) {g['time_s'] * 1e3:.1f} ms = "
           f"{g['ratio_to_forward']:.1f} forward; FD {g['finite_differences_s'] * 1e3:.0f} ms "
           f"({g['speedup_vs_finite_differences']:.1f}x slower); compile {g['compile_s']:.1f} s")
+    g = res["gradient_forward_mode"]
+    print(f"gradient, forward mode {g['time_s'] * 1e3:.1f} ms = {g['ratio_to_forward']:.1f} "
+          f"forward; compile {g['compile_s']:.1f} s; max rel. difference to reverse "
+          f"{g['max_rel_difference_to_reverse']:.1e}")
+    print(f"Monte-Carlo batch config {mc['config']}")
     for n, m in mc.items():
+        if n == "config":
+            continue
         print(f"vmap N={n:>4}: {m['vmap_sims_per_s']:8.2f} sims/s vs loop "
-              f"{m['loop_sims_per_s']:.2f} sims/s  ratio {m['ratio']:.2f}")
+              f"{m['loop_sims_per_s']:.2f} sims/s  ratio {m['ratio']:.2f}"
+              + ("" if m["all_ok"] else "  (some lanes failed)"))
     print(f"peak RSS {res['peak_rss_MiB']:.0f} MiB")
     for w in wp:
         print(f"rtol {w['rtol']:.0e}: {w['time_s'] * 1e3:8.1f} ms  steps {w['steps']:6d}  "

@@ -150,6 +150,15 @@ class SolverConfig(eqx.Module):
     above that; with guard slopes of 1e2-1e5 per s the event time is then within ~1e-9 s.
     `checkpoints`: reverse-mode checkpoints per phase (`diffrax.RecursiveCheckpointAdjoint`;
     None: diffrax's default, O(log max_steps) memory with recomputation).
+    `fixed_step`: None (default) for the adaptive PID controller; a step in s for constant
+    steps (`diffrax.ConstantStepSize`, each phase stepping from its traced start time). The
+    adaptive solution is smooth in the parameters only down to its tolerance, because the
+    accepted step sequence jumps when a parameter moves (diffrax does not differentiate step
+    sizes), so finite differences of it are noisy at ~rtol. With constant steps the solution is
+    a smooth function of every parameter and `jax.grad` is the exact derivative of the discrete
+    solution: use it to check gradients against finite differences, or for an optimiser that
+    needs a cost smooth to round-off. The step must resolve the fastest mode: Bosh3 is stable
+    for dt * omega_max < sqrt(3), i.e. dt < 1.4e-4 s with the ~1.96 kHz shaft mode.
     """
 
     rtol: float = eqx.field(static=True, default=1e-8)
@@ -162,6 +171,20 @@ class SolverConfig(eqx.Module):
     event_rtol: float = eqx.field(static=True, default=1e-12)
     event_atol: float = eqx.field(static=True, default=1e-6)
     checkpoints: int | None = eqx.field(static=True, default=None)
+    fixed_step: float | None = eqx.field(static=True, default=None)
+    save_window: int = eqx.field(static=True, default=256)
+    adjoint: str = eqx.field(static=True, default="reverse")
+
+    def __check_init__(self):
+        if self.fixed_step is not None and not 0.0 < self.fixed_step < float("inf"):
+            raise ValueError("SolverConfig.fixed_step: allowed None or a finite step > 0 s, "
+                             f"got {self.fixed_step!r}")
+        if not (isinstance(self.save_window, int) and self.save_window >= 2):
+            raise ValueError("SolverConfig.save_window: allowed an int >= 2 (output points per "
+                             f"phase), got {self.save_window!r}")
+        if self.adjoint not in ("reverse", "forward"):
+            raise ValueError("SolverConfig.adjoint: allowed 'reverse' or 'forward', got "
+                             f"{self.adjoint!r}")
 
 
 class Evaluation(eqx.Module):
@@ -355,7 +378,12 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
     # without an event (diffrax root-finds the whole batch if any lane fired) and raise there.
     event = dfx.Event(_guard, optx.Bisection(rtol=config.event_rtol, atol=config.event_atol,
                                              flip=True), direction=False)
-    controller = dfx.PIDController(rtol=config.rtol, atol=config.atol)
+    if config.fixed_step is None:
+        controller, dt0 = dfx.PIDController(rtol=config.rtol, atol=config.atol), config.dt0
+    else:
+        controller, dt0 = dfx.ConstantStepSize(), config.fixed_step
+    adjoint = (dfx.RecursiveCheckpointAdjoint(checkpoints=config.checkpoints)
+               if config.adjoint == "reverse" else dfx.ForwardMode())
     nan_state = jax.tree.map(lambda a: jnp.full((ts.shape[0],) + a.shape, jnp.nan), y0)
     frame = jax.lax.stop_gradient(y0.omega)
     memory0 = Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER), frame)
@@ -364,30 +392,46 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
     mode0 = consistent_mode(system, t0, y0, mode0, fresh_memory(nc, y0.omega.shape[0]))
     y0 = State(y0.theta - frame * t0, y0.omega, y0.actuators, y0.work)
 
+    n_grid = ts.shape[0]
+    width = min(config.save_window, n_grid)
+
     def phase(carry, _):
         t, y, mode, memory, grid, glocks, gdirs, gstage, status = carry
         running = (t < t1) & (status == STATUS_OK)
-        t_stop_req = jnp.where(running, t1, t)
+        # The phase saves into a window of `width` grid points from the first one at or after
+        # t, and ends at the window's last point if no event comes first: its cost is
+        # O(width), not O(grid), and under vmap lanes reach the window ends together.
+        start = jnp.minimum(jnp.searchsorted(ts, t, side="left"), n_grid - width)
+        window = jax.lax.dynamic_slice(ts, (start,), (width,))
+        stop = jnp.where(window[-1] > t, jnp.minimum(t1, window[-1]), t1)  # past the grid
+        t_stop_req = jnp.where(running, stop, t)
         sol = dfx.diffeqsolve(
-            dfx.ODETerm(_vector_field), getattr(dfx, config.solver)(), t, t_stop_req, config.dt0, y,
+            dfx.ODETerm(_vector_field), getattr(dfx, config.solver)(), t, t_stop_req, dt0, y,
             args=(system, mode, memory, offset),
-            saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=jnp.clip(ts, t, t_stop_req)),
+            saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=jnp.clip(window, t, t_stop_req)),
                                      dfx.SubSaveAt(t1=True)]),
             stepsize_controller=controller, event=event, max_steps=config.max_steps,
-            adjoint=dfx.RecursiveCheckpointAdjoint(checkpoints=config.checkpoints),
+            adjoint=adjoint,
             throw=False)
-        ok = dfx.is_okay(sol.result)
+        # max_steps without an event ends the phase like t1 would: the next one continues
+        # from there in the same mode (a run then needs n_phases >= events + chunks).
+        ok = dfx.is_okay(sol.result) | (sol.result == dfx.RESULTS.max_steps_reached)
         fired = dfx.is_event(sol.result) & running
         t_end = sol.ts[1][-1]
         y_end = jax.tree.map(lambda a: a[-1], sol.ys[1])
-        in_phase = (ts >= t) & ((ts < t_end) | ((t_end >= t1) & (ts <= t1))) & running & ok
-        ys_grid = sol.ys[0]
-        grid = jax.tree.map(
-            lambda new, old: jnp.where(in_phase.reshape((-1,) + (1,) * (new.ndim - 1)), new,
-                                       old), ys_grid, grid)
-        glocks = jnp.where(in_phase[:, None], mode.locks, glocks)
-        gdirs = jnp.where(in_phase[:, None], mode.directions, gdirs)
-        gstage = jnp.where(in_phase, mode.stage, gstage)
+        in_phase = ((window >= t) & ((window < t_end) | ((t_end >= t1) & (window <= t1)))
+                    & running & ok)
+
+        def merge(new, old):
+            mask = in_phase.reshape((-1,) + (1,) * (new.ndim - 1))
+            piece = jax.lax.dynamic_slice_in_dim(old, start, width)
+            return jax.lax.dynamic_update_slice_in_dim(old, jnp.where(mask, new, piece), start,
+                                                       0)
+
+        grid = jax.tree.map(merge, sol.ys[0], grid)
+        glocks = merge(jnp.broadcast_to(mode.locks, (width, nc)), glocks)
+        gdirs = merge(jnp.broadcast_to(mode.directions, (width, nc)), gdirs)
+        gstage = merge(jnp.broadcast_to(mode.stage, (width,)).astype(gstage.dtype), gstage)
         y_new, mode_new, memory_new, kind, coupling = _transition(
             system, t_end, y_end, mode, memory, fired, offset)
         status_new = jnp.where(running & ~ok, STATUS_SOLVER_FAILED, status)
