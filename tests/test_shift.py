@@ -226,3 +226,59 @@ def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(params):
     for n in ("cl2_inertia_pressure", "inertia_throttle", "t_torque", "torque_duration"):
         i = names.index(n)
         assert bound[i] == 1e-3 * abs(fd[i])
+
+
+def test_short_phases_give_the_same_shift(shift, params):
+    """Phases cut after 400 steps or 32 output points (as in Monte-Carlo batches) restart the
+    solver in the same mode, so they give the default run's shift to the solver tolerance
+    (rtol 1e-8): same events, within 1e-6 s; speeds within 1e-3 rad/s; metrics to 1e-5."""
+    scenario, r0, m0 = shift
+    r1 = simulate(scenario, params, SolverConfig(n_phases=80, max_steps=400, save_window=32))
+    m1 = scenario_metrics(r1, params, scenario)
+    steps = np.asarray(r1.hybrid.num_steps)
+    assert int(r1.hybrid.status) == 0
+    assert np.sum(steps > 0) > 30  # the run really was cut into short phases
+    assert steps.max() <= 400
+    e0, e1 = (np.asarray(r.hybrid.event_times) for r in (r0, r1))
+    e0, e1 = e0[e0 < 1e5], e1[e1 < 1e5]
+    assert e0.shape == e1.shape and np.max(np.abs(e0 - e1)) < 1e-6
+    assert np.max(np.abs(np.asarray(r0.omega) - np.asarray(r1.omega))) < 1e-3
+    for k in ("torque_phase_s", "inertia_phase_s", "torque_hole_area_Nms", "rms_jerk_mps3",
+              "shift_cost"):
+        assert m1[k] == pytest.approx(m0[k], rel=1e-5), k
+
+
+def test_solver_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="save_window"):
+        SolverConfig(save_window=1)
+    with pytest.raises(ValueError, match="fixed_step"):
+        SolverConfig(fixed_step=0.0)
+    with pytest.raises(ValueError, match="adjoint"):
+        SolverConfig(adjoint="backsolve")
+
+
+# About 3 min (two gradient compiles): in the slow set.
+@pytest.mark.slow
+def test_forward_and_reverse_mode_gradients_agree_with_constant_steps(params):
+    """With constant steps the solution is a smooth function of every schedule parameter, and
+    jax.jacfwd (diffrax ForwardMode) and jax.grad (recursive checkpointing, through the event
+    times by the implicit function theorem) are two independent computations of its exact
+    derivative: they agree to 1e-8 relative for all 22 parameters (measured 1e-11; exact zeros
+    for the parameters with no effect on the 0.6 s run)."""
+    scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
+    window = cost_window(scenario)
+    arrs, static = eqx.partition(scenario.schedule, eqx.is_inexact_array)
+    x0, unravel = ravel_pytree(arrs)
+    kw = dict(fixed_step=5e-5, event_atol=1e-9, event_rtol=1e-15, n_phases=12)
+
+    def cost(config):
+        def f(x):
+            sc = eqx.tree_at(lambda s: s.schedule, scenario, eqx.combine(unravel(x), static))
+            return shift_cost(simulate(sc, params, config), params, window)
+        return f
+
+    forward = np.asarray(jax.jit(jax.jacfwd(cost(SolverConfig(adjoint="forward", **kw))))(x0))
+    reverse = np.asarray(jax.jit(jax.grad(cost(SolverConfig(**kw))))(x0))
+    assert np.all(np.isfinite(reverse)) and np.count_nonzero(reverse) >= 15
+    scale = np.maximum(np.abs(forward), np.abs(reverse))
+    assert np.all(np.abs(forward - reverse) <= 1e-8 * scale)

@@ -141,8 +141,13 @@ class SolverConfig(eqx.Module):
     against 0.08 N m with Bosh3, which also took fewer, cheaper steps (10.4 k vs 15.4 k Tsit5
     and 14.5 k Dopri5 for the 1 s cruise; measured 2026-12-14).
 
-    `rtol`, `atol`: local error tolerances; `dt0`: first step (s); `max_steps`: steps per phase;
-    `n_phases`: the fixed number of phases (event transitions + 1) a run may use;
+    `rtol`, `atol`: local error tolerances; `dt0`: first step (s).
+    Phases: a phase ends at an event, after `max_steps` steps, or at the last of the
+    `save_window` output points it saves into, whichever comes first; the next phase goes on
+    from there (in the new mode after an event, in the same one otherwise). `n_phases` is the
+    fixed number of phases a run may use: at least the events + the output grid's points /
+    `save_window` + 1, or the run stops early with `STATUS_OUT_OF_PHASES` (kept up to there).
+    Shorter phases cost a little per phase (~0.1 ms) but keep `vmap` lanes in step;
     `slip_offset`: rad/s, how far past zero a slip guard fires (keeps the guard positive at the
     start of a phase whose slip starts at zero); `event_rtol`, `event_atol`: the bisection
     stops when the bracket is below `event_atol + event_rtol * t` (s) and the guard below

@@ -32,8 +32,8 @@ class Scenario(Parameters):
     """What to simulate: initial state, speed, horizon and the control schedule.
 
     `name`, `state` (initial powertrain state, 1 or 2), `t_end` (s), `output_interval` (s) and
-    `max_phases` (the hybrid solve's fixed number of phases, events + 1, when no `SolverConfig`
-    is given) are static (they set the shapes of the result); `engine_speed` (rad/s),
+    `max_phases` (the hybrid solve's fixed number of phases when no `SolverConfig` is given:
+    events + output points / `SolverConfig.save_window` + 1) are static (they set the shapes of the result); `engine_speed` (rad/s),
     `chamfer_alignment` (rad) and the schedule's values are traced.
     """
 
