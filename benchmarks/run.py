@@ -12,7 +12,8 @@
 3. Gradient of the shift cost with respect to all schedule parameters, on the `clutch-shift`
    scenario (the cost and its FD check are defined there): time against one forward solve and
    against finite differences (P + 1 forward solves); reverse mode (`jax.grad`, diffrax's
-   recursive checkpointing) and forward mode (`jax.jacfwd` with `SolverConfig(adjoint=
+   recursive checkpointing, at the default settings and with `GRADIENT_CONFIG`'s short
+   phases) and forward mode (`jax.jacfwd` with `SolverConfig(adjoint=
    "forward")`, one pass carrying P tangents).
 4. Monte-Carlo: simulations per second with vmap over N chamfer alignments (the synchroniser
    engagement, 0 to 0.86 s) against a Python loop of single runs at the default settings; the
@@ -60,6 +61,10 @@ from dctjax._simulate import (
 # Monte-Carlo batches: phases of at most 64 output points (32 ms) or 500 steps, so lanes stay
 # in step; 80 phases cover 0.86 s (27 windows) plus the ~10 events of an engagement.
 MC_CONFIG = SolverConfig(n_phases=80, max_steps=500, save_window=64)
+# Reverse-mode gradients: phases of at most 100 steps, each step a checkpoint, so the backward
+# pass recomputes nothing (diffrax's default keeps O(log max_steps) checkpoints a phase and
+# recomputes ~5 times over); memory ~ steps x solver state.
+GRADIENT_CONFIG = SolverConfig(n_phases=200, max_steps=100, checkpoints=100)
 
 
 def _time(f, *args, repeat=3):
@@ -197,6 +202,27 @@ def main(argv=None):
                        "ratio_to_forward": t_grad / t_cost,
                        "finite_differences_s": (n_par + 1) * t_cost,
                        "speedup_vs_finite_differences": (n_par + 1) * t_cost / t_grad}
+    def cost_with(cfg):
+        def f(x):
+            sc = eqx.tree_at(lambda s: s.schedule, scenario, eqx.combine(unravel(x), static))
+            return shift_cost(simulate(sc, params, cfg), params, window)
+        return f
+
+    short_j = jax.jit(jax.grad(cost_with(GRADIENT_CONFIG)))
+    t0 = time.perf_counter()
+    g_short = jax.block_until_ready(short_j(x0))
+    first = time.perf_counter() - t0
+    t_short = _time(short_j, x0)
+    g_rev = np.asarray(grad_j(x0))
+    res["gradient_short_phases"] = {
+        "config": {"max_steps": GRADIENT_CONFIG.max_steps,
+                   "checkpoints": GRADIENT_CONFIG.checkpoints,
+                   "n_phases": GRADIENT_CONFIG.n_phases},
+        "time_s": t_short, "compile_s": first - t_short, "ratio_to_forward": t_short / t_cost,
+        # Relative to the largest component: the weak ones carry the adaptive step
+        # sequence's noise (~1e-8 of the cost), which differs between the two settings.
+        "max_difference_to_default_rel_to_max": float(np.max(np.abs(np.asarray(g_short) - g_rev))
+                                                      / np.max(np.abs(g_rev)))}
     fwd_config = SolverConfig(n_phases=shift.max_phases, adjoint="forward")
 
     def cost_fwd(x):
@@ -208,11 +234,10 @@ def main(argv=None):
     g_fwd = jax.block_until_ready(jac_j(x0))
     first = time.perf_counter() - t0
     t_jac = _time(jac_j, x0)
-    g_rev = np.asarray(grad_j(x0))
     res["gradient_forward_mode"] = {
         "time_s": t_jac, "compile_s": first - t_jac, "ratio_to_forward": t_jac / t_cost,
-        "max_rel_difference_to_reverse": float(np.max(np.abs(np.asarray(g_fwd) - g_rev)
-                                                      / np.maximum(np.abs(g_rev), 1e-12)))}
+        "max_difference_to_reverse_rel_to_max": float(np.max(np.abs(np.asarray(g_fwd) - g_rev))
+                                                      / np.max(np.abs(g_rev)))}
 
     # 4. Monte-Carlo throughput over the chamfer alignment.
     single_config = SolverConfig(n_phases=engagement.max_phases)
@@ -269,10 +294,14 @@ def main(argv=None):
     print(f"gradient ({g['parameters']} params) {g['time_s'] * 1e3:.1f} ms = "
           f"{g['ratio_to_forward']:.1f} forward; FD {g['finite_differences_s'] * 1e3:.0f} ms "
           f"({g['speedup_vs_finite_differences']:.1f}x slower); compile {g['compile_s']:.1f} s")
+    g = res["gradient_short_phases"]
+    print(f"gradient, short phases {g['config']} {g['time_s'] * 1e3:.1f} ms = "
+          f"{g['ratio_to_forward']:.1f} forward; compile {g['compile_s']:.1f} s; max rel. "
+          f"difference to the default {g['max_difference_to_default_rel_to_max']:.1e} of max |grad|")
     g = res["gradient_forward_mode"]
     print(f"gradient, forward mode {g['time_s'] * 1e3:.1f} ms = {g['ratio_to_forward']:.1f} "
           f"forward; compile {g['compile_s']:.1f} s; max rel. difference to reverse "
-          f"{g['max_rel_difference_to_reverse']:.1e}")
+          f"{g['max_difference_to_reverse_rel_to_max']:.1e} of max |grad|")
     print(f"Monte-Carlo batch config {mc['config']}")
     for n, m in mc.items():
         if n == "config":

@@ -282,3 +282,23 @@ def test_forward_and_reverse_mode_gradients_agree_with_constant_steps(params):
     assert np.all(np.isfinite(reverse)) and np.count_nonzero(reverse) >= 15
     scale = np.maximum(np.abs(forward), np.abs(reverse))
     assert np.all(np.abs(forward - reverse) <= 1e-8 * scale)
+
+
+def test_run_out_of_phases_keeps_what_it_did(shift, params):
+    """Too few phases stop the run early: the status says where, and the result holds the run
+    up to there (equal to the full run) and NaN after."""
+    from dctjax._hybrid import STATUS_OUT_OF_PHASES
+    from dctjax._report import status_text
+
+    scenario, full, _ = shift
+    r = simulate(scenario, params, SolverConfig(n_phases=3))
+    t_final = float(r.hybrid.t_final)
+    assert int(r.hybrid.status) == STATUS_OUT_OF_PHASES
+    assert 0.0 < t_final < scenario.t_end
+    assert f"t = {t_final:.6f} s" in status_text(r) and "n_phases" in status_text(r)
+    ts = np.asarray(r.ts)
+    kept = ts < t_final
+    assert kept.sum() > 10
+    np.testing.assert_allclose(np.asarray(r.omega)[kept], np.asarray(full.omega)[kept],
+                               rtol=0, atol=1e-9)
+    assert np.all(np.isnan(np.asarray(r.omega)[ts > t_final]))

@@ -154,7 +154,12 @@ class SolverConfig(eqx.Module):
     `event_atol` (N m or rad/s). The guard's own round-off is ~1e-9, so `event_atol` must stay
     above that; with guard slopes of 1e2-1e5 per s the event time is then within ~1e-9 s.
     `checkpoints`: reverse-mode checkpoints per phase (`diffrax.RecursiveCheckpointAdjoint`;
-    None: diffrax's default, O(log max_steps) memory with recomputation).
+    None: diffrax's default, O(log max_steps) memory with recomputation). For `jax.grad`, short
+    phases with a checkpoint at every step (`max_steps=100, checkpoints=100`, and `n_phases`
+    >= steps / 100 + events) recompute nothing: 4.5-5.4x one forward solve on the clutch
+    shift, against ~11x at the defaults (benchmarks/run.py, `GRADIENT_CONFIG`).
+    `adjoint`: "reverse" (default) or "forward" (`diffrax.ForwardMode`, for `jax.jvp` and
+    `jax.jacfwd`: one pass carrying one tangent per parameter, no checkpoints).
     `fixed_step`: None (default) for the adaptive PID controller; a step in s for constant
     steps (`diffrax.ConstantStepSize`, each phase stepping from its traced start time). The
     adaptive solution is smooth in the parameters only down to its tolerance, because the

@@ -101,9 +101,10 @@ def status_text(result) -> str:
     if s == STATUS_OUT_OF_PHASES:
         return (f"stopped {where}: all {len(_np(h.num_steps))} phases used (raise "
                 "SolverConfig.n_phases)")
-    codes = [int(c) for c in _np(h.solver_results) if c not in (0, 11)]
-    return (f"solver failed {where} (diffrax result code {codes}; see SolverConfig: max_steps, "
-            "tolerances)")
+    # 0 successful, 1 max_steps_reached (a phase end, not a failure), 11 event_occurred.
+    codes = [int(c) for c in _np(h.solver_results) if c not in (0, 1, 11)]
+    return (f"solver failed {where} (diffrax result code {codes}; see SolverConfig: "
+            "tolerances, fixed_step)")
 
 
 def write_csv(path: str, cols: dict[str, np.ndarray]) -> None:
