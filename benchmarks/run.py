@@ -67,6 +67,12 @@ MC_CONFIG = SolverConfig(n_phases=80, max_steps=500, save_window=64)
 GRADIENT_CONFIG = SolverConfig(n_phases=200, max_steps=100, checkpoints=100)
 
 
+def _rel_to_max(g, ref):
+    """Largest component difference of two gradients, relative to the largest of `ref`."""
+    ref = np.asarray(ref)
+    return float(np.max(np.abs(np.asarray(g) - ref)) / np.max(np.abs(ref)))
+
+
 def _time(f, *args, repeat=3):
     best = np.inf
     for _ in range(repeat):
@@ -186,14 +192,17 @@ def main(argv=None):
     x0, unravel = ravel_pytree(arrs)
     window = cost_window(scenario)
 
-    def cost(x):
-        sc = eqx.tree_at(lambda s: s.schedule, scenario, eqx.combine(unravel(x), static))
-        return shift_cost(simulate(sc, params, config), params, window)
+    def cost_with(cfg):
+        def cost(x):
+            sc = eqx.tree_at(lambda s: s.schedule, scenario, eqx.combine(unravel(x), static))
+            return shift_cost(simulate(sc, params, cfg), params, window)
+        return cost
 
+    cost = cost_with(config)
     cost_j, grad_j = jax.jit(cost), jax.jit(jax.grad(cost))
     jax.block_until_ready(cost_j(x0))
     t0 = time.perf_counter()
-    jax.block_until_ready(grad_j(x0))
+    g_rev = np.asarray(grad_j(x0))
     first = time.perf_counter() - t0
     t_grad = _time(grad_j, x0)
     t_cost = _time(cost_j, x0)
@@ -202,18 +211,11 @@ def main(argv=None):
                        "ratio_to_forward": t_grad / t_cost,
                        "finite_differences_s": (n_par + 1) * t_cost,
                        "speedup_vs_finite_differences": (n_par + 1) * t_cost / t_grad}
-    def cost_with(cfg):
-        def f(x):
-            sc = eqx.tree_at(lambda s: s.schedule, scenario, eqx.combine(unravel(x), static))
-            return shift_cost(simulate(sc, params, cfg), params, window)
-        return f
-
     short_j = jax.jit(jax.grad(cost_with(GRADIENT_CONFIG)))
     t0 = time.perf_counter()
     g_short = jax.block_until_ready(short_j(x0))
     first = time.perf_counter() - t0
     t_short = _time(short_j, x0)
-    g_rev = np.asarray(grad_j(x0))
     res["gradient_short_phases"] = {
         "config": {"max_steps": GRADIENT_CONFIG.max_steps,
                    "checkpoints": GRADIENT_CONFIG.checkpoints,
@@ -221,23 +223,16 @@ def main(argv=None):
         "time_s": t_short, "compile_s": first - t_short, "ratio_to_forward": t_short / t_cost,
         # Relative to the largest component: the weak ones carry the adaptive step
         # sequence's noise (~1e-8 of the cost), which differs between the two settings.
-        "max_difference_to_default_rel_to_max": float(np.max(np.abs(np.asarray(g_short) - g_rev))
-                                                      / np.max(np.abs(g_rev)))}
-    fwd_config = SolverConfig(n_phases=shift.max_phases, adjoint="forward")
-
-    def cost_fwd(x):
-        sc = eqx.tree_at(lambda s: s.schedule, scenario, eqx.combine(unravel(x), static))
-        return shift_cost(simulate(sc, params, fwd_config), params, window)
-
-    jac_j = jax.jit(jax.jacfwd(cost_fwd))
+        "max_difference_to_default_rel_to_max": _rel_to_max(g_short, g_rev)}
+    jac_j = jax.jit(jax.jacfwd(cost_with(
+        SolverConfig(n_phases=shift.max_phases, adjoint="forward"))))
     t0 = time.perf_counter()
     g_fwd = jax.block_until_ready(jac_j(x0))
     first = time.perf_counter() - t0
     t_jac = _time(jac_j, x0)
     res["gradient_forward_mode"] = {
         "time_s": t_jac, "compile_s": first - t_jac, "ratio_to_forward": t_jac / t_cost,
-        "max_difference_to_reverse_rel_to_max": float(np.max(np.abs(np.asarray(g_fwd) - g_rev))
-                                                      / np.max(np.abs(g_rev)))}
+        "max_difference_to_reverse_rel_to_max": _rel_to_max(g_fwd, g_rev)}
 
     # 4. Monte-Carlo throughput over the chamfer alignment.
     single_config = SolverConfig(n_phases=engagement.max_phases)
@@ -256,9 +251,8 @@ def main(argv=None):
     for n in ((1, 4) if args.quick else (1, 16, 64, 256)):
         batch = jax.jit(jax.vmap(lambda a: one(a, MC_CONFIG)))
         xs = jnp.linspace(-0.5, 0.5, n, endpoint=False) * pitch
-        jax.block_until_ready(batch(xs))
+        status = np.asarray(jax.block_until_ready(batch(xs))[2])  # compile run
         t_b = _time(batch, xs, repeat=1 if n >= 64 else 3)
-        status = np.asarray(batch(xs)[2])
         mc[str(n)] = {"vmap_s": t_b, "vmap_sims_per_s": n / t_b,
                       "loop_sims_per_s": 1.0 / t_single, "ratio": (n / t_b) * t_single,
                       "all_ok": bool(np.all(status == 0))}

@@ -6,8 +6,8 @@ in; (3) inertia phase: throttle to zero, CL2 pulls the engine down to the CL2 sp
 CL2 lock-up *event*, not at a fixed time; (4) lock-up: CL2 to maximum, throttle restored.
 
 Commands are C2 functions of time: each ramp is a smootherstep over its duration (steps are
-2 ms ramps), so the lagged pressures are C3 and every event guard stays smooth; each knot time and level is a traced
-leaf, so gradients with respect to the schedule exist. Default levels and timings are
+2 ms ramps), so the lagged pressures are C3 and every event guard stays smooth; each knot time
+and level is a traced leaf, so gradients with respect to the schedule exist. Default levels and timings are
 `shared/notes/parameters.md` section 4 (timings from the paper's text; levels calibrated there
 from the section 3 clutch values).
 """

@@ -394,16 +394,15 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
         controller, dt0 = dfx.ConstantStepSize(), config.fixed_step
     adjoint = (dfx.RecursiveCheckpointAdjoint(checkpoints=config.checkpoints)
                if config.adjoint == "reverse" else dfx.ForwardMode())
-    nan_state = jax.tree.map(lambda a: jnp.full((ts.shape[0],) + a.shape, jnp.nan), y0)
+    n_grid = ts.shape[0]
+    width = min(config.save_window, n_grid)
+    nan_state = jax.tree.map(lambda a: jnp.full((n_grid,) + a.shape, jnp.nan), y0)
     frame = jax.lax.stop_gradient(y0.omega)
     memory0 = Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER), frame)
     # A lock that no longer holds (or a slip direction that does not match) at t0 would never
     # fire an event; start from the mode the forces at t0 imply.
     mode0 = consistent_mode(system, t0, y0, mode0, fresh_memory(nc, y0.omega.shape[0]))
     y0 = State(y0.theta - frame * t0, y0.omega, y0.actuators, y0.work)
-
-    n_grid = ts.shape[0]
-    width = min(config.save_window, n_grid)
 
     def phase(carry, _):
         t, y, mode, memory, grid, glocks, gdirs, gstage, status = carry
@@ -456,8 +455,8 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
         return (t_next, y_next, mode_next, memory_next, grid, glocks, gdirs, gstage,
                 status_new), out
 
-    init = (t0, y0, mode0, memory0, nan_state, jnp.full((ts.shape[0], nc), jnp.nan),
-            jnp.full((ts.shape[0], nc), jnp.nan), jnp.full(ts.shape[0], jnp.nan),
+    init = (t0, y0, mode0, memory0, nan_state, jnp.full((n_grid, nc), jnp.nan),
+            jnp.full((n_grid, nc), jnp.nan), jnp.full(n_grid, jnp.nan),
             jnp.asarray(STATUS_OK))
     final, (etimes, ecoupling, ekind, estage, nsteps, results) = jax.lax.scan(
         phase, init, None, length=config.n_phases)

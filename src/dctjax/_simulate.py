@@ -33,8 +33,9 @@ class Scenario(Parameters):
 
     `name`, `state` (initial powertrain state, 1 or 2), `t_end` (s), `output_interval` (s) and
     `max_phases` (the hybrid solve's fixed number of phases when no `SolverConfig` is given:
-    events + output points / `SolverConfig.save_window` + 1) are static (they set the shapes of the result); `engine_speed` (rad/s),
-    `chamfer_alignment` (rad) and the schedule's values are traced.
+    events + output points / `SolverConfig.save_window` + 1) are static (they set the shapes of
+    the result); `engine_speed` (rad/s), `chamfer_alignment` (rad) and the schedule's values are
+    traced.
     """
 
     name: str = eqx.field(static=True, default="custom")
