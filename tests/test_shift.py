@@ -158,12 +158,114 @@ def test_vmap_over_inertia_phase_pressure_equals_loop(params):
     assert bool(jnp.all(jnp.diff(batched[:, 0]) < 0))   # more pressure, earlier lock-up
 
 
+def _schedule_vector(schedule):
+    """The schedule's 22 parameters as one vector, their names, lower bounds and a rebuild."""
+    arrs, static = eqx.partition(schedule, eqx.is_inexact_array)
+    x0, unravel = ravel_pytree(arrs)
+    fields = [f for f in dataclasses.fields(schedule)
+              if eqx.is_inexact_array(getattr(schedule, f.name))]
+    lower = np.array([f.metadata["bounds"][0] for f in fields])
+    return x0, [f.name for f in fields], lower, lambda x: eqx.combine(unravel(x), static)
+
+
+def _richardson_fd(f, x0, i, h, lower):
+    """d f / d x_i by Richardson-extrapolated differences, (4 D(h/2) - D(h)) / 3, and how far
+    the CL2 lock-up moved between the points used (s). `f(x)` returns (cost, lock-up time).
+
+    D is the central difference, or the one-sided second-order one where x - h would leave
+    the parameter's range (inertia_throttle = 0). Truncation error O(h^4) (O(h^3) one-sided)."""
+    x = float(x0[i])
+
+    def d(step):
+        if x - step < lower:
+            (c0, t0), (c1, _), (c2, t2) = (f(x0.at[i].add(k * step)) for k in (0, 1, 2))
+            return (-3 * float(c0) + 4 * float(c1) - float(c2)) / (2 * step), float(t2 - t0)
+        (cp, tp), (cm, tm) = f(x0.at[i].add(step)), f(x0.at[i].add(-step))
+        return (float(cp) - float(cm)) / (2 * step), float(tp - tm)
+
+    (d1, moved), (d2, _) = d(h), d(h / 2)
+    return (4 * d2 - d1) / 3, abs(moved)
+
+
+# About 3 min (one gradient compile, 2 x 88 forward runs of 0.6 s): in the slow set.
+@pytest.mark.slow
+def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(params):
+    """jax.grad of RMS jerk + torque-hole area matches finite differences to 1e-3 relative,
+    for all 22 schedule parameters, including those that move the CL1 break-away and the CL2
+    lock-up.
+
+    Constant steps (`SolverConfig.fixed_step`, 5e-5 s) make the cost a smooth function of
+    every parameter: the step grid moves with each phase's traced start, and the event times
+    are Newton-polished roots (`EventRootFinder`), so nothing in the run is piecewise constant
+    in the parameters. (With adaptive steps the accepted step sequence jumps as a parameter
+    moves, which puts noise of ~rtol on the cost; see the next test.) FD: Richardson-
+    extrapolated central differences at h = 1e-3 max(|x|, 0.01), shrunk where the lock-up
+    would move by more than 20 us (jerk is sampled on the 1 ms grid, so the cost wiggles on
+    the scale of a grid interval as the lock-up clunk moves through it). Measured: plain
+    central differences at h = 1e-3 |x| are off by up to 1e-2 from curvature, at 1e-5 |x| by
+    5e-4 from round-off; the cost's round-off is ~1e-10 N m s.
+
+    Two schedules. The default one (preparation at 0.05 s, torque phase at 0.2 s): there
+    t_prep, prep_duration and max_pressure act only through the tail of CL1's 10 ms pressure
+    lag 100 ms later, their whole effect on the cost is < 1e-9 of it, below what differences
+    of a double-precision cost resolve, so they are checked on the second schedule, whose
+    preparation ends 5 ms before the torque phase (t_prep = 0.145 s): there all 22 are
+    checked. Parameters that have no effect on the run (t_sync with S2 engaged from the start,
+    the fill pulse's duration when its pressure equals the kiss pressure, the lock-up ramp of a
+    locked CL2) must give exactly zero from both.
+    """
+    scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
+    config = SolverConfig(fixed_step=5e-5, n_phases=12, max_steps=20000)
+    x_default, names, lower, rebuild = _schedule_vector(scenario.schedule)
+    close = eqx.tree_at(lambda s: s.t_prep, scenario.schedule, jnp.asarray(0.145))
+    x_close = _schedule_vector(close)[0]
+
+    def cost(x, window):
+        sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))
+        r = simulate(sc, params, config)
+        return shift_cost(r, params, window), shift_times(r, sc.schedule)[2]
+
+    # The window (from the nominal preparation start) is an argument, not differentiated, so
+    # that both schedules share one compiled cost and gradient.
+    cost_jit = jax.jit(cost)
+    grad_jit = jax.jit(jax.grad(lambda x, w: cost(x, w)[0]))
+    weak = {"t_prep", "prep_duration", "max_pressure"}
+    failed = []
+    for label, x0, skip in (("default", x_default, weak), ("t_prep 0.145 s", x_close, set())):
+        window = jnp.array([x0[names.index("t_prep")], scenario.t_end])
+        grad = np.asarray(grad_jit(x0, window))
+
+        def f(x, window=window):
+            return cost_jit(x, window)
+
+        fd = np.empty(len(names))
+        for i in range(len(names)):
+            h = 1e-3 * max(abs(float(x0[i])), 1e-2)
+            fd[i], moved = _richardson_fd(f, x0, i, h, lower[i])
+            if moved > 2e-5:
+                fd[i], _ = _richardson_fd(f, x0, i, h * 2e-5 / moved, lower[i])
+        rel = np.abs(grad - fd) / np.maximum(np.abs(fd), 1e-300)
+        print(f"schedule {label}: cost {float(f(x0)[0]):.6f}")
+        for n, g, d, r in zip(names, grad, fd, rel, strict=True):
+            print(f"  {n:24s} grad {g:+.8e}  fd {d:+.8e}  rel {r:.1e}"
+                  + ("  (not checked here)" if n in skip else ""))
+        assert np.all(np.isfinite(grad))
+        failed += [f"{label}: {n}" for n, g, d in zip(names, grad, fd, strict=True)
+                   if n not in skip and not abs(g - d) <= 1e-3 * abs(d)]
+        for n in ("t_sync", "fill_pulse_duration", "lockup_ramp"):
+            i = names.index(n)
+            assert grad[i] == 0.0 and fd[i] == 0.0, n
+    assert not failed
+
+
 # About 3 min (gradient compile at rtol 1e-10 and 44 forward runs): in the slow set, which CI
 # runs after the default one.
 @pytest.mark.slow
-def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(params):
-    """jax.grad of RMS jerk + torque-hole area against finite differences, every schedule
-    parameter.
+def test_grad_with_adaptive_steps_matches_fd_where_fd_resolves_it(params):
+    """jax.grad of RMS jerk + torque-hole area with the adaptive solver (what a user gets by
+    default) against finite differences of the same, every schedule parameter. The exact
+    check of every parameter at 1e-3 is the constant-step test above; here FD is limited by
+    the noise the step-size controller puts on the cost.
 
     Settings: rtol = atol = 1e-10 and event_atol 1e-8 on a 0.6 s horizon (the lock-up at
     0.506 s and 0.1 s of its clunk are inside); at the defaults the event location alone puts

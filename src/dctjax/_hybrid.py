@@ -15,7 +15,8 @@ onset, schedules) are smoothed by the systems that use this engine.
 **Events.** One scalar guard per phase, the minimum over couplings of
 - slipping: `direction * slip + slip_offset`, which crosses zero when the slip reaches zero;
 - locked: `T_static - |T_lock|`, which crosses zero at break-away.
-The root is found by bisection on the dense output; at the event, a slipping coupling locks if the
+The root is found by bisection on the dense output, polished by Newton steps
+(`EventRootFinder`); at the event, a slipping coupling locks if the
 torque the lock would carry is within static capacity (its speeds are projected onto the lock
 with a momentum-conserving impact, whose tiny energy loss enters the energy account), otherwise its
 slip reverses; a locked coupling breaks away in the direction of the torque it carried.
@@ -130,6 +131,62 @@ class AbstractSystem(eqx.Module):
         return y, mode
 
 
+class EventRootFinder(optx.Bisection):
+    """Event time: bisection on the dense output to a bracket, then Newton steps on the guard.
+
+    Bisection alone leaves the event time anywhere in its final bracket, a piecewise-constant
+    function of the parameters: finite differences of anything downstream then jump by
+    (bracket / step). `newton_steps` Newton iterations from the bracket's midpoint
+    (`t - g / g'`, g' by forward-mode autodiff of the guard on the interpolant) converge
+    quadratically to the root, so the event time is a smooth function of the parameters to
+    round-off. A Newton step that leaves the bracket or is not finite (a guard with g' ~ 0, a
+    grazing contact) is not taken, leaving the bisection's answer, within the bracket.
+
+    The bisection stops when the bracket is below `atol + rtol * |t|` (s) or cannot shrink in
+    floating point; unlike `optimistix.Bisection` it does not also wait for `|g| < atol`, which
+    may never hold when the guard's round-off is above `atol`. The gradient does not follow
+    these iterations: diffrax differentiates the root by the implicit function theorem.
+    """
+
+    newton_steps: int = eqx.field(static=True, default=2)
+
+    def terminate(self, fn, y, args, options, state, tags):
+        del fn, args, options, tags
+        width = jnp.abs(state.upper - state.lower)
+        mid = state.lower + 0.5 * (state.upper - state.lower)
+        stuck = (mid == state.lower) | (mid == state.upper)
+        return (width < self.atol + self.rtol * jnp.abs(y)) | stuck, optx.RESULTS.successful
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        del options, tags, result
+        lower = jnp.minimum(state.lower, state.upper)
+        upper = jnp.maximum(state.lower, state.upper)
+        for _ in range(self.newton_steps):
+            g, slope = jax.jvp(lambda t: fn(t, args)[0], (y,), (jnp.ones_like(y),))
+            trial = y - g / jnp.where(slope == 0, 1.0, slope)
+            take = (slope != 0) & jnp.isfinite(trial) & (trial >= lower) & (trial <= upper)
+            y = jnp.where(take, trial, y)
+        return y, aux, {}
+
+
+class FixedSteps(dfx.ConstantStepSize):
+    """Steps of exactly `dt0` from the solve's start, the last one clipped to its end.
+
+    `diffrax.ConstantStepSize` instead divides [t0, t1] into ceil((t1 - t0) / dt0) equal
+    steps: each time an event moves `t1 - t0` across a multiple of dt0 the whole step grid of
+    the phase changes, and the solution jumps by the change of its discretisation error
+    (measured: 6e-5 N m in the output torque at dt0 = 5e-5 s). Here the grid moves with the
+    phase's start, and the step count changes only by the final, clipped step.
+    """
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        if dt0 is None:
+            raise ValueError("FixedSteps needs dt0")
+        # num_steps = -1 is ConstantStepSize's marker for "add dt0 each step".
+        return t0 + dt0, (jnp.asarray(1, jnp.int32), jnp.asarray(-1, jnp.int32), t0,
+                          jnp.asarray(dt0, jnp.result_type(t0, dt0)))
+
+
 class SolverConfig(eqx.Module):
     """Solver settings: an explicit Runge-Kutta method (`solver`, a diffrax class name) with a
     PID step-size controller.
@@ -150,9 +207,10 @@ class SolverConfig(eqx.Module):
     Shorter phases cost a little per phase (~0.1 ms) but keep `vmap` lanes in step;
     `slip_offset`: rad/s, how far past zero a slip guard fires (keeps the guard positive at the
     start of a phase whose slip starts at zero); `event_rtol`, `event_atol`: the bisection
-    stops when the bracket is below `event_atol + event_rtol * t` (s) and the guard below
-    `event_atol` (N m or rad/s). The guard's own round-off is ~1e-9, so `event_atol` must stay
-    above that; with guard slopes of 1e2-1e5 per s the event time is then within ~1e-9 s.
+    stops when the bracket is below `event_atol + event_rtol * t` (s); `event_newton_steps`
+    Newton steps on the guard then take the event time to round-off (`EventRootFinder`:
+    from a 1e-7 s bracket, two steps leave ~1e-14 s on guards that curve at the ~2 kHz shaft
+    modes).
     `checkpoints`: reverse-mode checkpoints per phase (`diffrax.RecursiveCheckpointAdjoint`;
     None: diffrax's default, O(log max_steps) memory with recomputation). For `jax.grad`, short
     phases with a checkpoint at every step (`max_steps=100, checkpoints=100`, and `n_phases`
@@ -161,7 +219,7 @@ class SolverConfig(eqx.Module):
     `adjoint`: "reverse" (default) or "forward" (`diffrax.ForwardMode`, for `jax.jvp` and
     `jax.jacfwd`: one pass carrying one tangent per parameter, no checkpoints).
     `fixed_step`: None (default) for the adaptive PID controller; a step in s for constant
-    steps (`diffrax.ConstantStepSize`, each phase stepping from its traced start time). The
+    steps (`FixedSteps`: steps of exactly `fixed_step` from each phase's traced start). The
     adaptive solution is smooth in the parameters only down to its tolerance, because the
     accepted step sequence jumps when a parameter moves (diffrax does not differentiate step
     sizes), so finite differences of it are noisy at ~rtol. With constant steps the solution is
@@ -179,7 +237,8 @@ class SolverConfig(eqx.Module):
     slip_offset: float = eqx.field(static=True, default=1e-7)
     solver: str = eqx.field(static=True, default="Bosh3")
     event_rtol: float = eqx.field(static=True, default=1e-12)
-    event_atol: float = eqx.field(static=True, default=1e-6)
+    event_atol: float = eqx.field(static=True, default=1e-7)
+    event_newton_steps: int = eqx.field(static=True, default=2)
     checkpoints: int | None = eqx.field(static=True, default=None)
     fixed_step: float | None = eqx.field(static=True, default=None)
     save_window: int = eqx.field(static=True, default=256)
@@ -386,12 +445,14 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
     # flip=True: the guard falls through zero (direction=False), so it is positive at the lower
     # end. Stating it skips Bisection's bracket check, which under vmap would also run for lanes
     # without an event (diffrax root-finds the whole batch if any lane fired) and raise there.
-    event = dfx.Event(_guard, optx.Bisection(rtol=config.event_rtol, atol=config.event_atol,
-                                             flip=True), direction=False)
+    event = dfx.Event(_guard, EventRootFinder(rtol=config.event_rtol, atol=config.event_atol,
+                                              flip=True,
+                                              newton_steps=config.event_newton_steps),
+                      direction=False)
     if config.fixed_step is None:
         controller, dt0 = dfx.PIDController(rtol=config.rtol, atol=config.atol), config.dt0
     else:
-        controller, dt0 = dfx.ConstantStepSize(), config.fixed_step
+        controller, dt0 = FixedSteps(), config.fixed_step
     adjoint = (dfx.RecursiveCheckpointAdjoint(checkpoints=config.checkpoints)
                if config.adjoint == "reverse" else dfx.ForwardMode())
     n_grid = ts.shape[0]

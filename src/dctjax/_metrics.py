@@ -7,6 +7,7 @@ delivers to the differential: `K7 (theta10B - theta11) + C7 (omega10B - omega11)
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -124,13 +125,22 @@ def torque_hole(result, params, schedule, reference_window=REFERENCE_WINDOW):
     return jnp.max(drop), jnp.sum(drop) * dt
 
 
-def shift_cost(result, params, window, reference_window=0.05):
+HOLE_SMOOTHING = 0.1
+"""N m: scale of the smooth max(level - torque, 0) in `shift_cost` (estimate: 1e-3 of the
+~100 N m hole depths). With the exact max, each output sample crossing the level is a kink in
+the cost (measured on the clutch shift: finite differences of t_fill at h = 1e-4 s were off by
+2e-3); smoothed, the area is larger by 0.005 N m s of 34.5 (1e-4)."""
+
+
+def shift_cost(result, params, window, reference_window=0.05, hole_smoothing=HOLE_SMOOTHING):
     """RMS vehicle jerk (m/s^3) plus torque-hole area (N m s) over a fixed `window` (s, s).
 
-    `window` is plain floats, not traced: a window that moved with the parameters (say from
-    the torque-phase start to the lock-up event) would make the cost jump each time a grid point
-    entered or left it. The torque level is the mean output torque over `reference_window` s
-    before the window. A smooth scalar to minimise with respect to the schedule.
+    `window` is constants, not differentiated: a window that moved with the parameters (say
+    from the torque-phase start to the lock-up event) would make the cost jump each time a
+    grid point entered or left it. The torque level is the mean output torque over
+    `reference_window` s before the window; the area integrates
+    `hole_smoothing * softplus((level - torque) / hole_smoothing)` (N m), a smooth max(., 0).
+    A smooth scalar to minimise with respect to the schedule.
     """
     start, end = window
     ts = result.ts
@@ -139,7 +149,8 @@ def shift_cost(result, params, window, reference_window=0.05):
     ref = _window(ts, start - reference_window, start)
     tq = output_torque(result, params)
     level = jnp.sum(ref * tq) / jnp.sum(ref)
-    area = jnp.sum(jnp.maximum(level - tq, 0.0) * w) * dt
+    below = hole_smoothing * jax.nn.softplus((level - tq) / hole_smoothing)
+    area = jnp.sum(below * w) * dt
     rms = jnp.sqrt(jnp.sum(w * vehicle_jerk(result, params) ** 2) / jnp.sum(w))
     return rms + area
 

@@ -1,0 +1,71 @@
+"""The hybrid engine's event root finder (`_hybrid.EventRootFinder`)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+
+import dctjax  # noqa: F401  (enables float64)
+from dctjax._hybrid import EventRootFinder
+
+
+def _root(level, atol, newton_steps):
+    """Root of cos(t) - level on [0, 2] (falling through zero, like a guard)."""
+    solver = EventRootFinder(rtol=0.0, atol=atol, flip=True, newton_steps=newton_steps)
+    sol = optx.root_find(lambda t, a: jnp.cos(t) - a, solver, jnp.asarray(2.0), args=level,
+                         options=dict(lower=0.0, upper=2.0), throw=False)
+    return sol.value, sol.result
+
+
+def test_newton_steps_take_a_coarse_bracket_to_round_off():
+    """From a 1e-3 bracket, bisection alone is off by up to 5e-4; two Newton steps on a guard
+    with g''/g' ~ 0.6 leave (0.3 * 5e-4^2)^2 * 0.3 ~ 1e-15."""
+    exact = np.arccos(0.5)
+    coarse, _ = _root(jnp.asarray(0.5), 1e-3, 0)
+    polished, result = _root(jnp.asarray(0.5), 1e-3, 2)
+    assert result == optx.RESULTS.successful
+    assert 1e-8 < abs(float(coarse) - exact) < 1e-3
+    assert abs(float(polished) - exact) < 1e-14
+
+
+def test_root_is_smooth_in_the_parameter_and_its_gradient_is_the_implicit_one():
+    """The polished root follows the parameter smoothly (finite differences at h = 1e-7 see
+    no bisection steps), and jax.grad gives d t*/d a = -1 / sin(t*)."""
+    def t_star(a):
+        return _root(a, 1e-3, 2)[0]
+
+    a = 0.5
+    exact = -1.0 / np.sin(np.arccos(a))
+    grad = float(jax.grad(t_star)(jnp.asarray(a)))
+    h = 1e-7
+    fd = (float(t_star(jnp.asarray(a + h))) - float(t_star(jnp.asarray(a - h)))) / (2 * h)
+    assert grad == pytest.approx(exact, rel=1e-12)
+    assert fd == pytest.approx(exact, rel=1e-6)
+
+
+def test_bisection_stops_at_floating_point_resolution():
+    """A bracket tolerance below the spacing of floats near the root still terminates
+    (optimistix's Bisection would also wait for |g| < atol and could run out of steps)."""
+    value, result = _root(jnp.asarray(0.5), 0.0, 0)
+    assert result == optx.RESULTS.successful
+    assert abs(float(value) - np.arccos(0.5)) < 1e-15
+
+
+def test_fixed_steps_keep_their_size_when_the_interval_changes():
+    """`FixedSteps` steps dt0 from t0 and clips only the last step: the step grid of a phase
+    moves with its start, not with its length (diffrax's ConstantStepSize would spread the
+    interval over ceil(length / dt0) equal steps)."""
+    import diffrax as dfx
+
+    from dctjax._hybrid import FixedSteps
+
+    def grid(t1):
+        sol = dfx.diffeqsolve(dfx.ODETerm(lambda t, y, a: -y), dfx.Bosh3(), 0.0, t1, 0.3,
+                              jnp.asarray(1.0), stepsize_controller=FixedSteps(),
+                              saveat=dfx.SaveAt(steps=True), max_steps=16)
+        ts = np.asarray(sol.ts)
+        return ts[np.isfinite(ts)]
+
+    np.testing.assert_allclose(grid(1.0), [0.3, 0.6, 0.9, 1.0], rtol=1e-15)
+    np.testing.assert_allclose(grid(1.1), [0.3, 0.6, 0.9, 1.1], rtol=1e-15)
