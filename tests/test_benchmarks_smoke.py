@@ -3,6 +3,7 @@
 import json
 
 import pytest
+
 from benchmarks.run import main
 
 
