@@ -41,12 +41,10 @@ import jax.numpy as jnp
 import optimistix as optx
 
 from ._network import (
-    LockOperator,
     Network,
     constrained_accelerations,
     free_forces,
     kinetic_energy,
-    lock_operator,
     lock_velocity_reset,
 )
 
@@ -282,15 +280,13 @@ def work_names(net: Network) -> tuple[str, ...]:
 
 
 def evaluate(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
-             slip_offset: float = 1e-7, operator: LockOperator | None = None) -> Evaluation:
-    """The model at `(t, y, mode)`; `operator`: `lock_operator(network, mode.locks)` if the
-    caller has it (a phase builds it once), else the lock solve is done here."""
+             slip_offset: float = 1e-7) -> Evaluation:
     net = system.network
     src = system.source_torques(t, y, mode, memory)
     dyn, stat = system.capacities(t, y, mode, memory)
     friction = mode.directions * dyn
     force = free_forces(net, angles(t, y, memory), y.omega, src, friction, mode.locks)
-    accel, lam = constrained_accelerations(net, force, mode.locks, operator)
+    accel, lam = constrained_accelerations(net, force, mode.locks)
     slip = net.coupling_weights @ y.omega
     transmitted = jnp.where(mode.locks > 0, lam, friction)
     power_sources = src * (net.source_weights @ y.omega)
@@ -305,16 +301,15 @@ def evaluate(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
 
 
 def _vector_field(t, y: State, args) -> State:
-    """args: (system, mode, memory, slip_offset[, lock operator of mode.locks])."""
-    system, mode, memory, offset, *operator = args
-    ev = evaluate(system, t, y, mode, memory, offset, *operator)
+    system, mode, memory, offset = args
+    ev = evaluate(system, t, y, mode, memory, offset)
     return State(y.omega - memory.frame_speed, ev.accelerations, ev.actuator_rates,
                  ev.work_rates)
 
 
 def _guard(t, y, args, **kwargs):
-    system, mode, memory, offset, *operator = args
-    ev = evaluate(system, t, y, mode, memory, offset, *operator)
+    system, mode, memory, offset = args
+    ev = evaluate(system, t, y, mode, memory, offset)
     return jnp.minimum(jnp.min(ev.guards), system.stage_guard(t, y, mode, memory))
 
 
@@ -482,7 +477,7 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
         t_stop_req = jnp.where(running, stop, t)
         sol = dfx.diffeqsolve(
             dfx.ODETerm(_vector_field), getattr(dfx, config.solver)(), t, t_stop_req, dt0, y,
-            args=(system, mode, memory, offset, lock_operator(system.network, mode.locks)),
+            args=(system, mode, memory, offset),
             saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=jnp.clip(window, t, t_stop_req)),
                                      dfx.SubSaveAt(t1=True)]),
             stepsize_controller=controller, event=event, max_steps=config.max_steps,

@@ -155,36 +155,15 @@ def free_forces(net: Network, theta, omega, source_torques, coupling_torques, lo
             - net.coupling_weights.T @ slipping_torque)
 
 
-class LockOperator(eqx.Module):
-    """The constrained accelerations of one lock set as two matrices: `a = accel @ force`
-    (n, n) and `lam = lock @ force` (nc, n). Built once per phase (`lock_operator`), it
-    replaces the nc x nc solve in every vector-field evaluation by two matrix-vector
-    products."""
-
-    accel: Float[Array, "n n"]
-    lock: Float[Array, "nc n"]
-
-
-def lock_operator(net: Network, locks) -> LockOperator:
-    """`LockOperator` of `locks` (nc,) 1.0/0.0: the solution map of `constrained_accelerations`."""
-    minv = 1.0 / net.inertia
-    lock = _masked_lock_solve_matrix(net, locks, net.coupling_weights * minv)
-    accel = minv[:, None] * (jnp.eye(net.size) - net.coupling_weights.T @ lock)
-    return LockOperator(accel, lock)
-
-
-def constrained_accelerations(net: Network, force, locks, operator: LockOperator | None = None):
+def constrained_accelerations(net: Network, force, locks):
     """Accelerations (rad/s^2) and lock torques (N m) for generalised `force` and `locks`.
 
     Solves M a = force - W_c^T lam with W_c a = 0 on the locked rows. The Schur complement
     S = W_c M^-1 W_c^T is masked so that unlocked rows read lam = 0: one nc x nc solve serves
     every lock set. The multiplier is the exact torque the lock carries, in the sense of the
     coupling's friction torque (the paper's T_avg, eqs 23-25: with an exact constraint both of
-    its estimates coincide). With `operator` (`lock_operator(net, locks)`) the solve is
-    replaced by its precomputed matrices.
+    its estimates coincide).
     """
-    if operator is not None:
-        return operator.accel @ force, operator.lock @ force
     minv = 1.0 / net.inertia
     lam = _masked_lock_solve(net, locks, net.coupling_weights @ (minv * force))
     return minv * (force - net.coupling_weights.T @ lam), lam
@@ -192,16 +171,11 @@ def constrained_accelerations(net: Network, force, locks, operator: LockOperator
 
 def _masked_lock_solve(net: Network, locks, rhs):
     """Solve (W M^-1 W^T) x = rhs on the locked rows, x = 0 on the others (one nc x nc solve)."""
-    return _masked_lock_solve_matrix(net, locks, rhs[:, None])[:, 0]
-
-
-def _masked_lock_solve_matrix(net: Network, locks, rhs):
-    """`_masked_lock_solve` for the columns of `rhs` (nc, k)."""
     locks = jnp.asarray(locks, jnp.float64)
     W = net.coupling_weights
     schur = (W / net.inertia) @ W.T
     masked = locks[:, None] * schur * locks[None, :] + jnp.diag(1.0 - locks)
-    return jnp.linalg.solve(masked, locks[:, None] * rhs)
+    return jnp.linalg.solve(masked, locks * rhs)
 
 
 def network_accelerations(net: Network, theta, omega, source_torques, coupling_torques, locks):
