@@ -32,6 +32,7 @@ import optimistix as optx
 
 import dctjax
 from dctjax import SolverConfig, clutch_shift_scenario, output_torque, simulate
+from dctjax._simulate import output_grid
 
 PARAMETERS = ("tyre_stiffness", "tyre_damping")
 """Fitted factors on (K9 = K11, N m/rad) and (C9 = C10, N m s/rad)."""
@@ -58,8 +59,8 @@ at the right factors, 1.2501 and 0.6997, without converging)."""
 
 
 def model(factors, params=None):
-    """(output torque (N,) N m, engine speed (N,) rad/s, ts (N,) s) of the clutch shift with the
-    tyre stiffness and damping scaled by `factors` (2,)."""
+    """(output torque (N,) N m, engine speed (N,) rad/s) of the clutch shift on its output grid
+    (`output_grid`), with the tyre stiffness and damping scaled by `factors` (2,)."""
     params = dctjax.Params() if params is None else params
     d = params.driveline
     params = eqx.tree_at(lambda p: (p.driveline.K9, p.driveline.K11, p.driveline.C9,
@@ -68,12 +69,13 @@ def model(factors, params=None):
                           d.C10 * factors[1]))
     scenario = clutch_shift_scenario()
     r = simulate(scenario, params, CONFIG)
-    return output_torque(r, params), r.omega[:, 0], r.ts
+    return output_torque(r, params), r.omega[:, 0]
 
 
 def synthetic_measurement(seed=0, truth=SYNTHETIC_TRUTH):
     """Twin measurement: the model at `truth` plus Gaussian noise (TORQUE_SIGMA, SPEED_SIGMA)."""
-    torque, speed, ts = (np.asarray(a) for a in jax.jit(model)(jnp.asarray(truth)))
+    torque, speed = (np.asarray(a) for a in jax.jit(model)(jnp.asarray(truth)))
+    ts = output_grid(clutch_shift_scenario())
     rng = np.random.default_rng(seed)
     return {"t_s": ts, "output_torque_Nm": torque + TORQUE_SIGMA * rng.standard_normal(ts.size),
             "engine_speed_radps": speed + SPEED_SIGMA * rng.standard_normal(ts.size)}
@@ -101,7 +103,7 @@ def fit(measured: dict, torque_sigma=TORQUE_SIGMA, speed_sigma=SPEED_SIGMA, max_
     for name, v in (("torque_sigma", torque_sigma), ("speed_sigma", speed_sigma)):
         if not (np.isfinite(v) and v > 0):
             raise ValueError(f"calibrate: {name} must be a finite value > 0, got {v}")
-    _, _, ts = (np.asarray(a) for a in jax.jit(model)(jnp.ones(2)))
+    ts = output_grid(clutch_shift_scenario())
     t = np.asarray(measured["t_s"])
     if t.min() > FIT_FROM or t.max() < ts[-1] - 0.1:
         raise ValueError(f"calibrate: the measurement covers {t.min():g}..{t.max():g} s; it must "
@@ -112,7 +114,7 @@ def fit(measured: dict, torque_sigma=TORQUE_SIGMA, speed_sigma=SPEED_SIGMA, max_
     idx = np.flatnonzero(sel)
 
     def residuals(log_factors, _):
-        torque, speed, _ = model(jnp.exp(log_factors))
+        torque, speed = model(jnp.exp(log_factors))
         return jnp.concatenate([(torque[idx] - tq) / torque_sigma, (speed[idx] - w) / speed_sigma])
 
     solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-6)
@@ -121,8 +123,9 @@ def fit(measured: dict, torque_sigma=TORQUE_SIGMA, speed_sigma=SPEED_SIGMA, max_
         raise RuntimeError(f"calibrate: Levenberg-Marquardt did not converge in {max_steps} "
                            f"steps ({sol.result}); last factors {np.exp(np.asarray(sol.value))}")
     log_f = sol.value
-    jac = np.asarray(jax.jit(jax.jacfwd(lambda x: residuals(x, None)))(log_f))
-    res = np.asarray(jax.jit(lambda x: residuals(x, None))(log_f))
+    # Jacobian and residual at the optimum from one compiled forward-mode pass.
+    jac, res = (np.asarray(a) for a in jax.jit(jax.jacfwd(
+        lambda x: (residuals(x, None),) * 2, has_aux=True))(log_f))
     cov = np.linalg.inv(jac.T @ jac)
     factors = np.exp(np.asarray(log_f))
     d = dctjax.Params().driveline

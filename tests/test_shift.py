@@ -282,16 +282,10 @@ def test_grad_with_adaptive_steps_matches_fd_where_fd_resolves_it(params):
     scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
     config = SolverConfig(rtol=1e-10, atol=1e-10, event_atol=1e-8)
     window = cost_window(scenario)
-    schedule = scenario.schedule
-    arrs, static = eqx.partition(schedule, eqx.is_inexact_array)
-    x0, unravel = ravel_pytree(arrs)
-    fields = [f for f in dataclasses.fields(schedule)
-              if eqx.is_inexact_array(getattr(schedule, f.name))]
-    names = [f.name for f in fields]
-    lower = np.array([f.metadata["bounds"][0] for f in fields])
+    x0, names, lower, rebuild = _schedule_vector(scenario.schedule)
 
     def run(x):
-        sc = eqx.tree_at(lambda s: s.schedule, scenario, eqx.combine(unravel(x), static))
+        sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))
         r = simulate(sc, params, config)
         return shift_cost(r, params, window), shift_times(r, sc.schedule)[2]
 
@@ -369,13 +363,12 @@ def test_forward_and_reverse_mode_gradients_agree_with_constant_steps(params):
     for the parameters with no effect on the 0.6 s run)."""
     scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
     window = cost_window(scenario)
-    arrs, static = eqx.partition(scenario.schedule, eqx.is_inexact_array)
-    x0, unravel = ravel_pytree(arrs)
+    x0, _, _, rebuild = _schedule_vector(scenario.schedule)
     kw = dict(fixed_step=5e-5, event_atol=1e-9, event_rtol=1e-15, n_phases=12)
 
     def cost(config):
         def f(x):
-            sc = eqx.tree_at(lambda s: s.schedule, scenario, eqx.combine(unravel(x), static))
+            sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))
             return shift_cost(simulate(sc, params, config), params, window)
         return f
 
