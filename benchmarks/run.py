@@ -3,7 +3,8 @@
     python -m benchmarks.run [--quick] [--out benchmarks/results.json]
 
 1. Forward: the `baseline` study (synchroniser from 0.7 s and the clutch-to-clutch shift, 1.8 s,
-   about 110 events) with dctjax after compile, against scipy `solve_ivp` (RK45 with terminal
+   about 110 events) with dctjax after compile (and with diffrax's own Bosh3 in place of the
+   default's unrolled stages), against scipy `solve_ivp` (RK45 with terminal
    event functions for the same guards, restarted in the new mode by the same transition
    function; the right-hand side is dctjax's own vector field, jit-compiled and called from
    numpy), at the same rtol/atol, and with the paper's max step 1e-5 s. Steps, right-hand-side
@@ -63,8 +64,9 @@ from dctjax._simulate import (
 MC_CONFIG = SolverConfig(n_phases=80, max_steps=500, save_window=64)
 # Reverse-mode gradients: phases of at most 100 steps, each step a checkpoint, so the backward
 # pass recomputes nothing (diffrax's default keeps O(log max_steps) checkpoints a phase and
-# recomputes ~5 times over); memory ~ steps x solver state.
-GRADIENT_CONFIG = SolverConfig(n_phases=200, max_steps=100, checkpoints=100)
+# recomputes ~5 times over); memory ~ steps x solver state. diffrax's own Bosh3: its stage loop
+# makes a smaller backward pass than the unrolled stages of the default (`_solvers`).
+GRADIENT_CONFIG = SolverConfig(n_phases=200, max_steps=100, checkpoints=100, solver="Bosh3")
 
 
 def _rel_to_max(g, ref):
@@ -168,6 +170,16 @@ def main(argv=None):
     res["forward_compile_s"] = first - t_fwd
     res["forward_steps"] = int(np.sum(np.asarray(r.hybrid.num_steps)))
     ours = np.asarray(r.omega[:, 0])
+    # The same method run by diffrax's stage loop (`solver="Bosh3"`) instead of the default's
+    # unrolled stages (`_solvers.UnrolledBosh3`): what the unrolling buys.
+    fwd_dfx = eqx.filter_jit(lambda p, s: simulate(
+        s, p, SolverConfig(n_phases=study.max_phases, solver="Bosh3")))
+    r_dfx = jax.block_until_ready(fwd_dfx(params, scenario))
+    res["forward_diffrax_bosh3"] = {
+        "time_s": _time(fwd_dfx, params, scenario), "steps": int(np.sum(np.asarray(
+            r_dfx.hybrid.num_steps))),
+        "max_engine_speed_deviation_radps": float(np.nanmax(np.abs(
+            np.asarray(r_dfx.omega[:, 0]) - ours)))}
     w, steps, nfev, dt = scipy_hybrid(params, scenario, config.rtol, config.atol)
     res["scipy"] = {"time_s": dt, "steps": steps, "rhs_evaluations": nfev,
                     "ratio_to_dctjax": dt / t_fwd,
@@ -216,11 +228,16 @@ def main(argv=None):
     g_short = jax.block_until_ready(short_j(x0))
     first = time.perf_counter() - t0
     t_short = _time(short_j, x0)
+    cost_same = jax.jit(cost_with(SolverConfig(n_phases=shift.max_phases,
+                                               solver=GRADIENT_CONFIG.solver)))
+    jax.block_until_ready(cost_same(x0))
+    t_cost_same = _time(cost_same, x0)
     res["gradient_short_phases"] = {
         "config": {"max_steps": GRADIENT_CONFIG.max_steps,
                    "checkpoints": GRADIENT_CONFIG.checkpoints,
-                   "n_phases": GRADIENT_CONFIG.n_phases},
+                   "n_phases": GRADIENT_CONFIG.n_phases, "solver": GRADIENT_CONFIG.solver},
         "time_s": t_short, "compile_s": first - t_short, "ratio_to_forward": t_short / t_cost,
+        "ratio_to_forward_same_solver": t_short / t_cost_same,
         # Relative to the largest component: the weak ones carry the adaptive step
         # sequence's noise (~1e-8 of the cost), which differs between the two settings.
         "max_difference_to_default_rel_to_max": _rel_to_max(g_short, g_rev)}
@@ -252,7 +269,7 @@ def main(argv=None):
         batch = jax.jit(jax.vmap(lambda a: one(a, MC_CONFIG)))
         xs = jnp.linspace(-0.5, 0.5, n, endpoint=False) * pitch
         status = np.asarray(jax.block_until_ready(batch(xs))[2])  # compile run
-        t_b = _time(batch, xs, repeat=1 if n >= 64 else 3)
+        t_b = _time(batch, xs, repeat=2 if n >= 64 else 3)
         mc[str(n)] = {"vmap_s": t_b, "vmap_sims_per_s": n / t_b,
                       "loop_sims_per_s": 1.0 / t_single, "ratio": (n / t_b) * t_single,
                       "all_ok": bool(np.all(status == 0))}
@@ -277,6 +294,10 @@ def main(argv=None):
           "Monte-Carlo over chamfer alignment (engagement, 0.86 s)")
     print(f"forward            {t_fwd * 1e3:9.1f} ms  steps {res['forward_steps']}  "
           f"compile {res['forward_compile_s']:.1f} s")
+    s = res["forward_diffrax_bosh3"]
+    print(f"forward, diffrax's Bosh3 stage loop {s['time_s'] * 1e3:.1f} ms  steps {s['steps']}  "
+          f"({s['time_s'] / t_fwd:.2f}x the default)  max |dw1| "
+          f"{s['max_engine_speed_deviation_radps']:.2e} rad/s")
     for label in ("scipy", "scipy_max_step_1e-5"):
         if label in res:
             s = res[label]
@@ -290,7 +311,8 @@ def main(argv=None):
           f"({g['speedup_vs_finite_differences']:.1f}x slower); compile {g['compile_s']:.1f} s")
     g = res["gradient_short_phases"]
     print(f"gradient, short phases {g['config']} {g['time_s'] * 1e3:.1f} ms = "
-          f"{g['ratio_to_forward']:.1f} forward; compile {g['compile_s']:.1f} s; max rel. "
+          f"{g['ratio_to_forward']:.1f} forward ({g['ratio_to_forward_same_solver']:.1f} forward "
+          f"solves with its solver); compile {g['compile_s']:.1f} s; max rel. "
           f"difference to the default {g['max_difference_to_default_rel_to_max']:.1e} of max |grad|")
     g = res["gradient_forward_mode"]
     print(f"gradient, forward mode {g['time_s'] * 1e3:.1f} ms = {g['ratio_to_forward']:.1f} "

@@ -48,9 +48,10 @@ HORIZON = 0.8
 """s: the run ends 0.3 s after the nominal lock-up (0.51 s), so the lock-up clunk and the
 start of the 4th-gear shuffle are in the cost, and a lock-up up to ~0.2 s later still is."""
 
-CONFIG = SolverConfig(max_steps=100, checkpoints=100, n_phases=150)
+CONFIG = SolverConfig(max_steps=100, checkpoints=100, n_phases=150, solver="Bosh3")
 """Short phases with a checkpoint at every step: `jax.grad` without recomputation
-(`SolverConfig` docstring; ~11 k steps on this horizon, so 150 phases)."""
+(`SolverConfig` docstring; ~11 k steps on this horizon, so 150 phases). diffrax's Bosh3: its
+stage loop makes a smaller backward pass than the default's unrolled stages (`_solvers`)."""
 
 
 def _bounds(schedule):

@@ -69,3 +69,34 @@ def test_fixed_steps_keep_their_size_when_the_interval_changes():
 
     np.testing.assert_allclose(grid(1.0), [0.3, 0.6, 0.9, 1.0], rtol=1e-15)
     np.testing.assert_allclose(grid(1.1), [0.3, 0.6, 0.9, 1.1], rtol=1e-15)
+
+
+def _van_der_pol(solver, mu, saveat):
+    import diffrax as dfx
+
+    def field(t, y, args):
+        return jnp.stack([y[1], args * (1 - y[0] ** 2) * y[1] - y[0]])
+    return dfx.diffeqsolve(dfx.ODETerm(field), solver, 0.0, 6.0, 1e-3, jnp.array([2.0, 0.0]),
+                           args=mu, saveat=saveat, max_steps=20000,
+                           stepsize_controller=dfx.PIDController(rtol=1e-8, atol=1e-8))
+
+
+def test_unrolled_bosh3_is_diffrax_bosh3():
+    """The unrolled stages are the same method as `diffrax.Bosh3`: the same accepted steps on a
+    stiffish Van der Pol oscillator (mu = 3), the same dense output to round-off amplified
+    over ~1400 steps (measured 6e-15), and the same reverse-mode derivative with respect to mu."""
+    import diffrax as dfx
+
+    from dctjax._solvers import UnrolledBosh3
+
+    saveat = dfx.SaveAt(ts=jnp.linspace(0.0, 6.0, 61))
+    ours = _van_der_pol(UnrolledBosh3(), jnp.asarray(3.0), saveat)
+    ref = _van_der_pol(dfx.Bosh3(), jnp.asarray(3.0), saveat)
+    assert int(ours.stats["num_accepted_steps"]) == int(ref.stats["num_accepted_steps"]) > 500
+    assert int(ours.stats["num_rejected_steps"]) == int(ref.stats["num_rejected_steps"])
+    np.testing.assert_allclose(np.asarray(ours.ys), np.asarray(ref.ys), rtol=0, atol=1e-12)
+
+    def end(solver):
+        return jax.grad(lambda mu: _van_der_pol(solver, mu, dfx.SaveAt(t1=True)).ys[0, 0])(
+            jnp.asarray(3.0))
+    assert float(end(UnrolledBosh3())) == pytest.approx(float(end(dfx.Bosh3())), rel=1e-11)

@@ -351,6 +351,8 @@ def test_solver_config_rejects_bad_values():
         SolverConfig(fixed_step=0.0)
     with pytest.raises(ValueError, match="adjoint"):
         SolverConfig(adjoint="backsolve")
+    with pytest.raises(ValueError, match="SolverConfig.solver.*UnrolledBosh3"):
+        SolverConfig(solver="Bosh4")
 
 
 # About 3 min (two gradient compiles): in the slow set.

@@ -61,7 +61,15 @@ def test_engine_speed_matches_rigid_body_estimate(cruise, params):
 
 
 def test_no_startup_ringing(cruise, params):
-    _, r = cruise
+    """The quasi-static initial state starts every shaft at its share of the load.
+
+    Run at rtol = atol = 1e-10: at the default 1e-8 the nearly undamped free-wheel line K5
+    (zeta ~ 3e-4) carries a numerical ringing of ~0.01 N m, the size of this test's bound
+    (measured 0.0096 N m with diffrax's Bosh3 and 0.0103 N m with `UnrolledBosh3`, round-off
+    apart; 0.0002 N m at 1e-10, none at 1e-12), which would make the check one of round-off.
+    """
+    scenario, _ = cruise
+    r = simulate(scenario, params, SolverConfig(rtol=1e-10, atol=1e-10))
     from dctjax._report import spring_torques
     net = dctjax.dct_network(params.driveline)
     # Start-up ringing shows in the first 0.2 s; over the whole second the free-wheel line's

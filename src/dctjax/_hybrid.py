@@ -47,6 +47,7 @@ from ._network import (
     kinetic_energy,
     lock_velocity_reset,
 )
+from ._solvers import make_solver
 
 NEVER = 1.0e6
 """Time stamp (s) of an event that has not happened (finite, so gradients stay finite)."""
@@ -187,11 +188,13 @@ class FixedSteps(dfx.ConstantStepSize):
 
 
 class SolverConfig(eqx.Module):
-    """Solver settings: an explicit Runge-Kutta method (`solver`, a diffrax class name) with a
-    PID step-size controller.
+    """Solver settings: an explicit Runge-Kutta method (`solver`: a name in `_solvers.SOLVERS`
+    or a diffrax class name) with a PID step-size controller.
 
-    The default is Bosh3: on this model the step is limited by the stability of the ~2 kHz shaft
-    modes, not by accuracy (the step count is the same at rtol 1e-6 and 1e-10), and near that
+    The default is Bosh3, run as `_solvers.UnrolledBosh3`: the same method as `diffrax.Bosh3`
+    with its stages unrolled, ~20 % faster forward here; `solver="Bosh3"` (diffrax's stage loop)
+    is the faster one under `jax.grad`. On this model the step is limited by the stability of
+    the ~2 kHz shaft modes, not by accuracy (the step count is the same at rtol 1e-6 and 1e-10), and near that
     limit Tsit5 and Dopri5 are anti-dissipative on the imaginary axis: the nearly undamped
     free-wheel mode (K5, zeta ~ 3e-4) grew to 4.1 N m (Tsit5) and 1.7 N m (Dopri5) at rtol 1e-8,
     against 0.08 N m with Bosh3, which also took fewer, cheaper steps (10.4 k vs 15.4 k Tsit5
@@ -234,7 +237,7 @@ class SolverConfig(eqx.Module):
     max_steps: int = eqx.field(static=True, default=60000)
     n_phases: int = eqx.field(static=True, default=24)
     slip_offset: float = eqx.field(static=True, default=1e-7)
-    solver: str = eqx.field(static=True, default="Bosh3")
+    solver: str = eqx.field(static=True, default="UnrolledBosh3")
     event_rtol: float = eqx.field(static=True, default=1e-12)
     event_atol: float = eqx.field(static=True, default=1e-7)
     event_newton_steps: int = eqx.field(static=True, default=2)
@@ -244,6 +247,7 @@ class SolverConfig(eqx.Module):
     adjoint: str = eqx.field(static=True, default="reverse")
 
     def __check_init__(self):
+        make_solver(self.solver)   # raises a ValueError naming the allowed solvers
         if self.fixed_step is not None and not 0.0 < self.fixed_step < float("inf"):
             raise ValueError("SolverConfig.fixed_step: allowed None or a finite step > 0 s, "
                              f"got {self.fixed_step!r}")
@@ -475,7 +479,7 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
         stop = jnp.where(window[-1] > t, jnp.minimum(t1, window[-1]), t1)  # past the grid
         t_stop_req = jnp.where(running, stop, t)
         sol = dfx.diffeqsolve(
-            dfx.ODETerm(_vector_field), getattr(dfx, config.solver)(), t, t_stop_req, dt0, y,
+            dfx.ODETerm(_vector_field), make_solver(config.solver), t, t_stop_req, dt0, y,
             args=(system, mode, memory, offset),
             saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=jnp.clip(window, t, t_stop_req)),
                                      dfx.SubSaveAt(t1=True)]),
