@@ -3,8 +3,8 @@
     python -m benchmarks.run [--quick] [--out benchmarks/results.json]
 
 1. Forward: the `baseline` study (synchroniser from 0.7 s and the clutch-to-clutch shift, 1.8 s,
-   about 110 events) with dctjax after compile (and with diffrax's own Bosh3 in place of the
-   default's unrolled stages), against scipy `solve_ivp` (RK45 with terminal
+   about 110 events) with dctjax after compile (and with `UnrolledBosh3`, the same method with
+   its stages unrolled, in place of diffrax's Bosh3), against scipy `solve_ivp` (RK45 with terminal
    event functions for the same guards, restarted in the new mode by the same transition
    function; the right-hand side is dctjax's own vector field, jit-compiled and called from
    numpy), at the same rtol/atol, and with the paper's max step 1e-5 s. Steps, right-hand-side
@@ -17,7 +17,7 @@
    phases) and forward mode (`jax.jacfwd` with `SolverConfig(adjoint=
    "forward")`, one pass carrying P tangents).
 4. Monte-Carlo: simulations per second with vmap over N chamfer alignments (the synchroniser
-   engagement, 0 to 0.86 s) against a Python loop of single runs at the default settings; the
+   engagement, 0 to 0.86 s) against a Python loop of single runs (both with `UnrolledBosh3`); the
    batch uses short phases (`MC_CONFIG`: at most `max_steps` steps or `save_window` output
    points a phase), so that lanes whose events differ in number do not queue their long
    phases one after another; peak memory.
@@ -60,12 +60,15 @@ from dctjax._simulate import (
 )
 
 # Monte-Carlo batches: phases of at most 64 output points (32 ms) or 500 steps, so lanes stay
-# in step; 80 phases cover 0.86 s (27 windows) plus the ~10 events of an engagement.
-MC_CONFIG = SolverConfig(n_phases=80, max_steps=500, save_window=64)
+# in step; 80 phases cover 0.86 s (27 windows) plus the ~10 events of an engagement. The
+# unrolled Bosh3 (`_solvers`): faster forward, and a batch compiles once.
+MC_CONFIG = SolverConfig(n_phases=80, max_steps=500, save_window=64, solver="UnrolledBosh3")
+# The loop of single runs it is compared with uses the same solver.
+MC_SINGLE_SOLVER = MC_CONFIG.solver
 # Reverse-mode gradients: phases of at most 100 steps, each step a checkpoint, so the backward
 # pass recomputes nothing (diffrax's default keeps O(log max_steps) checkpoints a phase and
-# recomputes ~5 times over); memory ~ steps x solver state. diffrax's own Bosh3: its stage loop
-# makes a smaller backward pass than the unrolled stages of the default (`_solvers`).
+# recomputes ~5 times over); memory ~ steps x solver state. diffrax's Bosh3: its stage loop
+# makes a smaller backward pass than `UnrolledBosh3` (`_solvers`).
 GRADIENT_CONFIG = SolverConfig(n_phases=200, max_steps=100, checkpoints=100, solver="Bosh3")
 
 
@@ -170,16 +173,19 @@ def main(argv=None):
     res["forward_compile_s"] = first - t_fwd
     res["forward_steps"] = int(np.sum(np.asarray(r.hybrid.num_steps)))
     ours = np.asarray(r.omega[:, 0])
-    # The same method run by diffrax's stage loop (`solver="Bosh3"`) instead of the default's
-    # unrolled stages (`_solvers.UnrolledBosh3`): what the unrolling buys.
-    fwd_dfx = eqx.filter_jit(lambda p, s: simulate(
-        s, p, SolverConfig(n_phases=study.max_phases, solver="Bosh3")))
-    r_dfx = jax.block_until_ready(fwd_dfx(params, scenario))
-    res["forward_diffrax_bosh3"] = {
-        "time_s": _time(fwd_dfx, params, scenario), "steps": int(np.sum(np.asarray(
-            r_dfx.hybrid.num_steps))),
+    # The same method with its stages unrolled (`_solvers.UnrolledBosh3`, the Monte-Carlo
+    # solver) instead of diffrax's stage loop: what the unrolling buys, and what it costs.
+    fwd_alt = eqx.filter_jit(lambda p, s: simulate(
+        s, p, SolverConfig(n_phases=study.max_phases, solver="UnrolledBosh3")))
+    t0 = time.perf_counter()
+    r_alt = jax.block_until_ready(fwd_alt(params, scenario))
+    first = time.perf_counter() - t0
+    t_alt = _time(fwd_alt, params, scenario)
+    res["forward_unrolled_bosh3"] = {
+        "time_s": t_alt, "compile_s": first - t_alt,
+        "steps": int(np.sum(np.asarray(r_alt.hybrid.num_steps))),
         "max_engine_speed_deviation_radps": float(np.nanmax(np.abs(
-            np.asarray(r_dfx.omega[:, 0]) - ours)))}
+            np.asarray(r_alt.omega[:, 0]) - ours)))}
     w, steps, nfev, dt = scipy_hybrid(params, scenario, config.rtol, config.atol)
     res["scipy"] = {"time_s": dt, "steps": steps, "rhs_evaluations": nfev,
                     "ratio_to_dctjax": dt / t_fwd,
@@ -252,7 +258,7 @@ def main(argv=None):
         "max_difference_to_reverse_rel_to_max": _rel_to_max(g_fwd, g_rev)}
 
     # 4. Monte-Carlo throughput over the chamfer alignment.
-    single_config = SolverConfig(n_phases=engagement.max_phases)
+    single_config = SolverConfig(n_phases=engagement.max_phases, solver=MC_SINGLE_SOLVER)
     pitch = 2 * np.pi / 40
 
     def one(a, cfg=single_config):
@@ -294,10 +300,10 @@ def main(argv=None):
           "Monte-Carlo over chamfer alignment (engagement, 0.86 s)")
     print(f"forward            {t_fwd * 1e3:9.1f} ms  steps {res['forward_steps']}  "
           f"compile {res['forward_compile_s']:.1f} s")
-    s = res["forward_diffrax_bosh3"]
-    print(f"forward, diffrax's Bosh3 stage loop {s['time_s'] * 1e3:.1f} ms  steps {s['steps']}  "
-          f"({s['time_s'] / t_fwd:.2f}x the default)  max |dw1| "
-          f"{s['max_engine_speed_deviation_radps']:.2e} rad/s")
+    s = res["forward_unrolled_bosh3"]
+    print(f"forward, UnrolledBosh3 {s['time_s'] * 1e3:.1f} ms  steps {s['steps']}  "
+          f"({t_fwd / s['time_s']:.2f}x faster than the default)  compile {s['compile_s']:.1f} s"
+          f"  max |dw1| {s['max_engine_speed_deviation_radps']:.2e} rad/s")
     for label in ("scipy", "scipy_max_step_1e-5"):
         if label in res:
             s = res[label]

@@ -191,9 +191,10 @@ class SolverConfig(eqx.Module):
     """Solver settings: an explicit Runge-Kutta method (`solver`: a name in `_solvers.SOLVERS`
     or a diffrax class name) with a PID step-size controller.
 
-    The default is Bosh3, run as `_solvers.UnrolledBosh3`: the same method as `diffrax.Bosh3`
-    with its stages unrolled, ~20 % faster forward here; `solver="Bosh3"` (diffrax's stage loop)
-    is the faster one under `jax.grad`. On this model the step is limited by the stability of
+    The default is diffrax's Bosh3. `solver="UnrolledBosh3"` (`_solvers`) is the same method
+    with its stages unrolled: 1.2-1.55x faster forward and under vmap, but it compiles ~2x
+    longer and its gradients are slower (`_solvers` docstring), so it is the Monte-Carlo
+    choice, not the default. On this model the step is limited by the stability of
     the ~2 kHz shaft modes, not by accuracy (the step count is the same at rtol 1e-6 and 1e-10), and near that
     limit Tsit5 and Dopri5 are anti-dissipative on the imaginary axis: the nearly undamped
     free-wheel mode (K5, zeta ~ 3e-4) grew to 4.1 N m (Tsit5) and 1.7 N m (Dopri5) at rtol 1e-8,
@@ -237,7 +238,7 @@ class SolverConfig(eqx.Module):
     max_steps: int = eqx.field(static=True, default=60000)
     n_phases: int = eqx.field(static=True, default=24)
     slip_offset: float = eqx.field(static=True, default=1e-7)
-    solver: str = eqx.field(static=True, default="UnrolledBosh3")
+    solver: str = eqx.field(static=True, default="Bosh3")
     event_rtol: float = eqx.field(static=True, default=1e-12)
     event_atol: float = eqx.field(static=True, default=1e-7)
     event_newton_steps: int = eqx.field(static=True, default=2)

@@ -3,11 +3,21 @@
 `UnrolledBosh3` is diffrax's `Bosh3` (Bogacki-Shampine 3(2), FSAL, third-order Hermite dense
 output) with its stages written out in the step instead of run by diffrax's stage loop (an
 `equinox.internal.while_loop` of three iterations inside every step). On this model the step
-is cheap (14 inertias) and the loop's per-iteration overhead is a large share of it: the
-forward clutch shift ran 225-232 ms against 271-293 ms with `diffrax.Bosh3` (same steps to 0.1 %,
-measured 2026-12-14, `benchmarks/run.py`). In reverse mode diffrax's stage loop is the faster
-one (its checkpointed stages keep the backward pass small): the unrolled step's `jax.grad` took
-1.78-1.91 s against 1.61 s, so `GRADIENT_CONFIG` keeps `diffrax.Bosh3`.
+is cheap (14 inertias) and the loop's per-iteration overhead is a large share of it.
+Measured 2026-12-14 on the 2-core CPU (`benchmarks/run.py` at b6dba58, where it was the
+default, and interleaved one-variant-per-process runs):
+
+- forward: baseline study 1.53 s against 2.36 s with `diffrax.Bosh3` (same steps to 0.01 %,
+  engine speeds within 5e-6 rad/s); clutch shift 225-232 ms against 271-293 ms;
+- vmap over 256 chamfer alignments: 4.9x the rate of a loop of single runs (3.3x and 2.6x
+  with diffrax's Bosh3 in earlier runs);
+- compile: 46 s for the baseline forward (16-24 s with diffrax's Bosh3): three inlined
+  vector fields a step instead of one in a loop;
+- gradients: `jax.grad` at the default checkpoints 19.7 forward solves (9.5-9.8 with diffrax's
+  Bosh3), with `GRADIENT_CONFIG` 1.78-1.91 s against 1.61 s, also with `jax.checkpoint` on
+  each stage (2.04 s); `jax.jacfwd` 9.4 forward solves (5.9-6.5).
+
+So diffrax's Bosh3 stays the default, and this is the Monte-Carlo solver (`MC_CONFIG`).
 """
 
 from __future__ import annotations
