@@ -61,10 +61,9 @@ from dctjax._simulate import (
 
 # Monte-Carlo batches: phases of at most 64 output points (32 ms) or 500 steps, so lanes stay
 # in step; 80 phases cover 0.86 s (27 windows) plus the ~10 events of an engagement. The
-# unrolled Bosh3 (`_solvers`): faster forward, and a batch compiles once.
+# unrolled Bosh3 (`_solvers`): faster forward, and a batch compiles once. The loop of single
+# runs it is compared with uses the same solver.
 MC_CONFIG = SolverConfig(n_phases=80, max_steps=500, save_window=64, solver="UnrolledBosh3")
-# The loop of single runs it is compared with uses the same solver.
-MC_SINGLE_SOLVER = MC_CONFIG.solver
 # Reverse-mode gradients: phases of at most 100 steps, each step a checkpoint, so the backward
 # pass recomputes nothing (diffrax's default keeps O(log max_steps) checkpoints a phase and
 # recomputes ~5 times over); memory ~ steps x solver state. diffrax's Bosh3: its stage loop
@@ -234,10 +233,12 @@ def main(argv=None):
     g_short = jax.block_until_ready(short_j(x0))
     first = time.perf_counter() - t0
     t_short = _time(short_j, x0)
-    cost_same = jax.jit(cost_with(SolverConfig(n_phases=shift.max_phases,
-                                               solver=GRADIENT_CONFIG.solver)))
-    jax.block_until_ready(cost_same(x0))
-    t_cost_same = _time(cost_same, x0)
+    t_cost_same = t_cost   # a forward solve with GRADIENT_CONFIG's solver
+    if GRADIENT_CONFIG.solver != config.solver:
+        cost_same = jax.jit(cost_with(SolverConfig(n_phases=shift.max_phases,
+                                                   solver=GRADIENT_CONFIG.solver)))
+        jax.block_until_ready(cost_same(x0))
+        t_cost_same = _time(cost_same, x0)
     res["gradient_short_phases"] = {
         "config": {"max_steps": GRADIENT_CONFIG.max_steps,
                    "checkpoints": GRADIENT_CONFIG.checkpoints,
@@ -258,7 +259,7 @@ def main(argv=None):
         "max_difference_to_reverse_rel_to_max": _rel_to_max(g_fwd, g_rev)}
 
     # 4. Monte-Carlo throughput over the chamfer alignment.
-    single_config = SolverConfig(n_phases=engagement.max_phases, solver=MC_SINGLE_SOLVER)
+    single_config = SolverConfig(n_phases=engagement.max_phases, solver=MC_CONFIG.solver)
     pitch = 2 * np.pi / 40
 
     def one(a, cfg=single_config):

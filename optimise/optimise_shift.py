@@ -50,8 +50,9 @@ start of the 4th-gear shuffle are in the cost, and a lock-up up to ~0.2 s later 
 
 CONFIG = SolverConfig(max_steps=100, checkpoints=100, n_phases=150, solver="Bosh3")
 """Short phases with a checkpoint at every step: `jax.grad` without recomputation
-(`SolverConfig` docstring; ~11 k steps on this horizon, so 150 phases). diffrax's Bosh3: its
-stage loop makes a smaller backward pass than the default's unrolled stages (`_solvers`)."""
+(`SolverConfig` docstring; ~11 k steps on this horizon, so 150 phases). diffrax's Bosh3, named
+so that it stays if the default changes: its stage loop makes a smaller backward pass than
+`UnrolledBosh3`'s (`_solvers`)."""
 
 
 def _bounds(schedule):
