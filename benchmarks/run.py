@@ -23,6 +23,32 @@
    phases one after another; peak memory.
 5. Work-precision on `clutch-shift`: error against a tight reference (rtol 1e-11) and time,
    rtol 1e-3 ... 1e-8.
+
+Where the gradient time goes (#5's target, `jax.grad` <= 5 forward solves, is missed: 5.5x at
+`GRADIENT_CONFIG` in the reference run). Measured 2026-12-14/15 on the 2-core CPU, clutch
+shift, one variant per fresh process (compiling several in one process slows them 2-4x):
+- the backward pass costs ~90 us a step against ~20 us forward. It is neither arithmetic
+  (evaluating the guard or vector field twice per step, or replacing the 3x3 LAPACK lock solve
+  by an unrolled LDL^T, changed nothing) nor diffrax's recomputation: a differentiable replay
+  of the accepted steps as a `lax.scan` (primal by diffrax behind `stop_gradient`, replay with
+  the event time by the implicit function theorem; stages stored, nothing recomputed, no
+  nested loops) spent ~95 us a backward step too, and 9.4 forward solves in all (8.6 with
+  `jax.checkpoint` per step; `jax.jacfwd` through it 8.5). So a hand-written discrete adjoint
+  would not reach 5x either.
+- what is left is, as far as these counts tell, the number of XLA:CPU kernels in the
+  transposed vector field (an inference, not a profile). One evaluation is
+  55 fused kernels; its VJP with respect to the state alone 57; with respect to the state and
+  the 22 schedule scalars 134: each schedule leaf's cotangent is its own small kernel, at every
+  stage of every step. Vectorising the control's ramps into one array op (134 -> 119), a
+  custom VJP of the commands through a forward-mode Jacobian (slower: 2.1-2.5 s against
+  1.6 s), a stop-gradient on diffrax's per-step guard values (no change), and XLA:CPU flags
+  (`xla_cpu_multi_thread_eigen=false`, the concurrency-optimised scheduler: no better) did
+  not help; diffrax's `Bosh3(scan_kind="lax")` cannot be reverse-differentiated.
+- diffrax's own floor, a trivial 41-state ODE with an event and a checkpoint every step, is
+  6.4x; this model's 5.5-5.9x is below it because its vector field costs more per kernel.
+What could still reach it: a vector field with far fewer, wider kernels (the whole model as a
+few dense array expressions), or a gradient with respect to fewer leaves. `jax.jacfwd`
+(`adjoint="forward"`) is reported beside it.
 """
 
 from __future__ import annotations
