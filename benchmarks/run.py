@@ -39,11 +39,14 @@ shift, one variant per fresh process (compiling several in one process slows the
   transposed vector field (an inference, not a profile). One evaluation is
   55 fused kernels; its VJP with respect to the state alone 57; with respect to the state and
   the 22 schedule scalars 134: each schedule leaf's cotangent is its own small kernel, at every
-  stage of every step. Vectorising the control's ramps into one array op (134 -> 119), a
-  custom VJP of the commands through a forward-mode Jacobian (slower: 2.1-2.5 s against
-  1.6 s), a stop-gradient on diffrax's per-step guard values (no change), and XLA:CPU flags
-  (`xla_cpu_multi_thread_eigen=false`, the concurrency-optimised scheduler: no better) did
-  not help; diffrax's `Bosh3(scan_kind="lax")` cannot be reverse-differentiated.
+  stage of every step. Tried, none a clear gain on a machine whose timings wander by +-30 %
+  between runs (the same unchanged gradient took 1.53 to 2.51 s on 2026-12-15):
+  vectorising the control's ramps into one array op (134 -> 119 kernels; 1.62 and 1.81 s);
+  a custom VJP of the four commands through a forward-mode Jacobian of one flat vector
+  (112 kernels; 1.46 and 1.47 s in the quietest runs against 1.53-1.73 s without; at most
+  ~5 %, so 5.2x at best); a stop-gradient on diffrax's per-step guard values (no change);
+  XLA:CPU flags (`xla_cpu_multi_thread_eigen=false`, the concurrency-optimised scheduler: no
+  better); diffrax's `Bosh3(scan_kind="lax")` cannot be reverse-differentiated.
 - diffrax's own floor, a trivial 41-state ODE with an event and a checkpoint every step, is
   6.4x; this model's 5.5-5.9x is below it because its vector field costs more per kernel.
 What could still reach it: a vector field with far fewer, wider kernels (the whole model as a
