@@ -15,7 +15,9 @@
    against finite differences (P + 1 forward solves); reverse mode (`jax.grad`, diffrax's
    recursive checkpointing, at the default settings and with `GRADIENT_CONFIG`'s short
    phases) and forward mode (`jax.jacfwd` with `SolverConfig(adjoint=
-   "forward")`, one pass carrying P tangents).
+   "forward")`, one pass carrying P tangents). Each gradient is timed in alternation with the
+   forward solve it is divided by (`_time_against`), so a ratio does not mix two stretches
+   of a machine whose speed drifts.
 4. Monte-Carlo: simulations per second with vmap over N chamfer alignments (the synchroniser
    engagement, 0 to 0.86 s) against a Python loop of single runs (both with `UnrolledBosh3`); the
    batch uses short phases (`MC_CONFIG`: at most `max_steps` steps or `save_window` output
@@ -113,6 +115,16 @@ def _time(f, *args, repeat=3):
         jax.block_until_ready(f(*args))
         best = min(best, time.perf_counter() - t)
     return best
+
+
+def _time_against(forward, f, *args, repeat=3):
+    """Best times (s) of `forward` and `f`, timed in alternation so that both see the same
+    stretch of a machine whose speed drifts (+-30 % over minutes on the 2-core CI box)."""
+    best_forward = best_f = np.inf
+    for _ in range(repeat):
+        best_forward = min(best_forward, _time(forward, *args, repeat=1))
+        best_f = min(best_f, _time(f, *args, repeat=1))
+    return best_forward, best_f
 
 
 def scipy_hybrid(params, scenario, rtol, atol, max_step=np.inf):
@@ -250,8 +262,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     g_rev = np.asarray(grad_j(x0))
     first = time.perf_counter() - t0
-    t_grad = _time(grad_j, x0)
-    t_cost = _time(cost_j, x0)
+    t_cost, t_grad = _time_against(cost_j, grad_j, x0)
     n_par = int(x0.shape[0])
     res["gradient"] = {"parameters": n_par, "time_s": t_grad, "compile_s": first - t_grad,
                        "ratio_to_forward": t_grad / t_cost,
@@ -261,18 +272,19 @@ def main(argv=None):
     t0 = time.perf_counter()
     g_short = jax.block_until_ready(short_j(x0))
     first = time.perf_counter() - t0
-    t_short = _time(short_j, x0)
-    t_cost_same = t_cost   # a forward solve with GRADIENT_CONFIG's solver
+    t_cost_short, t_short = _time_against(cost_j, short_j, x0)
+    t_cost_same = t_cost_short   # a forward solve with GRADIENT_CONFIG's solver
     if GRADIENT_CONFIG.solver != config.solver:
         cost_same = jax.jit(cost_with(SolverConfig(n_phases=shift.max_phases,
                                                    solver=GRADIENT_CONFIG.solver)))
         jax.block_until_ready(cost_same(x0))
-        t_cost_same = _time(cost_same, x0)
+        t_cost_same, _ = _time_against(cost_same, short_j, x0)
     res["gradient_short_phases"] = {
         "config": {"max_steps": GRADIENT_CONFIG.max_steps,
                    "checkpoints": GRADIENT_CONFIG.checkpoints,
                    "n_phases": GRADIENT_CONFIG.n_phases, "solver": GRADIENT_CONFIG.solver},
-        "time_s": t_short, "compile_s": first - t_short, "ratio_to_forward": t_short / t_cost,
+        "time_s": t_short, "compile_s": first - t_short,
+        "ratio_to_forward": t_short / t_cost_short, "forward_s": t_cost_short,
         "ratio_to_forward_same_solver": t_short / t_cost_same,
         # Relative to the largest component: the weak ones carry the adaptive step
         # sequence's noise (~1e-8 of the cost), which differs between the two settings.
@@ -282,9 +294,10 @@ def main(argv=None):
     t0 = time.perf_counter()
     g_fwd = jax.block_until_ready(jac_j(x0))
     first = time.perf_counter() - t0
-    t_jac = _time(jac_j, x0)
+    t_cost_jac, t_jac = _time_against(cost_j, jac_j, x0)
     res["gradient_forward_mode"] = {
-        "time_s": t_jac, "compile_s": first - t_jac, "ratio_to_forward": t_jac / t_cost,
+        "time_s": t_jac, "compile_s": first - t_jac, "ratio_to_forward": t_jac / t_cost_jac,
+        "forward_s": t_cost_jac,
         "max_difference_to_reverse_rel_to_max": _rel_to_max(g_fwd, g_rev)}
 
     # 4. Monte-Carlo throughput over the chamfer alignment.
