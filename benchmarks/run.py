@@ -117,6 +117,13 @@ def _time(f, *args, repeat=3):
     return best
 
 
+def _first_call(f, *args):
+    """`f(*args)` and the seconds it took: compile plus one run, on the first call of a jit."""
+    t = time.perf_counter()
+    out = jax.block_until_ready(f(*args))
+    return out, time.perf_counter() - t
+
+
 def _time_against(forward, f, *args, repeat=3):
     """Best times (s) of `forward` and `f`, timed in alternation so that both see the same
     stretch of a machine whose speed drifts (+-30 % over minutes on the 2-core CI box)."""
@@ -205,9 +212,7 @@ def main(argv=None):
 
     # 1-2. Forward and compile.
     fwd = eqx.filter_jit(lambda p, s: simulate(s, p, config))
-    t0 = time.perf_counter()
-    r = jax.block_until_ready(fwd(params, scenario))
-    first = time.perf_counter() - t0
+    r, first = _first_call(fwd, params, scenario)
     t_fwd = _time(fwd, params, scenario)
     res["forward_s"] = t_fwd
     res["forward_compile_s"] = first - t_fwd
@@ -217,9 +222,7 @@ def main(argv=None):
     # solver) instead of diffrax's stage loop: what the unrolling buys, and what it costs.
     fwd_alt = eqx.filter_jit(lambda p, s: simulate(
         s, p, SolverConfig(n_phases=study.max_phases, solver="UnrolledBosh3")))
-    t0 = time.perf_counter()
-    r_alt = jax.block_until_ready(fwd_alt(params, scenario))
-    first = time.perf_counter() - t0
+    r_alt, first = _first_call(fwd_alt, params, scenario)
     t_alt = _time(fwd_alt, params, scenario)
     res["forward_unrolled_bosh3"] = {
         "time_s": t_alt, "compile_s": first - t_alt,
@@ -259,9 +262,7 @@ def main(argv=None):
     cost = cost_with(config)
     cost_j, grad_j = jax.jit(cost), jax.jit(jax.grad(cost))
     jax.block_until_ready(cost_j(x0))
-    t0 = time.perf_counter()
-    g_rev = np.asarray(grad_j(x0))
-    first = time.perf_counter() - t0
+    g_rev, first = _first_call(grad_j, x0)
     t_cost, t_grad = _time_against(cost_j, grad_j, x0)
     n_par = int(x0.shape[0])
     res["gradient"] = {"parameters": n_par, "time_s": t_grad, "compile_s": first - t_grad,
@@ -269,9 +270,7 @@ def main(argv=None):
                        "finite_differences_s": (n_par + 1) * t_cost,
                        "speedup_vs_finite_differences": (n_par + 1) * t_cost / t_grad}
     short_j = jax.jit(jax.grad(cost_with(GRADIENT_CONFIG)))
-    t0 = time.perf_counter()
-    g_short = jax.block_until_ready(short_j(x0))
-    first = time.perf_counter() - t0
+    g_short, first = _first_call(short_j, x0)
     t_cost_short, t_short = _time_against(cost_j, short_j, x0)
     t_cost_same = t_cost_short   # a forward solve with GRADIENT_CONFIG's solver
     if GRADIENT_CONFIG.solver != config.solver:
@@ -291,9 +290,7 @@ def main(argv=None):
         "max_difference_to_default_rel_to_max": _rel_to_max(g_short, g_rev)}
     jac_j = jax.jit(jax.jacfwd(cost_with(
         SolverConfig(n_phases=shift.max_phases, adjoint="forward"))))
-    t0 = time.perf_counter()
-    g_fwd = jax.block_until_ready(jac_j(x0))
-    first = time.perf_counter() - t0
+    g_fwd, first = _first_call(jac_j, x0)
     t_cost_jac, t_jac = _time_against(cost_j, jac_j, x0)
     res["gradient_forward_mode"] = {
         "time_s": t_jac, "compile_s": first - t_jac, "ratio_to_forward": t_jac / t_cost_jac,

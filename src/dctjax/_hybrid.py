@@ -192,10 +192,11 @@ class SolverConfig(eqx.Module):
     or a diffrax class name) with a PID step-size controller.
 
     The default is diffrax's Bosh3. `solver="UnrolledBosh3"` (`_solvers`) is the same method
-    with its stages unrolled: 1.15-1.55x faster forward and under vmap, but its gradients are
-    slower (`_solvers` docstring), so it is the Monte-Carlo choice, not the default. On this model the step is limited by the stability of the ~2 kHz
-    shaft modes, not by accuracy (the step count is the same at rtol 1e-6 and 1e-10), and near
-    that limit Tsit5 and Dopri5 are anti-dissipative on the imaginary axis: the nearly undamped
+    with its stages unrolled: 1.1-1.15x faster forward and faster under vmap, but its
+    gradients are slower (`_solvers` docstring), so it is the Monte-Carlo choice, not the
+    default. On this model the step is limited by the stability of the ~2 kHz shaft modes,
+    not by accuracy (the step count is the same at rtol 1e-6 and 1e-10), and near that limit
+    Tsit5 and Dopri5 are anti-dissipative on the imaginary axis: the nearly undamped
     free-wheel mode (K5, zeta ~ 3e-4) grew to 4.1 N m (Tsit5) and 1.7 N m (Dopri5) at rtol 1e-8,
     against 0.08 N m with Bosh3, which also took fewer, cheaper steps (10.4 k vs 15.4 k Tsit5
     and 14.5 k Dopri5 for the 1 s cruise; measured 2026-12-14).
