@@ -192,7 +192,7 @@ class SolverConfig(eqx.Module):
     or a diffrax class name) with a PID step-size controller.
 
     The default is diffrax's Bosh3. `solver="UnrolledBosh3"` (`_solvers`) is the same method
-    with its stages unrolled: 1.1-1.15x faster forward and faster under vmap, but its
+    with its stages unrolled: 1.05-1.15x faster forward and faster under vmap, but its
     gradients are slower (`_solvers` docstring), so it is the Monte-Carlo choice, not the
     default. On this model the step is limited by the stability of the ~2 kHz shaft modes,
     not by accuracy (the step count is the same at rtol 1e-6 and 1e-10), and near that limit
