@@ -141,7 +141,8 @@ def scipy_hybrid(params, scenario, rtol, atol, max_step=np.inf):
     integration time (s), which excludes compiling the jitted right-hand side, guard and
     transition (they are called once first).
     """
-    system = make_powertrain(params, scenario.schedule, scenario.chamfer_alignment)
+    system = make_powertrain(params, scenario.schedule, scenario.chamfer_alignment,
+                             scenario.engine_speed)
     net = system.network
     n_phases = scenario.max_phases
     memory = fresh_memory(3, net.size)

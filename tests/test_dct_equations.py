@@ -207,9 +207,22 @@ def _random_state(rng, q, locks):
     return theta, omega, torques
 
 
-def _reference(state, q, theta, omega, torques):
+def _reference(state, q, theta, omega, torques, beta=0.0):
+    """Accelerations and lock torques of the transcription; with `beta` > 0 (s), plus the
+    structural dampers beta K_i across K1-K7: by linearity, the transcription of the springs
+    K1-K7 alone (every other stiffness and damping zero, no torques) at angles beta * omega
+    gives their generalised forces, accelerations and lock torques."""
     a, lock = TRANSCRIPTIONS[state](q, _ns(theta), _ns(omega), torques)
-    return np.array([getattr(a, n) for n in NAMES]), np.array(lock, dtype=float)
+    acc, lock = np.array([getattr(a, n) for n in NAMES]), np.array(lock, dtype=float)
+    if beta:
+        shafts = dict(vars(q))
+        shafts.update({f"K{i}": 0.0 for i in range(8, 12)})
+        shafts.update({f"C{i}": 0.0 for i in range(1, 11)})
+        a2, lock2 = TRANSCRIPTIONS[state](SimpleNamespace(**shafts), _ns(beta * omega),
+                                          _ns(0.0 * omega), 0.0 * torques)
+        acc = acc + np.array([getattr(a2, n) for n in NAMES])
+        lock = lock + np.array(lock2, dtype=float)
+    return acc, lock
 
 
 def test_coordinates_and_paper_values():
@@ -221,12 +234,16 @@ def test_coordinates_and_paper_values():
         67.56, 870000.0, 0.049, 1.08, 3.14)
 
 
-@pytest.mark.parametrize("pset", ["paper", "scaled"])
+@pytest.mark.parametrize("pset", ["paper", "scaled", "structural"])
 @pytest.mark.parametrize("state", [1, 2, 3, 4])
 def test_accelerations_match_paper_equations(state, pset):
-    values = _param_sets()[pset]
+    """The paper's equations with Table 3 alone ('paper', 'scaled': shaft_damping_ratio 0) and
+    with the default structural damping across K1-K7 ('structural')."""
+    values = _param_sets()["scaled" if pset == "scaled" else "paper"]
     q = SimpleNamespace(**values)
-    params = dctjax.Driveline(**values)
+    ratio, f_ref = (0.02, 100.0) if pset == "structural" else (0.0, 100.0)
+    beta = 2 * ratio / (2 * np.pi * f_ref)   # stiffness-proportional, Driveline docstring
+    params = dctjax.Driveline(**values, shaft_damping_ratio=ratio, shaft_damping_frequency=f_ref)
     locks = LOCKS[state]
     rng = np.random.default_rng(1000 * state + (pset == "scaled"))
     jitted = jax.jit(dctjax.powertrain_accelerations)
@@ -234,7 +251,7 @@ def test_accelerations_match_paper_equations(state, pset):
         theta, omega, torques = _random_state(rng, q, locks)
         args = (jnp.asarray(theta), jnp.asarray(omega), jnp.asarray(torques), jnp.asarray(locks))
         acc, lock = (np.asarray(y) for y in dctjax.powertrain_accelerations(params, *args))
-        ref_acc, ref_lock = _reference(state, q, theta, omega, torques)
+        ref_acc, ref_lock = _reference(state, q, theta, omega, torques, beta)
         assert acc.shape == (14,) and lock.shape == (3,)
         np.testing.assert_allclose(acc, ref_acc, rtol=1e-9,
                                    atol=1e-9 * np.max(np.abs(ref_acc)))

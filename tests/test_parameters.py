@@ -50,8 +50,8 @@ def test_bad_vehicle_engine_clutch_schedule():
         WetClutch(mu_static=0.1)
     with pytest.raises(ValueError, match="ShiftSchedule.cl2_inertia_pressure"):
         ShiftSchedule(cl2_inertia_pressure=12.0)
-    with pytest.raises(ValueError, match="ShiftSchedule.cl1_slip_pressure"):
-        ShiftSchedule(cl1_slip_pressure=-1.0)
+    with pytest.raises(ValueError, match="ShiftSchedule.cl1_slip_margin"):
+        ShiftSchedule(cl1_slip_margin=0.9)
     with pytest.raises(ValueError, match="ShiftSchedule.torque_duration"):
         ShiftSchedule(torque_duration=0.0)
     with pytest.raises(ValueError, match="out of order"):

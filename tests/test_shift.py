@@ -63,7 +63,7 @@ class _PressureDip(DctPowertrain):
 
 
 def test_stick_slip_breakaway_and_relock_exact(params):
-    base = make_powertrain(params, dctjax._control.cruise_schedule(0.2))
+    base = make_powertrain(params, dctjax._control.cruise_schedule(0.2), 0.0, 300.0)
     system = _PressureDip(base.network, base.params, base.schedule)
     memory = fresh_memory(3, 14)
     y0, mode0 = initial_state(system, 1, 300.0, 0.0, memory)

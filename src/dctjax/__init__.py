@@ -44,8 +44,11 @@ from ._network import constrained_accelerations as constrained_accelerations
 from ._network import lock_velocity_reset as lock_velocity_reset
 from ._network import network_accelerations as network_accelerations
 from ._parameter import parameter_table as parameter_table  # noqa: E402
+from ._params import PARAMETER_SETS as PARAMETER_SETS
 from ._params import Params as Params  # noqa: E402
+from ._params import paper_exact_parameters as paper_exact_parameters
 from ._params import paper_parameters as paper_parameters
+from ._params import parameter_set as parameter_set
 from ._reproduce import reproduce as reproduce  # noqa: E402
 from ._simulate import SCENARIOS as SCENARIOS  # noqa: E402
 from ._simulate import STUDIES as STUDIES

@@ -70,6 +70,16 @@ def static_torque(c: WetClutch, pressure) -> Scalar:
     return c.n_surfaces * c.mu_static * mean_radius(c) * clamp_force(c, pressure)
 
 
+def pressure_for_static_torque(c: WetClutch, torque) -> Scalar:
+    """Pressure (bar) at which the static capacity is `torque` (N m): the inverse of
+    `static_torque`, smoothed onset included (torque > 0)."""
+    force = torque / (c.n_surfaces * c.mu_static * mean_radius(c))
+    s = c.contact_smoothing
+    # softplus^-1(u) = log(expm1(u)), written stably for large u.
+    u = force / (c.piston_area * BAR * s)
+    return kiss_pressure(c) + s * (u + jnp.log(-jnp.expm1(-u)))
+
+
 def pressure_rate(c: WetClutch, pressure, command) -> Scalar:
     """d(pressure)/dt (bar/s) of the first-order actuation lag."""
     return (jnp.clip(command, 0.0, None) - pressure) / c.pressure_lag

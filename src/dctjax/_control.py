@@ -36,7 +36,13 @@ class ShiftSchedule(Parameters):
     t_sync: Scalar = parameter(0.70, "s", _P4 + " (S2 solenoid opens; paper; Fig. 10 case 0.90)", NONNEGATIVE)
     t_prep: Scalar = parameter(0.95, "s", _P4 + " (start of shift preparation)", NONNEGATIVE)
     prep_duration: Scalar = parameter(0.05, "s", _P4 + " (CL1 ramp to the slip point)")
-    cl1_slip_pressure: Scalar = parameter(2.6, "bar", _P4 + " (T_S,CL1 ~ 1.15 T_E; low)", NONNEGATIVE)
+    cl1_slip_margin: Scalar = parameter(
+        1.2, "-", "estimate: CL1's static capacity in the shift preparation as a multiple of the "
+        "engine torque at the start (the torque CL1 transmits in steady drive), the paper's "
+        "'reduced to the point of slip'. 1.2 is the lowest round value whose dynamic capacity "
+        "(mu_D/mu_S = 0.857 of it, 1.03x) stays above the engine torque, so a CL1 that slips can "
+        "re-stick. parameters.md s.4's fixed 2.6 bar gave 1.14x static but 0.98x dynamic",
+        (1.0, 10.0, False))
     cl1_release_pressure: Scalar = parameter(
         1.17, "bar", "estimate: CL1 ramps to its kiss point (zero torque) over the torque phase, "
         "then exhausts. parameters.md s.4 ramps to 0 bar, which with the s.3 clutch values "
@@ -68,7 +74,7 @@ class ShiftSchedule(Parameters):
         if isinstance(self.t_prep, jax.core.Tracer):
             return
         pmax = float(self.max_pressure)
-        for name in ("cl1_slip_pressure", "cl1_release_pressure", "fill_pulse_pressure", "cl2_kiss_pressure",
+        for name in ("cl1_release_pressure", "fill_pulse_pressure", "cl2_kiss_pressure",
                      "cl2_torque_pressure", "cl2_inertia_pressure"):
             check_value(f"ShiftSchedule.{name}", getattr(self, name), (0.0, pmax, True), ())
         order = [("t_prep + prep_duration", self.t_prep + self.prep_duration, "t_torque"),
@@ -97,11 +103,15 @@ def _ramp(t, start, duration):
     return s**3 * (10.0 + s * (6.0 * s - 15.0))
 
 
-def clutch1_command(s: ShiftSchedule, t) -> Scalar:
-    """CL1 pressure command (bar): closed, ramp to the slip point, ramp out in the torque phase."""
+def clutch1_command(s: ShiftSchedule, t, slip_pressure) -> Scalar:
+    """CL1 pressure command (bar): closed, ramp to the slip point, ramp out in the torque phase.
+
+    `slip_pressure` (bar) is the preparation level, the pressure at which CL1's static capacity
+    is `cl1_slip_margin` times the engine torque (`_powertrain.preparation_pressure`).
+    """
     return (s.max_pressure
-            + (s.cl1_slip_pressure - s.max_pressure) * _ramp(t, s.t_prep, s.prep_duration)
-            + (s.cl1_release_pressure - s.cl1_slip_pressure)
+            + (slip_pressure - s.max_pressure) * _ramp(t, s.t_prep, s.prep_duration)
+            + (s.cl1_release_pressure - slip_pressure)
             * _ramp(t, s.t_torque, s.torque_duration)
             - s.cl1_release_pressure * _ramp(t, s.t_inertia, s.edge))
 

@@ -24,6 +24,9 @@ network is one energy-consistent system in every state:
   the lumped inertia I10B + gamma3^2 I10A + gamma4^2 I10C as printed.
 - C8 of Table 3 appears in none of eqs 1-20 and is not used.
 
+Added to Table 3: structural dampers `CK1`-`CK7` in parallel with the springs K1-K7
+(`Driveline.shaft_damping_ratio`; zero in `paper_exact`).
+
 Torque senses: T_E drives theta1; T_C1 is transmitted from the drum theta3 to the CL1 plates theta4,
 T_C2 from theta3 to the CL2 plates theta7, T_S2 from gear 2 to the S2 hub theta9 (eqs 6-7);
 T_V (eq 21) is split as T_V/2 on each tyre-and-half-vehicle inertia (eqs 11, 13).
@@ -34,7 +37,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from ._custom_types import Array, Float
-from ._driveline import Driveline
+from ._driveline import STRUCTURALLY_DAMPED, Driveline
 from ._network import Network, NetworkBuilder, network_accelerations
 
 COORDINATES: tuple[str, ...] = (
@@ -112,6 +115,11 @@ def dct_network(d: Driveline) -> Network:
     b.damper("C7", d.C7, {"theta10B": 1.0, "theta11": -1.0})          # eqs 8-9
     b.damper("C9", d.C9, {"theta12": 1.0, "theta13": -1.0})           # eqs 10-11
     b.damper("C10", d.C10, {"theta14": 1.0, "theta15": -1.0})         # eqs 12-13
+    # Structural damping across the shafts (`Driveline`, parameters.md s.8): a damper beta K_i
+    # with the weights of each spring K1-K7; zero dampers when shaft_damping_ratio = 0.
+    beta = d.shaft_damping_beta
+    for spring in STRUCTURALLY_DAMPED:
+        b.parallel_damper(f"C{spring}", beta * getattr(d, spring), spring)
     b.source("T_E", {"theta1": 1.0})                                   # eq 1
     b.source("T_V", {"theta13": -0.5, "theta15": -0.5})                # eqs 11, 13
     b.source("T_I", {"theta8A": 1.0 / g2, "theta9": -1.0})             # eq 29, chamfer drive on S2

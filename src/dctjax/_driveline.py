@@ -1,6 +1,9 @@
-"""Driveline parameters: the inertias, stiffnesses and dampings of Table 3, the ratios of Table 2."""
+"""Driveline parameters: the inertias, stiffnesses and dampings of Table 3, the ratios of Table 2,
+and the structural damping of the engine-side and gearbox shafts that Table 3 leaves out."""
 
 from __future__ import annotations
+
+import math
 
 from ._custom_types import Scalar
 from ._parameter import NONNEGATIVE, Parameters, parameter
@@ -12,6 +15,17 @@ class Driveline(Parameters):
     Inertias in kg m^2, stiffnesses in N m/rad, dampings in N m s/rad, ratios dimensionless.
     Every field is a float64 scalar JAX array, so any of them can be differentiated or batched.
     Built with the paper's values by default; e.g. `Driveline(K9=25e3)` changes one of them.
+
+    **Structural damping** (a modelling decision, parameters.md section 8): Table 3 damps
+    nothing across the shafts of the engine side and the gearbox, so their modes (87 Hz to
+    2 kHz) ring almost undamped (zeta 1e-4 to 5e-3) and set off clutch stick-slip that the paper
+    does not show. Every spring K1-K7 gets a damper `beta K_i` in parallel (stiffness
+    proportional, `beta = 2 shaft_damping_ratio / (2 pi shaft_damping_frequency)`), so that a
+    mode of frequency f above the reference, with its strain energy in these shafts, has a
+    damping ratio of at least `shaft_damping_ratio * f / shaft_damping_frequency`. The
+    half-shafts and tyres (K8-K11), which carry the 2-7 Hz shuffle, keep Table 3's values.
+    `shaft_damping_ratio = 0` is Table 3 alone (`paper_exact`).
+
     Raises `ValueError` naming the field for inertia, stiffness or ratio <= 0, negative damping,
     NaN/inf or a non-scalar value.
     """
@@ -59,7 +73,25 @@ class Driveline(Parameters):
     C9: Scalar = parameter(40.0, "N m s/rad", "paper Table 3", NONNEGATIVE, doc="wheel hub 1 - tyre/half vehicle 1 (eqs 10-11)")
     C10: Scalar = parameter(40.0, "N m s/rad", "paper Table 3", NONNEGATIVE, doc="wheel hub 2 - tyre/half vehicle 2 (eqs 12-13)")
 
+    shaft_damping_ratio: Scalar = parameter(
+        0.02, "-", "parameters.md s.8 (estimate: damping ratio of geared shafts, 1-5 % usual in "
+        "driveline models; the low end) at shaft_damping_frequency", (0.0, 1.0, True),
+        doc="structural damping of K1-K7, stiffness proportional")
+    shaft_damping_frequency: Scalar = parameter(
+        100.0, "Hz", "estimate: the top of the paper's band of interest (3-100 Hz), so every "
+        "mode above it gets at least shaft_damping_ratio", doc="reference frequency of the "
+        "structural damping")
+
     gamma1: Scalar = parameter(1.45, "-", "paper Table 2", doc="third gear")
     gamma2: Scalar = parameter(1.08, "-", "paper Table 2", doc="fourth gear")
     gamma3: Scalar = parameter(3.14, "-", "paper Table 2", doc="final drive 1")
     gamma4: Scalar = parameter(3.14, "-", "paper Table 2", doc="final drive 2")
+
+    @property
+    def shaft_damping_beta(self) -> Scalar:
+        """s: stiffness-proportional factor of the structural dampers, `C_Ki = beta K_i`."""
+        return 2.0 * self.shaft_damping_ratio / (2.0 * math.pi * self.shaft_damping_frequency)
+
+
+STRUCTURALLY_DAMPED: tuple[str, ...] = ("K1", "K2", "K3", "K4", "K5", "K6", "K7")
+"""Springs that carry a structural damper `beta K_i` in parallel (`Driveline`)."""

@@ -7,6 +7,8 @@ delivers to the differential: `K7 (theta10B - theta11) + C7 (omega10B - omega11)
 
 from __future__ import annotations
 
+import enum
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,7 +16,7 @@ import numpy as np
 from . import _synchroniser as sy
 from ._hybrid import EVENT_BREAK, EVENT_LOCK, EVENT_SYSTEM, NEVER
 from ._modes import shuffle_frequency
-from ._powertrain import BACK, CL1, CL2, CONTACT_FLANK, CONTACT_SLIP, IMPULSE
+from ._powertrain import BACK, CL1, CL2, CONTACT_FLANK, CONTACT_SLIP, IMPULSE, INTERLOCK_SLIP
 
 
 def vehicle_acceleration(result, params):
@@ -102,27 +104,56 @@ def _window(ts, start, end):
 
 
 REFERENCE_WINDOW = 0.2
-"""s: the pre-shift torque level is averaged over this long, more than one 3rd-gear shuffle
-period (0.16 s), so that a shuffle left ringing by the synchroniser averages out."""
+"""s: the torque level before a shift is the mean output torque over this long, more than one
+3rd-gear shuffle period (0.16 s), ending where the first synchroniser or clutch command starts
+(`reference_window`)."""
 
 
-def torque_hole(result, params, schedule, reference_window=REFERENCE_WINDOW):
-    """Depth (N m) and area (N m s) of the output torque below its pre-shift level.
+def reference_window(schedule) -> tuple:
+    """(start, end) s of the steady window that sets the torque level of the torque-hole
+    metrics: the `REFERENCE_WINDOW` s before the first synchroniser or clutch activity (the
+    solenoid command `t_sync`, the shift preparation `t_prep`, the CL2 fill `t_fill`), clipped
+    at t = 0. A level taken later would contain the synchroniser's own engagement transient
+    (in the baseline, a torque bump of ~11 N m at 0.75-0.95 s). Concrete floats: the window
+    is not differentiated."""
+    end = min(float(schedule.t_sync), float(schedule.t_prep), float(schedule.t_fill))
+    return max(0.0, end - REFERENCE_WINDOW), end
 
-    The level is the mean over `reference_window` s before the shift preparation starts (the
-    torque the driver had before the shift began); the hole is measured from the shift
-    preparation to CL2 lock-up, so that a dip from CL1 stick-slip in the preparation (the
-    paper's Figure 10) counts too.
-    """
-    ts = result.ts
-    dt = ts[1] - ts[0]
-    tq = output_torque(result, params)
-    _, _, t_lock = shift_times(result, schedule)
-    ref = _window(ts, schedule.t_prep - reference_window, schedule.t_prep)
-    level = jnp.sum(ref * tq) / jnp.sum(ref)
-    w = _window(ts, schedule.t_prep, t_lock)
-    drop = jnp.maximum(level - tq, 0.0) * w
+
+def torque_level(result, params, window):
+    """Mean output torque (N m) over `window` = (start, end) s."""
+    ref = _window(result.ts, *window)
+    return jnp.sum(ref * output_torque(result, params)) / jnp.sum(ref)
+
+
+def _hole(result, params, level, start, end):
+    dt = result.ts[1] - result.ts[0]
+    drop = jnp.maximum(level - output_torque(result, params), 0.0) * _window(result.ts, start, end)
     return jnp.max(drop), jnp.sum(drop) * dt
+
+
+def torque_hole(result, params, schedule):
+    """Depth (N m) and area (N m s) of the output torque below its pre-shift level, from the
+    shift preparation to CL2 lock-up (the preparation dip and the torque-phase hole together,
+    `torque_hole_parts`). The level is the mean over `reference_window(schedule)`."""
+    _, _, t_lock = shift_times(result, schedule)
+    level = torque_level(result, params, reference_window(schedule))
+    return _hole(result, params, level, schedule.t_prep, t_lock)
+
+
+def torque_hole_parts(result, params, schedule) -> dict:
+    """The hole split where the paper splits it, each as (depth N m, area N m s):
+
+    - `"preparation"`: the dip in the shift preparation, [t_prep, t_torque] (CL1 at its slip
+      point; the CL1 stick-slip of the paper's Figure 10 shows here);
+    - `"shift"`: the paper's "torque hole at the beginning of shifting", from the torque
+      phase start to CL2 lock-up (in an upshift the output torque is below the level in the
+      torque phase and the start of the inertia phase only).
+    """
+    t_torque, _, t_lock = shift_times(result, schedule)
+    level = torque_level(result, params, reference_window(schedule))
+    return {"preparation": _hole(result, params, level, schedule.t_prep, t_torque),
+            "shift": _hole(result, params, level, t_torque, t_lock)}
 
 
 HOLE_SMOOTHING = 0.1
@@ -132,23 +163,25 @@ the cost (measured on the clutch shift: finite differences of t_fill at h = 1e-4
 2e-3); smoothed, the area is larger by 0.005 N m s of 34.5 (1e-4)."""
 
 
-def shift_cost(result, params, window, reference_window=0.05, hole_smoothing=HOLE_SMOOTHING):
+def shift_cost(result, params, window, reference=None, hole_smoothing=HOLE_SMOOTHING):
     """RMS vehicle jerk (m/s^3) plus torque-hole area (N m s) over a fixed `window` (s, s).
 
     `window` is constants, not differentiated: a window that moved with the parameters (say
     from the torque-phase start to the lock-up event) would make the cost jump each time a
     grid point entered or left it. The torque level is the mean output torque over
-    `reference_window` s before the window; the area integrates
+    `reference` = (start, end) s, by default the `REFERENCE_WINDOW` before the window
+    (clipped at 0); the studies use `reference_window(schedule)`; the area integrates
     `hole_smoothing * softplus((level - torque) / hole_smoothing)` (N m), a smooth max(., 0).
     A smooth scalar to minimise with respect to the schedule.
     """
     start, end = window
+    if reference is None:
+        reference = (max(0.0, start - REFERENCE_WINDOW), start)
     ts = result.ts
     dt = ts[1] - ts[0]
     w = _window(ts, start, end)
-    ref = _window(ts, start - reference_window, start)
     tq = output_torque(result, params)
-    level = jnp.sum(ref * tq) / jnp.sum(ref)
+    level = torque_level(result, params, reference)
     below = hole_smoothing * jax.nn.softplus((level - tq) / hole_smoothing)
     area = jnp.sum(below * w) * dt
     rms = jnp.sqrt(jnp.sum(w * vehicle_jerk(result, params) ** 2) / jnp.sum(w))
@@ -198,6 +231,8 @@ def scenario_metrics(result, params, scenario) -> dict:
     s = scenario.schedule
     t_torque, t_break, t_lock = (float(x) for x in shift_times(result, s))
     depth, area = (float(x) for x in torque_hole(result, params, s))
+    parts = {k: tuple(float(x) for x in v)
+             for k, v in torque_hole_parts(result, params, s).items()}
     jerk = np.asarray(vehicle_jerk(result, params))
     acc = np.asarray(vehicle_acceleration(result, params))
     w = (ts >= t_torque) & (ts <= min(t_lock + 0.2, ts[last]))
@@ -211,8 +246,13 @@ def scenario_metrics(result, params, scenario) -> dict:
         "inertia_phase_s": t_lock - t_break if locked and t_break < NEVER else float("nan"),
         "shift_duration_s": t_lock - float(s.t_prep) if locked else float("nan"),
         "cl2_lock_s": t_lock if locked else float("nan"),
+        "torque_level_Nm": float(torque_level(result, params, reference_window(s))),
         "torque_hole_Nm": depth,
         "torque_hole_area_Nms": area,
+        "preparation_dip_Nm": parts["preparation"][0],
+        "preparation_dip_area_Nms": parts["preparation"][1],
+        "shift_hole_Nm": parts["shift"][0],
+        "shift_hole_area_Nms": parts["shift"][1],
         "peak_jerk_mps3": float(np.max(np.abs(jerk[w]))) if w.any() else float("nan"),
         "rms_jerk_mps3": float(np.sqrt(np.mean(jerk[w] ** 2))) if w.any() else float("nan"),
         "vdv": float((np.sum(acc[w] ** 4) * dt) ** 0.25) if w.any() else float("nan"),
@@ -220,12 +260,14 @@ def scenario_metrics(result, params, scenario) -> dict:
         "clutch2_energy_J": float(work["dissipated_CL2"]),
         "post_shift_frequency_hz": freq,
         "post_shift_amplitude_radps": amp,
-        "shift_cost": float(shift_cost(result, params, cost_window(scenario))),
+        "shift_cost": float(shift_cost(result, params, cost_window(scenario),
+                                       reference_window(s))),
     })
     t_cl1_early = float(event_time(result, CL1, EVENT_BREAK, after=s.t_prep))
     m["cl1_stick_slip_s"] = t_cl1_early if t_cl1_early < t_break else float("nan")
     if scenario.state == 1:
         m.update(synchroniser_metrics(result, scenario))
+        m["post_sync_vibration_rms_Nm"] = post_sync_vibration(result, params, scenario)
     if locked:
         sel = (ts >= t_lock + 0.1) & (ts <= t_lock + 0.1 + period)
         eng = float(np.mean(np.asarray(result.omega[sel, 0])))
@@ -252,17 +294,12 @@ def synchroniser_metrics(result, scenario) -> dict:
     chamfer = t[sy.INDEXING] < NEVER
     stages = np.asarray(result.hybrid.stages)
     final_stage = int(stages[last])
-    if locked and t[sy.RING_UNBLOCK] >= NEVER:
-        outcome = "premature unblocking and clash"
-    elif locked:
-        outcome = "engaged"
-    elif final_stage == sy.SPEED_SYNC:
-        outcome = "block-out (cone cannot synchronise)"
-    else:
-        outcome = f"not engaged (in {sy.STAGE_NAMES[final_stage]} at the end)"
+    interlock = float(acts[INTERLOCK_SLIP]) if locked else nan
+    outcome = engagement_outcome(locked, t[sy.RING_UNBLOCK] < NEVER, final_stage, interlock)
     flank = float(acts[CONTACT_FLANK])
     return {
-        "sync_outcome": outcome,
+        "sync_outcome": outcome.value,
+        "sync_outcome_reason": outcome.message,
         "first_free_fly_s": span(t_sync, t[sy.SPEED_SYNC]),
         "speed_sync_s": span(t[sy.SPEED_SYNC], t[sy.RING_UNBLOCK]),
         "ring_unblock_s": span(t[sy.RING_UNBLOCK], t[sy.SECOND_FREE_FLY]),
@@ -274,4 +311,67 @@ def synchroniser_metrics(result, scenario) -> dict:
         "sleeve_max_backtravel_mm": float(acts[BACK]) * 1e3,
         "contact_flank": {1.0: "positive", -1.0: "negative"}.get(flank, "none (tooth gap)"),
         "indexing_relative_speed_radps": float(acts[CONTACT_SLIP]) if (locked or chamfer) else nan,
+        "interlock_relative_speed_radps": interlock,
     }
+
+
+PARTIAL_CLASH_SPEED = 0.1
+"""rad/s: relative speed of gear and hub at dog-tooth interlock above which an engagement is a
+partial clash (estimate: about 1 rpm, the slip below which the dog teeth are taken as
+synchronised; with the ~5.5e-3 kg m^2 reduced inertia of the gear-2 line, the interlock
+impulse below it is under 6e-4 N m s, against the 0.015 N m s of the baseline)."""
+
+
+class EngagementOutcome(enum.Enum):
+    """How a synchroniser engagement ended, in the paper's and Socin and Walters' terms."""
+
+    CLEAN = "clean"
+    PARTIAL_CLASH = "partial clash"
+    CLASH = "clash"
+    BLOCK_OUT = "block-out"
+    NOT_ENGAGED = "not engaged"
+
+    @property
+    def message(self) -> str:
+        return _OUTCOME_MESSAGES[self]
+
+
+_OUTCOME_MESSAGES = {
+    EngagementOutcome.CLEAN: "the dog teeth interlocked with a relative speed within "
+    f"{PARTIAL_CLASH_SPEED} rad/s",
+    EngagementOutcome.PARTIAL_CLASH: "the dog teeth interlocked with a relative speed above "
+    f"{PARTIAL_CLASH_SPEED} rad/s: an impulse at the completion of indexing (paper, Fig 6b)",
+    EngagementOutcome.CLASH: "the ring unblocked prematurely (its chamfer torque beats the cone "
+    "torque) and the sleeve met the dog teeth unsynchronised",
+    EngagementOutcome.BLOCK_OUT: "the cone could not synchronise: the run ended in speed "
+    "synchronisation",
+    EngagementOutcome.NOT_ENGAGED: "the synchroniser had not locked by the end of the run",
+}
+
+
+def engagement_outcome(locked: bool, unblocked: bool, final_stage: int,
+                       interlock_speed: float) -> EngagementOutcome:
+    """Classify an engagement: `locked` (S2 reached stage 5), `unblocked` (it went through ring
+    unblocking), the stage at the end and the relative speed (rad/s) at interlock."""
+    if locked and not unblocked:
+        return EngagementOutcome.CLASH
+    if locked:
+        return (EngagementOutcome.PARTIAL_CLASH if abs(interlock_speed) > PARTIAL_CLASH_SPEED
+                else EngagementOutcome.CLEAN)
+    if final_stage == sy.SPEED_SYNC:
+        return EngagementOutcome.BLOCK_OUT
+    return EngagementOutcome.NOT_ENGAGED
+
+
+def post_sync_vibration(result, params, scenario) -> float:
+    """RMS (N m) of the output torque about its linear trend from the S2 lock to the shift
+    preparation: the vibration the synchroniser engagement leaves in the powertrain (numpy;
+    NaN if S2 did not lock before the preparation)."""
+    t_lock = float(stage_time(result, sy.LOCKED, after=float(scenario.schedule.t_sync)))
+    ts = np.asarray(result.ts)
+    tq = np.asarray(output_torque(result, params))
+    sel = (ts >= t_lock) & (ts <= float(scenario.schedule.t_prep)) & np.isfinite(tq)
+    if sel.sum() < 10:
+        return float("nan")
+    x = tq[sel] - np.polyval(np.polyfit(ts[sel], tq[sel], 1), ts[sel])
+    return float(np.sqrt(np.mean(x**2)))

@@ -92,6 +92,14 @@ class NetworkBuilder:
         self._dampers.append((name, damping, self._row(weights)))
         return self
 
+    def parallel_damper(self, name: str, damping, spring: str) -> NetworkBuilder:
+        """A damper across the spring named `spring` (same weights): structural damping."""
+        rows = {s[0]: s[2] for s in self._springs}
+        if spring not in rows:
+            raise ValueError(f"unknown spring {spring!r}; have {sorted(rows)}")
+        self._dampers.append((name, damping, rows[spring]))
+        return self
+
     def source(self, name: str, weights: dict[str, object]) -> NetworkBuilder:
         self._sources.append((name, self._row(weights)))
         return self

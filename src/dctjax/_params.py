@@ -29,5 +29,23 @@ class Params(eqx.Module):
 
 
 def paper_parameters() -> Params:
-    """The paper's parameter set (Tables 1-3) completed with parameters.md where it is silent."""
+    """The default parameter set: the paper's Tables 1-3, completed with parameters.md where it
+    is silent, and the structural shaft damping of `Driveline` (parameters.md section 8)."""
     return Params()
+
+
+def paper_exact_parameters() -> Params:
+    """Table 3 alone: as `paper_parameters` without the structural shaft damping."""
+    return Params(driveline=Driveline(shaft_damping_ratio=0.0))
+
+
+PARAMETER_SETS = {"default": paper_parameters, "paper-exact": paper_exact_parameters}
+"""Named parameter sets (`dctjax ... --params NAME`, TOML `parameter_set = "NAME"`)."""
+
+
+def parameter_set(name: str) -> Params:
+    """The parameter set called `name` (`PARAMETER_SETS`); "paper_exact" is accepted too."""
+    key = name.replace("_", "-")
+    if key not in PARAMETER_SETS:
+        raise ValueError(f"parameter set: allowed names {sorted(PARAMETER_SETS)}, got {name!r}")
+    return PARAMETER_SETS[key]()

@@ -77,6 +77,7 @@ def plot_common(out: str, cols: dict[str, np.ndarray], params, marks=()) -> list
 def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[str]:
     plt = _pyplot()
     from ._control import clutch1_command, clutch2_command, throttle_command
+    from ._powertrain import preparation_pressure
 
     t = cols["time"]
     s = scenario.schedule
@@ -94,7 +95,8 @@ def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[st
                         va="top", ha="right", fontsize=7)
 
     # One vectorised evaluation of the commands instead of an eager call per sample.
-    commands = jax.jit(jax.vmap(lambda x: (clutch1_command(s, x),
+    p_slip = preparation_pressure(params, s, scenario.engine_speed)
+    commands = jax.jit(jax.vmap(lambda x: (clutch1_command(s, x, p_slip),
                                            clutch2_command(s, x, t_lock_j),
                                            throttle_command(s, x, t_lock_j))))
     cmd1, cmd2, cmd_th = (np.asarray(c) for c in commands(t))

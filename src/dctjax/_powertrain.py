@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _synchroniser as sy
-from ._clutch import dynamic_torque, pressure_rate, static_torque
+from ._clutch import dynamic_torque, pressure_for_static_torque, pressure_rate, static_torque
 from ._control import (
     ShiftSchedule,
     clutch1_command,
@@ -26,7 +26,7 @@ from ._vehicle import road_load
 ACTUATORS: tuple[str, ...] = (
     "p_CL1", "p_CL2", "throttle", "sleeve_x", "sleeve_v", "valve",
     "psi_unblock", "flank", "sync_lock_impulse", "sleeve_backtravel", "sync_direction",
-    "contact_flank", "contact_slip")
+    "contact_flank", "contact_slip", "interlock_slip")
 """Actuator states: clutch pressures (bar) after the actuation lag, throttle (fraction); the S2
 sleeve position (m) and speed (m/s), solenoid opening (-, the fraction of supply pressure it
 delivers; the chamber pressures follow from it and the sleeve speed,
@@ -35,9 +35,11 @@ set at stage events: the relative gear-hub angle psi at the end of ring unblocki
 contact flank lambda (+-1), the S2 lock impulse (N m s), the sleeve's backward travel while
 indexing (m, accumulated), the cone slip direction during speed synchronisation (+-1), and at
 the first dog-chamfer contact the flank in the paper's sense (+1 when the chamfer torque acts
-with the relative speed, -1 against it; 0 before contact) and the relative speed psi' (rad/s)."""
+with the relative speed, -1 against it; 0 before contact) and the relative speed psi' (rad/s);
+at the dog-tooth interlock (the S2 lock) the relative speed psi' (rad/s) just before the
+lock impact. psi' = theta8A'/gamma2 - theta9' is gear 2 minus the hub (the S2 slip)."""
 (P1, P2, THR, X, V, VALVE, PSI0, FLANK, IMPULSE, BACK, SYNC_DIR, CONTACT_FLANK,
- CONTACT_SLIP) = range(len(ACTUATORS))
+ CONTACT_SLIP, INTERLOCK_SLIP) = range(len(ACTUATORS))
 
 DOG_CAPACITY = 1.0e9
 """N m: static capacity of an engaged dog clutch (S2 locked): it does not break away."""
@@ -71,6 +73,8 @@ class DctPowertrain(AbstractSystem):
     params: Params
     schedule: ShiftSchedule
     chamfer_alignment: jax.Array = 0.0  # rad, see `_synchroniser` (Alignment)
+    # bar: CL1's shift-preparation level, set by `make_powertrain` (`preparation_pressure`).
+    cl1_slip_pressure: jax.Array = jnp.nan
 
     def source_torques(self, t, y: State, mode: Mode, memory: Memory):
         omega = y.omega
@@ -220,7 +224,7 @@ class DctPowertrain(AbstractSystem):
         d2 = mode.directions.at[S2]
         sync_dir = jnp.where(slip >= 0, 1.0, -1.0)
         locked = case(sy.LOCKED, locks=lock_set, omega=omega_locked,
-                      held={IMPULSE: impulse[S2], V: x_dot,
+                      held={IMPULSE: impulse[S2], V: x_dot, INTERLOCK_SLIP: slip,
                             CONTACT_SLIP: first(slip, CONTACT_SLIP)})
         cases = [
             # 0 -> 1 (sleeve stops on the ring), or straight to 3 when the ring cannot block.
@@ -258,7 +262,7 @@ class DctPowertrain(AbstractSystem):
     def commands(self, t, memory: Memory):
         """(p_CL1, p_CL2, throttle, S2 solenoid) commands at time t, given the event memory."""
         t_lock = memory.lock_time[CL2]
-        return jnp.stack([clutch1_command(self.schedule, t),
+        return jnp.stack([clutch1_command(self.schedule, t, self.cl1_slip_pressure),
                           clutch2_command(self.schedule, t, t_lock),
                           throttle_command(self.schedule, t, t_lock),
                           synchroniser_command(self.schedule, t)])
@@ -281,14 +285,24 @@ class DctPowertrain(AbstractSystem):
                           pressure_rate(self.params.clutch2, a[P2], cmd[1]),
                           (cmd[2] - a[THR]) / self.schedule.throttle_lag,
                           x_dot, v_dot, (cmd[3] - a[VALVE]) / s.solenoid_time,
-                          zero, zero, zero, back, zero, zero, zero])
+                          zero, zero, zero, back, zero, zero, zero, zero])
 
 
-def make_powertrain(params: Params, schedule: ShiftSchedule,
-                    chamfer_alignment=0.0) -> DctPowertrain:
-    """The powertrain system; `chamfer_alignment` (rad) as `Scenario.chamfer_alignment`."""
+def preparation_pressure(params: Params, schedule: ShiftSchedule, engine_speed) -> jax.Array:
+    """CL1 pressure (bar) of the shift preparation: static capacity `cl1_slip_margin` times
+    the engine torque at `engine_speed` (rad/s) and the schedule's throttle, the torque CL1
+    transmits in steady drive."""
+    torque = engine_torque(params.engine, engine_speed, schedule.throttle)
+    return pressure_for_static_torque(params.clutch1, schedule.cl1_slip_margin * torque)
+
+
+def make_powertrain(params: Params, schedule: ShiftSchedule, chamfer_alignment,
+                    engine_speed) -> DctPowertrain:
+    """The powertrain system; `chamfer_alignment` (rad) as `Scenario.chamfer_alignment`,
+    `engine_speed` (rad/s) the initial engine speed, which sets CL1's preparation level."""
     return DctPowertrain(dct_network(params.driveline), params, schedule,
-                         jnp.asarray(chamfer_alignment, jnp.float64))
+                         jnp.asarray(chamfer_alignment, jnp.float64),
+                         preparation_pressure(params, schedule, engine_speed))
 
 
 def initial_state(system: DctPowertrain, state: int, engine_speed, t0, memory: Memory):

@@ -9,11 +9,11 @@ import os
 import numpy as np
 
 from . import _synchroniser as sy
-from ._dct import COORDINATES, LOCKS
+from ._dct import COORDINATES, LOCKS, dct_network
 from ._hybrid import EVENT_KINDS, EVENT_SYSTEM, STATUS_OK, STATUS_OUT_OF_PHASES
 from ._network import Network
 from ._plots import plot_common, plot_shift, plot_synchroniser
-from ._powertrain import ACTUATORS, make_powertrain
+from ._powertrain import ACTUATORS
 
 
 def _np(x):
@@ -27,7 +27,7 @@ def spring_torques(net: Network, theta) -> np.ndarray:
 
 def signals(result, params, scenario) -> dict[str, np.ndarray]:
     """All signals of a result as named columns (units: rad, rad/s, N m, bar, -, J)."""
-    net = make_powertrain(params, scenario.schedule).network
+    net = dct_network(params.driveline)
     cols: dict[str, np.ndarray] = {"time": _np(result.ts)}
     for i, name in enumerate(COORDINATES):
         cols[name] = _np(result.theta[:, i])

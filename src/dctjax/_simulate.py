@@ -173,7 +173,8 @@ def output_grid(scenario: Scenario) -> np.ndarray:
 
 @eqx.filter_jit
 def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Result:
-    system = make_powertrain(params, scenario.schedule, scenario.chamfer_alignment)
+    system = make_powertrain(params, scenario.schedule, scenario.chamfer_alignment,
+                             scenario.engine_speed)
     net = system.network
     nc = len(net.coupling_names)
     t0 = jnp.asarray(0.0)
