@@ -17,7 +17,7 @@ def _print_summary(metrics: dict) -> None:
 
 def _run(args) -> int:
     from ._overrides import load_toml, parse_assignment, with_overrides
-    from ._params import Params
+    from ._params import parameter_set
     from ._report import run_and_write
     from ._simulate import SCENARIOS
 
@@ -27,12 +27,21 @@ def _run(args) -> int:
         return 2
     overrides = {}
     try:
+        set_name = args.params
         if args.config:
             overrides.update(load_toml(args.config))
+            # A TOML file may name its parameter set; --params on the command line wins.
+            from_file = overrides.pop("parameter_set", None)
+            if set_name is None and from_file is not None:
+                if not isinstance(from_file, str):
+                    raise ValueError(f"{args.config}: parameter_set must be a string, got "
+                                     f"{from_file!r}")
+                set_name = from_file
         for item in args.set or []:
             name, value = parse_assignment(item)
             overrides[name] = value
-        params, scenario = with_overrides(Params(), SCENARIOS[args.scenario](), overrides)
+        base = parameter_set(set_name or "default")
+        params, scenario = with_overrides(base, SCENARIOS[args.scenario](), overrides)
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -41,30 +50,48 @@ def _run(args) -> int:
     return 0 if metrics["status"] == "ok" else 1
 
 
+def _parameter_set(args):
+    from ._params import parameter_set
+
+    try:
+        return parameter_set(args.params or "default")
+    except ValueError as e:
+        print(f"error: --params: {e}", file=sys.stderr)
+        return None
+
+
 def _modes(args) -> int:
-    from ._modes import natural_frequencies
-    from ._params import Params
+    from ._modes import damping_ratios, natural_frequencies
 
     if args.state not in (1, 2, 3, 4):
         print(f"error: --state: allowed values 1, 2, 3, 4, got {args.state}", file=sys.stderr)
         return 2
-    freq, _ = natural_frequencies(Params(), args.state)
+    params = _parameter_set(args)
+    if params is None:
+        return 2
+    freq, _ = natural_frequencies(params, args.state)
     freq = [float(f) for f in np.asarray(freq)]
+    zeta = [None if not np.isfinite(z) else float(z) for z in damping_ratios(params, args.state)]
     if args.json:
-        print(json.dumps({"state": args.state, "dof": len(freq), "frequencies_hz": freq}))
+        print(json.dumps({"state": args.state, "parameter_set": args.params or "default",
+                          "dof": len(freq), "frequencies_hz": freq, "damping_ratios": zeta}))
     else:
-        print(f"State {args.state}: {len(freq)} degrees of freedom")
-        print(f"{'mode':>4}  {'frequency (Hz)':>14}")
-        for i, f in enumerate(freq, 1):
-            print(f"{i:>4}  {f:>14.3f}" + ("  (rigid body)" if f == 0 else ""))
+        print(f"State {args.state} ({args.params or 'default'} parameters): {len(freq)} "
+              "degrees of freedom")
+        print(f"{'mode':>4}  {'frequency (Hz)':>14}  {'damping ratio':>13}")
+        for i, (f, z) in enumerate(zip(freq, zeta, strict=True), 1):
+            shown = "-" if z is None else f"{z:.4f}"
+            print(f"{i:>4}  {f:>14.3f}  {shown:>13}" + ("  (rigid body)" if f == 0 else ""))
     return 0
 
 
 def _params(args) -> int:
     from ._parameter import parameter_table
-    from ._params import Params
 
-    for row in parameter_table(Params()):
+    params = _parameter_set(args)
+    if params is None:
+        return 2
+    for row in parameter_table(params):
         value = row["value"]
         shown = f"{value:g}" if isinstance(value, float) else "table"
         print(f"{row['name']:<32} {shown:>12} {row['unit']:<10} {row['source']}")
@@ -91,9 +118,14 @@ def _demo(args) -> int:
 def _reproduce(args) -> int:
     from ._reproduce import reproduce
 
-    metrics = reproduce(args.out)
+    results = reproduce(args.out)
     print(open(os.path.join(args.out, "comparison.md")).read())
-    return int(any(m["status"] != "ok" for m in metrics.values()))
+    return int(any(m["status"] != "ok" for metrics, _ in results.values()
+                   for m in metrics.values()))
+
+
+PARAMS_HELP = ("parameter set: 'default' (Tables 1-3 completed, with structural shaft damping) "
+               "or 'paper-exact' (Table 3 damping alone)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -104,7 +136,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="out")
     p.add_argument("--set", action="append", metavar="NAME=VALUE",
                    help="override a parameter or scenario value (repeatable)")
-    p.add_argument("--config", help="TOML file of overrides ([driveline] K9 = 2.5e4 ...)")
+    p.add_argument("--config", help="TOML file of overrides ([driveline] K9 = 2.5e4 ...; "
+                   "parameter_set = \"paper-exact\" at the top selects the set)")
+    p.add_argument("--params", help=PARAMS_HELP)
     p.set_defaults(func=_run)
     p = sub.add_parser("reproduce", help="the paper's four studies and a comparison table")
     p.add_argument("--out", default="out")
@@ -112,8 +146,10 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("modes", help="natural frequencies of a powertrain state")
     p.add_argument("--state", type=int, required=True)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--params", help=PARAMS_HELP)
     p.set_defaults(func=_modes)
     p = sub.add_parser("params", help="list every parameter with unit and source")
+    p.add_argument("--params", help=PARAMS_HELP)
     p.set_defaults(func=_params)
     p = sub.add_parser("demo", help="the main job: run the scenarios, write figures and metrics")
     p.add_argument("--out", default="out")

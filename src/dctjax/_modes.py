@@ -1,4 +1,4 @@
-"""Undamped natural frequencies and mode shapes of a network in a lock set."""
+"""Natural frequencies, mode shapes and damping ratios of a network in a lock set."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import numpy as np
 
 from ._custom_types import Array, Float
 from ._dct import STATE_LOCKS, _driveline_of, dct_network
-from ._network import Network, constrained_basis, stiffness_matrix
+from ._network import Network, constrained_basis, damping_matrix, stiffness_matrix
 
 RIGID_TOLERANCE = 1e-9
 """Eigenvalues below this fraction of the largest are rigid-body modes (reported as 0 Hz)."""
@@ -43,6 +43,58 @@ def natural_frequencies(params, state: int) -> tuple[Float[Array, " dof"], Float
     locked = tuple(int(i) for i in np.flatnonzero(np.array(STATE_LOCKS[state])))
     freq, shapes, _ = network_modes(dct_network(_driveline_of(params)), locked)
     return freq, shapes
+
+
+def network_damping_ratios(net: Network, locked: tuple[int, ...]) -> np.ndarray:
+    """Damping ratio of each undamped mode of `network_modes(net, locked)` (numpy, (dof,)).
+
+    From the complex eigenvalues `lam` of the damped linear model `M q'' + C q' + K q = 0` in
+    the constrained coordinates: zeta = -Re(lam) / |lam| for each oscillatory pair. Each
+    undamped elastic mode takes the damped mode whose shape is closest to its own (largest
+    modal assurance criterion, mass weighted), so the order is that of `network_modes`.
+    Rigid-body modes and modes that damping made non-oscillatory (zeta >= 1) read NaN.
+    """
+    freq, _, rigid = (np.asarray(x) for x in network_modes(net, locked))
+    basis = np.asarray(constrained_basis(net, locked))
+    mass = basis.T @ (np.asarray(net.inertia)[:, None] * basis)
+    stiff = basis.T @ np.asarray(stiffness_matrix(net)) @ basis
+    damp = basis.T @ np.asarray(damping_matrix(net)) @ basis
+    n = mass.shape[0]
+    state = np.block([[np.zeros((n, n)), np.eye(n)],
+                      [-np.linalg.solve(mass, stiff), -np.linalg.solve(mass, damp)]])
+    lam, vec = np.linalg.eig(state)
+    osc = lam.imag > 1e-9 * np.max(np.abs(lam))
+    lam, shapes = lam[osc], vec[:n, osc]
+    zeta = -lam.real / np.abs(lam)
+    chol = np.linalg.cholesky(mass)
+    half = np.linalg.solve(chol, np.linalg.solve(chol, stiff).T).T
+    _, undamped = np.linalg.eigh(0.5 * (half + half.T))
+    undamped = np.linalg.solve(chol.T, undamped)             # ascending, as network_modes
+    cross = np.abs(undamped.T @ mass @ shapes) ** 2
+    norm_u = np.einsum("ij,ik,kj->j", undamped, mass, undamped)
+    norm_d = np.real(np.einsum("ij,ik,kj->j", shapes.conj(), mass, shapes))
+    mac = cross / np.outer(norm_u, norm_d)
+    out = np.full(n, np.nan)
+    taken: set[int] = set()
+    for i in np.argsort(-mac.max(axis=1)):                    # best-matched modes first
+        if rigid[i]:
+            continue
+        for j in np.argsort(-mac[i]):
+            if j not in taken:
+                out[i] = zeta[j]
+                taken.add(int(j))
+                break
+    del freq
+    return out
+
+
+def damping_ratios(params, state: int) -> np.ndarray:
+    """Damping ratio (-) of each mode of `natural_frequencies(params, state)`, same order;
+    NaN for rigid-body modes. Includes Table 3's dampers and the structural shaft damping."""
+    if state not in STATE_LOCKS:
+        raise ValueError(f"state: allowed values 1, 2, 3, 4, got {state!r}")
+    locked = tuple(int(i) for i in np.flatnonzero(np.array(STATE_LOCKS[state])))
+    return network_damping_ratios(dct_network(_driveline_of(params)), locked)
 
 
 def shuffle_frequency(params, state: int) -> float:

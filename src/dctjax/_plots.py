@@ -233,3 +233,57 @@ def plot_flanks(out: str, runs: list[tuple[str, dict, dict, float]]) -> str:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     return _save(fig, out, "fig8_flanks.png")
+
+
+def _output_torque(cols: dict, params) -> np.ndarray:
+    d = params.driveline
+    return (float(d.K7) * (cols["theta10B"] - cols["theta11"])
+            + float(d.C7) * (cols["theta10B_dot"] - cols["theta11_dot"]))
+
+
+def plot_study_overlay(out: str, name: str, title: str, runs: list[tuple[str, dict]], params,
+                       window: tuple[float, float] | None = None) -> str:
+    """Two or more studies on the same axes, as the paper compares them: engine and gear-2
+    speeds, S2 slip, CL1 slip and output torque against time. `runs` is (label, cols)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(4, 1, figsize=(9, 11), sharex=True)
+    g2 = float(params.driveline.gamma2)
+    for k, (label, cols) in enumerate(runs):
+        t = cols["time"]
+        sel = np.ones_like(t, bool) if window is None else (t >= window[0]) & (t <= window[1])
+        c = f"C{k}"
+        axes[0].plot(t[sel], cols["theta1_dot"][sel], c, label=f"{label}: engine")
+        axes[0].plot(t[sel], cols["theta8A_dot"][sel], c, ls="--", lw=0.8,
+                     label=f"{label}: gear 2")
+        axes[1].plot(t[sel], cols["slip_S2"][sel] * g2, c, label=label)
+        axes[2].plot(t[sel], cols["slip_CL1"][sel], c, label=label)
+        axes[3].plot(t[sel], _output_torque(cols, params)[sel], c, label=label)
+    axes[0].set(ylabel="speed (rad/s)", title=title)
+    axes[1].set(ylabel="S2 slip x gamma2 (rad/s)")
+    axes[2].set(ylabel="CL1 slip (rad/s)")
+    axes[3].set(xlabel="time (s)", ylabel="output torque (N m)")
+    for ax in axes:
+        ax.legend(fontsize=7, ncol=2)
+        ax.grid(alpha=0.3)
+    return _save(fig, out, name)
+
+
+def plot_engine_map(out: str, params) -> str:
+    """Figure 2: the engine's mean torque against speed at each throttle of the map, with the
+    table points."""
+    from ._engine import engine_torque
+
+    plt = _pyplot()
+    e = params.engine
+    speeds = np.asarray(e.speeds)
+    fine = np.linspace(speeds[0], speeds[-1], 300)
+    curve = jax.jit(jax.vmap(lambda w, th: engine_torque(e, w, th), in_axes=(0, None)))
+    fig, ax = plt.subplots(figsize=(8, 5))
+    for k, th in enumerate(np.asarray(e.throttles)):
+        ax.plot(fine, np.asarray(curve(fine, th)), f"C{k % 10}", label=f"{100 * th:.0f} %")
+        ax.plot(speeds, np.asarray(e.torque)[k], f"C{k % 10}o", ms=3)
+    ax.set(xlabel="engine speed (rad/s)", ylabel="mean engine torque (N m)",
+           title="Figure 2: engine map (PCHIP through the table points)")
+    ax.legend(title="throttle", fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, out, "fig2_engine_map.png")
