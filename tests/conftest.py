@@ -4,7 +4,9 @@ import pytest
 
 import dctjax  # noqa: F401  (enables float64)
 from dctjax._control import cruise_schedule
-from dctjax._simulate import Scenario, cruise_scenario, simulate
+from dctjax._metrics import scenario_metrics
+from dctjax._reproduce import study_extras
+from dctjax._simulate import SCENARIOS, STUDIES, Scenario, cruise_scenario, simulate
 
 
 @pytest.fixture(scope="session")
@@ -24,3 +26,23 @@ def short_cruise():
     """A 0.3 s cruise for gradient and vmap checks (same model, shorter horizon)."""
     return Scenario(name="cruise", state=1, t_end=0.3, output_interval=0.01,
                     schedule=cruise_schedule(0.2))
+
+
+@pytest.fixture(scope="session")
+def studies(params):
+    """The paper's four studies on the default parameters, one compiled function:
+    {name: (scenario, result, metrics)}, the metrics with `study_extras`."""
+    out = {}
+    for name in STUDIES:
+        scenario = SCENARIOS[name]()
+        result = simulate(scenario, params)
+        m = scenario_metrics(result, params, scenario)
+        m.update(study_extras(result, m, scenario.schedule))
+        out[name] = (scenario, result, m)
+    for name, (_, _, m) in out.items():
+        print(name, {k: m[k] for k in ("sync_outcome", "speed_sync_s", "ring_unblock_s",
+                                       "free_fly_s", "indexing_s", "sync_lock_s",
+                                       "sleeve_max_backtravel_mm", "torque_hole_Nm",
+                                       "torque_hole_area_Nms", "cl1_stick_slip_s",
+                                       "energy_residual_rel", "solver_steps")})
+    return out

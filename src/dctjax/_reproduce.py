@@ -354,7 +354,7 @@ METRIC_ROWS = [
     ("post-shift shuffle", lambda m: _num(m["post_shift_frequency_hz"], ".2f", " Hz")),
     ("post-shift amplitude (engine)", lambda m: _num(m["post_shift_amplitude_radps"], ".2f", " rad/s")),
     ("energy residual / engine work", lambda m: _num(m["energy_residual_rel"], ".1e")),
-    ("solver status", lambda m: m["status"]),
+    ("solver status", lambda m: m.get("status", "-")),
 ]
 
 
@@ -363,24 +363,26 @@ def verdicts(metrics: dict[str, dict]) -> list[tuple[Statement, Verdict, str, st
     return [(st, *st.check(metrics)) for st in STATEMENTS]
 
 
-def _study_extras(result, metrics: dict) -> dict:
-    """Metrics the statements need beyond `scenario_metrics`: CL1 break-aways by window and
-    gear-2 speeds at the start of indexing and at interlock."""
+def study_extras(result, metrics: dict, schedule) -> dict:
+    """Metrics the statements need beyond `scenario_metrics` of a synchroniser study: CL1
+    break-aways by window and gear-2 speeds (rad/s) at the start of indexing and at interlock;
+    `t_sync` (s) for the figures."""
     from . import _synchroniser as sy
     from ._metrics import stage_time
     from ._report import events
 
-    t_prep = metrics["_t_prep"]
-    t_torque = metrics["_t_torque"]
+    t_prep, t_torque, t_sync = (float(schedule.t_prep), float(schedule.t_torque),
+                                float(schedule.t_sync))
     lock = metrics["sync_lock_s"]
     breaks = [e["t"] for e in events(result) if e["name"] == "CL1 break-away"]
     ts = np.asarray(result.ts)
     gear2 = np.asarray(result.omega[:, 6])
-    t_idx = float(stage_time(result, sy.INDEXING, after=metrics["_t_sync"]))
+    t_idx = float(stage_time(result, sy.INDEXING, after=t_sync))
 
     def at(t):
         return float(np.interp(t, ts, gear2)) if _finite(t) and t < ts[-1] else float("nan")
     return {
+        "t_sync_s": t_sync,
         "cl1_break_times_prep": [t for t in breaks if t_prep <= t < t_torque],
         "cl1_breaks_prep_to_torque": sum(t_prep <= t < t_torque for t in breaks),
         "cl1_breaks_lock_to_torque": sum((lock if _finite(lock) else t_prep) < t < t_torque
@@ -404,10 +406,7 @@ def _run_set(out: str, set_name: str, params, keep_cols: dict) -> tuple[dict, di
         result = simulate(scenario, params)
         result.omega.block_until_ready()
         seconds = time.perf_counter() - t0
-        s = scenario.schedule
-        m.update({"_t_prep": float(s.t_prep), "_t_torque": float(s.t_torque),
-                  "_t_sync": float(s.t_sync)})
-        m.update(_study_extras(result, m))
+        m.update(study_extras(result, m, scenario.schedule))
         kinds = np.asarray(result.hybrid.event_kind)
         stats[name] = {"steps": m["solver_steps"], "forward_s": seconds,
                        **{label: int(np.sum(kinds == k)) for k, label in EVENT_KINDS.items()}}
@@ -475,8 +474,8 @@ def reproduce(out: str, sets: tuple[str, ...] = ("default", "paper-exact")) -> d
     first = sets[0]
     params = parameter_set(first)
     m = results[first][0]
-    plot_flanks(out, [(n, cols[(first, n)], m[n], m[n]["_t_sync"]) for n in (B, N)])
-    lo, hi = m[B]["_t_sync"] - 0.02, max(m[B]["sync_lock_s"], m[N]["sync_lock_s"]) + 0.03
+    plot_flanks(out, [(n, cols[(first, n)], m[n], m[n]["t_sync_s"]) for n in (B, N)])
+    lo, hi = m[B]["t_sync_s"] - 0.02, max(m[B]["sync_lock_s"], m[N]["sync_lock_s"]) + 0.03
     plot_study_overlay(out, "fig7_negative_flank.png", "Figure 7: positive and negative "
                        "chamfer flank (synchroniser engagement)",
                        [(n, cols[(first, n)]) for n in (B, N)], params, (lo, hi))
