@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from ._custom_types import Scalar
-from ._parameter import NONNEGATIVE, Parameters, check_value, parameter
+from ._parameter import NONNEGATIVE, Parameters, check_declared, check_value, parameter
 
 _P4 = "parameters.md s.4"
 
@@ -65,6 +65,7 @@ class ShiftSchedule(Parameters):
     edge: Scalar = parameter(0.002, "s", "estimate: rise time that replaces command steps, keeps guards continuous")
 
     def __check_init__(self):
+        check_declared(self)  # each field's type and range before the checks across fields
         if isinstance(self.t_prep, jax.core.Tracer):
             return
         pmax = float(self.max_pressure)

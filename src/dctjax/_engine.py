@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from ._custom_types import Array, Float, Scalar
-from ._parameter import FINITE, NONNEGATIVE, Parameters, check_value, parameter
+from ._parameter import FINITE, NONNEGATIVE, Parameters, check_declared, check_value, parameter
 
 _SPEEDS = [80, 100, 150, 200, 250, 300, 350, 400, 450, 500, 550, 600, 650, 700]
 _THROTTLES = [0.0, 0.10, 0.20, 0.30, 0.40, 0.60, 0.80, 1.00]
@@ -44,7 +44,8 @@ class EngineMap(Parameters):
     torque: Float[Array, "nt ns"] = parameter(_TORQUE, "N m", _SRC, FINITE, shape=None)
 
     def __check_init__(self):
-        # Bounds and finiteness are checked by Parameters; here the shapes and the ordering.
+        # Each field's type, range and finiteness first; here the shapes and the ordering.
+        check_declared(self)
         if any(isinstance(x, jax.core.Tracer) for x in (self.speeds, self.throttles)):
             return
         for name in ("speeds", "throttles"):

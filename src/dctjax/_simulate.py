@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import equinox as eqx
 import jax
@@ -23,26 +24,45 @@ from ._hybrid import (
     work_names,
 )
 from ._network import elastic_energy, kinetic_energy
-from ._parameter import Parameters, parameter
+from ._parameter import Parameters, check_declared, parameter, setting
 from ._params import Params
 from ._powertrain import initial_state, make_powertrain
+
+T_END_MAX = 60.0
+"""s: the longest horizon a `Scenario` accepts. An estimate: the studies last at most 1.8 s,
+and the ~2 kHz shaft modes hold the adaptive step near 1e-4 s (10.4 k steps for the 1 s
+cruise), so 60 s is ~6e5 steps, minutes of solve per run, and more would need `max_phases`
+sized for it; a longer horizon is more likely a unit slip (ms for s) than a study."""
+
+MAX_OUTPUT_POINTS = 2_000_000
+"""The most output points (`t_end / output_interval + 1`) a `Scenario` accepts. An estimate
+from the size of a run: each point holds ~90 float64 signals in the `Result` (~0.7 kB) and as
+much again in the solve's saved states and the grid evaluation, and is a ~1.3 kB row of
+`signals.csv` with ~110 columns, so 2e6 points is ~3 GB of memory and ~2.6 GB of CSV."""
+
+_GRID_TOLERANCE = 1e-6  # of one interval: t_end / output_interval this close to a whole number
 
 
 class Scenario(Parameters):
     """What to simulate: initial state, speed, horizon and the control schedule.
 
-    `name`, `state` (initial powertrain state, 1 or 2), `t_end` (s), `output_interval` (s) and
-    `max_phases` (the hybrid solve's fixed number of phases when no `SolverConfig` is given:
-    events + output points / `SolverConfig.save_window` + 1) are static (they set the shapes of
-    the result); `engine_speed` (rad/s), `chamfer_alignment` (rad) and the schedule's values are
-    traced.
+    `name`, `state` (initial powertrain state, 1 or 2), `t_end` (s, at most `T_END_MAX`),
+    `output_interval` (s; `t_end` a whole number of them, at most `MAX_OUTPUT_POINTS` points)
+    and `max_phases` (>= 1, the hybrid solve's fixed number of phases when no `SolverConfig`
+    is given: events + output points / `SolverConfig.save_window` + 1) are static (they set
+    the shapes of the result); `engine_speed` (rad/s), `chamfer_alignment` (rad) and the
+    schedule's values are traced.
     """
 
     name: str = eqx.field(static=True, default="custom")
-    state: int = eqx.field(static=True, default=1)
-    t_end: float = eqx.field(static=True, default=1.0)
-    output_interval: float = eqx.field(static=True, default=1e-3)
-    max_phases: int = eqx.field(static=True, default=24)
+    state: int = setting(1, "-", "paper: State 1 (S2 open) or State 2 (S2 engaged)",
+                         (1, 2, True), kind=int)
+    t_end: float = setting(1.0, "s", "horizon of the run; at most T_END_MAX (estimate, "
+                           "_simulate)", (0.0, T_END_MAX, False))
+    output_interval: float = setting(1e-3, "s", "spacing of the output grid; at most "
+                                     "MAX_OUTPUT_POINTS points (estimate, _simulate)")
+    max_phases: int = setting(24, "-", "phases of the hybrid solve (SolverConfig.n_phases)",
+                              (1, math.inf, True), kind=int)
     engine_speed: Scalar = parameter(300.0, "rad/s", "paper, Numerical simulations (Figs 6-8, 10)")
     chamfer_alignment: Scalar = parameter(
         0.0, "rad", "uncertain input: angle of a sleeve tooth from the dog-roof apex at the end "
@@ -50,14 +70,28 @@ class Scenario(Parameters):
     schedule: ShiftSchedule = eqx.field(default_factory=ShiftSchedule)
 
     def __check_init__(self):
-        if self.state not in (1, 2):
-            raise ValueError(f"Scenario.state: allowed values 1, 2 (initial powertrain state), "
-                             f"got {self.state!r}")
-        if not (self.t_end > 0 and np.isfinite(self.t_end)):
-            raise ValueError(f"Scenario.t_end: allowed range > 0 s, got {self.t_end!r}")
-        if not (0 < self.output_interval <= self.t_end):
-            raise ValueError(f"Scenario.output_interval: allowed range (0, t_end], got "
-                             f"{self.output_interval!r}")
+        check_declared(self)   # types and ranges first: the checks below assume them
+        if not isinstance(self.name, str):
+            raise ValueError(f"Scenario.name: expected a string, got {self.name!r}")
+        if not isinstance(self.schedule, ShiftSchedule):
+            raise ValueError(f"Scenario.schedule: expected a ShiftSchedule, got "
+                             f"{type(self.schedule).__name__}")
+        if self.output_interval > self.t_end:
+            raise ValueError(f"Scenario.output_interval: allowed range (0, t_end = "
+                             f"{self.t_end:g} s], got {self.output_interval!r}")
+        intervals = self.t_end / self.output_interval
+        if intervals + 1 > MAX_OUTPUT_POINTS:
+            raise ValueError(f"Scenario: t_end / output_interval + 1 = {intervals + 1:.4g} "
+                             f"output points (t_end = {self.t_end:g} s, output_interval = "
+                             f"{self.output_interval:g} s), more than the limit of "
+                             f"{MAX_OUTPUT_POINTS:.4g} (MAX_OUTPUT_POINTS); raise "
+                             "output_interval or shorten t_end")
+        if abs(intervals - round(intervals)) > _GRID_TOLERANCE:
+            # output_grid spaces round(t_end / output_interval) intervals evenly over t_end,
+            # which would silently use another interval than the one asked for.
+            raise ValueError(f"Scenario.output_interval: t_end = {self.t_end:g} s must be a "
+                             f"whole number of output intervals, got {self.output_interval:g} "
+                             f"s ({intervals:.6g} intervals)")
 
 
 PITCH = 2.0 * np.pi / 40.0

@@ -56,7 +56,16 @@ import jax
 import jax.numpy as jnp
 
 from ._custom_types import Scalar
-from ._parameter import NONNEGATIVE, Parameters, check_value, parameter
+from ._parameter import (
+    COEFFICIENT,
+    FRICTION,
+    FRICTION_NONNEGATIVE,
+    NONNEGATIVE,
+    Parameters,
+    check_declared,
+    check_value,
+    parameter,
+)
 
 _T1 = "paper Table 1"
 _P5 = "parameters.md s.5"
@@ -68,13 +77,17 @@ STAGE_NAMES: tuple[str, ...] = ("first free fly", "speed synchronisation", "ring
 
 
 class Synchroniser(Parameters):
-    """S2 cone synchroniser, chamfers, sleeve and hydraulic actuator (SI units; pressures bar)."""
+    """S2 cone synchroniser, chamfers, sleeve and hydraulic actuator (SI units; pressures bar).
 
-    cone_friction: Scalar = parameter(0.12, "-", _T1 + " (f_C)")
-    cone_static_friction: Scalar = parameter(0.14, "-", _P5 + " (f_C,S; brass/oil ratio ~1.17; low)")
+    Friction coefficients are in (0, 1] (`_parameter.FRICTION`, an estimate; the chamfer's may
+    be 0), the discharge coefficient in (0, 1] (`_parameter.COEFFICIENT`).
+    """
+
+    cone_friction: Scalar = parameter(0.12, "-", _T1 + " (f_C)", FRICTION)
+    cone_static_friction: Scalar = parameter(0.14, "-", _P5 + " (f_C,S; brass/oil ratio ~1.17; low)", FRICTION)
     cone_radius: Scalar = parameter(0.0475, "m", _T1 + " (R_C)")
     cone_angle: Scalar = parameter(7.0, "deg", _T1 + " (alpha)", (0.0, 90.0, False))
-    chamfer_friction: Scalar = parameter(0.04, "-", _T1 + " (mu_I)", NONNEGATIVE)
+    chamfer_friction: Scalar = parameter(0.04, "-", _T1 + " (mu_I)", FRICTION_NONNEGATIVE)
     chamfer_radius: Scalar = parameter(0.060, "m", _T1 + " (R_I)")
     chamfer_angle: Scalar = parameter(65.0, "deg", _T1 + " (beta; ring and dog chamfers)", (0.0, 90.0, False))
     viscosity: Scalar = parameter(0.010, "Pa s", _P5 + " (ATF near 80 C; low)")
@@ -95,11 +108,12 @@ class Synchroniser(Parameters):
     piston_area: Scalar = parameter(2.25e-4, "m^2", _P5 + " (A_S; calibrated there to 60 ms speed sync)")
     solenoid_time: Scalar = parameter(2.0e-3, "s", _P5 + " (tau_sol; low)")
     orifice_diameter: Scalar = parameter(1.5e-3, "m", _P5 + " (d_o; low)")
-    discharge_coefficient: Scalar = parameter(0.65, "-", _P5 + " (C_d, sharp edged)")
+    discharge_coefficient: Scalar = parameter(0.65, "-", _P5 + " (C_d, sharp edged)", COEFFICIENT)
     fluid_density: Scalar = parameter(850.0, "kg/m^3", _P5 + " (ATF)")
     stop_smoothing: Scalar = parameter(1.0e-5, "m", "estimate: softplus width of the end-stop contact (1 % of the travel left)")
 
     def __check_init__(self):
+        check_declared(self)  # each field's type and range before the checks across fields
         if isinstance(self.n_chamfers, jax.core.Tracer):
             return
         order = [("ring_contact", self.ring_contact),
