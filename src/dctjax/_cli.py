@@ -11,34 +11,57 @@ import numpy as np
 
 
 def _print_summary(metrics: dict) -> None:
-    print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, (list, dict))},
-                     indent=2))
+    from ._report import strict_json
+
+    clean, _ = strict_json({k: v for k, v in metrics.items() if not isinstance(v, (list, dict))})
+    print(json.dumps(clean, indent=2))
+
+
+def _error(message: object, status: int = 2) -> int:
+    """Report a user error on stderr (no traceback) and return the exit status."""
+    print(f"error: {message}", file=sys.stderr)
+    return status
+
+
+def _solve_status(metrics: dict, out: str) -> int:
+    """0 for a finished solve; otherwise say so on stderr and return 1."""
+    if metrics["status"] == "ok":
+        return 0
+    return _error(f"the solve did not finish: {metrics['status']}. {out} holds the run up to "
+                  "there (metrics.json \"status\").", 1)
 
 
 def _run(args) -> int:
-    from ._overrides import load_toml, parse_assignment, with_overrides
+    from ._overrides import parse_assignment, toml_overrides, with_overrides
     from ._params import Params
-    from ._report import run_and_write
+    from ._report import OutputError, OutputFolder, run_and_write
     from ._simulate import SCENARIOS
 
     if args.scenario not in SCENARIOS:
-        print(f"error: scenario: allowed names {sorted(SCENARIOS)}, got {args.scenario!r}",
-              file=sys.stderr)
-        return 2
-    overrides = {}
+        return _error(f"--scenario: allowed names {sorted(SCENARIOS)}, got {args.scenario!r}")
+    overrides, origins = {}, {}
     try:
         if args.config:
-            overrides.update(load_toml(args.config))
+            overrides, origins = toml_overrides(args.config)
         for item in args.set or []:
             name, value = parse_assignment(item)
+            overrides.pop(name, None)   # re-inserted last: a --set wins over the file
             overrides[name] = value
-        params, scenario = with_overrides(Params(), SCENARIOS[args.scenario](), overrides)
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    metrics = run_and_write(scenario, params, args.out)
+            origins[name] = f"--set {item}"
+        # Every value applied, then validated together (their order does not matter).
+        params, scenario = with_overrides(Params(), SCENARIOS[args.scenario](), overrides,
+                                          origins)
+        OutputFolder(args.out).discard()   # an unwritable --out is found before the solve
+    except ValueError as e:
+        return _error(e)
+    try:
+        metrics = run_and_write(scenario, params, args.out, overrides=overrides)
+    except OutputError as e:
+        return _error(e)
+    except OSError as e:
+        return _error(f"writing {args.out} failed: {e}", 1)
     _print_summary(metrics)
-    return 0 if metrics["status"] == "ok" else 1
+    return _solve_status(metrics, args.out)
 
 
 def _modes(args) -> int:
@@ -73,27 +96,47 @@ def _params(args) -> int:
 
 def _demo(args) -> int:
     from ._params import Params
-    from ._report import run_and_write
+    from ._report import OutputError, OutputFolder, check_writable_folder, run_and_write
     from ._simulate import SCENARIOS
 
+    names = ("cruise", "clutch-shift")
+    try:
+        check_writable_folder(args.out)
+        for name in names:
+            OutputFolder(os.path.join(args.out, name)).discard()
+    except OutputError as e:
+        return _error(e)
     status = 0
-    for name in ("cruise", "clutch-shift"):
+    for name in names:
         out = os.path.join(args.out, name)
         print(f"== {name} -> {out}")
-        metrics = run_and_write(SCENARIOS[name](), Params(), out)
+        try:
+            metrics = run_and_write(SCENARIOS[name](), Params(), out)
+        except OSError as e:
+            return _error(f"writing {out} failed: {e}", 1)
         _print_summary(metrics)
-        status |= metrics["status"] != "ok"
+        status |= _solve_status(metrics, out)
     print(f"== the paper's four studies -> {args.out}")
     status |= _reproduce(args)
     return int(status)
 
 
 def _reproduce(args) -> int:
+    from ._report import OutputError
     from ._reproduce import reproduce
 
-    metrics = reproduce(args.out)
-    print(open(os.path.join(args.out, "comparison.md")).read())
-    return int(any(m["status"] != "ok" for m in metrics.values()))
+    try:
+        metrics = reproduce(args.out)
+    except OutputError as e:
+        return _error(e)
+    except OSError as e:
+        return _error(f"writing {args.out} failed: {e}", 1)
+    with open(os.path.join(args.out, "comparison.md")) as f:
+        print(f.read())
+    failed = [name for name, m in metrics.items() if m["status"] != "ok"]
+    for name in failed:
+        _solve_status(metrics[name], os.path.join(args.out, name))
+    return int(bool(failed))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -118,7 +161,10 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("demo", help="the main job: run the scenarios, write figures and metrics")
     p.add_argument("--out", default="out")
     p.set_defaults(func=_demo)
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:   # argparse has printed its message; return its status
+        return e.code if isinstance(e.code, int) else 2
     return args.func(args)
 
 

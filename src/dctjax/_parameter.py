@@ -188,3 +188,18 @@ def parameter_table(module: eqx.Module, prefix: str = "") -> list[dict[str, Any]
                              unit=f.metadata["unit"], source=f.metadata["source"],
                              range=describe_bounds(f.metadata["bounds"])))
     return rows
+
+
+def as_dict(module: eqx.Module) -> dict[str, Any]:
+    """Every field of a (nested) module as plain Python values (nested dicts, lists, floats,
+    ints, strings): a record of the values a run used, in the form `with_overrides` reads."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(module):
+        value = getattr(module, f.name)
+        if isinstance(value, eqx.Module):
+            out[f.name] = as_dict(value)
+        elif isinstance(value, (jax.Array, np.ndarray, np.generic)):
+            out[f.name] = np.asarray(value).tolist()
+        else:
+            out[f.name] = value
+    return out

@@ -1,10 +1,23 @@
-"""Signals, metrics, CSV, JSON and figures of a simulation (the user-facing output)."""
+"""Signals, metrics, CSV, JSON and figures of a simulation (the user-facing output).
+
+Outputs are written atomically: a run writes into a hidden temporary folder beside its output
+folder and renames it into place only when everything is written, so a run that fails or is
+interrupted leaves the previous complete output or none (`OutputFolder`). `metrics.json` is
+strict JSON (non-finite numbers are null and listed) and records what produced it: the package
+version, every parameter and scenario value, the overrides and the solver settings.
+"""
 
 from __future__ import annotations
 
 import csv
+import dataclasses
+import importlib.metadata
 import json
+import math
 import os
+import shutil
+import tempfile
+from typing import Any
 
 import numpy as np
 
@@ -107,6 +120,158 @@ def status_text(result) -> str:
             "tolerances, fixed_step)")
 
 
+class OutputError(ValueError):
+    """An output location that cannot be written (raised before any solve)."""
+
+
+OUTPUT_MARKER = "metrics.json"
+"""The file that marks a folder as a dctjax output, which a new run may replace."""
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+class OutputFolder:
+    """A temporary folder beside `out` that becomes `out` only when the run succeeds.
+
+    Built before the solve, so an output that cannot be written is found at once: `out` must
+    be a folder or not exist, its parent must be writable, and an existing `out` is replaced
+    only if it is empty or a dctjax output (holds `OUTPUT_MARKER`), never another folder.
+    Use as a context manager: the body writes into `.path`; on a normal exit the folder is
+    renamed to `out` (a previous `out` is moved aside first and removed after), on an exception
+    it is removed. A process killed outright (SIGKILL) can leave the hidden
+    `.NAME.partial-*` folder behind, but never a half-written `out`.
+    """
+
+    def __init__(self, out: str):
+        self.out = out
+        self.target = os.path.realpath(out)
+        parent, base = os.path.split(self.target)
+        if not base:
+            raise OutputError(f"--out {out}: cannot replace the root folder")
+        if os.path.lexists(self.target) and not os.path.isdir(self.target):
+            raise OutputError(f"--out {out}: exists and is not a folder")
+        if os.path.isdir(self.target) and os.listdir(self.target) and not os.path.isfile(
+                os.path.join(self.target, OUTPUT_MARKER)):
+            raise OutputError(f"--out {out}: exists and is not a dctjax output (no "
+                              f"{OUTPUT_MARKER}); a run replaces its output folder, so choose "
+                              "a new or empty folder")
+        ancestor = parent
+        while not os.path.lexists(ancestor):
+            ancestor = os.path.dirname(ancestor)
+        if not os.path.isdir(ancestor):
+            raise OutputError(f"--out {out}: {ancestor} is a file, not a folder")
+        try:
+            os.makedirs(parent, exist_ok=True)
+        except OSError as e:
+            raise OutputError(f"--out {out}: cannot create the folder {parent}: "
+                              f"{e.strerror or e}") from None
+        try:
+            self.path = tempfile.mkdtemp(prefix=f".{base}.partial-", dir=parent)
+        except OSError as e:
+            raise OutputError(f"--out {out}: cannot write in {parent}: {e.strerror or e}"
+                              ) from None
+        os.chmod(self.path, 0o777 & ~_umask())   # mkdtemp's 0700 would outlive the rename
+
+    def commit(self) -> None:
+        """Rename the temporary folder to `out`, replacing a previous output."""
+        previous = None
+        if os.path.isdir(self.target):
+            previous = self.path + ".previous"
+            os.rename(self.target, previous)
+        try:
+            os.rename(self.path, self.target)
+        except OSError:
+            if previous is not None:
+                os.rename(previous, self.target)
+            raise
+        if previous is not None:
+            shutil.rmtree(previous, ignore_errors=True)
+
+    def discard(self) -> None:
+        shutil.rmtree(self.path, ignore_errors=True)
+
+    def __enter__(self) -> OutputFolder:
+        return self
+
+    def __exit__(self, kind, value, traceback) -> None:
+        if kind is None:
+            try:
+                self.commit()
+            except BaseException:
+                self.discard()
+                raise
+        else:
+            self.discard()
+
+
+def replace_file(path: str, write) -> None:
+    """Write a file atomically: `write(tmp_path)` into a temporary file beside `path`, then
+    `os.replace` it onto `path`; on failure `path` is untouched and the temporary removed."""
+    folder, base = os.path.split(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=f".{base}.partial-", dir=folder,
+                               suffix=os.path.splitext(base)[1])
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def check_writable_folder(out: str) -> None:
+    """Create `out` if needed and check that files can be created in it (`OutputError`)."""
+    if os.path.lexists(out) and not os.path.isdir(out):
+        raise OutputError(f"--out {out}: exists and is not a folder")
+    try:
+        os.makedirs(out, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-check-", dir=out)
+        os.close(fd)
+        os.remove(probe)
+    except OSError as e:
+        raise OutputError(f"--out {out}: cannot write in it: {e.strerror or e}") from None
+
+
+def strict_json(data: Any) -> tuple[Any, list[str]]:
+    """`data` with every non-finite float replaced by None, and the keys where that happened
+    (`"speed_sync_s"`, `"events[3].t"`); NumPy and JAX values become Python ones."""
+    bad: list[str] = []
+
+    def walk(x, key):
+        if isinstance(x, dict):
+            return {str(k): walk(v, f"{key}.{k}" if key else str(k)) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [walk(v, f"{key}[{i}]") for i, v in enumerate(x)]
+        if hasattr(x, "__array__") and not isinstance(x, (str, bytes)):
+            x = np.asarray(x)
+            return walk(x.tolist(), key) if x.ndim else walk(x.item(), key)
+        if isinstance(x, bool) or x is None or isinstance(x, (int, str)):
+            return x
+        if isinstance(x, float):
+            if math.isfinite(x):
+                return x
+            bad.append(key)
+            return None
+        return repr(x)
+
+    return walk(data, ""), bad
+
+
+def package_version() -> str:
+    """The installed dctjax version, or the source tree's `__version__` if not installed."""
+    try:
+        return importlib.metadata.version("dctjax")
+    except importlib.metadata.PackageNotFoundError:
+        from . import __version__
+        return __version__
+
+
 def write_csv(path: str, cols: dict[str, np.ndarray]) -> None:
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
@@ -115,38 +280,70 @@ def write_csv(path: str, cols: dict[str, np.ndarray]) -> None:
             w.writerow([f"{v:.10g}" for v in row])
 
 
-def write_json(path: str, data: dict) -> None:
+def write_json(path: str, data: dict) -> list[str]:
+    """Write `data` as strict JSON (non-finite floats as null); return the keys that were."""
+    clean, bad = strict_json(data)
+    if bad and isinstance(clean, dict):
+        clean["non_finite_keys"] = bad
     with open(path, "w") as f:
-        json.dump(data, f, indent=2)
+        f.write(json.dumps(clean, indent=2, allow_nan=False))
+        f.write("\n")
+    return bad
 
 
-def run_and_write(scenario, params, out: str, keep: dict | None = None) -> dict:
+def provenance(scenario, params, config, overrides: dict | None) -> dict[str, Any]:
+    """What produced a run: package version, every value of `params` and `scenario` (as
+    overridden), the overrides given and the solver settings."""
+    from ._parameter import as_dict
+
+    return {"dctjax_version": package_version(),
+            "parameters": as_dict(params),
+            "scenario": as_dict(scenario),
+            "overrides": dict(overrides or {}),
+            "solver_config": {f.name: getattr(config, f.name)
+                              for f in dataclasses.fields(config)}}
+
+
+def run_and_write(scenario, params, out: str, keep: dict | None = None, *, config=None,
+                  overrides: dict | None = None) -> dict:
     """Simulate `scenario` and write `out/metrics.json`, `out/signals.csv` and the figures.
 
-    If `keep` is a dict, the signal columns are left in it under "cols" (for combined figures).
+    The output folder is checked before the solve (`OutputError`, a `ValueError`, if it cannot
+    be written) and written atomically (`OutputFolder`). `config` is the `SolverConfig`
+    (default: `SolverConfig(n_phases=scenario.max_phases)`, as `simulate`); `overrides` (the
+    overrides given, for the record) goes into `metrics["provenance"]`. If `keep` is a dict,
+    the signal columns are left in it under "cols" (for combined figures).
+
+    Returns the metrics (non-finite values as floats; in the file they are null and listed
+    under "non_finite_keys"). A solve that stops early is still written, with its status.
     """
+    from ._hybrid import SolverConfig
     from ._metrics import scenario_metrics
     from ._simulate import simulate
 
-    os.makedirs(out, exist_ok=True)
-    result = simulate(scenario, params)
-    cols = signals(result, params, scenario)
-    metrics = scenario_metrics(result, params, scenario)
-    metrics["status"] = status_text(result)
-    metrics["events"] = events(result)
-    metrics["energy_account_J"] = energy_account(result)
-    write_csv(os.path.join(out, "signals.csv"), cols)
-    marks = [(e["t"], e["name"]) for e in metrics["events"]]
-    files = plot_common(out, cols, params, marks)
-    if scenario.name != "cruise":
-        files += plot_shift(out, cols, params, scenario, metrics)
-    if scenario.state == 1 and "sync_outcome" in metrics:
-        metrics["sync_stage_starts"] = {
-            e["name"].removeprefix("S2 "): e["t"] for e in reversed(metrics["events"])
-            if e["name"].removeprefix("S2 ") in sy.STAGE_NAMES}
-        files += plot_synchroniser(out, cols, params, scenario, metrics)
-    metrics["figures"] = files
-    write_json(os.path.join(out, "metrics.json"), metrics)
+    config = SolverConfig(n_phases=scenario.max_phases) if config is None else config
+    with OutputFolder(out) as folder:
+        tmp = folder.path
+        result = simulate(scenario, params, config)
+        cols = signals(result, params, scenario)
+        metrics = scenario_metrics(result, params, scenario)
+        metrics["status"] = status_text(result)
+        metrics["events"] = events(result)
+        metrics["energy_account_J"] = energy_account(result)
+        write_csv(os.path.join(tmp, "signals.csv"), cols)
+        marks = [(e["t"], e["name"]) for e in metrics["events"]]
+        files = plot_common(tmp, cols, params, marks)
+        if scenario.name != "cruise":
+            files += plot_shift(tmp, cols, params, scenario, metrics)
+        if scenario.state == 1 and "sync_outcome" in metrics:
+            metrics["sync_stage_starts"] = {
+                e["name"].removeprefix("S2 "): e["t"] for e in reversed(metrics["events"])
+                if e["name"].removeprefix("S2 ") in sy.STAGE_NAMES}
+            files += plot_synchroniser(tmp, cols, params, scenario, metrics)
+        metrics["figures"] = [os.path.join(out, os.path.basename(f)) for f in files]
+        metrics["provenance"] = provenance(scenario, params, config, overrides)
+        bad = write_json(os.path.join(tmp, OUTPUT_MARKER), metrics)
+        metrics["non_finite_keys"] = bad
     if keep is not None:
         keep["cols"] = cols
     return metrics
