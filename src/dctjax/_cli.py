@@ -39,6 +39,8 @@ def _run(args) -> int:
 
     if args.scenario not in SCENARIOS:
         return _error(f"--scenario: allowed names {sorted(SCENARIOS)}, got {args.scenario!r}")
+    if args.out is None:
+        args.out = os.path.join("out", args.scenario)
     overrides, origins = {}, {}
     try:
         if args.config:
@@ -144,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("simulate", help="simulate a scenario, write metrics.json, CSV and PNGs")
     p.add_argument("--scenario", default="cruise")
-    p.add_argument("--out", default="out")
+    p.add_argument("--out", help="output folder, replaced atomically if it holds an earlier "
+                   "output (default: out/SCENARIO)")
     p.add_argument("--set", action="append", metavar="NAME=VALUE",
                    help="override a parameter or scenario value (repeatable)")
     p.add_argument("--config", help="TOML file of overrides ([driveline] K9 = 2.5e4 ...)")
