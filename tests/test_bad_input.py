@@ -90,8 +90,8 @@ CLI_SET_CASES = [
     (["output_interval=1e-12"], ["output points", f"{MAX_OUTPUT_POINTS:.4g}", "output_interval"]),
     (["output_interval=0.3"], ["Scenario.output_interval", "whole number"]),
     (["output_interval=2"], ["Scenario.output_interval", "t_end"]),
-    (["max_phases=0"], ["Scenario.max_phases", ">= 1", "got 0"]),
-    (["max_phases=-5"], ["Scenario.max_phases", ">= 1", "-5"]),
+    (["max_phases=0"], ["Scenario.max_phases", "[1, 100000]", "got 0"]),
+    (["max_phases=-5"], ["Scenario.max_phases", "[1, 100000]", "-5"]),
     (["max_phases=2.5"], ["Scenario.max_phases", "integer", "2.5"]),
     (["name=3"], ["Scenario.name", "string", "3"]),
     (["throttle=1.2"], ["ShiftSchedule.throttle", "[0, 1]"]),
@@ -177,7 +177,7 @@ TOML_CASES = [
     ("out of range", "[clutch1]\nmu_dynamic = 1.5\n", ["WetClutch.mu_dynamic", "(0, 1]",
                                                       "line 2"]),
     ("ambiguous", "mu_static = 0.2\n", ["line 1", "ambiguous parameter 'mu_static'"]),
-    ("max_phases 0", "max_phases = 0\n", ["Scenario.max_phases", ">= 1", "line 1"]),
+    ("max_phases 0", "max_phases = 0\n", ["Scenario.max_phases", "[1, 100000]", "line 1"]),
     ("datetime", "t_end = 1979-05-27\n", ["Scenario.t_end", "line 1"]),
 ]
 
@@ -232,6 +232,13 @@ def test_cli_out_is_a_folder_of_other_files(capsys, tmp_path, no_solve):
     assert (tmp_path / "notes.txt").read_text() == "mine\n"
 
 
+def test_cli_out_is_the_current_folder(capsys, tmp_path, monkeypatch, no_solve):
+    (tmp_path / "metrics.json").write_text("{}\n")   # an earlier output, run from inside it
+    monkeypatch.chdir(tmp_path)
+    _assert_user_error(*_cli(capsys, "simulate", *SHORT, "--out", "."), ["current folder"])
+    assert os.listdir(tmp_path) == ["metrics.json"]
+
+
 @pytest.mark.skipif(not os.path.isdir("/sys"), reason="needs a read-only /sys")
 def test_cli_out_in_a_read_only_place(capsys, no_solve):
     _assert_user_error(*_cli(capsys, "simulate", *SHORT, "--out", "/sys/dctjax-out"),
@@ -279,9 +286,10 @@ API_CASES = [
      "(0, 1]"),
     (ShiftSchedule, dict(throttle=1.5), "ShiftSchedule.throttle", "[0, 1]"),
     (ShiftSchedule, dict(t_prep="soon"), "ShiftSchedule.t_prep", "real number"),
-    (Scenario, dict(max_phases=0), "Scenario.max_phases", ">= 1"),
-    (Scenario, dict(max_phases=-5), "Scenario.max_phases", ">= 1"),
+    (Scenario, dict(max_phases=0), "Scenario.max_phases", "[1, 100000]"),
+    (Scenario, dict(max_phases=-5), "Scenario.max_phases", "[1, 100000]"),
     (Scenario, dict(max_phases=2.5), "Scenario.max_phases", "integer"),
+    (Scenario, dict(max_phases=100_001), "Scenario.max_phases", "[1, 100000]"),
     (Scenario, dict(state=2.9), "Scenario.state", "integer"),
     (Scenario, dict(state=True), "Scenario.state", "integer"),
     (Scenario, dict(t_end=1e9), "Scenario.t_end", "(0, 60]"),
@@ -319,8 +327,8 @@ OVERRIDE_CASES = [
     ({"K9": [1.0, 2.0]}, "Driveline.K9: expected a number (integer or real), got [1.0, 2.0]"),
     ({"K9": {"a": 1}}, "Driveline.K9: expected a number (integer or real), got a table"),
     ({"t_end": "1"}, "Scenario.t_end: expected a number (integer or real), got '1'"),
-    ({"max_phases": 0}, "Scenario.max_phases: allowed range >= 1, got 0"),
-    ({"max_phases": -5}, "Scenario.max_phases: allowed range >= 1, got -5"),
+    ({"max_phases": 0}, "Scenario.max_phases: allowed range [1, 100000], got 0"),
+    ({"max_phases": -5}, "Scenario.max_phases: allowed range [1, 100000], got -5"),
     ({"engine.speeds": [True] * 14}, "EngineMap.speeds: expected a number or a (nested) list"),
     ({"name": 1}, "Scenario.name: expected a string"),
     ({"K99": 1.0}, "unknown parameter 'K99'"),

@@ -152,6 +152,10 @@ class OutputFolder:
         parent, base = os.path.split(self.target)
         if not base:
             raise OutputError(f"--out {out}: cannot replace the root folder")
+        cwd = os.path.realpath(os.getcwd())
+        if cwd == self.target or cwd.startswith(self.target + os.sep):
+            raise OutputError(f"--out {out}: is the current folder or holds it; a run replaces "
+                              "its output folder, so choose a folder below it")
         if os.path.lexists(self.target) and not os.path.isdir(self.target):
             raise OutputError(f"--out {out}: exists and is not a folder")
         if os.path.isdir(self.target) and os.listdir(self.target) and not os.path.isfile(

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import equinox as eqx
 import jax
@@ -37,8 +36,14 @@ sized for it; a longer horizon is more likely a unit slip (ms for s) than a stud
 MAX_OUTPUT_POINTS = 2_000_000
 """The most output points (`t_end / output_interval + 1`) a `Scenario` accepts. An estimate
 from the size of a run: each point holds ~90 float64 signals in the `Result` (~0.7 kB) and as
-much again in the solve's saved states and the grid evaluation, and is a ~1.3 kB row of
-`signals.csv` with ~110 columns, so 2e6 points is ~3 GB of memory and ~2.6 GB of CSV."""
+much again in the solve's saved states and the grid evaluation, and is a ~0.9 kB row of
+`signals.csv` (90 columns for the cruise), so 2e6 points is ~3 GB of memory and ~1.8 GB of
+CSV."""
+
+MAX_PHASES = 100_000
+"""The most phases (`max_phases`) a `Scenario` accepts. An estimate: the studies need 24-192;
+60 s of the S2 line's micro-slip (two events a 632 Hz cycle) would need ~8e4, and every phase
+is an iteration of the compiled solve (~0.1 ms when idle) and a slot in its event arrays."""
 
 _GRID_TOLERANCE = 1e-6  # of one interval: t_end / output_interval this close to a whole number
 
@@ -48,10 +53,10 @@ class Scenario(Parameters):
 
     `name`, `state` (initial powertrain state, 1 or 2), `t_end` (s, at most `T_END_MAX`),
     `output_interval` (s; `t_end` a whole number of them, at most `MAX_OUTPUT_POINTS` points)
-    and `max_phases` (>= 1, the hybrid solve's fixed number of phases when no `SolverConfig`
-    is given: events + output points / `SolverConfig.save_window` + 1) are static (they set
-    the shapes of the result); `engine_speed` (rad/s), `chamfer_alignment` (rad) and the
-    schedule's values are traced.
+    and `max_phases` (1 to `MAX_PHASES`, the hybrid solve's fixed number of phases when no
+    `SolverConfig` is given: events + output points / `SolverConfig.save_window` + 1) are
+    static (they set the shapes of the result); `engine_speed` (rad/s), `chamfer_alignment`
+    (rad) and the schedule's values are traced.
     """
 
     name: str = eqx.field(static=True, default="custom")
@@ -61,8 +66,9 @@ class Scenario(Parameters):
                            "_simulate)", (0.0, T_END_MAX, False))
     output_interval: float = setting(1e-3, "s", "spacing of the output grid; at most "
                                      "MAX_OUTPUT_POINTS points (estimate, _simulate)")
-    max_phases: int = setting(24, "-", "phases of the hybrid solve (SolverConfig.n_phases)",
-                              (1, math.inf, True), kind=int)
+    max_phases: int = setting(24, "-", "phases of the hybrid solve (SolverConfig.n_phases); "
+                              "at most MAX_PHASES (estimate, _simulate)", (1, MAX_PHASES, True),
+                              kind=int)
     engine_speed: Scalar = parameter(300.0, "rad/s", "paper, Numerical simulations (Figs 6-8, 10)")
     chamfer_alignment: Scalar = parameter(
         0.0, "rad", "uncertain input: angle of a sleeve tooth from the dog-roof apex at the end "
