@@ -31,10 +31,11 @@ SHORT = ["--scenario", "cruise", "--set", "t_end=0.05"]   # the one compiled str
 
 
 def _cli(capsys, *argv):
-    """`main(argv)` in-process: (exit status, stdout + stderr)."""
+    """`main(argv)` in-process: (exit status, stderr); no traceback on either stream."""
     status = main(list(argv))
     out, err = capsys.readouterr()
-    return status, out + err
+    assert "Traceback" not in out + err, out + err
+    return status, err
 
 
 @pytest.fixture
@@ -479,7 +480,7 @@ def test_cli_solver_failure_is_status_1_with_a_message(capsys, tmp_path, monkeyp
     monkeypatch.setattr(report, "status_text",
                         lambda result: "stopped at t = 0.01 s: all 24 phases used")
     status, text = _cli(capsys, "simulate", *SHORT, "--out", str(tmp_path / "o"))
-    assert status == 1 and "Traceback" not in text
+    assert status == 1
     assert "error: the solve did not finish: stopped at t = 0.01 s" in text
     assert _strict_loads((tmp_path / "o" / "metrics.json").read_text())["status"].startswith(
         "stopped")
