@@ -43,6 +43,7 @@ from ._network import NetworkBuilder as NetworkBuilder
 from ._network import constrained_accelerations as constrained_accelerations
 from ._network import lock_velocity_reset as lock_velocity_reset
 from ._network import network_accelerations as network_accelerations
+from ._overrides import with_overrides as with_overrides  # noqa: E402
 from ._parameter import parameter_table as parameter_table  # noqa: E402
 from ._params import Params as Params  # noqa: E402
 from ._params import paper_parameters as paper_parameters
