@@ -92,7 +92,8 @@ def _params(args) -> int:
     for row in parameter_table(Params()):
         value = row["value"]
         shown = f"{value:g}" if isinstance(value, float) else "table"
-        print(f"{row['name']:<32} {shown:>12} {row['unit']:<10} {row['source']}")
+        print(f"{row['name']:<40} {shown:>12} {row['unit']:<10} {row['range']:<12} "
+              f"{row['source']}")
     return 0
 
 
@@ -159,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--state", type=int, required=True)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_modes)
-    p = sub.add_parser("params", help="list every parameter with unit and source")
+    p = sub.add_parser("params", help="list every parameter with unit, allowed range and source")
     p.set_defaults(func=_params)
     p = sub.add_parser("demo", help="the main job: run the scenarios, write figures and metrics")
     p.add_argument("--out", default="out")
