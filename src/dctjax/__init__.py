@@ -35,7 +35,8 @@ from ._metrics import sync_lock_impulse as sync_lock_impulse
 from ._metrics import torque_hole as torque_hole
 from ._metrics import vehicle_acceleration as vehicle_acceleration
 from ._metrics import vehicle_jerk as vehicle_jerk
-from ._modes import natural_frequencies as natural_frequencies  # noqa: E402,E501
+from ._modes import damping_ratios as damping_ratios  # noqa: E402
+from ._modes import natural_frequencies as natural_frequencies
 from ._modes import network_modes as network_modes
 from ._modes import shuffle_frequency as shuffle_frequency
 from ._network import Network as Network  # noqa: E402
@@ -43,6 +44,7 @@ from ._network import NetworkBuilder as NetworkBuilder
 from ._network import constrained_accelerations as constrained_accelerations
 from ._network import lock_velocity_reset as lock_velocity_reset
 from ._network import network_accelerations as network_accelerations
+from ._overrides import with_overrides as with_overrides  # noqa: E402
 from ._parameter import parameter_table as parameter_table  # noqa: E402
 from ._params import PARAMETER_SETS as PARAMETER_SETS
 from ._params import Params as Params  # noqa: E402

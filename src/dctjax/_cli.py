@@ -11,43 +11,67 @@ import numpy as np
 
 
 def _print_summary(metrics: dict) -> None:
-    print(json.dumps({k: v for k, v in metrics.items() if not isinstance(v, (list, dict))},
-                     indent=2))
+    from ._report import strict_json
+
+    clean, _ = strict_json({k: v for k, v in metrics.items() if not isinstance(v, (list, dict))})
+    print(json.dumps(clean, indent=2))
+
+
+def _error(message: object, status: int = 2) -> int:
+    """Report a user error on stderr (no traceback) and return the exit status."""
+    print(f"error: {message}", file=sys.stderr)
+    return status
+
+
+def _solve_status(metrics: dict, out: str) -> int:
+    """0 for a finished solve; otherwise say so on stderr and return 1."""
+    if metrics["status"] == "ok":
+        return 0
+    return _error(f"the solve did not finish: {metrics['status']}. {out} holds the run up to "
+                  "there (metrics.json \"status\").", 1)
 
 
 def _run(args) -> int:
-    from ._overrides import load_toml, parse_assignment, with_overrides
+    from ._overrides import parse_assignment, toml_overrides, with_overrides
     from ._params import parameter_set
-    from ._report import run_and_write
+    from ._report import OutputError, OutputFolder, run_and_write
     from ._simulate import SCENARIOS
 
     if args.scenario not in SCENARIOS:
-        print(f"error: scenario: allowed names {sorted(SCENARIOS)}, got {args.scenario!r}",
-              file=sys.stderr)
-        return 2
-    overrides = {}
+        return _error(f"--scenario: allowed names {sorted(SCENARIOS)}, got {args.scenario!r}")
+    if args.out is None:
+        args.out = os.path.join("out", args.scenario)
+    overrides, origins = {}, {}
     try:
         set_name = args.params
         if args.config:
-            overrides.update(load_toml(args.config))
+            overrides, origins = toml_overrides(args.config)
             # A TOML file may name its parameter set; --params on the command line wins.
             from_file = overrides.pop("parameter_set", None)
-            if set_name is None and from_file is not None:
-                if not isinstance(from_file, str):
-                    raise ValueError(f"{args.config}: parameter_set must be a string, got "
-                                     f"{from_file!r}")
+            origin = origins.pop("parameter_set", args.config)
+            if from_file is not None and not isinstance(from_file, str):
+                raise ValueError(f"{origin}: parameter_set must be a string, got {from_file!r}")
+            if set_name is None:
                 set_name = from_file
         for item in args.set or []:
             name, value = parse_assignment(item)
+            overrides.pop(name, None)   # re-inserted last: a --set wins over the file
             overrides[name] = value
+            origins[name] = f"--set {item}"
+        # Every value applied, then validated together (their order does not matter).
         base = parameter_set(set_name or "default")
-        params, scenario = with_overrides(base, SCENARIOS[args.scenario](), overrides)
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    metrics = run_and_write(scenario, params, args.out)
+        params, scenario = with_overrides(base, SCENARIOS[args.scenario](), overrides, origins)
+        OutputFolder(args.out).discard()   # an unwritable --out is found before the solve
+    except ValueError as e:
+        return _error(e)
+    try:
+        metrics = run_and_write(scenario, params, args.out, overrides=overrides)
+    except OutputError as e:
+        return _error(e)
+    except OSError as e:
+        return _error(f"writing {args.out} failed: {e}", 1)
     _print_summary(metrics)
-    return 0 if metrics["status"] == "ok" else 1
+    return _solve_status(metrics, args.out)
 
 
 def _parameter_set(args):
@@ -94,34 +118,56 @@ def _params(args) -> int:
     for row in parameter_table(params):
         value = row["value"]
         shown = f"{value:g}" if isinstance(value, float) else "table"
-        print(f"{row['name']:<32} {shown:>12} {row['unit']:<10} {row['source']}")
+        print(f"{row['name']:<40} {shown:>12} {row['unit']:<10} {row['range']:<12} "
+              f"{row['source']}")
     return 0
 
 
 def _demo(args) -> int:
     from ._params import Params
-    from ._report import run_and_write
+    from ._report import OutputError, OutputFolder, check_writable_folder, run_and_write
     from ._simulate import SCENARIOS
 
+    names = ("cruise", "clutch-shift")
+    try:
+        check_writable_folder(args.out)
+        for name in names:
+            OutputFolder(os.path.join(args.out, name)).discard()
+    except OutputError as e:
+        return _error(e)
     status = 0
-    for name in ("cruise", "clutch-shift"):
+    for name in names:
         out = os.path.join(args.out, name)
         print(f"== {name} -> {out}")
-        metrics = run_and_write(SCENARIOS[name](), Params(), out)
+        try:
+            metrics = run_and_write(SCENARIOS[name](), Params(), out)
+        except OSError as e:
+            return _error(f"writing {out} failed: {e}", 1)
         _print_summary(metrics)
-        status |= metrics["status"] != "ok"
+        status |= _solve_status(metrics, out)
     print(f"== the paper's four studies -> {args.out}")
     status |= _reproduce(args)
     return int(status)
 
 
 def _reproduce(args) -> int:
-    from ._reproduce import reproduce
+    from ._report import OutputError
+    from ._reproduce import PARAMETER_SET_FOLDERS, reproduce
 
-    results = reproduce(args.out)
-    print(open(os.path.join(args.out, "comparison.md")).read())
-    return int(any(m["status"] != "ok" for metrics, _ in results.values()
-                   for m in metrics.values()))
+    try:
+        results = reproduce(args.out)
+    except OutputError as e:
+        return _error(e)
+    except OSError as e:
+        return _error(f"writing {args.out} failed: {e}", 1)
+    with open(os.path.join(args.out, "comparison.md")) as f:
+        print(f.read())
+    failed = [(k, name) for k, (metrics, _) in results.items() for name, m in metrics.items()
+              if m["status"] != "ok"]
+    for k, name in failed:
+        folder = os.path.join(args.out, PARAMETER_SET_FOLDERS[k], name)
+        _solve_status(results[k][0][name], folder)
+    return int(bool(failed))
 
 
 PARAMS_HELP = ("parameter set: 'default' (Tables 1-3 completed, with structural shaft damping) "
@@ -133,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("simulate", help="simulate a scenario, write metrics.json, CSV and PNGs")
     p.add_argument("--scenario", default="cruise")
-    p.add_argument("--out", default="out")
+    p.add_argument("--out", help="output folder, replaced atomically if it holds an earlier "
+                   "output (default: out/SCENARIO)")
     p.add_argument("--set", action="append", metavar="NAME=VALUE",
                    help="override a parameter or scenario value (repeatable)")
     p.add_argument("--config", help="TOML file of overrides ([driveline] K9 = 2.5e4 ...; "
@@ -148,13 +195,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true")
     p.add_argument("--params", help=PARAMS_HELP)
     p.set_defaults(func=_modes)
-    p = sub.add_parser("params", help="list every parameter with unit and source")
+    p = sub.add_parser("params", help="list every parameter with unit, allowed range and source")
     p.add_argument("--params", help=PARAMS_HELP)
     p.set_defaults(func=_params)
     p = sub.add_parser("demo", help="the main job: run the scenarios, write figures and metrics")
     p.add_argument("--out", default="out")
     p.set_defaults(func=_demo)
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:   # argparse has printed its message; return its status
+        return e.code if isinstance(e.code, int) else 2
     return args.func(args)
 
 

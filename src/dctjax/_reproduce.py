@@ -8,6 +8,8 @@ our figures and a verdict (reproduced / missed / not comparable, with the reason
 side by side; the studies' metrics; and the solver steps, events and forward time of each run.
 The overlay figures compare the studies as the paper does: `fig7_negative_flank.png`,
 `fig8_flanks.png`, `fig9_high_speed.png`, `fig10_late_sync.png`, and `fig2_engine_map.png`.
+Every output is written atomically (`_report`): a study's folder, each figure and the table
+appear complete or not at all, and every location is checked before the first solve.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import dataclasses
 import enum
 import math
 import os
+import shutil
+import tempfile
 import time
 from collections.abc import Callable
 
@@ -24,7 +28,7 @@ import numpy as np
 from ._hybrid import EVENT_KINDS
 from ._metrics import PARTIAL_CLASH_SPEED
 from ._plots import plot_engine_map, plot_flanks, plot_study_overlay
-from ._report import run_and_write
+from ._report import OutputFolder, check_writable_folder, replace_file, run_and_write
 from ._simulate import SCENARIOS, STUDIES, simulate
 
 PARAMETER_SET_FOLDERS = {"default": "", "paper-exact": "paper-exact"}
@@ -467,25 +471,40 @@ def reproduce(out: str, sets: tuple[str, ...] = ("default", "paper-exact")) -> d
     figures and comparison.md. Returns `{set: (metrics by study, solver stats by study)}`."""
     from ._params import parameter_set
 
-    os.makedirs(out, exist_ok=True)
+    check_writable_folder(out)
+    for k in sets:   # fail now, not after the first study's solve
+        check_writable_folder(os.path.join(out, PARAMETER_SET_FOLDERS[k]))
+        for name in STUDIES:
+            OutputFolder(os.path.join(out, PARAMETER_SET_FOLDERS[k], name)).discard()
     results, cols = {}, {}
     for k in sets:
         results[k] = _run_set(out, k, parameter_set(k), cols)
     first = sets[0]
     params = parameter_set(first)
     m = results[first][0]
-    plot_flanks(out, [(n, cols[(first, n)], m[n], m[n]["t_sync_s"]) for n in (B, N)])
     lo, hi = m[B]["t_sync_s"] - 0.02, max(m[B]["sync_lock_s"], m[N]["sync_lock_s"]) + 0.03
-    plot_study_overlay(out, "fig7_negative_flank.png", "Figure 7: positive and negative "
-                       "chamfer flank (synchroniser engagement)",
-                       [(n, cols[(first, n)]) for n in (B, N)], params, (lo, hi))
-    plot_study_overlay(out, "fig9_high_speed.png", "Figure 9: 300 and 400 rad/s",
-                       [(n, cols[(first, n)]) for n in (B, H)], params)
-    plot_study_overlay(out, "fig10_late_sync.png", "Figure 10: synchroniser from 0.7 s and "
-                       "from 0.9 s", [(n, cols[(first, n)]) for n in (B, L)], params, (0.6, 1.8))
-    plot_engine_map(out, params)
-    tmp = os.path.join(out, "comparison.md.tmp")
-    with open(tmp, "w") as f:
-        f.write(comparison_markdown(results))
-    os.replace(tmp, os.path.join(out, "comparison.md"))
+    staging = tempfile.mkdtemp(prefix=".figures.partial-", dir=out)
+    try:
+        figures = [
+            plot_flanks(staging, [(n, cols[(first, n)], m[n], m[n]["t_sync_s"])
+                                  for n in (B, N)]),
+            plot_study_overlay(staging, "fig7_negative_flank.png", "Figure 7: positive and "
+                               "negative chamfer flank (synchroniser engagement)",
+                               [(n, cols[(first, n)]) for n in (B, N)], params, (lo, hi)),
+            plot_study_overlay(staging, "fig9_high_speed.png", "Figure 9: 300 and 400 rad/s",
+                               [(n, cols[(first, n)]) for n in (B, H)], params),
+            plot_study_overlay(staging, "fig10_late_sync.png", "Figure 10: synchroniser from "
+                               "0.7 s and from 0.9 s", [(n, cols[(first, n)]) for n in (B, L)],
+                               params, (0.6, 1.8)),
+            plot_engine_map(staging, params)]
+        for figure in figures:
+            os.replace(figure, os.path.join(out, os.path.basename(figure)))
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+    def write_table(path):
+        with open(path, "w") as f:
+            f.write(comparison_markdown(results))
+
+    replace_file(os.path.join(out, "comparison.md"), write_table)
     return results
