@@ -24,7 +24,7 @@ demo: $(VENV)/.installed-run
 
 ## test: ruff, then the whole default test suite (slow studies excluded: make test PYTEST_ARGS="-m slow")
 test: $(VENV)/.installed-test
-	$(BIN)/ruff check src tests benchmarks optimise calibration
+	$(BIN)/ruff check src tests benchmarks optimise calibration notebooks
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 ## bench: speed, gradient cost, Monte-Carlo throughput, work-precision (benchmarks/results.json)

@@ -46,3 +46,4 @@ def studies(params):
                                        "torque_hole_area_Nms", "cl1_stick_slip_s",
                                        "energy_residual_rel", "solver_steps")})
     return out
+

@@ -133,6 +133,7 @@ def test_smoothed_onset_tends_to_the_sharp_one(params):
     assert errors[0] < 1e-6 * sharp
 
 
+@pytest.mark.slow  # its own compile (vmap / short phases): 50-90 s
 def test_vmap_over_inertia_phase_pressure_equals_loop(params):
     """One compiled vmapped call gives the loop's results, to the solver's tolerance.
 
@@ -324,6 +325,7 @@ def test_grad_with_adaptive_steps_matches_fd_where_fd_resolves_it(params):
         assert bound[i] == 1e-3 * abs(fd[i])
 
 
+@pytest.mark.slow  # its own compile (vmap / short phases): 50-90 s
 def test_short_phases_give_the_same_shift(shift, params):
     """Phases cut after 400 steps or 32 output points (as in Monte-Carlo batches) restart the
     solver in the same mode, so they give the default run's shift to the solver tolerance

@@ -60,6 +60,7 @@ def test_engine_speed_matches_rigid_body_estimate(cruise, params):
     assert abs(final / estimate - 1) < 0.01
 
 
+@pytest.mark.slow  # its own compile (a gradient / rtol 1e-10): 50-150 s
 def test_no_startup_ringing(cruise, params):
     """The quasi-static initial state starts every shaft at its share of the load.
 
@@ -109,6 +110,7 @@ def speed_of(params, short_cruise):
     return jax.jit(f), jax.jit(jax.grad(f))
 
 
+@pytest.mark.slow  # its own compile (a gradient / rtol 1e-10): 50-150 s
 def test_grad_final_vehicle_speed_matches_finite_differences(params, speed_of):
     f, grad = speed_of
     x0 = jnp.array([float(params.driveline.K9), float(params.driveline.C9), 0.25])
@@ -122,6 +124,8 @@ def test_grad_final_vehicle_speed_matches_finite_differences(params, speed_of):
         assert g[i] == pytest.approx(fd, rel=1e-5), name
 
 
+@pytest.mark.slow  # two compiles (vmap and single): ~100 s; vmap lanes against single runs are
+# also checked in the default run by the batch tests of tests/test_hybrid.py
 def test_vmap_over_throttle_equals_loop(params, short_cruise):
     throttles = jnp.linspace(0.1, 0.45, 8)
 

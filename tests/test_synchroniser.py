@@ -138,6 +138,7 @@ def test_weak_cone_reports_premature_unblocking(params):
     assert abs(m["indexing_relative_speed_radps"]) > 20.0
 
 
+@pytest.mark.slow  # jacrev at rtol 1e-10, its own compile: ~130 s
 def test_gradients_of_engagement_match_fd(params):
     """d(engagement time, lock impulse)/d(t_sync, supply pressure) against central FD.
 
