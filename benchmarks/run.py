@@ -2,8 +2,8 @@
 
     python -m benchmarks.run [--quick] [--out benchmarks/results.json]
 
-1. Forward: the `baseline` study (synchroniser from 0.7 s and the clutch-to-clutch shift, 1.8 s,
-   about 110 events) with dctjax after compile (and with `UnrolledBosh3`, the same method with
+1. Forward: the `baseline` study (synchroniser from 0.7 s and the clutch-to-clutch shift, 1.8 s;
+   8 events with the default parameters, about 110 with `paper_exact`) with dctjax after compile (and with `UnrolledBosh3`, the same method with
    its stages unrolled, in place of diffrax's Bosh3), against scipy `solve_ivp` (RK45 with terminal
    event functions for the same guards, restarted in the new mode by the same transition
    function; the right-hand side is dctjax's own vector field, jit-compiled and called from
@@ -26,34 +26,7 @@
 5. Work-precision on `clutch-shift`: error against a tight reference (rtol 1e-11) and time,
    rtol 1e-3 ... 1e-8.
 
-Where the gradient time goes (#5's target, `jax.grad` <= 5 forward solves, is missed: 5.5x at
-`GRADIENT_CONFIG` in the reference run). Measured 2026-12-14/15 on the 2-core CPU, clutch
-shift, one variant per fresh process (compiling several in one process slows them 2-4x):
-- the backward pass costs ~90 us a step against ~20 us forward. It is neither arithmetic
-  (evaluating the guard or vector field twice per step, or replacing the 3x3 LAPACK lock solve
-  by an unrolled LDL^T, changed nothing) nor diffrax's recomputation: a differentiable replay
-  of the accepted steps as a `lax.scan` (primal by diffrax behind `stop_gradient`, replay with
-  the event time by the implicit function theorem; stages stored, nothing recomputed, no
-  nested loops) spent ~95 us a backward step too, and 9.4 forward solves in all (8.6 with
-  `jax.checkpoint` per step; `jax.jacfwd` through it 8.5). So a hand-written discrete adjoint
-  would not reach 5x either.
-- what is left is, as far as these counts tell, the number of XLA:CPU kernels in the
-  transposed vector field (an inference, not a profile). One evaluation is
-  55 fused kernels; its VJP with respect to the state alone 57; with respect to the state and
-  the 22 schedule scalars 134: each schedule leaf's cotangent is its own small kernel, at every
-  stage of every step. Tried, none a clear gain on a machine whose timings wander by +-30 %
-  between runs (the same unchanged gradient took 1.53 to 2.51 s on 2026-12-15):
-  vectorising the control's ramps into one array op (134 -> 119 kernels; 1.62 and 1.81 s);
-  a custom VJP of the four commands through a forward-mode Jacobian of one flat vector
-  (112 kernels; 1.46 and 1.47 s in the quietest runs against 1.53-1.73 s without; at most
-  ~5 %, so 5.2x at best); a stop-gradient on diffrax's per-step guard values (no change);
-  XLA:CPU flags (`xla_cpu_multi_thread_eigen=false`, the concurrency-optimised scheduler: no
-  better); diffrax's `Bosh3(scan_kind="lax")` cannot be reverse-differentiated.
-- diffrax's own floor, a trivial 41-state ODE with an event and a checkpoint every step, is
-  6.4x; this model's 5.5-5.9x is below it because its vector field costs more per kernel.
-What could still reach it: a vector field with far fewer, wider kernels (the whole model as a
-few dense array expressions), or a gradient with respect to fewer leaves. `jax.jacfwd`
-(`adjoint="forward"`) is reported beside it.
+Results with their date and machine, and where the gradient time goes: benchmarks/README.md.
 """
 
 from __future__ import annotations
