@@ -46,6 +46,17 @@ COORDINATES: tuple[str, ...] = (
 )
 """The 14 retained rotations, in the paper's order (rad, and rad/s for their speeds)."""
 
+COORDINATE_INDEX: dict[str, int] = {name: i for i, name in enumerate(COORDINATES)}
+"""Position of each coordinate in the state vectors (`COORDINATES` order)."""
+
+
+def coordinate_index(name: str) -> int:
+    """Index of coordinate `name` in the state vectors; ValueError listing the names."""
+    if name not in COORDINATE_INDEX:
+        raise ValueError(f"coordinate: allowed names {list(COORDINATES)}, got {name!r}")
+    return COORDINATE_INDEX[name]
+
+
 COORDINATE_LABELS: dict[str, str] = {
     "theta1": "engine", "theta2": "flywheel", "theta3": "clutch drum", "theta4": "CL1 plates",
     "theta5A": "gear 1 (3rd)", "theta7": "CL2 plates", "theta8A": "gear 2 (4th)",
@@ -59,6 +70,10 @@ TORQUE_INPUTS: tuple[str, ...] = ("T_E", "T_C1", "T_C2", "T_S2", "T_V")
 
 LOCKS: tuple[str, ...] = ("CL1", "CL2", "S2")
 """Order of the lock flags and lock torques."""
+
+SOURCES: tuple[str, ...] = ("T_E", "T_V", "T_I")
+"""Order of the network's torque sources (`Result.source_torques`): engine, road load, the S2
+chamfer drive."""
 
 STATE_LOCKS: dict[int, tuple[float, float, float]] = {
     1: (1.0, 0.0, 0.0),

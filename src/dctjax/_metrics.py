@@ -22,7 +22,7 @@ from ._powertrain import BACK, CL1, CL2, CONTACT_FLANK, CONTACT_SLIP, IMPULSE, I
 def vehicle_acceleration(result, params):
     """m/s^2, (N,)."""
     r = params.vehicle.wheel_radius
-    return r * 0.5 * (result.accelerations[:, 11] + result.accelerations[:, 13])
+    return r * 0.5 * (result.acceleration("theta13") + result.acceleration("theta15"))
 
 
 JERK_INTERVAL = 1.0e-3
@@ -50,8 +50,8 @@ def vehicle_jerk(result, params):
 def output_torque(result, params):
     """N m, (N,): transmission output torque at the final drive (K7, C7)."""
     d = params.driveline
-    return (d.K7 * (result.theta[:, 8] - result.theta[:, 9])
-            + d.C7 * (result.omega[:, 8] - result.omega[:, 9]))
+    return (d.K7 * (result.angle("theta10B") - result.angle("theta11"))
+            + d.C7 * (result.speed("theta10B") - result.speed("theta11")))
 
 
 def event_time(result, coupling: int, kind: int, after=0.0):
@@ -79,7 +79,7 @@ def engagement_time(result, schedule):
 def sync_lock_impulse(result):
     """Angular impulse (N m s) S2 absorbed when the dog teeth locked (the indexing impulse)."""
     last = jnp.max(jnp.where(result.valid, jnp.arange(result.ts.shape[0]), 0))
-    return result.actuators[last, IMPULSE]
+    return result.actuator("sync_lock_impulse")[last]
 
 
 def shift_times(result, schedule):
@@ -218,9 +218,10 @@ def scenario_metrics(result, params, scenario) -> dict:
     m = {
         "scenario": scenario.name,
         "t_end_s": float(ts[last]),
-        "engine_speed_final_radps": float(result.omega[last, 0]),
+        "engine_speed_final_radps": float(result.speed("theta1")[last]),
         "vehicle_speed_final_mps": float(params.vehicle.wheel_radius
-                                         * 0.5 * (result.omega[last, 11] + result.omega[last, 13])),
+                                         * 0.5 * (result.speed("theta13")[last]
+                                                  + result.speed("theta15")[last])),
         "engine_work_J": engine_work,
         "energy_residual_J": float(result.energy_residual[last]),
         "energy_residual_rel": float(abs(result.energy_residual[last]) / abs(engine_work)),
@@ -238,7 +239,7 @@ def scenario_metrics(result, params, scenario) -> dict:
     w = (ts >= t_torque) & (ts <= min(t_lock + 0.2, ts[last]))
     dt = float(ts[1] - ts[0])
     period = 1.0 / shuffle_frequency(params, 4)   # 4th-gear shuffle of this parameter set
-    freq, amp = _shuffle(ts, np.asarray(result.omega[:, 0]), t_lock + float(s.lockup_ramp)
+    freq, amp = _shuffle(ts, np.asarray(result.speed("theta1")), t_lock + float(s.lockup_ramp)
                          + 0.05, ts[last])
     locked = t_lock < NEVER
     m.update({
@@ -270,8 +271,9 @@ def scenario_metrics(result, params, scenario) -> dict:
         m["post_sync_vibration_rms_Nm"] = post_sync_vibration(result, params, scenario)
     if locked:
         sel = (ts >= t_lock + 0.1) & (ts <= t_lock + 0.1 + period)
-        eng = float(np.mean(np.asarray(result.omega[sel, 0])))
-        wheel = float(np.mean(np.asarray(result.omega[sel, 11] + result.omega[sel, 13]) / 2))
+        eng = float(np.mean(np.asarray(result.speed("theta1"))[sel]))
+        wheel = float(np.mean(np.asarray(result.speed("theta13") + result.speed("theta15"))[sel]
+                              / 2))
         d = params.driveline
         m["engine_speed_after_lockup_radps"] = eng
         m["engine_speed_4th_ratio_radps"] = wheel * float(d.gamma2 * d.gamma4)

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._custom_types import Array, Float
-from ._dct import STATE_LOCKS, _driveline_of, dct_network
+from ._dct import COORDINATE_INDEX, STATE_LOCKS, _driveline_of, dct_network
 from ._network import Network, constrained_basis, damping_matrix, stiffness_matrix
 
 RIGID_TOLERANCE = 1e-9
@@ -102,5 +102,6 @@ def shuffle_frequency(params, state: int) -> float:
     tyre-and-half-vehicle inertias (theta13, theta15) swing most in phase. The 2.31 Hz mode, in
     which they swing in anti-phase, is excluded by that measure."""
     freq, shapes = (np.asarray(x) for x in natural_frequencies(params, state))
-    in_phase = np.where(freq > 0, (shapes[11] + shapes[13]) ** 2, 0.0)
+    tyres = shapes[COORDINATE_INDEX["theta13"]] + shapes[COORDINATE_INDEX["theta15"]]
+    in_phase = np.where(freq > 0, tyres**2, 0.0)
     return float(freq[np.argmax(in_phase)])

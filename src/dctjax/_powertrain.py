@@ -16,7 +16,7 @@ from ._control import (
     synchroniser_command,
     throttle_command,
 )
-from ._dct import STATE_LOCKS, dct_network, rigid_speeds
+from ._dct import COORDINATE_INDEX, STATE_LOCKS, dct_network, rigid_speeds
 from ._engine import engine_torque
 from ._hybrid import AbstractSystem, Memory, Mode, State, angles, evaluate, work_names
 from ._network import Network, free_forces, lock_velocity_reset, quasi_static_angles
@@ -59,6 +59,18 @@ would be two stage events. 1 um is 4e-5 rad of ring rotation."""
 
 CL1, CL2, S2 = 0, 1, 2
 
+ACTUATOR_INDEX: dict[str, int] = {name: i for i, name in enumerate(ACTUATORS)}
+
+
+def actuator_index(name: str) -> int:
+    """Index of actuator state `name` (`ACTUATORS`); ValueError listing the names."""
+    if name not in ACTUATOR_INDEX:
+        raise ValueError(f"actuator: allowed names {list(ACTUATORS)}, got {name!r}")
+    return ACTUATOR_INDEX[name]
+
+
+ENGINE, WHEEL1, WHEEL2 = (COORDINATE_INDEX[c] for c in ("theta1", "theta13", "theta15"))
+
 
 class DctPowertrain(AbstractSystem):
     """Figure 1 with eq. 21 road load, Figure 2 engine map, eq. 22 clutches and Figure 5 control.
@@ -78,8 +90,8 @@ class DctPowertrain(AbstractSystem):
 
     def source_torques(self, t, y: State, mode: Mode, memory: Memory):
         omega = y.omega
-        t_e = engine_torque(self.params.engine, omega[0], y.actuators[2])      # Figure 2
-        wheel = 0.5 * (omega[11] + omega[13])
+        t_e = engine_torque(self.params.engine, omega[ENGINE], y.actuators[THR])  # Figure 2
+        wheel = 0.5 * (omega[WHEEL1] + omega[WHEEL2])
         t_v = road_load(self.params.vehicle, wheel)                             # eq. 21
         return jnp.stack([t_e, t_v, self._s2_parts(t, y, mode, memory)[2]])
 

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from . import _synchroniser as sy
-from ._dct import COORDINATES, LOCKS, dct_network
+from ._dct import COORDINATES, LOCKS, SOURCES, dct_network
 from ._hybrid import EVENT_KINDS, EVENT_SYSTEM, STATUS_OK, STATUS_OUT_OF_PHASES
 from ._network import Network
 from ._plots import plot_common, plot_shift, plot_synchroniser
@@ -48,9 +48,8 @@ def signals(result, params, scenario) -> dict[str, np.ndarray]:
         cols[f"{name}_dot"] = _np(result.omega[:, i])
     for i, name in enumerate(LOCKS):
         cols[f"lock_{name}"] = _np(result.locks[:, i])
-    cols["T_E"] = _np(result.source_torques[:, 0])
-    cols["T_V"] = _np(result.source_torques[:, 1])
-    cols["T_I"] = _np(result.source_torques[:, 2])
+    for name in SOURCES:
+        cols[name] = _np(result.source_torque(name))
     for i, name in enumerate(("T_C1", "T_C2", "T_S2")):
         cols[name] = _np(result.coupling_torques[:, i])
     for i, name in enumerate(LOCKS):

@@ -380,7 +380,7 @@ def study_extras(result, metrics: dict, schedule) -> dict:
     lock = metrics["sync_lock_s"]
     breaks = [e["t"] for e in events(result) if e["name"] == "CL1 break-away"]
     ts = np.asarray(result.ts)
-    gear2 = np.asarray(result.omega[:, 6])
+    gear2 = np.asarray(result.speed("theta8A"))
     t_idx = float(stage_time(result, sy.INDEXING, after=t_sync))
 
     def at(t):

@@ -11,6 +11,7 @@ import numpy as np
 
 from ._control import ShiftSchedule, cruise_schedule
 from ._custom_types import Scalar
+from ._dct import LOCKS, SOURCES, coordinate_index
 from ._hybrid import (
     NEVER,
     HybridSolution,
@@ -25,7 +26,7 @@ from ._hybrid import (
 from ._network import elastic_energy, kinetic_energy
 from ._parameter import Parameters, check_declared, parameter, setting
 from ._params import Params
-from ._powertrain import initial_state, make_powertrain
+from ._powertrain import actuator_index, initial_state, make_powertrain
 
 T_END_MAX = 60.0
 """s: the longest horizon a `Scenario` accepts. An estimate: the studies last at most 1.8 s,
@@ -204,6 +205,45 @@ class Result(eqx.Module):
     @property
     def valid(self) -> jax.Array:
         return self.ts <= self.hybrid.t_final
+
+    # Signals by name (`COORDINATES`, `ACTUATORS`, `LOCKS`, `SOURCES`), so that analysis code
+    # never indexes by number.
+    def angle(self, name: str) -> jax.Array:
+        """(N,) rad of coordinate `name` (e.g. "theta13")."""
+        return self.theta[:, coordinate_index(name)]
+
+    def speed(self, name: str) -> jax.Array:
+        """(N,) rad/s of coordinate `name`."""
+        return self.omega[:, coordinate_index(name)]
+
+    def acceleration(self, name: str) -> jax.Array:
+        """(N,) rad/s^2 of coordinate `name`."""
+        return self.accelerations[:, coordinate_index(name)]
+
+    def actuator(self, name: str) -> jax.Array:
+        """(N,) actuator state `name` (`ACTUATORS`: "p_CL1" bar, "sleeve_x" m, ...)."""
+        return self.actuators[:, actuator_index(name)]
+
+    def source_torque(self, name: str) -> jax.Array:
+        """(N,) N m of source `name` (`SOURCES`: "T_E", "T_V", "T_I")."""
+        return self.source_torques[:, _named(SOURCES, name, "source")]
+
+    def coupling(self, signal: str, name: str) -> jax.Array:
+        """(N,) `signal` ("locks", "directions", "lock_torques", "coupling_torques", "slip",
+        "static_capacity") of coupling `name` (`LOCKS`: "CL1", "CL2", "S2")."""
+        if signal not in _COUPLING_SIGNALS:
+            raise ValueError(f"signal: allowed names {list(_COUPLING_SIGNALS)}, got {signal!r}")
+        return getattr(self, signal)[:, _named(LOCKS, name, "coupling")]
+
+
+_COUPLING_SIGNALS = ("locks", "directions", "lock_torques", "coupling_torques", "slip",
+                     "static_capacity")
+
+
+def _named(names: tuple[str, ...], name: str, what: str) -> int:
+    if name not in names:
+        raise ValueError(f"{what}: allowed names {list(names)}, got {name!r}")
+    return names.index(name)
 
 
 def output_grid(scenario: Scenario) -> np.ndarray:
