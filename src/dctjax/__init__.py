@@ -3,6 +3,14 @@
 A JAX (diffrax, equinox, optax) reimplementation and extension of P.D. Walker and N. Zhang,
 "Modelling and simulation of gear synchronisation and shifting in dual-clutch transmission
 equipped powertrains", Proc IMechE Part C (2013). float64 is enabled on import.
+
+Dependency rule (`tests/test_architecture.py`): the engine knows no component. The generic
+engine (`_network`: lumped torsional networks with exact locks; `_solvers`; `_hybrid`: the
+phase-scan hybrid solve, events, status) imports nothing of the DCT; the components (`_clutch`,
+`_synchroniser`, `_engine`, `_vehicle`, `_control`) know only parameter and engine types; the
+DCT (`_driveline`, `_dct`, `_powertrain`, `_params`) wires them; `_simulate`, the analysis
+(`_metrics`, `_modes`, `_report`, `_plots`, `_reproduce`) and the command line read results by
+name. The import graph has no cycle.
 """
 
 import jax as _jax
