@@ -24,7 +24,9 @@ from ._dct import state_locks as state_locks
 from ._driveline import Driveline as Driveline  # noqa: E402
 from ._engine import EngineMap as EngineMap  # noqa: E402
 from ._engine import engine_torque as engine_torque
-from ._hybrid import SolverConfig as SolverConfig  # noqa: E402
+from ._hybrid import SimulationError as SimulationError  # noqa: E402
+from ._hybrid import SolverConfig as SolverConfig
+from ._hybrid import Status as Status
 from ._metrics import engagement_time as engagement_time  # noqa: E402
 from ._metrics import output_torque as output_torque
 from ._metrics import scenario_metrics as scenario_metrics

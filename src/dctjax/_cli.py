@@ -119,7 +119,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="out")
     p.set_defaults(func=_demo)
     args = parser.parse_args(argv)
-    return args.func(args)
+    from ._hybrid import SimulationError
+
+    try:
+        return args.func(args)
+    except SimulationError as e:   # a run that did not finish: say why, no traceback
+        print(f"error: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

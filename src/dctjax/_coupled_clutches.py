@@ -24,11 +24,19 @@ new forces (`simulate_hybrid` calls `consistent_mode`): a locked clutch that can
 breaks away, and slip directions follow the sign of the slip. The segments run in one `lax.scan`
 inside one jit, so a single segment body is compiled.
 
+A segment that does not end with `Status.OK` (phases run out, a failed solve) ends the run: the
+later segments do not start from its cut-off state (they save nothing, NaN, and keep its status),
+and `simulate_coupled_clutches` raises `SimulationError` unless asked not to. Its phases are
+sized from the output grid (`simulate_coupled_clutches`), so a dense grid does not run out.
+
 The engine's `Memory` is not carried across segments (`simulate_hybrid` starts it afresh); this
 model does not read it.
 """
 
 from __future__ import annotations
+
+import dataclasses
+import math
 
 import equinox as eqx
 import jax
@@ -41,8 +49,10 @@ from ._hybrid import (
     AbstractSystem,
     Memory,
     Mode,
+    SimulationError,
     SolverConfig,
     State,
+    Status,
     simulate_hybrid,
     work_names,
 )
@@ -52,7 +62,8 @@ STOP_TIME = 1.5
 """s: the example's experiment StopTime."""
 
 DEFAULT_CONFIG = SolverConfig(rtol=1e-10, atol=1e-10, n_phases=8)
-"""Solver settings of the comparison: 8 phases per segment (the run needs at most 4)."""
+"""Solver settings of the comparison: 8 phases per segment for events (the run needs at most 4);
+`simulate_coupled_clutches` adds the phases the output grid needs."""
 
 
 def coupled_clutches_network(inertia=(1.0, 1.0, 1.0, 1.0)) -> Network:
@@ -137,7 +148,8 @@ class CoupledClutchesRun(eqx.Module):
     """Raw output of `_run`: a leading segment axis (3) on every per-segment field.
 
     `omega` (3, N, 4) rad/s and `work` (3, N, 5) J on the grid (NaN outside the segment);
-    `event_times` (3, n_phases) s, `event_kind`, `event_coupling`; `status`, `t_final` (3,);
+    `event_times` (3, n_phases * (1 + event_sweeps)) s, `event_kind`, `event_coupling`;
+    `status`, `t_final` (3,);
     `y_final` the state at t_end; `kinetic0` J.
     """
 
@@ -160,23 +172,36 @@ def _run(system: CoupledClutches, ts, t_end, config: SolverConfig) -> CoupledClu
     bounds = jnp.concatenate([jnp.zeros(1), system.step_times, jnp.atleast_1d(t_end)])
 
     def segment(carry, x):
-        y, mode = carry
+        y, mode, status = carry
         stage, ta, tb = x
-        sol = simulate_hybrid(system, y, Mode(mode.locks, mode.directions, stage), ta, tb, ts,
-                              config)
+        # After a failed segment the state is where that one stopped, not at ta: solve nothing
+        # (an empty interval) and pass its status on.
+        go = status == Status.OK
+        sol = simulate_hybrid(system, y, Mode(mode.locks, mode.directions, stage), ta,
+                              jnp.where(go, tb, ta), ts, config)
+        status = jnp.where(go, sol.status, status)
         out = (sol.ys.omega, sol.ys.work, sol.event_times, sol.event_kind, sol.event_coupling,
-               sol.status, sol.t_final, sol.num_steps)
-        return (sol.y_final, sol.mode_final), out
+               status, sol.t_final, sol.num_steps)
+        y_next = jax.tree.map(lambda a, b: jnp.where(go, a, b), sol.y_final, y)
+        mode_next = jax.tree.map(lambda a, b: jnp.where(go, a, b), sol.mode_final, mode)
+        return (y_next, mode_next, status), out
 
     xs = (jnp.arange(3), bounds[:-1], bounds[1:])
-    (y_f, _), outs = jax.lax.scan(segment, (y0, mode0), xs)
+    (y_f, _, _), outs = jax.lax.scan(segment, (y0, mode0, jnp.asarray(Status.OK, jnp.int32)),
+                                     xs)
     return CoupledClutchesRun(*outs, y_f, kinetic_energy(system.network, y0.omega))
 
 
 def simulate_coupled_clutches(ts, system: CoupledClutches | None = None,
                               config: SolverConfig | None = None,
-                              t_end: float = STOP_TIME) -> dict:
+                              t_end: float = STOP_TIME, check: bool = True) -> dict:
     """Simulate the example from 0 to `t_end` (s) and sample it at `ts` (s, in [0, t_end]).
+
+    `config.n_phases` is the phase budget of a segment for its events; each segment gets
+    `ceil(len(ts) / save_window) + 1` phases more for the output grid (a phase ends at the last
+    grid point of its save window). With `check` (default) a segment that did not end with
+    `Status.OK` raises `SimulationError`; `check=False` returns the run with `status` (values
+    past the failure are NaN).
 
     Returns a dict of numpy arrays:
     - `time` (N,) s; `w1`..`w4` (N,) rad/s, the speeds of J1..J4;
@@ -186,14 +211,23 @@ def simulate_coupled_clutches(ts, system: CoupledClutches | None = None,
       dissipation (zero for an exact solution);
     - `event_time` (ne,) s, `event_kind` (ne,) str (`lock`, `break-away`, `slip reversal`),
       `event_coupling` (ne,) str (`clutch1`..`clutch3`): the engine's events in time order;
-    - `status` (3,) the `STATUS_*` of each segment, `t_final` (3,) s, `num_steps` (3, n_phases).
+    - `status` (3,) the `Status` of each segment, `t_final` (3,) s, `num_steps` (3, n_phases).
     """
     system = CoupledClutches(coupled_clutches_network()) if system is None else system
     config = DEFAULT_CONFIG if config is None else config
     ts_np = np.asarray(ts, np.float64)
     if ts_np.ndim != 1 or ts_np.min() < 0.0 or ts_np.max() > t_end:
         raise ValueError(f"ts: a 1-D grid within [0, {t_end}] s expected")
+    windows = math.ceil(len(ts_np) / min(config.save_window, len(ts_np)))
+    config = dataclasses.replace(config, n_phases=config.n_phases + windows + 1)
     run = _run(system, jnp.asarray(ts_np), jnp.asarray(t_end, jnp.float64), config)
+    status = np.asarray(run.status)
+    if check and np.any(status != Status.OK):
+        k = int(np.flatnonzero(status != Status.OK)[0])
+        t_stop = float(np.asarray(run.t_final)[k])
+        raise SimulationError(f"CoupledClutches segment {k} failed: "
+                              f"{Status.describe(status[k])}; stopped at t = {t_stop:.6f} s",
+                              int(status[k]), t_stop)
     omega = np.asarray(run.omega)
     work = np.asarray(run.work)
     # Each grid time is saved by the segment that contains it; a time on a boundary is saved by
@@ -224,7 +258,7 @@ def simulate_coupled_clutches(ts, system: CoupledClutches | None = None,
         "event_kind": np.array([EVENT_KINDS[int(k)] for k in ek[fired][order]], dtype=object),
         "event_coupling": np.array([names[int(c)] if c >= 0 else "stage"
                                     for c in ec[fired][order]], dtype=object),
-        "status": np.asarray(run.status),
+        "status": status,
         "t_final": np.asarray(run.t_final),
         "num_steps": np.asarray(run.num_steps),
     }

@@ -26,13 +26,24 @@ slip reverses; a locked coupling breaks away in the direction of the torque it c
 the next phase at the traced `t*` and `y(t*)`, which carries the saltation terms. The discrete
 decisions (which coupling fired, lock or reverse) are piecewise constant in the parameters.
 
-If the phases run out before `t1`, or a solve fails, the run stops there and says so in
-`status`; the saved signals up to that time are kept (NaN after it).
+**Coincident events and a consistent start.** One phase ends on one event, but two guards may
+cross zero at the same instant (a break-away on the very step a stage boundary is reached).
+Every phase therefore starts by settling its mode: up to `SolverConfig.event_sweeps` times, the
+most negative guard at or below zero is transitioned as if it had fired (`_transition`). A
+phase whose guard is still at or below zero after that could never see it cross (diffrax fires
+a falling guard only from a positive value), so the run stops with `Status.STUCK_GUARD` instead
+of going on in a mode that no longer holds.
+
+**Status.** If the phases run out before `t1`, a solve fails, the state or its derivative
+becomes non-finite, a guard is stuck or a phase makes no progress, the run stops there and
+says so in `status` (`Status`, with a message per value); the saved signals up to that time
+are kept (NaN after it).
 """
 
 from __future__ import annotations
 
 import abc
+import enum
 
 import diffrax as dfx
 import equinox as eqx
@@ -52,11 +63,105 @@ from ._solvers import make_solver
 NEVER = 1.0e6
 """Time stamp (s) of an event that has not happened (finite, so gradients stay finite)."""
 
-EVENT_NONE, EVENT_LOCK, EVENT_BREAK, EVENT_REVERSE, EVENT_SYSTEM = 0, 1, 2, 3, 4
-EVENT_KINDS = {EVENT_LOCK: "lock", EVENT_BREAK: "break-away", EVENT_REVERSE: "slip reversal",
-               EVENT_SYSTEM: "stage"}
 
-STATUS_OK, STATUS_OUT_OF_PHASES, STATUS_SOLVER_FAILED = 0, 1, 2
+
+class EventKind(enum.IntEnum):
+    """What a phase end did (`HybridSolution.event_kind` holds these as ints)."""
+
+    NONE = 0
+    LOCK = 1
+    BREAK = 2
+    REVERSE = 3
+    SYSTEM = 4
+
+    @property
+    def message(self) -> str:
+        return _EVENT_MESSAGES[self]
+
+
+_EVENT_MESSAGES = {EventKind.NONE: "no event", EventKind.LOCK: "lock",
+                   EventKind.BREAK: "break-away", EventKind.REVERSE: "slip reversal",
+                   EventKind.SYSTEM: "stage"}
+
+EVENT_NONE, EVENT_LOCK, EVENT_BREAK, EVENT_REVERSE, EVENT_SYSTEM = EventKind
+EVENT_KINDS = {k: k.message for k in EventKind if k != EventKind.NONE}
+
+
+class Status(enum.IntEnum):
+    """Outcome of a hybrid run (`HybridSolution.status` holds it as an int, also under vmap).
+
+    Compare with the members (`sol.status == Status.OK`); `Status(int(code)).message` says
+    what happened, `Status.describe(code)` too for any int.
+    """
+
+    OK = 0
+    OUT_OF_PHASES = 1
+    SOLVER_FAILED = 2
+    NON_FINITE = 3
+    STUCK_GUARD = 4
+    NO_PROGRESS = 5
+
+    @property
+    def message(self) -> str:
+        return _STATUS_MESSAGES[self]
+
+    @classmethod
+    def describe(cls, code) -> str:
+        """The message of a status code (an int or a 0-d array)."""
+        try:
+            return cls(int(code)).message
+        except ValueError:
+            return f"unknown status code {int(code)}"
+
+
+_STATUS_MESSAGES = {
+    Status.OK: "ok",
+    Status.OUT_OF_PHASES: ("all phases used before the end time (raise SolverConfig.n_phases: "
+                           "events + output points / save_window + 1)"),
+    Status.SOLVER_FAILED: "the ODE solver failed (see SolverConfig: tolerances, fixed_step)",
+    Status.NON_FINITE: ("the state or its derivative became non-finite (inf or NaN): check the "
+                        "parameters for values that overflow"),
+    Status.STUCK_GUARD: ("an event guard was at or below zero at the start of a phase: the mode "
+                         "no longer holds and no event could fire (coincident events that "
+                         "SolverConfig.event_sweeps did not resolve, or an inconsistent start)"),
+    Status.NO_PROGRESS: ("a phase took SolverConfig.max_steps steps without advancing time "
+                         "(the step size collapsed)"),
+}
+
+STATUS_OK, STATUS_OUT_OF_PHASES, STATUS_SOLVER_FAILED = (Status.OK, Status.OUT_OF_PHASES,
+                                                         Status.SOLVER_FAILED)
+
+class SimulationError(RuntimeError):
+    """A run that did not end with `Status.OK`: `status` (a `Status`), `t` (s, where it
+    stopped), and the message (what happened and what to change)."""
+
+    def __init__(self, message: str, status, t: float):
+        super().__init__(message)
+        self.status = Status(int(status))
+        self.t = float(t)
+
+
+SOLVER_RESULT_NAMES = ("successful", "max_steps_reached", "event_occurred", "nonfinite",
+                       "dt_min_reached", "max_steps_rejected", "internal_error")
+"""`HybridSolution.solver_results` holds the index of a phase's `diffrax.RESULTS` member in
+this tuple (-1: any other member, e.g. a promoted nonlinear-solver result)."""
+
+
+def solver_result_code(result) -> jax.Array:
+    """Index in `SOLVER_RESULT_NAMES` of a `diffrax.RESULTS` value (int32; -1 if not listed)."""
+    code = jnp.asarray(-1, jnp.int32)
+    for k, name in enumerate(SOLVER_RESULT_NAMES):
+        code = jnp.where(result == getattr(dfx.RESULTS, name), k, code)
+    return code
+
+
+def solver_result_message(code) -> str:
+    """diffrax's message for a `solver_results` code."""
+    code = int(code)
+    if not 0 <= code < len(SOLVER_RESULT_NAMES):
+        return "a diffrax result not listed in SOLVER_RESULT_NAMES"
+    name = SOLVER_RESULT_NAMES[code]
+    return dfx.RESULTS[getattr(dfx.RESULTS, name)] or name
 
 
 class State(eqx.Module):
@@ -186,6 +291,42 @@ class FixedSteps(dfx.ConstantStepSize):
         return t0 + dt0, (jnp.asarray(1, jnp.int32), jnp.asarray(-1, jnp.int32), t0,
                           jnp.asarray(dt0, jnp.result_type(t0, dt0)))
 
+    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order,
+                        controller_state):
+        out = super().adapt_step_size(t0, t1, y0, y1_candidate, args, y_error, error_order,
+                                      controller_state)
+        return _stop_if_nonfinite(out, y1_candidate, y_error)
+
+
+def _all_finite(tree) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+def _stop_if_nonfinite(out, y1_candidate, y_error):
+    """A step controller's output with the solve stopped (`RESULTS.nonfinite`) on a step whose
+    candidate state or error estimate is not finite.
+
+    diffrax's PID controller would reject such a step and retry smaller, without end: a
+    non-finite vector field (a parameter that overflows) then costs `max_steps` steps in every
+    phase. In this model no step size makes a non-finite derivative finite again, so the solve
+    stops at the last accepted step instead, and the run reports `Status.NON_FINITE` there.
+    """
+    *rest, result = out
+    finite = _all_finite(y1_candidate) & _all_finite(y_error)
+    return (*rest, dfx.RESULTS.where(finite, result, dfx.RESULTS.nonfinite))
+
+
+class FinitePIDController(dfx.PIDController):
+    """`diffrax.PIDController` that stops the solve on a non-finite step (`_stop_if_nonfinite`);
+    on finite steps it is the PID controller unchanged."""
+
+    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order,
+                        controller_state):
+        out = super().adapt_step_size(t0, t1, y0, y1_candidate, args, y_error, error_order,
+                                      controller_state)
+        return _stop_if_nonfinite(out, y1_candidate, y_error)
+
 
 class SolverConfig(eqx.Module):
     """Solver settings: an explicit Runge-Kutta method (`solver`: a name in `_solvers.SOLVERS`
@@ -206,7 +347,7 @@ class SolverConfig(eqx.Module):
     `save_window` output points it saves into, whichever comes first; the next phase goes on
     from there (in the new mode after an event, in the same one otherwise). `n_phases` is the
     fixed number of phases a run may use: at least the events + the output grid's points /
-    `save_window` + 1, or the run stops early with `STATUS_OUT_OF_PHASES` (kept up to there).
+    `save_window` + 1, or the run stops early with `Status.OUT_OF_PHASES` (kept up to there).
     Shorter phases cost a little per phase (~0.1 ms) but keep `vmap` lanes in step;
     `slip_offset`: rad/s, how far past zero a slip guard fires (keeps the guard positive at the
     start of a phase whose slip starts at zero); `event_rtol`, `event_atol`: the bisection
@@ -219,6 +360,9 @@ class SolverConfig(eqx.Module):
     phases with a checkpoint at every step (`max_steps=100, checkpoints=100`, and `n_phases`
     >= steps / 100 + events) recompute nothing: 4.5-5.4x one forward solve on the clutch
     shift, against ~11x at the defaults (benchmarks/run.py, `GRADIENT_CONFIG`).
+    `event_sweeps`: how many guards at or below zero a phase start may transition before its
+    solve (coincident events; module docstring), in a `lax.fori_loop`; a guard still at or
+    below zero after them stops the run with `Status.STUCK_GUARD`.
     `adjoint`: "reverse" (default) or "forward" (`diffrax.ForwardMode`, for `jax.jvp` and
     `jax.jacfwd`: one pass carrying one tangent per parameter, no checkpoints).
     `fixed_step`: None (default) for the adaptive PID controller; a step in s for constant
@@ -246,6 +390,7 @@ class SolverConfig(eqx.Module):
     fixed_step: float | None = eqx.field(static=True, default=None)
     save_window: int = eqx.field(static=True, default=256)
     adjoint: str = eqx.field(static=True, default="reverse")
+    event_sweeps: int = eqx.field(static=True, default=4)
 
     def __check_init__(self):
         make_solver(self.solver)   # raises a ValueError naming the allowed solvers
@@ -255,6 +400,9 @@ class SolverConfig(eqx.Module):
         if not (isinstance(self.save_window, int) and self.save_window >= 2):
             raise ValueError("SolverConfig.save_window: allowed an int >= 2 (output points per "
                              f"phase), got {self.save_window!r}")
+        if not (isinstance(self.event_sweeps, int) and self.event_sweeps >= 1):
+            raise ValueError("SolverConfig.event_sweeps: allowed an int >= 1, got "
+                             f"{self.event_sweeps!r}")
         if self.adjoint not in ("reverse", "forward"):
             raise ValueError("SolverConfig.adjoint: allowed 'reverse' or 'forward', got "
                              f"{self.adjoint!r}")
@@ -327,28 +475,31 @@ def consistent_mode(system: AbstractSystem, t, y: State, mode: Mode, memory: Mem
       > 0 and lock torque within it).
 
     The couplings are visited one at a time, `nc` sweeps, re-evaluating after each change, so a
-    lock set settles the way an event iteration would. Speeds are not changed.
+    lock set settles the way an event iteration would. Speeds are not changed. The `nc * nc`
+    visits are one `lax.fori_loop` (one traced body, not `nc * nc` unrolled copies).
     """
     net = system.network
     nc = net.coupling_weights.shape[0]
     slip = net.coupling_weights @ y.omega
     directions = jnp.where(slip > 0, 1.0, jnp.where(slip < 0, -1.0, mode.directions))
     mode = Mode(mode.locks, directions, mode.stage)
-    for _ in range(nc):
-        for i in range(nc):
-            ev = evaluate(system, t, y, mode, memory)
-            locked = mode.locks[i] > 0
-            breaks = locked & (jnp.abs(ev.lock_torques[i]) > ev.static_capacity[i])
-            trial = Mode(mode.locks.at[i].set(1.0), mode.directions, mode.stage)
-            ev_trial = evaluate(system, t, y, trial, memory)
-            holds = (~locked & (slip[i] == 0) & (ev_trial.static_capacity[i] > 0)
-                     & (jnp.abs(ev_trial.lock_torques[i]) <= ev_trial.static_capacity[i]))
-            locks = mode.locks.at[i].set(jnp.where(breaks, 0.0,
-                                                   jnp.where(holds, 1.0, mode.locks[i])))
-            break_dir = jnp.where(ev.lock_torques[i] >= 0, 1.0, -1.0)
-            dirs = mode.directions.at[i].set(jnp.where(breaks, break_dir, mode.directions[i]))
-            mode = Mode(locks, dirs, mode.stage)
-    return mode
+
+    def visit(k, mode):
+        i = k % nc
+        ev = evaluate(system, t, y, mode, memory)
+        locked = mode.locks[i] > 0
+        breaks = locked & (jnp.abs(ev.lock_torques[i]) > ev.static_capacity[i])
+        trial = Mode(mode.locks.at[i].set(1.0), mode.directions, mode.stage)
+        ev_trial = evaluate(system, t, y, trial, memory)
+        holds = (~locked & (slip[i] == 0) & (ev_trial.static_capacity[i] > 0)
+                 & (jnp.abs(ev_trial.lock_torques[i]) <= ev_trial.static_capacity[i]))
+        locks = mode.locks.at[i].set(jnp.where(breaks, 0.0,
+                                               jnp.where(holds, 1.0, mode.locks[i])))
+        break_dir = jnp.where(ev.lock_torques[i] >= 0, 1.0, -1.0)
+        dirs = mode.directions.at[i].set(jnp.where(breaks, break_dir, mode.directions[i]))
+        return Mode(locks, dirs, mode.stage)
+
+    return jax.lax.fori_loop(0, nc * nc, visit, mode)
 
 
 class HybridSolution(eqx.Module):
@@ -356,13 +507,16 @@ class HybridSolution(eqx.Module):
 
     - `ts` (N,) s; `ys` a `State` with a leading N axis; `locks`, `directions` (N, nc);
       `stages` (N,); NaN where the run did not reach.
-    - `event_times`, `event_coupling`, `event_kind`, `event_stage` (n_phases,): one entry per
-      phase end (`EVENT_*` codes; coupling -1 for a system stage event, kind 0 when no event
-      fired; `event_stage` the system stage after the event).
+    - `event_times`, `event_coupling`, `event_kind`, `event_stage` (n_phases * (1 +
+      event_sweeps),): per phase, first the transitions that settled its start (at most
+      `SolverConfig.event_sweeps`, at the phase's start time), then its end event; in time
+      order (`EventKind` codes; coupling -1 for a system stage event, kind 0 and time `NEVER`
+      for an empty entry; `event_stage` the system stage after the event).
     - `t_final`, `y_final`, `mode_final`, `memory_final` (lock-impact losses are the last
-      work accumulator, `y_final.work[-1]`).
-    - `status`: `STATUS_*`; `num_steps` (n_phases,) solver steps per phase; `solver_results`
-      (n_phases,) the diffrax result code of each phase (`diffrax.RESULTS`; 0 = successful).
+      work accumulator, `y_final.work[-1]`): where the run stopped (`t1` when `status` is ok).
+    - `status`: a `Status` code (int); `num_steps` (n_phases,) solver steps per phase;
+      `solver_results` (n_phases,) each phase's `diffrax.RESULTS` as an index into
+      `SOLVER_RESULT_NAMES` (`solver_result_message`).
     """
 
     ts: jax.Array
@@ -384,11 +538,18 @@ class HybridSolution(eqx.Module):
 
 
 def _transition(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory, fired,
-                offset):
-    """Mode change after a phase ended on its guard (`fired`); identity when not fired."""
+                offset, settle: bool = False):
+    """Mode change after a phase ended on its guard (`fired`); identity when not fired.
+
+    The most negative guard (couplings and stage) is the one transitioned. With `settle`, it
+    is transitioned only if it is at or below zero (`fired` then says whether the run is
+    active): one sweep of the phase-start settling.
+    """
     net = system.network
     ev = evaluate(system, t, y, mode, memory, offset)
     stage_g = system.stage_guard(t, y, mode, memory)
+    if settle:
+        fired = fired & (jnp.minimum(jnp.min(ev.guards), stage_g) <= 0)
     coupling_first = jnp.min(ev.guards) <= stage_g
     i = jnp.argmin(ev.guards)
     onehot = jax.nn.one_hot(i, net.coupling_weights.shape[0])
@@ -434,11 +595,38 @@ def _transition(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
     return y_new, mode_new, memory_new, kind, coupling
 
 
+def _settle(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory, active, offset,
+            sweeps: int):
+    """Transition, one at a time, the guards at or below zero at `(t, y)` (`sweeps` at most).
+
+    Returns the new `(y, mode, memory)` and the record of each sweep, `(time, coupling, kind,
+    stage)` arrays of shape (sweeps,) (time `NEVER` and kind `EVENT_NONE` where nothing fired).
+    """
+    def sweep(k, carry):
+        y, mode, memory, times, couplings, kinds, stages = carry
+        y, mode, memory, kind, coupling = _transition(system, t, y, mode, memory, active,
+                                                      offset, settle=True)
+        did = kind != EVENT_NONE
+        return (y, mode, memory, times.at[k].set(jnp.where(did, t, NEVER)),
+                couplings.at[k].set(jnp.where(did, coupling, -1).astype(jnp.int32)),
+                kinds.at[k].set(jnp.where(did, kind, EVENT_NONE).astype(jnp.int32)),
+                stages.at[k].set(mode.stage.astype(stages.dtype)))
+
+    init = (y, mode, memory, jnp.full(sweeps, NEVER, jnp.result_type(t)),
+            jnp.full(sweeps, -1, jnp.int32), jnp.zeros(sweeps, jnp.int32),
+            jnp.broadcast_to(mode.stage, (sweeps,)))
+    y, mode, memory, *record = jax.lax.fori_loop(0, sweeps, sweep, init)
+    return y, mode, memory, record
+
+
 def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
                     config: SolverConfig | None = None) -> HybridSolution:
     """Run `system` from `(t0, y0, mode0)` to `t1`, saving on the grid `ts` (see module doc).
 
-    `mode0` is first made consistent with the forces at t0 (`consistent_mode`).
+    `mode0` is first made consistent with the forces at t0 (`consistent_mode`). Each phase
+    then starts by settling guards at or below zero (`SolverConfig.event_sweeps`) and checks
+    its start: a non-finite state or derivative (`Status.NON_FINITE`) or a guard still at or
+    below zero (`Status.STUCK_GUARD`) stops the run there, before any step.
     """
     config = SolverConfig() if config is None else config
     nc = system.network.coupling_weights.shape[0]
@@ -446,6 +634,7 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
     t0 = jnp.asarray(t0, jnp.float64)
     t1 = jnp.asarray(t1, jnp.float64)
     offset = config.slip_offset
+    sweeps = config.event_sweeps
     # flip=True: the guard falls through zero (direction=False), so it is positive at the lower
     # end. Stating it skips Bisection's bracket check, which under vmap would also run for lanes
     # without an event (diffrax root-finds the whole batch if any lane fired) and raise there.
@@ -454,7 +643,8 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
                                               newton_steps=config.event_newton_steps),
                       direction=False)
     if config.fixed_step is None:
-        controller, dt0 = dfx.PIDController(rtol=config.rtol, atol=config.atol), config.dt0
+        controller = FinitePIDController(rtol=config.rtol, atol=config.atol)
+        dt0 = config.dt0
     else:
         controller, dt0 = FixedSteps(), config.fixed_step
     adjoint = (dfx.RecursiveCheckpointAdjoint(checkpoints=config.checkpoints)
@@ -468,10 +658,24 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
     # fire an event; start from the mode the forces at t0 imply.
     mode0 = consistent_mode(system, t0, y0, mode0, fresh_memory(nc, y0.omega.shape[0]))
     y0 = State(y0.theta - frame * t0, y0.omega, y0.actuators, y0.work)
+    # A phase that takes max_steps steps and advances less than this has stalled.
+    progress = 1e-9 * jnp.abs(t1 - t0)
 
     def phase(carry, _):
         t, y, mode, memory, grid, glocks, gdirs, gstage, status = carry
-        running = (t < t1) & (status == STATUS_OK)
+        active = (t < t1) & (status == Status.OK)
+        # Settle the start: guards that reached zero together with the event that ended the
+        # previous phase (or at t0) are transitioned now; a guard left at or below zero could
+        # never fire (diffrax detects a falling guard only from a positive value).
+        y, mode, memory, settled = _settle(system, t, y, mode, memory, active, offset, sweeps)
+        ev = evaluate(system, t, y, mode, memory, offset)
+        g_start = jnp.minimum(jnp.min(ev.guards), system.stage_guard(t, y, mode, memory))
+        finite = (_all_finite(y) & _all_finite((ev.accelerations, ev.actuator_rates,
+                                                  ev.work_rates)) & jnp.isfinite(g_start))
+        start_status = jnp.where(~finite, Status.NON_FINITE,
+                                 jnp.where(g_start <= 0, Status.STUCK_GUARD, Status.OK))
+        status = jnp.where(active, start_status, status)
+        running = active & (start_status == Status.OK)
         # The phase saves into a window of `width` grid points from the first one at or after
         # t, and ends at the window's last point if no event comes first: its cost is
         # O(width), not O(grid), and under vmap lanes reach the window ends together.
@@ -487,14 +691,27 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
             stepsize_controller=controller, event=event, max_steps=config.max_steps,
             adjoint=adjoint,
             throw=False)
-        # max_steps without an event ends the phase like t1 would: the next one continues
-        # from there in the same mode (a run then needs n_phases >= events + chunks).
-        ok = dfx.is_okay(sol.result) | (sol.result == dfx.RESULTS.max_steps_reached)
-        fired = dfx.is_event(sol.result) & running
         t_end = sol.ts[1][-1]
         y_end = jax.tree.map(lambda a: a[-1], sol.ys[1])
+        # max_steps without an event ends the phase like t1 would: the next one continues
+        # from there in the same mode (a run then needs n_phases >= events + chunks), unless
+        # the phase did not get anywhere.
+        max_steps = sol.result == dfx.RESULTS.max_steps_reached
+        stopped = sol.result == dfx.RESULTS.nonfinite   # at the last finite step
+        finite_end = _all_finite(y_end) & jnp.isfinite(t_end)
+        ok = (dfx.is_okay(sol.result) | max_steps) & finite_end
+        stalled = max_steps & ~(t_end - t > progress)
+        fired = dfx.is_event(sol.result) & running & finite_end
+        phase_status = jnp.where(
+            stopped | ~finite_end, Status.NON_FINITE,
+            jnp.where(~ok, Status.SOLVER_FAILED,
+                      jnp.where(stalled, Status.NO_PROGRESS, Status.OK)))
+        status_new = jnp.where(running, phase_status, status)
+        # What was solved up to the last accepted step is kept: on success, and up to the step
+        # that went non-finite.
+        keep = running & (ok | (stopped & finite_end))
         in_phase = ((window >= t) & ((window < t_end) | ((t_end >= t1) & (window <= t1)))
-                    & running & ok)
+                    & keep)
 
         def merge(new, old):
             mask = in_phase.reshape((-1,) + (1,) * (new.ndim - 1))
@@ -508,26 +725,30 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
         gstage = merge(jnp.broadcast_to(mode.stage, (width,)).astype(gstage.dtype), gstage)
         y_new, mode_new, memory_new, kind, coupling = _transition(
             system, t_end, y_end, mode, memory, fired, offset)
-        status_new = jnp.where(running & ~ok, STATUS_SOLVER_FAILED, status)
-        keep = running & ok
         t_next = jnp.where(keep, t_end, t)
         y_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), y_new, y)
         mode_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), mode_new, mode)
         memory_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), memory_new, memory)
-        out = (jnp.where(fired, t_end, NEVER), jnp.where(fired, coupling, -1),
-               jnp.where(fired, kind, EVENT_NONE), mode_new.stage, sol.stats["num_steps"],
-               jnp.where(running, sol.result._value, 0))
+        s_times, s_coupling, s_kind, s_stage = settled
+        out = (jnp.append(s_times, jnp.where(fired, t_end, NEVER)),
+               jnp.append(s_coupling, jnp.where(fired, coupling, -1).astype(jnp.int32)),
+               jnp.append(s_kind, jnp.where(fired, kind, EVENT_NONE).astype(jnp.int32)),
+               jnp.append(s_stage, mode_new.stage.astype(s_stage.dtype)),
+               sol.stats["num_steps"],
+               jnp.where(running, solver_result_code(sol.result), 0))
         return (t_next, y_next, mode_next, memory_next, grid, glocks, gdirs, gstage,
                 status_new), out
 
     init = (t0, y0, mode0, memory0, nan_state, jnp.full((n_grid, nc), jnp.nan),
             jnp.full((n_grid, nc), jnp.nan), jnp.full(n_grid, jnp.nan),
-            jnp.asarray(STATUS_OK))
+            jnp.asarray(Status.OK, jnp.int32))
     final, (etimes, ecoupling, ekind, estage, nsteps, results) = jax.lax.scan(
         phase, init, None, length=config.n_phases)
     t_f, y_f, mode_f, memory_f, grid, glocks, gdirs, gstage, status = final
-    status = jnp.where((status == STATUS_OK) & (t_f < t1), STATUS_OUT_OF_PHASES, status)
+    status = jnp.where((status == Status.OK) & (t_f < t1), Status.OUT_OF_PHASES, status)
     grid = State(grid.theta + frame * ts[:, None], grid.omega, grid.actuators, grid.work)
     y_f = State(y_f.theta + frame * t_f, y_f.omega, y_f.actuators, y_f.work)
-    return HybridSolution(ts, grid, glocks, gdirs, gstage, etimes, ecoupling, ekind, estage, t_f, y_f,
-                          mode_f, memory_f, status, nsteps, results)
+    etimes, ecoupling, ekind, estage = (x.reshape(-1) for x in (etimes, ecoupling, ekind,
+                                                                 estage))
+    return HybridSolution(ts, grid, glocks, gdirs, gstage, etimes, ecoupling, ekind, estage,
+                          t_f, y_f, mode_f, memory_f, status, nsteps, results)

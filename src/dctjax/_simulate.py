@@ -16,7 +16,9 @@ from ._hybrid import (
     HybridSolution,
     Memory,
     Mode,
+    SimulationError,
     SolverConfig,
+    Status,
     evaluate,
     fresh_memory,
     simulate_hybrid,
@@ -26,6 +28,7 @@ from ._network import elastic_energy, kinetic_energy
 from ._parameter import Parameters, parameter
 from ._params import Params
 from ._powertrain import initial_state, make_powertrain
+from ._validate import checked
 
 
 class Scenario(Parameters):
@@ -173,6 +176,9 @@ def output_grid(scenario: Scenario) -> np.ndarray:
 
 @eqx.filter_jit
 def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Result:
+    # Values set by eqx.tree_at or traced in were never seen by the constructors' checks: a
+    # NaN or out-of-range value stops the run here, naming the field.
+    params, scenario = checked((params, scenario), (params, "Params"), (scenario, "Scenario"))
     system = make_powertrain(params, scenario.schedule, scenario.chamfer_alignment)
     net = system.network
     nc = len(net.coupling_names)
@@ -218,12 +224,19 @@ def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Resul
 
 
 def simulate(scenario: Scenario | str = "cruise", params: Params | None = None,
-             config: SolverConfig | None = None) -> Result:
+             config: SolverConfig | None = None, check: bool = True) -> Result:
     """Simulate a scenario (a `Scenario` or the name of one in `SCENARIOS`).
 
     jit-compiled once per scenario structure (initial state, horizon, output grid) and solver
     config; every parameter and schedule value is traced, so `jax.grad` and `jax.vmap` apply
     (differentiate `_simulate`-backed functions such as `final_vehicle_speed`).
+
+    A parameter or scenario value that is non-finite or outside its declared range raises at
+    once (an `equinox` runtime error naming the field), also under `jit`. With `check` (the
+    default) a run whose status is not `Status.OK` raises `SimulationError` (message, time);
+    `check=False` returns it with its status, e.g. for batch jobs that sort failures out
+    themselves. Under `jit`, `vmap` or `grad` the status is traced and not checked here: read
+    `result.hybrid.status` there.
     """
     if isinstance(scenario, str):
         if scenario not in SCENARIOS:
@@ -233,5 +246,12 @@ def simulate(scenario: Scenario | str = "cruise", params: Params | None = None,
     config = SolverConfig(n_phases=scenario.max_phases) if config is None else config
     # The name is static but changes nothing in the computation: drop it, so that studies of
     # the same structure share one compiled function.
-    return _simulate(params, dataclasses.replace(scenario, name=""), config)
+    result = _simulate(params, dataclasses.replace(scenario, name=""), config)
+    status = result.hybrid.status
+    if check and not isinstance(status, jax.core.Tracer) and int(status) != Status.OK:
+        from ._report import status_text
+
+        raise SimulationError(f"simulation of {scenario.name!r} failed: {status_text(result)}",
+                              int(status), float(result.hybrid.t_final))
+    return result
 

@@ -1,0 +1,71 @@
+"""Checks of traced parameter values inside a jit-compiled run.
+
+The constructors of `Parameters` modules check concrete values (`_parameter.check_value`), but a
+module changed with `eqx.tree_at`, rebuilt from traced leaves inside `jit`/`vmap`/`grad`, or
+unflattened from a pytree is not checked: a NaN or out-of-range stiffness would then reach the
+solver, which fails only after many steps or not at all. `checked` re-applies each field's
+declared bounds (`parameter(..., bounds=...)` metadata) to the traced leaves with
+`equinox.branched_error_if`, which raises at run time, also under `jit`, naming the first bad
+field; it is transparent to `jax.grad` and `jax.vmap` (under vmap it raises if any lane fails).
+Cross-field checks of `__check_init__` (orderings, table shapes) are not repeated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._parameter import describe_bounds
+
+
+def _declared(module, prefix: str = ""):
+    """`(name, bounds, value)` of every declared parameter field of a (nested) module."""
+    if not dataclasses.is_dataclass(module):
+        return
+    prefix = prefix or type(module).__name__
+    for f in dataclasses.fields(module):
+        value = getattr(module, f.name, None)
+        name = f"{prefix}.{f.name}"
+        if isinstance(value, eqx.Module):
+            yield from _declared(value, name)
+        elif "bounds" in f.metadata and eqx.is_array_like(value):
+            yield name, f.metadata["bounds"], value
+
+
+def traced_checks(module, prefix: str = "") -> list[tuple[str, jax.Array]]:
+    """`(name, bad)` for every declared parameter field of a (nested) module.
+
+    `name` is the field's path (`"Params.driveline.K9"`; `prefix` replaces the class name);
+    `bad` a boolean 0-d array, True when any element of the value is non-finite or outside the
+    field's `bounds` (`(lower, upper, lower_inclusive)`; the upper bound inclusive). Works on
+    concrete and traced leaves alike.
+    """
+    out = []
+    for name, (lo, hi, lo_incl), value in _declared(module, prefix):
+        x = jnp.asarray(value)
+        above = (x >= lo) if lo_incl else (x > lo)
+        out.append((name, ~jnp.all(jnp.isfinite(x) & above & (x <= hi))))
+    return out
+
+
+def checked(tree, *modules_and_prefixes):
+    """`tree` unchanged, with a run-time error if a declared field of a module is out of bounds.
+
+    `modules_and_prefixes`: `(module, prefix)` pairs whose fields are checked (`traced_checks`).
+    The error names the first bad field in the order of the pairs and their fields. Use the
+    returned `tree` downstream: an unused result would let the check be compiled away.
+    """
+    bad, messages = [], []
+    for module, prefix in modules_and_prefixes:
+        bad.extend(b for _, b in traced_checks(module, prefix))
+        messages.extend(
+            f"{name}: must be finite and in the allowed range {describe_bounds(bounds)} (a "
+            "value set without its constructor, e.g. by eqx.tree_at, bypasses that check)"
+            for name, bounds, _ in _declared(module, prefix))
+    if not bad:
+        return tree
+    bad = jnp.stack(bad)
+    return eqx.branched_error_if(tree, jnp.any(bad), jnp.argmax(bad), tuple(messages))
