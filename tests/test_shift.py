@@ -382,13 +382,15 @@ def test_forward_and_reverse_mode_gradients_agree_with_constant_steps(params):
 
 
 def test_run_out_of_phases_keeps_what_it_did(shift, params):
-    """Too few phases stop the run early: the status says where, and the result holds the run
-    up to there (equal to the full run) and NaN after."""
-    from dctjax._hybrid import STATUS_OUT_OF_PHASES
+    """Too few phases stop the run early: `simulate` raises; with check=False the status says
+    where, and the result holds the run up to there (equal to the full run) and NaN after."""
+    from dctjax._hybrid import STATUS_OUT_OF_PHASES, SimulationError
     from dctjax._report import status_text
 
     scenario, full, _ = shift
-    r = simulate(scenario, params, SolverConfig(n_phases=3))
+    with pytest.raises(SimulationError, match="n_phases"):
+        simulate(scenario, params, SolverConfig(n_phases=3))
+    r = simulate(scenario, params, SolverConfig(n_phases=3), check=False)
     t_final = float(r.hybrid.t_final)
     assert int(r.hybrid.status) == STATUS_OUT_OF_PHASES
     assert 0.0 < t_final < scenario.t_end

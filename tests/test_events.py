@@ -1,0 +1,248 @@
+"""Events that coincide, and runs that must say when they are wrong.
+
+- Coincident events: on an engagement at 0.125 pitch with the Monte-Carlo solver settings an S2
+  break-away and a ring re-seat fall on the same instant (t ~ 0.12381 s). One phase ends on one
+  event; the other guard is settled at the next phase's start (`SolverConfig.event_sweeps`).
+  Before, S2 stayed locked on the ring with its guard negative and never engaged.
+- Status: a stuck guard, a non-finite state, a stalled phase and phases that run out are errors
+  (`Status`), `simulate` raises `SimulationError` for them unless `check=False`.
+- Traced parameters: a NaN set with `eqx.tree_at` fails at once, naming the field.
+
+Agreement of single and batched runs: vmap changes the floating-point rounding of the solve
+(the first event moves by ~3e-11 s), and the coincidence then resolves either way: break-away
+first, or re-seat first (the sleeve snapped back onto the ring contact by up to
+`RESEAT_MARGIN`, 1 um) then break-away. Both reach the lock; they differ by ~2e-7 s in the lock
+time, as the default and the batch solver settings do. `LOCK_TIME_TOLERANCE` is that scale.
+"""
+
+import dataclasses
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dctjax
+from dctjax import _synchroniser as sy
+from dctjax._hybrid import (
+    EVENT_BREAK,
+    EVENT_SYSTEM,
+    SimulationError,
+    SolverConfig,
+    Status,
+)
+from dctjax._metrics import stage_time
+from dctjax._report import status_text
+from dctjax._simulate import PITCH, cruise_scenario, simulate, synchroniser_study
+
+BATCH = SolverConfig(max_steps=500, save_window=64, n_phases=64, solver="UnrolledBosh3")
+"""The Monte-Carlo settings (benchmarks MC_CONFIG) with phases for a 0.25 s engagement."""
+LOCK_TIME_TOLERANCE = 1e-6  # s (module docstring)
+T_COINCIDENT = 0.12381  # s
+
+
+def _engagement(alignment=0.125 * PITCH):
+    """S2 from t_sync = 0.05 s to its lock (~0.157 s), 0.25 s."""
+    return dataclasses.replace(synchroniser_study("engagement", t_sync=0.05, alignment=alignment),
+                               t_end=0.25, max_phases=64)
+
+
+def _with_alignment(scenario, a):
+    return eqx.tree_at(lambda s: s.chamfer_alignment, scenario, a)
+
+
+@pytest.fixture(scope="module")
+def coincident(params):
+    return simulate(_engagement(), params, BATCH)
+
+
+def test_status_codes_and_messages():
+    assert [int(s) for s in Status] == [0, 1, 2, 3, 4, 5]
+    assert Status.OK.message == "ok"
+    for s in Status:
+        assert Status.describe(jnp.asarray(int(s))) == s.message and s.message
+    assert "n_phases" in Status.OUT_OF_PHASES.message
+    assert "unknown" in Status.describe(17)
+    assert dctjax.Status is Status and dctjax.SimulationError is SimulationError
+
+
+def test_coincident_break_away_and_reseat_still_engage(coincident):
+    """The re-seat ends the phase; the break-away at the same instant is settled at the next
+    phase's start (same time stamp), and S2 goes on to lock."""
+    h = coincident.hybrid
+    assert int(h.status) == Status.OK
+    t_lock = float(stage_time(coincident, sy.LOCKED))
+    print("lock", t_lock)
+    assert 0.15 < t_lock < 0.16
+    times, kinds, stages = (np.asarray(x) for x in (h.event_times, h.event_kind, h.event_stage))
+    at = np.abs(times - T_COINCIDENT) < 1e-5
+    # a stage event back to speed synchronisation and an S2 break-away, same time to 1e-12 s
+    reseat = at & (kinds == EVENT_SYSTEM) & (stages == sy.SPEED_SYNC)
+    brk = at & (kinds == EVENT_BREAK)
+    assert reseat.any() and brk.any()
+    assert np.min(np.abs(times[reseat][:, None] - times[brk][None, :])) < 1e-12
+    assert np.all(np.diff(times[kinds != 0]) >= 0)  # records in time order
+
+
+def test_stuck_guard_is_an_error_not_a_silent_run(params):
+    """Without the settling sweeps (`event_sweeps=1` settles the break-away, not the cone
+    stage that follows it), the coincidence leaves a guard at zero: the run stops there with
+    `Status.STUCK_GUARD` and `simulate` raises."""
+    config = dataclasses.replace(BATCH, event_sweeps=1)
+    with pytest.raises(SimulationError, match="guard") as info:
+        simulate(_engagement(), params, config)
+    assert info.value.status == Status.STUCK_GUARD
+    assert abs(info.value.t - T_COINCIDENT) < 1e-5
+    r = simulate(_engagement(), params, config, check=False)
+    assert int(r.hybrid.status) == Status.STUCK_GUARD
+    assert "guard" in status_text(r) and f"t = {float(r.hybrid.t_final):.6f} s" in status_text(r)
+    valid = np.asarray(r.ts) <= float(r.hybrid.t_final)
+    assert np.all(np.isfinite(np.asarray(r.omega)[valid]))
+    assert np.all(np.isnan(np.asarray(r.omega)[~valid]))
+
+
+# -- parameters that bypassed their constructors ----------------------------------------------
+
+@pytest.fixture(scope="module")
+def short():
+    return dataclasses.replace(cruise_scenario(), t_end=0.05)
+
+
+def _k9(params, value):
+    return eqx.tree_at(lambda p: p.driveline.K9, params, jnp.asarray(value, jnp.float64))
+
+
+def test_nan_k9_via_tree_at_fails_at_once_naming_it(params, short):
+    simulate(short, params)  # compile
+    start = time.perf_counter()
+    with pytest.raises(Exception, match=r"Params\.driveline\.K9: must be finite"):
+        simulate(short, _k9(params, np.nan))
+    assert time.perf_counter() - start < 5.0  # no solve: the check runs first
+    with pytest.raises(Exception, match=r"Params\.driveline\.K9"):
+        simulate(short, _k9(params, np.nan), check=False)
+    # Under jax.jit (a traced parameter) too.
+    with pytest.raises(Exception, match=r"Params\.driveline\.K9"):
+        jax.block_until_ready(jax.jit(lambda p: simulate(short, p).omega[-1, 0])(
+            _k9(params, np.nan)))
+    # Out of the declared range, not only NaN.
+    with pytest.raises(Exception, match=r"Params\.driveline\.K9"):
+        simulate(short, _k9(params, -1.0))
+
+
+def test_huge_k9_stops_at_the_first_non_finite_step(params, short):
+    simulate(short, params)  # compile
+    start = time.perf_counter()
+    with pytest.raises(SimulationError, match="non-finite") as info:
+        simulate(short, _k9(params, 1e308))
+    assert time.perf_counter() - start < 5.0
+    assert info.value.status == Status.NON_FINITE
+    r = simulate(short, _k9(params, 1e308), check=False)
+    assert int(r.hybrid.status) == Status.NON_FINITE
+    assert int(np.sum(np.asarray(r.hybrid.num_steps))) < 10
+    assert "non-finite" in status_text(r)
+
+
+def test_stalled_phase_is_no_progress(params, short):
+    """A phase that spends max_steps steps advancing ~1e-13 s is an error, not a phase end."""
+    config = SolverConfig(dt0=1e-16, max_steps=4, n_phases=4)
+    r = simulate(short, params, config, check=False)
+    assert int(r.hybrid.status) == Status.NO_PROGRESS
+    assert float(r.hybrid.t_final) < 1e-9
+    with pytest.raises(SimulationError, match="without advancing time"):
+        simulate(short, params, config)
+
+
+def test_cli_reports_a_failed_run_without_traceback(monkeypatch, capsys, tmp_path):
+    from dctjax import _cli, _simulate
+
+    def failing(*args, **kwargs):
+        raise SimulationError("simulation of 'cruise' failed: " + Status.NON_FINITE.message
+                              + "; stopped at t = 0.010000 s", Status.NON_FINITE, 0.01)
+
+    monkeypatch.setattr(_simulate, "simulate", failing)
+    code = _cli.main(["simulate", "--scenario", "cruise", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert err.startswith("error: simulation of 'cruise' failed") and "t = 0.010000 s" in err
+    assert "Traceback" not in err
+
+
+# -- single runs against batches --------------------------------------------------------------
+
+def _lock_times(scenario, params, config, alignments, batched):
+    def one(a):
+        return stage_time(simulate(_with_alignment(scenario, a), params, config), sy.LOCKED)
+    if batched:
+        return np.asarray(jax.jit(jax.vmap(one))(alignments))
+    return np.asarray(jax.jit(lambda xs: jax.lax.map(one, xs))(alignments))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("config", [SolverConfig(n_phases=64), BATCH], ids=["default", "batch"])
+def test_coincident_case_single_vmap_and_batches_agree(params, config):
+    """The 0.125-pitch engagement: a single jitted run, and batches of 1, 8 and 64 lanes (all
+    at this alignment) give the same lock time (module docstring: tolerance)."""
+    scenario = _engagement()
+    single = float(stage_time(simulate(scenario, params, config), sy.LOCKED))
+    assert 0.15 < single < 0.16
+    for n in (1, 8, 64):
+        lanes = _lock_times(scenario, params, config, jnp.full(n, 0.125 * PITCH), True)
+        print(n, single, lanes.min(), lanes.max())
+        np.testing.assert_allclose(lanes, single, rtol=0, atol=LOCK_TIME_TOLERANCE)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("config", [
+    BATCH,
+    SolverConfig(max_steps=400, save_window=32, n_phases=96),
+    SolverConfig(max_steps=100, checkpoints=100, n_phases=240, solver="Bosh3"),
+], ids=["monte-carlo", "short-phases", "gradient"])
+def test_random_alignments_single_equals_batched(params, config):
+    """256 random alignments over one pitch: run one at a time (`lax.map`) and as one batch,
+    every run ends ok and the lock times agree."""
+    scenario = _engagement()
+    rng = np.random.default_rng(20261216)
+    alignments = jnp.asarray(rng.uniform(-0.5, 0.5, 256) * PITCH)
+    single = _lock_times(scenario, params, config, alignments, False)
+    batched = _lock_times(scenario, params, config, alignments, True)
+    worst = int(np.argmax(np.abs(single - batched)))
+    print(f"max |single - batched| = {abs(single[worst] - batched[worst]):.3e} s at "
+          f"{float(alignments[worst]) / PITCH:.4f} pitch; lock times {single.min():.4f}.."
+          f"{single.max():.4f} s")
+    assert np.all(single < 0.25) and np.all(batched < 0.25)  # every lane engaged
+    np.testing.assert_allclose(batched, single, rtol=0, atol=LOCK_TIME_TOLERANCE)
+
+
+@pytest.mark.slow
+def test_coupled_clutches_dense_grid_equals_the_1ms_grid():
+    """On a 0.1 ms grid (15001 points, 59 save windows) the phases are sized from the grid:
+    the run ends ok and matches the 1 ms grid where they share points."""
+    from dctjax._coupled_clutches import simulate_coupled_clutches
+
+    coarse_ts = np.linspace(0.0, 1.5, 1501)
+    fine_ts = np.linspace(0.0, 1.5, 15001)
+    coarse = simulate_coupled_clutches(coarse_ts)
+    fine = simulate_coupled_clutches(fine_ts)
+    assert np.all(coarse["status"] == 0) and np.all(fine["status"] == 0)
+    for i in range(1, 5):
+        w = fine[f"w{i}"][::10]
+        assert np.all(np.isfinite(w))
+        np.testing.assert_allclose(w, coarse[f"w{i}"], rtol=0, atol=1e-6)
+
+
+def test_coupled_clutches_never_restart_from_a_cut_off_segment():
+    """Too few phases: the first segment runs out; the run is an error (raised, or with
+    check=False NaN from there on), never a later segment restarted from where it stopped."""
+    from dctjax._coupled_clutches import simulate_coupled_clutches
+
+    ts = np.linspace(0.0, 1.5, 1501)
+    config = SolverConfig(rtol=1e-10, atol=1e-10, n_phases=1, max_steps=10)
+    with pytest.raises(SimulationError, match="phases"):
+        simulate_coupled_clutches(ts, config=config)
+    run = simulate_coupled_clutches(ts, config=config, check=False)
+    assert np.all(run["status"] == Status.OUT_OF_PHASES)
+    t_stop = run["t_final"][0]
+    assert t_stop < 0.4
+    assert np.all(np.isnan(run["w1"][ts > t_stop]))
