@@ -64,7 +64,6 @@ NEVER = 1.0e6
 """Time stamp (s) of an event that has not happened (finite, so gradients stay finite)."""
 
 
-
 class EventKind(enum.IntEnum):
     """What a phase end did (`HybridSolution.event_kind` holds these as ints)."""
 
