@@ -215,7 +215,6 @@ def test_random_alignments_single_equals_batched(params, config):
     np.testing.assert_allclose(batched, single, rtol=0, atol=LOCK_TIME_TOLERANCE)
 
 
-@pytest.mark.slow
 def test_coupled_clutches_dense_grid_equals_the_1ms_grid():
     """On a 0.1 ms grid (15001 points, 59 save windows) the phases are sized from the grid:
     the run ends ok and matches the 1 ms grid where they share points."""

@@ -465,7 +465,7 @@ def _guard(t, y, args, **kwargs):
 
 
 def consistent_mode(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory) -> Mode:
-    """Make `mode` consistent with the forces at `(t, y)`: run at the start of every solve.
+    """Make `mode` consistent with the forces at `(t, y)`: run once at `simulate_hybrid`'s t0.
 
     - a slipping coupling's direction becomes the sign of its slip (kept where the slip is 0);
     - a locked coupling whose lock torque exceeds its static capacity breaks away, in the
