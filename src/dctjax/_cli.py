@@ -205,7 +205,13 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:   # argparse has printed its message; return its status
         return e.code if isinstance(e.code, int) else 2
-    return args.func(args)
+    from ._hybrid import SimulationError
+
+    try:
+        return args.func(args)
+    except SimulationError as e:   # a run that did not finish: say why, no traceback
+        print(f"error: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -407,7 +407,7 @@ def _run_set(out: str, set_name: str, params, keep_cols: dict) -> tuple[dict, di
         keep: dict = {}
         m = run_and_write(scenario, params, os.path.join(folder, name), keep)
         t0 = time.perf_counter()
-        result = simulate(scenario, params)
+        result = simulate(scenario, params, check=False)   # its status is in m["status"]
         result.omega.block_until_ready()
         seconds = time.perf_counter() - t0
         m.update(study_extras(result, m, scenario.schedule))
