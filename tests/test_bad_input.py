@@ -484,3 +484,13 @@ def test_cli_solver_failure_is_status_1_with_a_message(capsys, tmp_path, monkeyp
     assert "error: the solve did not finish: stopped at t = 0.01 s" in text
     assert _strict_loads((tmp_path / "o" / "metrics.json").read_text())["status"].startswith(
         "stopped")
+
+
+@pytest.mark.parametrize("field, value", [
+    ("n_phases", 0), ("n_phases", -5), ("n_phases", 2.5), ("max_steps", 0), ("rtol", 0.0),
+    ("atol", -1e-8), ("dt0", float("nan")), ("save_window", 1), ("event_sweeps", 0),
+    ("adjoint", "sideways"), ("solver", "Euler4"),
+])
+def test_bad_solver_config_names_the_field(field, value):
+    with pytest.raises(ValueError, match=f"SolverConfig.{field}|solver"):
+        dctjax.SolverConfig(**{field: value})

@@ -405,6 +405,15 @@ class SolverConfig(eqx.Module):
         if self.adjoint not in ("reverse", "forward"):
             raise ValueError("SolverConfig.adjoint: allowed 'reverse' or 'forward', got "
                              f"{self.adjoint!r}")
+        for name in ("n_phases", "max_steps"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+                raise ValueError(f"SolverConfig.{name}: allowed an int >= 1, got {value!r}")
+        for name in ("rtol", "atol", "dt0"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0.0 < value < float("inf")):
+                raise ValueError(f"SolverConfig.{name}: allowed a finite value > 0, got "
+                                 f"{value!r}")
 
 
 class Evaluation(eqx.Module):
