@@ -1,7 +1,8 @@
 """Events that coincide, and runs that must say when they are wrong.
 
-- Coincident events: on an engagement at 0.125 pitch with the Monte-Carlo solver settings an S2
-  break-away and a ring re-seat fall on the same instant (t ~ 0.12381 s). One phase ends on one
+- Coincident events: on an engagement at 0.125 pitch with the Monte-Carlo solver settings and the
+  `paper_exact` parameters (Table 3 damping alone, whose gearbox ringing moves S2 to its
+  break-away), an S2 break-away and a ring re-seat fall on the same instant (t ~ 0.12381 s). One phase ends on one
   event; the other guard is settled at the next phase's start (`SolverConfig.event_sweeps`).
   Before, S2 stayed locked on the ring with its guard negative and never engaged.
 - Status: a stuck guard, a non-finite state, a stalled phase and phases that run out are errors
@@ -54,8 +55,14 @@ def _with_alignment(scenario, a):
 
 
 @pytest.fixture(scope="module")
-def coincident(params):
-    return simulate(_engagement(), params, BATCH)
+def exact():
+    """Table 3 alone: the set on which the coincidence happens (module docstring)."""
+    return dctjax.paper_exact_parameters()
+
+
+@pytest.fixture(scope="module")
+def coincident(exact):
+    return simulate(_engagement(), exact, BATCH)
 
 
 def test_status_codes_and_messages():
@@ -86,16 +93,16 @@ def test_coincident_break_away_and_reseat_still_engage(coincident):
     assert np.all(np.diff(times[kinds != 0]) >= 0)  # records in time order
 
 
-def test_stuck_guard_is_an_error_not_a_silent_run(params):
+def test_stuck_guard_is_an_error_not_a_silent_run(exact):
     """Without the settling sweeps (`event_sweeps=1` settles the break-away, not the cone
     stage that follows it), the coincidence leaves a guard at zero: the run stops there with
     `Status.STUCK_GUARD` and `simulate` raises."""
     config = dataclasses.replace(BATCH, event_sweeps=1)
     with pytest.raises(SimulationError, match="guard") as info:
-        simulate(_engagement(), params, config)
+        simulate(_engagement(), exact, config)
     assert info.value.status == Status.STUCK_GUARD
     assert abs(info.value.t - T_COINCIDENT) < 1e-5
-    r = simulate(_engagement(), params, config, check=False)
+    r = simulate(_engagement(), exact, config, check=False)
     assert int(r.hybrid.status) == Status.STUCK_GUARD
     assert "guard" in status_text(r) and f"t = {float(r.hybrid.t_final):.6f} s" in status_text(r)
     valid = np.asarray(r.ts) <= float(r.hybrid.t_final)
@@ -181,9 +188,10 @@ def _lock_times(scenario, params, config, alignments, batched):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("config", [SolverConfig(n_phases=64), BATCH], ids=["default", "batch"])
-def test_coincident_case_single_vmap_and_batches_agree(params, config):
+def test_coincident_case_single_vmap_and_batches_agree(exact, config):
     """The 0.125-pitch engagement: a single jitted run, and batches of 1, 8 and 64 lanes (all
     at this alignment) give the same lock time (module docstring: tolerance)."""
+    params = exact
     scenario = _engagement()
     single = float(stage_time(simulate(scenario, params, config), sy.LOCKED))
     assert 0.15 < single < 0.16
@@ -199,9 +207,10 @@ def test_coincident_case_single_vmap_and_batches_agree(params, config):
     SolverConfig(max_steps=400, save_window=32, n_phases=96),
     SolverConfig(max_steps=100, checkpoints=100, n_phases=240, solver="Bosh3"),
 ], ids=["monte-carlo", "short-phases", "gradient"])
-def test_random_alignments_single_equals_batched(params, config):
+def test_random_alignments_single_equals_batched(exact, config):
     """256 random alignments over one pitch: run one at a time (`lax.map`) and as one batch,
     every run ends ok and the lock times agree."""
+    params = exact
     scenario = _engagement()
     rng = np.random.default_rng(20261216)
     alignments = jnp.asarray(rng.uniform(-0.5, 0.5, 256) * PITCH)

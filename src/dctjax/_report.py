@@ -23,10 +23,11 @@ import numpy as np
 
 from . import _synchroniser as sy
 from ._dct import COORDINATES, LOCKS, SOURCES, dct_network
-from ._hybrid import EVENT_KINDS, EVENT_SYSTEM, Status, solver_result_message
+from ._hybrid import EVENT_KINDS, EVENT_SYSTEM
 from ._network import Network
 from ._plots import plot_common, plot_shift, plot_synchroniser
 from ._powertrain import ACTUATORS
+from ._simulate import status_text  # noqa: F401  (re-exported: the status line of a run)
 
 
 def _np(x):
@@ -102,40 +103,6 @@ def energy_account(result) -> dict[str, float]:
     account["elastic_change"] = float(result.elastic[last] - result.elastic[0])
     account["residual"] = float(result.energy_residual[last])
     return account
-
-
-def _non_finite_quantities(result) -> list[str]:
-    """Names of the non-finite entries of the state where the run stopped (first few)."""
-    y = result.hybrid.y_final
-    names = {"theta": COORDINATES, "omega": tuple(f"{c}_dot" for c in COORDINATES),
-             "actuators": ACTUATORS, "work": tuple(result.work_names)}
-    out = []
-    for field, labels in names.items():
-        values = _np(getattr(y, field))
-        for k in np.flatnonzero(~np.isfinite(values)):
-            out.append(labels[k] if k < len(labels) else f"{field}[{k}]")
-    return out
-
-
-def status_text(result) -> str:
-    """"ok", or what stopped the run, when, and what to change (`Status` messages)."""
-    h = result.hybrid
-    s = int(h.status)
-    if s == Status.OK:
-        return "ok"
-    text = f"{Status.describe(s)}; stopped at t = {float(h.t_final):.6f} s"
-    if s == Status.OUT_OF_PHASES:
-        text += f" after all {len(_np(h.num_steps))} phases"
-    elif s == Status.NON_FINITE:
-        bad = _non_finite_quantities(result)
-        text += (f" (non-finite: {', '.join(bad[:5])})" if bad else
-                 " (the state there is finite; the next step's state or derivative was not)")
-    elif s == Status.SOLVER_FAILED:
-        codes = _np(h.solver_results)
-        failed = sorted({solver_result_message(c) for c in codes if c not in (0, 1, 2)})
-        if failed:
-            text += f" (diffrax: {'; '.join(failed)})"
-    return text
 
 
 class OutputError(ValueError):

@@ -11,7 +11,7 @@ import numpy as np
 
 from ._control import ShiftSchedule, cruise_schedule
 from ._custom_types import Scalar
-from ._dct import LOCKS, SOURCES, coordinate_index
+from ._dct import COORDINATES, LOCKS, SOURCES, coordinate_index
 from ._hybrid import (
     NEVER,
     HybridSolution,
@@ -23,12 +23,13 @@ from ._hybrid import (
     evaluate,
     fresh_memory,
     simulate_hybrid,
+    solver_result_message,
     work_names,
 )
 from ._network import elastic_energy, kinetic_energy
 from ._parameter import Parameters, check_declared, parameter, setting
 from ._params import Params
-from ._powertrain import actuator_index, initial_state, make_powertrain
+from ._powertrain import ACTUATORS, actuator_index, initial_state, make_powertrain
 from ._validate import checked
 
 T_END_MAX = 60.0
@@ -249,6 +250,40 @@ def _named(names: tuple[str, ...], name: str, what: str) -> int:
     return names.index(name)
 
 
+def _non_finite_quantities(result) -> list[str]:
+    """Names of the non-finite entries of the state where the run stopped (first few)."""
+    y = result.hybrid.y_final
+    names = {"theta": COORDINATES, "omega": tuple(f"{c}_dot" for c in COORDINATES),
+             "actuators": ACTUATORS, "work": tuple(result.work_names)}
+    out = []
+    for field, labels in names.items():
+        values = np.asarray(getattr(y, field))
+        for k in np.flatnonzero(~np.isfinite(values)):
+            out.append(labels[k] if k < len(labels) else f"{field}[{k}]")
+    return out
+
+
+def status_text(result) -> str:
+    """"ok", or what stopped the run, when, and what to change (`Status` messages)."""
+    h = result.hybrid
+    s = int(h.status)
+    if s == Status.OK:
+        return "ok"
+    text = f"{Status.describe(s)}; stopped at t = {float(h.t_final):.6f} s"
+    if s == Status.OUT_OF_PHASES:
+        text += f" after all {len(np.asarray(h.num_steps))} phases"
+    elif s == Status.NON_FINITE:
+        bad = _non_finite_quantities(result)
+        text += (f" (non-finite: {', '.join(bad[:5])})" if bad else
+                 " (the state there is finite; the next step's state or derivative was not)")
+    elif s == Status.SOLVER_FAILED:
+        codes = np.asarray(h.solver_results)
+        failed = sorted({solver_result_message(c) for c in codes if c not in (0, 1, 2)})
+        if failed:
+            text += f" (diffrax: {'; '.join(failed)})"
+    return text
+
+
 def output_grid(scenario: Scenario) -> np.ndarray:
     n = int(round(scenario.t_end / scenario.output_interval)) + 1
     return np.linspace(0.0, scenario.t_end, n)
@@ -330,8 +365,6 @@ def simulate(scenario: Scenario | str = "cruise", params: Params | None = None,
     result = _simulate(params, dataclasses.replace(scenario, name=""), config)
     status = result.hybrid.status
     if check and not isinstance(status, jax.core.Tracer) and int(status) != Status.OK:
-        from ._report import status_text
-
         raise SimulationError(f"simulation of {scenario.name!r} failed: {status_text(result)}",
                               int(status), float(result.hybrid.t_final))
     return result
