@@ -24,7 +24,8 @@ from ._dct import state_locks as state_locks
 from ._driveline import Driveline as Driveline  # noqa: E402
 from ._engine import EngineMap as EngineMap  # noqa: E402
 from ._engine import engine_torque as engine_torque
-from ._hybrid import SolverConfig as SolverConfig  # noqa: E402
+from ._hybrid import BATCH_CONFIG as BATCH_CONFIG  # noqa: E402
+from ._hybrid import SolverConfig as SolverConfig
 from ._metrics import engagement_time as engagement_time  # noqa: E402
 from ._metrics import output_torque as output_torque
 from ._metrics import scenario_metrics as scenario_metrics
@@ -39,6 +40,10 @@ from ._modes import damping_ratios as damping_ratios  # noqa: E402
 from ._modes import natural_frequencies as natural_frequencies
 from ._modes import network_modes as network_modes
 from ._modes import shuffle_frequency as shuffle_frequency
+from ._montecarlo import Normal as Normal  # noqa: E402
+from ._montecarlo import Uniform as Uniform
+from ._montecarlo import expected_engagement as expected_engagement
+from ._montecarlo import monte_carlo as monte_carlo
 from ._network import Network as Network  # noqa: E402
 from ._network import NetworkBuilder as NetworkBuilder
 from ._network import constrained_accelerations as constrained_accelerations

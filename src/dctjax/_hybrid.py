@@ -531,3 +531,13 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
     y_f = State(y_f.theta + frame * t_f, y_f.omega, y_f.actuators, y_f.work)
     return HybridSolution(ts, grid, glocks, gdirs, gstage, etimes, ecoupling, ekind, estage, t_f, y_f,
                           mode_f, memory_f, status, nsteps, results)
+
+
+BATCH_CONFIG = SolverConfig(max_steps=500, save_window=64, solver="UnrolledBosh3")
+"""Solver preset for `vmap` batches (Monte-Carlo): phases of at most 500 steps or 64 output
+points, so that lanes whose events differ in number stay in step instead of queueing long
+phases one after another (under `vmap` a phase lasts as long as its slowest lane), and the
+unrolled Bosh3 (`_solvers`: faster forward, the same method). Set `n_phases` (and
+`save_window` for the output grid) per run with `dataclasses.replace`; the values are those of
+the vmap throughput benchmark (`benchmarks/run.py`, estimate: 64 points of 0.5 ms are 32 ms,
+~300 steps of the ~1e-4 s stability-limited step)."""
