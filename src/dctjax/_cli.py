@@ -1,4 +1,4 @@
-"""Command line: `dctjax simulate | reproduce | modes | params | demo`."""
+"""Command line: `dctjax simulate | reproduce | montecarlo | modes | params | demo`."""
 
 from __future__ import annotations
 
@@ -170,6 +170,38 @@ def _reproduce(args) -> int:
     return int(bool(failed))
 
 
+def _montecarlo(args) -> int:
+    from ._montecarlo import monte_carlo, parse_vary
+    from ._params import parameter_set
+    from ._report import OutputError
+
+    try:
+        vary = parse_vary(args.vary or [])
+        params = parameter_set(args.params or "default")
+        result = monte_carlo(args.study, args.n, vary=vary, seed=args.seed,
+                             chunk_size=args.chunk, sampler=args.sampler, horizon=args.horizon,
+                             params=params, out=args.out, progress=not args.no_progress)
+    except OutputError as e:
+        return _error(e)
+    except ValueError as e:
+        return _error(e)
+    except OSError as e:
+        return _error(f"writing {args.out} failed: {e}", 1)
+    if not result.complete:
+        print(f"this process finished its chunks; {args.out} waits for the others")
+        return 0
+    s = result.summary
+    eng = s["metrics"].get("sync_engagement_s", {})
+    print(json.dumps({"n": s["n"], "solver_ok": s["solver_ok"],
+                      "sync_engagement_s": eng,
+                      "probabilities": {k: round(v["p"], 6) for k, v in
+                                        s["probabilities"].items()}}, indent=2))
+    if s["solver_ok"] < s["n"]:
+        return _error(f"{s['n'] - s['solver_ok']} of {s['n']} solves did not finish "
+                      f"(column status in {args.out}/samples.csv)", 1)
+    return 0
+
+
 PARAMS_HELP = ("parameter set: 'default' (Tables 1-3 completed, with structural shaft damping) "
                "or 'paper-exact' (Table 3 damping alone)")
 
@@ -190,6 +222,23 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("reproduce", help="the paper's four studies and a comparison table")
     p.add_argument("--out", default="out")
     p.set_defaults(func=_reproduce)
+    p = sub.add_parser("montecarlo", help="Monte-Carlo of a synchroniser study over the "
+                       "chamfer alignment: per-sample table, summary.json, figures")
+    p.add_argument("--study", default="baseline", help="one of the paper's studies")
+    p.add_argument("--n", type=int, default=1024, help="number of samples")
+    p.add_argument("--out", required=True, help="output folder; a folder with the same run's "
+                   "manifest resumes it")
+    p.add_argument("--vary", action="append", metavar="NAME=DIST",
+                   help="also sample a parameter: normal(mean,std) or uniform(a,b) "
+                   "(repeatable)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--chunk", type=int, default=256, help="samples per compiled batch")
+    p.add_argument("--sampler", default="sobol", help="sobol, kronecker or random")
+    p.add_argument("--horizon", default="engagement", help="engagement (to 0.2 s after the "
+                   "solenoid command) or full (the whole study with the shift)")
+    p.add_argument("--params", help=PARAMS_HELP)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_montecarlo)
     p = sub.add_parser("modes", help="natural frequencies of a powertrain state")
     p.add_argument("--state", type=int, required=True)
     p.add_argument("--json", action="store_true")

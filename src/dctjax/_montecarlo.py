@@ -249,7 +249,7 @@ def _check_bounds(inp: Input, x: np.ndarray) -> None:
         v = x[np.flatnonzero(bad)[0]]
         bracket = "[" if inclusive else "("
         raise ValueError(f"--vary {inp.name}: {int(bad.sum())} of {x.size} samples outside "
-                         f"the allowed range {bracket}{lo:g}, {hi:g}] {inp.unit} (e.g. {v!r}); "
+                         f"the allowed range {bracket}{lo:g}, {hi:g}] {inp.unit} (e.g. {float(v)!r}); "
                          "narrow the distribution")
 
 
@@ -279,6 +279,27 @@ def uniforms(n: int, d: int, seed: int, sampler: str = "sobol") -> np.ndarray:
     if sampler == "random":
         return rng.random((n, d))
     raise ValueError(f"sampler: allowed {', '.join(SAMPLERS)}, got {sampler!r}")
+
+
+def check_samples(params, scenario, inputs: Sequence[Input], values: np.ndarray) -> None:
+    """Validate the samples that hold the smallest and largest value of each input (the
+    modules' checks across fields, e.g. static >= dynamic cone friction): a `ValueError`
+    naming the input. Not every sample is rebuilt (a few ms each), so a check that fails only
+    inside the range is not seen."""
+    from ._overrides import with_overrides
+
+    for j, inp in enumerate(inputs):
+        if inp.distribution is None:
+            continue
+        for row in (int(np.argmin(values[:, j])), int(np.argmax(values[:, j]))):
+            given = {("params." if i.where == "params" else "scenario.") + i.name:
+                     float(values[row, k]) for k, i in enumerate(inputs)
+                     if i.distribution is not None}
+            try:
+                with_overrides(params, scenario, given)
+            except ValueError as e:
+                raise ValueError(f"--vary {inp.name}: sample {row} is not a valid model "
+                                 f"({e}); narrow the distribution") from None
 
 
 def draw(inputs: Sequence[Input], n: int, seed: int, sampler: str, pitch: float) -> np.ndarray:
@@ -575,6 +596,7 @@ def monte_carlo(study="baseline", n: int = 1024, *, vary: Mapping[str, Any] | No
     inputs = resolve_inputs(params, scenario, vary)
     pitch = float(sy.pitch(params.synchroniser))
     values = draw(inputs, int(n), int(seed), sampler, pitch)
+    check_samples(params, scenario, inputs, values)
     n_dev = len(jax.local_devices())
     chunk = int(math.ceil(min(chunk_size, n) / n_dev) * n_dev)
     n_chunks = math.ceil(n / chunk)

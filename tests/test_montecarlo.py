@@ -1,0 +1,283 @@
+"""Monte-Carlo over the chamfer alignment: sampling, chunking, resume, sharding, outputs.
+
+The batch tests share one short study (the synchroniser from 0.1 s, engagement horizon to
+0.3 s) and one chunk shape (8 samples), so they compile once; the multi-device and
+multi-process runs start their own processes and are in the slow set.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from dctjax import _montecarlo as mc
+from dctjax._cli import main
+from dctjax._report import OutputError
+from dctjax._simulate import synchroniser_study
+
+N, CHUNK = 16, 8
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _study():
+    return synchroniser_study("short", t_sync=0.1)
+
+
+@pytest.fixture(scope="module")
+def run16(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("mc") / "run")
+    return mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False)
+
+
+def _same(a, b, rtol=0.0):
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], rtol=rtol, atol=0.0, err_msg=k)
+
+
+# --- no compile ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("sampler", mc.SAMPLERS)
+def test_uniforms_are_reproducible_and_cover_the_cube(sampler):
+    u = mc.uniforms(256, 3, seed=5, sampler=sampler)
+    assert u.shape == (256, 3) and np.all((u >= 0) & (u < 1))
+    np.testing.assert_array_equal(u, mc.uniforms(256, 3, seed=5, sampler=sampler))
+    assert not np.array_equal(u, mc.uniforms(256, 3, seed=6, sampler=sampler))
+    # Every eighth of each axis is hit about 32 times (low discrepancy: within ~20 %).
+    counts = np.stack([np.bincount((u[:, j] * 8).astype(int), minlength=8) for j in range(3)])
+    assert counts.min() >= (25 if sampler != "random" else 15)
+
+
+def test_distributions_parse_and_sample():
+    d = mc.parse_distribution("normal(0.12, 0.01)")
+    assert isinstance(d, mc.Normal) and d.text() == "normal(0.12, 0.01)"
+    x = d.ppf(mc.uniforms(4096, 1, 0, "sobol")[:, 0])
+    assert abs(x.mean() - 0.12) < 1e-4 and abs(x.std() - 0.01) < 2e-4
+    u = mc.parse_distribution(" uniform(1,3) ")
+    np.testing.assert_allclose(u.ppf(np.array([0.0, 0.5])), [1.0, 2.0])
+    for bad in ("normal(0.1)", "gauss(0, 1)", "uniform(2, 1)", "normal(0, -1)", "uniform(a,b)"):
+        with pytest.raises(ValueError):
+            mc.parse_distribution(bad)
+
+
+def test_wilson_interval():
+    lo, hi = mc.wilson_interval(0, 20)
+    assert lo == 0.0 and hi == pytest.approx(0.1611, abs=1e-4)
+    lo, hi = mc.wilson_interval(10, 20)
+    assert lo == pytest.approx(0.2993, abs=1e-4) and hi == pytest.approx(0.7007, abs=1e-4)
+
+
+def test_alignment_default_covers_one_pitch():
+    from dctjax._params import Params
+
+    inputs = mc.resolve_inputs(Params(), _study(), {"cone_friction": "uniform(0.11, 0.13)"})
+    assert [i.name for i in inputs] == ["chamfer_alignment", "synchroniser.cone_friction"]
+    x = mc.draw(inputs, 64, 0, "sobol", mc.sy.pitch(Params().synchroniser))
+    pitch = 2 * np.pi / 40
+    assert np.all(np.abs(x[:, 0]) <= pitch / 2) and np.ptp(x[:, 0]) > 0.9 * pitch
+    assert np.all((x[:, 1] >= 0.11) & (x[:, 1] < 0.13))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--n", "0"], "n: allowed an integer 1"),
+    (["--study", "cruise"], "study: allowed names"),
+    (["--vary", "K9"], "--vary expects name=distribution"),
+    (["--vary", "cone_friction=normal(0.12)"], "expected two numbers"),
+    (["--vary", "cone_friction=normal(0.12, 0.5)"], "outside the allowed range"),
+    (["--vary", "cone_friction=uniform(0.1, 0.2)"], "not a valid model"),
+    (["--vary", "t_end=uniform(0.5, 0.6)"], "static setting"),
+    (["--vary", "no_such=uniform(0, 1)"], "unknown parameter"),
+    (["--horizon", "later"], "horizon: allowed"),
+    (["--sampler", "halton"], "sampler: allowed"),
+    (["--chunk", "0"], "chunk size"),
+])
+def test_bad_input_is_exit_2_with_a_message(argv, message, tmp_path, capsys):
+    out = tmp_path / "mc"
+    assert main(["montecarlo", "--out", str(out), "--no-progress", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not out.exists()   # refused before anything was written
+
+
+def test_a_folder_of_something_else_is_refused(tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("mine")
+    assert main(["montecarlo", "--out", str(tmp_path), "--n", "4", "--no-progress"]) == 2
+    assert "not a Monte-Carlo output" in capsys.readouterr().err
+    assert os.listdir(tmp_path) == ["notes.txt"]
+
+
+# --- one compiled chunk shape -------------------------------------------------------------
+
+
+def test_run_has_no_nan_and_writes_its_outputs(run16):
+    t = run16.table
+    assert run16.complete and len(t["sample"]) == N
+    np.testing.assert_array_equal(t["sample"], np.arange(N))
+    assert np.all(t["status"] == 0)
+    for k in mc.METRICS:
+        assert np.all(np.isfinite(t[k])), k   # every lane locked: every metric is defined
+    assert set(np.unique(t["contact_flank"])) <= {-1.0, 0.0, 1.0}
+    out = run16.out
+    for name in ("samples.csv", "summary.json", "manifest.json", "engagement_distribution.png",
+                 "times_vs_alignment.png", "outcome_vs_alignment.png"):
+        assert os.path.isfile(os.path.join(out, name)), name
+    assert sorted(os.listdir(os.path.join(out, "chunks"))) == ["chunk_00000.npz",
+                                                               "chunk_00001.npz"]
+    with open(os.path.join(out, "summary.json")) as f:
+        s = json.loads(f.read(), parse_constant=lambda c: pytest.fail(f"non-strict {c}"))
+    assert s["n"] == N and s["solver_ok"] == N
+    p = s["probabilities"]
+    assert sum(p[o.value]["count"] for o in mc.OUTCOMES) == N
+    for v in p.values():
+        assert v["ci95"][0] <= v["p"] <= v["ci95"][1]
+    e = s["metrics"]["sync_engagement_s"]
+    assert e["q05"] <= e["q50"] <= e["q95"] and 0.08 < e["mean"] < 0.2
+    with open(os.path.join(out, "samples.csv")) as f:
+        header = f.readline().strip().split(",")
+        rows = f.readlines()
+    assert header[:2] == ["sample", "chamfer_alignment"] and len(rows) == N
+    assert set(header) >= set(mc.METRICS)
+
+
+def test_same_seed_same_samples_and_results(run16):
+    again = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, progress=False)
+    _same(run16.table, again.table)
+    other = mc.uniforms(N, 1, 4)
+    assert not np.allclose(other, mc.uniforms(N, 1, 3))
+
+
+def test_resume_after_an_interrupted_run(run16, tmp_path):
+    out = str(tmp_path / "run")
+
+    def interrupt(k, n_chunks):
+        if k == 0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False,
+                       on_chunk=interrupt)
+    assert os.listdir(os.path.join(out, "chunks")) == ["chunk_00000.npz"]
+    assert not os.path.exists(os.path.join(out, "summary.json"))
+    done = []
+    resumed = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False,
+                             on_chunk=lambda k, n: done.append(k))
+    assert done == [1]   # chunk 0 was taken from the folder
+    _same(run16.table, resumed.table)
+    # The same folder with another seed is another run: refused, nothing changed.
+    with pytest.raises(OutputError, match="different Monte-Carlo run"):
+        mc.monte_carlo(_study(), N, seed=4, chunk_size=CHUNK, out=out, progress=False)
+
+
+def test_split_by_process_index_and_merge(run16, tmp_path):
+    """The file-based split: process i of 2 takes every other chunk; the merge finds all."""
+    out = str(tmp_path / "run")
+    first = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False,
+                           process_index=1, process_count=2, figures=False)
+    assert not first.complete and list(first.table["sample"]) == list(range(8, 16))
+    merged = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False,
+                            process_index=0, process_count=2, figures=False)
+    assert merged.complete
+    _same(run16.table, merged.table)
+
+
+@pytest.mark.slow   # a second batch shape: another ~60 s compile
+def test_chunked_equals_unchunked(run16):
+    whole = mc.monte_carlo(_study(), N, seed=3, chunk_size=N, progress=False)
+    # One batch of 16 against two of 8: XLA may vectorise differently, so to round-off.
+    _same(run16.table, whole.table, rtol=1e-9)
+
+
+# --- other processes ----------------------------------------------------------------------
+
+_CHILD = textwrap.dedent("""
+    import os, sys, json
+    import numpy as np
+    {setup}
+    from dctjax import _montecarlo as mc
+    from dctjax._simulate import synchroniser_study
+    r = mc.monte_carlo(synchroniser_study("short", t_sync=0.1), {n}, seed=3,
+                       chunk_size={chunk}, out={out!r}, progress=False, figures=False)
+    print("DEVICES", len(__import__("jax").local_devices()), "COMPLETE", r.complete)
+""")
+
+
+def _child(code, env_extra=None, timeout=600):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [os.path.join(ROOT, "src"), ROOT, os.environ.get("PYTHONPATH", "")]))
+    env.update(env_extra or {})
+    return subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def _wait(proc, timeout=600):
+    out, _ = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, out
+    return out
+
+
+@pytest.mark.slow
+def test_sharded_over_two_devices_gives_the_same_samples(run16, tmp_path):
+    out = str(tmp_path / "run")
+    code = _CHILD.format(setup="", n=N, chunk=CHUNK, out=out)
+    log = _wait(_child(code, {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}))
+    assert "DEVICES 2 COMPLETE True" in log, log
+    merged = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False,
+                            figures=False)
+    _same(run16.table, merged.table, rtol=1e-9)
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_process_jax_distributed_run(run16, tmp_path):
+    """Two processes under `jax.distributed` (coordinator on 127.0.0.1): each takes its
+    chunks by `jax.process_index()`; the merge reads them all."""
+    out = str(tmp_path / "run")
+    port = _free_port()
+    procs = []
+    for i in range(2):
+        setup = ("import jax; jax.distributed.initialize("
+                 f"coordinator_address='127.0.0.1:{port}', num_processes=2, process_id={i})")
+        procs.append(_child(_CHILD.format(setup=setup, n=N, chunk=CHUNK, out=out)))
+    logs = [_wait(p) for p in procs]
+    assert all("DEVICES 1" in log for log in logs), logs
+    merged = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False,
+                            figures=False, process_index=0, process_count=1)
+    assert merged.complete
+    _same(run16.table, merged.table, rtol=1e-9)
+
+
+@pytest.mark.slow
+def test_vectorised_metrics_match_synchroniser_metrics(run16):
+    """The batch extractor against the per-run `synchroniser_metrics` on two samples."""
+    import equinox as eqx
+
+    from dctjax._metrics import synchroniser_metrics
+    from dctjax._params import Params
+    from dctjax._simulate import simulate
+
+    scenario = mc.horizon_scenario(_study())
+    config = mc.batch_config(scenario)
+    for i in (0, int(np.argmax(run16.table["sleeve_max_backtravel_mm"]))):
+        sc = eqx.tree_at(lambda s: s.chamfer_alignment, scenario,
+                         run16.table["chamfer_alignment"][i])
+        m = synchroniser_metrics(simulate(sc, Params(), config), sc)
+        assert mc.OUTCOMES[int(run16.table["outcome"][i])].value == m["sync_outcome"]
+        flank = mc.FLANKS[float(run16.table["contact_flank"][i])]
+        assert flank == m["contact_flank"]
+        for k in mc.METRICS:
+            if k in m and not isinstance(m[k], str):
+                np.testing.assert_allclose(run16.table[k][i], m[k], rtol=1e-6, atol=1e-12,
+                                           err_msg=k)
