@@ -281,3 +281,44 @@ def test_vectorised_metrics_match_synchroniser_metrics(run16):
             if k in m and not isinstance(m[k], str):
                 np.testing.assert_allclose(run16.table[k][i], m[k], rtol=1e-6, atol=1e-12,
                                            err_msg=k)
+
+
+DESIGN = {"synchroniser.chamfer_angle": 65.0, "synchroniser.cone_angle": 7.0,
+          "synchroniser.cone_friction": 0.12, "synchroniser.supply_pressure": 20.0}
+
+
+@pytest.mark.slow
+def test_gradient_of_expected_engagement_matches_fd(run16):
+    """d(mean engagement time, smooth P(T > limit))/d(design) through a batch of 2 common
+    alignments, against central differences with the same alignments. Constant steps
+    (`fixed_step`): the adaptive solution is smooth only to its tolerance."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    scenario = mc.horizon_scenario(_study())
+    config = dataclasses.replace(mc.batch_config(scenario), fixed_step=5e-5)
+    t = run16.table
+    # One sample through chamfer indexing and one into a tooth gap.
+    rows = [int(np.argmax(t["indexing_s"])), int(np.argmin(t["indexing_s"]))]
+    alignments = jnp.asarray(t["chamfer_alignment"][rows])
+    limit = float(np.mean(t["sync_engagement_s"][rows]))
+    names = list(DESIGN)
+
+    def f(x):
+        return jnp.stack(mc.expected_engagement(dict(zip(names, x, strict=True)), _study(),
+                                                alignments, config=config, limit=limit))
+
+    x0 = jnp.asarray(list(DESIGN.values()))
+    f_j = jax.jit(f)
+    jac = np.asarray(jax.jit(jax.jacrev(f))(x0))
+    fd = np.zeros_like(jac)
+    for j in range(x0.size):
+        h = 1e-4 * float(x0[j])
+        e = jnp.zeros_like(x0).at[j].set(h)
+        fd[:, j] = (np.asarray(f_j(x0 + e)) - np.asarray(f_j(x0 - e))) / (2 * h)
+    print(names, jac, fd, sep="\n")
+    assert np.all(np.isfinite(jac))
+    np.testing.assert_allclose(jac, fd, rtol=1e-3, atol=1e-3 * np.abs(fd).max(axis=1,
+                                                                           keepdims=True))
