@@ -36,10 +36,16 @@ def run16(tmp_path_factory):
     return mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False)
 
 
-def _same(a, b, rtol=0.0):
+SOLVER_RTOL, SOLVER_ATOL = 1e-5, 1e-7
+"""Agreement of runs whose compiled programs differ (sharded, a single run against a batch):
+the solver's accuracy, not round-off. Measured: 1.6e-8 s in the speed-synchronisation time
+sharded over 2 devices, 2.6e-8 s in the ring unblocking of a single run (rtol, atol 1e-8)."""
+
+
+def _same(a, b, rtol=0.0, atol=0.0):
     assert a.keys() == b.keys()
     for k in a:
-        np.testing.assert_allclose(a[k], b[k], rtol=rtol, atol=0.0, err_msg=k)
+        np.testing.assert_allclose(a[k], b[k], rtol=rtol, atol=atol, err_msg=k)
 
 
 # --- no compile ---------------------------------------------------------------------------
@@ -231,7 +237,11 @@ def test_sharded_over_two_devices_gives_the_same_samples(run16, tmp_path):
     assert "DEVICES 2 COMPLETE True" in log, log
     merged = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False,
                             figures=False)
-    _same(run16.table, merged.table, rtol=1e-9)
+    # Sharding changes XLA's compiled program (the batch is split, the loops' predicates are
+    # reduced across devices): the same samples to the solver's accuracy.
+    _same(run16.table, merged.table, rtol=SOLVER_RTOL, atol=SOLVER_ATOL)
+    np.testing.assert_array_equal(run16.table["outcome"], merged.table["outcome"])
+    np.testing.assert_array_equal(run16.table["contact_flank"], merged.table["contact_flank"])
 
 
 def _free_port():
@@ -279,8 +289,8 @@ def test_vectorised_metrics_match_synchroniser_metrics(run16):
         assert flank == m["contact_flank"]
         for k in mc.METRICS:
             if k in m and not isinstance(m[k], str):
-                np.testing.assert_allclose(run16.table[k][i], m[k], rtol=1e-6, atol=1e-12,
-                                           err_msg=k)
+                np.testing.assert_allclose(run16.table[k][i], m[k], rtol=SOLVER_RTOL,
+                                           atol=SOLVER_ATOL, err_msg=k)
 
 
 DESIGN = {"synchroniser.chamfer_angle": 65.0, "synchroniser.cone_angle": 7.0,
