@@ -8,7 +8,8 @@ after the solenoid command), with `monte_carlo`'s defaults (`batch_config`, chun
 1. compile time of one chunk (the first `monte_carlo` call, less the run time measured after);
 2. time for N = 1024 alignments (Sobol, compile excluded; target <= 30 s on 2 cores) and the
    throughput against a Python loop of single default runs (`simulate(scenario)` with the
-   default `SolverConfig`, compiled, timed on a few alignments; target >= 5x);
+   default `SolverConfig`, compiled, timed on a few alignments; target >= 5x); and one chunk
+   from t = 0 (`warm_start=False`), to tell the batching's share from the warm start's;
 3. peak resident memory (`ru_maxrss`, the whole process) after N = 4096 in chunks of 256
    (target < 4 GiB);
 4. the 1024 Monte-Carlo engagement times against a dense deterministic sweep of 2048
@@ -84,13 +85,23 @@ def main(argv=None) -> dict:
     res["loop_sims_per_s"] = 1.0 / t_single
     res["throughput_ratio"] = res["mc_sims_per_s"] * t_single
 
+    # The same batch from t = 0 (no warm start): how much of the ratio is the shared prefix.
+    cold = dict(chunk_size=chunk, progress=False, warm_start=False)
+    mc.monte_carlo(study, chunk, seed=99, **cold)
+    t = time.perf_counter()
+    mc.monte_carlo(study, chunk, seed=0, **cold)
+    t_cold = time.perf_counter() - t
+    res["cold_start"] = {"n": chunk, "time_s": t_cold, "sims_per_s": chunk / t_cold,
+                         "throughput_ratio": chunk / t_cold * t_single}
+
     # The sweep: mid-points of n_sweep equal cells of one pitch.
     pitch = float(mc.sy.pitch(params.synchroniser))
     inputs = mc.resolve_inputs(params, scenario, None)
     cells = ((np.arange(n_sweep) + 0.5) / n_sweep - 0.5) * pitch
     config = mc.batch_config(scenario)
+    start = mc.prefix_start(params, scenario, inputs, cells[:, None])
     sweep = np.concatenate([mc.run_batch(params, scenario, inputs, cells[i:i + chunk, None],
-                                         config)["sync_engagement_s"]
+                                         config, start=start)["sync_engagement_s"]
                             for i in range(0, n_sweep, chunk)])
     eng = run.table["sync_engagement_s"]
     se_sweep = np.std(sweep, ddof=1) / math.sqrt(sweep.size)

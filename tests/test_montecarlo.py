@@ -194,6 +194,35 @@ def test_split_by_process_index_and_merge(run16, tmp_path):
     _same(run16.table, merged.table)
 
 
+def test_warm_start_only_where_the_inputs_do_not_reach_before_t_sync():
+    from dctjax._params import Params
+
+    params, scenario = Params(), mc.horizon_scenario(_study())
+    for vary, warm in (({"cone_friction": "uniform(0.11, 0.13)"}, True),
+                       ({"engine_speed": "uniform(290, 310)"}, False)):
+        inputs = mc.resolve_inputs(params, scenario, vary)
+        values = mc.draw(inputs, 8, 0, "sobol", 2 * np.pi / 40)
+        start = mc.prefix_start(params, scenario, inputs, values)
+        assert (start is not None) == warm, vary
+        if warm:
+            assert float(start.t0) == pytest.approx(0.1)
+
+
+@pytest.mark.slow   # the cold batch: another ~60 s compile
+def test_warm_start_equals_cold_start(run16):
+    assert np.all(run16.table["warm_start"] == 1)
+    cold = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, progress=False,
+                          warm_start=False)
+    assert np.all(cold.table["warm_start"] == 0)
+    assert np.all(cold.table["solver_steps"] > run16.table["solver_steps"])
+    skip = ("warm_start", "solver_steps")
+    # The adaptive steps restart at t_sync: the same to the solver's accuracy.
+    _same({k: v for k, v in run16.table.items() if k not in skip},
+          {k: v for k, v in cold.table.items() if k not in skip},
+          rtol=SOLVER_RTOL, atol=SOLVER_ATOL)
+    np.testing.assert_array_equal(run16.table["outcome"], cold.table["outcome"])
+
+
 @pytest.mark.slow   # a second batch shape: another ~60 s compile
 def test_chunked_equals_unchunked(run16):
     whole = mc.monte_carlo(_study(), N, seed=3, chunk_size=N, progress=False)
@@ -238,8 +267,12 @@ def test_sharded_over_two_devices_gives_the_same_samples(run16, tmp_path):
     merged = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False,
                             figures=False)
     # Sharding changes XLA's compiled program (the batch is split, the loops' predicates are
-    # reduced across devices): the same samples to the solver's accuracy.
-    _same(run16.table, merged.table, rtol=SOLVER_RTOL, atol=SOLVER_ATOL)
+    # reduced across devices): the same samples to the solver's accuracy, with a slightly
+    # different step sequence (measured: solver steps within 0.4 %).
+    np.testing.assert_allclose(merged.table.pop("solver_steps"),
+                               run16.table["solver_steps"], rtol=0.01)
+    _same({k: v for k, v in run16.table.items() if k != "solver_steps"}, merged.table,
+          rtol=SOLVER_RTOL, atol=SOLVER_ATOL)
     np.testing.assert_array_equal(run16.table["outcome"], merged.table["outcome"])
     np.testing.assert_array_equal(run16.table["contact_flank"], merged.table["contact_flank"])
 

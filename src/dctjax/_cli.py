@@ -180,7 +180,8 @@ def _montecarlo(args) -> int:
         params = parameter_set(args.params or "default")
         result = monte_carlo(args.study, args.n, vary=vary, seed=args.seed,
                              chunk_size=args.chunk, sampler=args.sampler, horizon=args.horizon,
-                             params=params, out=args.out, progress=not args.no_progress)
+                             params=params, out=args.out, progress=not args.no_progress,
+                             warm_start=not args.cold_start)
     except OutputError as e:
         return _error(e)
     except ValueError as e:
@@ -238,6 +239,8 @@ def main(argv: list[str] | None = None) -> int:
                    "solenoid command) or full (the whole study with the shift)")
     p.add_argument("--params", help=PARAMS_HELP)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--cold-start", action="store_true", help="run every sample from t = 0, "
+                   "not from the shared state at the solenoid command")
     p.set_defaults(func=_montecarlo)
     p = sub.add_parser("modes", help="natural frequencies of a powertrain state")
     p.add_argument("--state", type=int, required=True)

@@ -4,8 +4,12 @@ The alignment of a sleeve tooth against the dog-roof apex when the ring unblocks
 the design: it is uniform over one tooth pitch. `monte_carlo` samples it (and, optionally,
 other inputs by parameter name with a distribution), runs the samples as `jax.vmap` batches
 ("chunks", a bounded memory), sharded over the local devices, extracts the engagement metrics
-inside the compiled batch (vectorised, from the event arrays and the last valid output row)
-and writes a per-sample table, a summary with confidence intervals and figures.
+inside the compiled batch (vectorised, from the event arrays and the final state) and writes
+a per-sample table, a summary with confidence intervals and figures. The samples share the
+study up to the solenoid command `t_sync` (the alignment acts only from ring unblocking), so
+by default that part is solved once and every sample starts from its state (`prefix_start`,
+where that provably changes nothing but the step sequence); the batch then solves 0.2 s of
+engagement instead of 0.9 s of study.
 
 A run with an output folder writes one file per chunk (`chunks/chunk_NNNNN.npz`, atomically)
 beside a `manifest.json` of everything that sets the samples and the model; a run into a
@@ -38,8 +42,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _synchroniser as sy
-from ._hybrid import BATCH_CONFIG, EVENT_LOCK, NEVER, SolverConfig
-from ._metrics import PARTIAL_CLASH_SPEED, EngagementOutcome, event_time, stage_time
+from ._hybrid import BATCH_CONFIG, EVENT_LOCK, EVENT_SYSTEM, NEVER, SolverConfig
+from ._metrics import PARTIAL_CLASH_SPEED, EngagementOutcome, stage_time
 from ._powertrain import (
     BACK,
     CL2,
@@ -90,7 +94,9 @@ METRICS = ("first_free_fly_s", "speed_sync_s", "ring_unblock_s", "free_fly_s", "
            "sleeve_max_backtravel_mm", "contact_flank", "indexing_relative_speed_radps",
            "interlock_relative_speed_radps", "outcome", "status", "solver_steps")
 """Per-sample columns (`synchroniser_metrics`'s definitions and units); `contact_flank` is +1,
--1 or 0 (`FLANKS`), `outcome` an index into `OUTCOMES`, `status` the `STATUS_*` code."""
+-1 or 0 (`FLANKS`), `outcome` an index into `OUTCOMES`, `status` the `STATUS_*` code. The table
+adds `sample` (index) and the inputs before them and `warm_start` (1 where the sample started
+from the shared state at `t_sync`) after them."""
 
 SHIFT_METRICS = ("cl2_lock_s", "shift_duration_s")
 """Extra columns of the "full" horizon (s): CL2 lock-up after the torque phase starts, and
@@ -333,24 +339,31 @@ def apply_inputs(params, scenario, keys: tuple[tuple[str, tuple[str, ...]], ...]
     return params, scenario
 
 
-def engagement_metrics(result, scenario, full: bool = False) -> dict[str, jax.Array]:
-    """`METRICS` (and `SHIFT_METRICS` if `full`) of one run as jnp scalars: the definitions of
-    `_metrics.synchroniser_metrics` written with `jnp.where`, so that they trace under `vmap`.
-    NaN where undefined (no lock: no engagement time)."""
-    s = scenario.schedule
-    t_sync = s.t_sync
-    t = {k: stage_time(result, k, after=t_sync) for k in range(1, 6)}
+def engagement_metrics(hybrid, schedule, full: bool = False) -> dict[str, jax.Array]:
+    """`METRICS` (and `SHIFT_METRICS` if `full`) of one run (its `HybridSolution`) as jnp
+    scalars: the definitions of `_metrics.synchroniser_metrics` written with `jnp.where`, so
+    that they trace under `vmap`. The held actuator values and the stage are those of the
+    final state (`y_final`, `mode_final`; the same as the last valid output row, as they
+    change only at events). NaN where undefined (no lock: no engagement time)."""
+    t_sync = schedule.t_sync
+    h = hybrid
+
+    def first(stage):
+        hit = (h.event_kind == EVENT_SYSTEM) & (h.event_stage == stage) & (
+            h.event_times >= t_sync)
+        return jnp.min(jnp.where(hit, h.event_times, NEVER))
+
+    t = {k: first(k) for k in range(1, 6)}
     nan = jnp.nan
 
     def span(a, b):
         return jnp.where((a < NEVER) & (b < NEVER), b - a, nan)
 
-    last = jnp.max(jnp.where(result.valid, jnp.arange(result.ts.shape[0]), 0))
-    acts = result.actuators[last]
+    acts = h.y_final.actuators
     locked = t[sy.LOCKED] < NEVER
     chamfer = t[sy.INDEXING] < NEVER
     unblocked = t[sy.RING_UNBLOCK] < NEVER
-    final_stage = result.hybrid.stages[last]
+    final_stage = h.mode_final.stage
     interlock = jnp.where(locked, acts[INTERLOCK_SLIP], nan)
     code = {o: OUTCOMES.index(o) for o in OUTCOMES}
     outcome = jnp.where(
@@ -376,25 +389,103 @@ def engagement_metrics(result, scenario, full: bool = False) -> dict[str, jax.Ar
         "indexing_relative_speed_radps": jnp.where(locked | chamfer, acts[CONTACT_SLIP], nan),
         "interlock_relative_speed_radps": interlock,
         "outcome": outcome,
-        "status": result.hybrid.status,
-        "solver_steps": jnp.sum(result.hybrid.num_steps),
+        "status": h.status,
+        "solver_steps": jnp.sum(h.num_steps),
     }
     if full:
-        t_lock = event_time(result, CL2, EVENT_LOCK, after=s.t_torque)
+        hit = (h.event_coupling == CL2) & (h.event_kind == EVENT_LOCK) & (
+            h.event_times >= schedule.t_torque)
+        t_lock = jnp.min(jnp.where(hit, h.event_times, NEVER))
         m["cl2_lock_s"] = jnp.where(t_lock < NEVER, t_lock, nan)
-        m["shift_duration_s"] = jnp.where(t_lock < NEVER, t_lock - s.t_prep, nan)
+        m["shift_duration_s"] = jnp.where(t_lock < NEVER, t_lock - schedule.t_prep, nan)
     return {k: jnp.asarray(v, jnp.float64) for k, v in m.items()}
 
 
-@eqx.filter_jit
-def _batch(params, scenario, config, keys, full, values):
-    from ._simulate import simulate
+class Start(eqx.Module):
+    """Where the batch's runs start: time (s), state and mode. The cold start is t = 0 from
+    the study's steady initial state; a warm start is the state of one run of the study to
+    `t_sync` (`prefix_start`), shared by every sample."""
 
+    t0: jax.Array
+    y0: Any
+    mode0: Any
+
+
+def _lane(params, scenario, config, start: Start | None, n_points: int):
+    """The hybrid solve of one sample, without the output-grid evaluation of `simulate` (the
+    metrics need the events and the final state only)."""
+    from ._hybrid import fresh_memory, simulate_hybrid
+    from ._powertrain import initial_state, make_powertrain
+
+    system = make_powertrain(params, scenario.schedule, scenario.chamfer_alignment,
+                             scenario.engine_speed)
+    if start is None:
+        t0 = jnp.asarray(0.0)
+        net = system.network
+        y0, mode0 = initial_state(system, scenario.state, scenario.engine_speed, t0,
+                                  fresh_memory(len(net.coupling_names), net.size))
+    else:
+        t0, y0, mode0 = start.t0, start.y0, start.mode0
+    ts = jnp.linspace(t0, scenario.t_end, n_points)
+    return simulate_hybrid(system, y0, mode0, t0, scenario.t_end, ts, config)
+
+
+@eqx.filter_jit
+def _batch(params, scenario, config, keys, full, start, n_points, values):
     def one(v):
         p, sc = apply_inputs(params, scenario, keys, v)
-        return engagement_metrics(simulate(sc, p, config), sc, full)
+        return engagement_metrics(_lane(p, sc, config, start, n_points), sc.schedule, full)
 
     return jax.vmap(one)(values)
+
+
+@eqx.filter_jit
+def _prefix_run(params, scenario, keys, v):
+    from ._simulate import simulate
+
+    p, s = apply_inputs(params, scenario, keys, v)
+    h = simulate(s, p).hybrid
+    return Start(h.t_final, h.y_final, h.mode_final), h.status, jnp.any(h.event_kind != 0)
+
+
+def prefix_scenario(study):
+    """The study to its solenoid command `t_sync` (the part every sample shares)."""
+    t_sync = float(study.schedule.t_sync)
+    points = max(2, math.ceil(t_sync / 0.04) + 1)
+    return dataclasses.replace(study, t_end=t_sync, output_interval=t_sync / (points - 1),
+                               max_phases=24)
+
+
+def prefix_start(params, study, inputs: Sequence[Input] = (), values=None) -> Start | None:
+    """The warm start: the state at `t_sync` of one run of the study to there, or None
+    (start cold) if the study has events before `t_sync` (their memory would be lost), the
+    run did not finish, or a sampled input changes that state (checked by running the
+    prefix again at the smallest and largest sample of each input: the state must be the
+    same to the bit)."""
+    from ._hybrid import STATUS_OK
+
+    if float(study.schedule.t_sync) <= 0.0:
+        return None
+    sc = prefix_scenario(study)
+    keys = tuple((i.where, i.path) for i in inputs)
+
+    def run(v):
+        return _prefix_run(params, sc, keys, v)
+
+    nominal = jnp.asarray([float(_get(params if i.where == "params" else sc, i.path))
+                           for i in inputs])
+    ref, status, events = run(nominal)
+    if int(status) != STATUS_OK or bool(events):
+        return None
+    if values is not None:
+        for j in range(len(inputs)):
+            for row in (int(np.argmin(values[:, j])), int(np.argmax(values[:, j]))):
+                trial = nominal.at[j].set(values[row, j])
+                other = run(trial)[0]
+                same = jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), ref, other)
+                if not all(jax.tree.leaves(same)):
+                    return None
+    return ref
 
 
 def horizon_scenario(study, horizon: str = "engagement"):
@@ -429,16 +520,20 @@ def _mesh():
 
 
 def run_batch(params, scenario, inputs: Sequence[Input], values: np.ndarray,
-              config: SolverConfig, full: bool = False) -> dict[str, np.ndarray]:
+              config: SolverConfig, full: bool = False,
+              start: Start | None = None) -> dict[str, np.ndarray]:
     """Metrics (numpy, (B,)) of the samples `values` (B, d), one compiled `vmap`, the batch
-    sharded over the local devices (B a multiple of their number)."""
+    sharded over the local devices (B a multiple of their number); from `start` (a
+    `prefix_start`) or, if None, from t = 0."""
     keys = tuple((i.where, i.path) for i in inputs)
     mesh = _mesh()
     x = jnp.asarray(values, jnp.float64)
     if mesh.size > 1:
         x = jax.device_put(x, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(
             "batch", None)))
-    out = _batch(params, scenario, config, keys, full, x)
+    t0 = 0.0 if start is None else float(scenario.schedule.t_sync)
+    n_points = max(2, round((scenario.t_end - t0) / scenario.output_interval) + 1)
+    out = _batch(params, scenario, config, keys, full, start, n_points, x)
     return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -464,7 +559,7 @@ def summarise(table: Mapping[str, np.ndarray], limit: float = ENGAGEMENT_LIMIT) 
     n = len(next(iter(table.values())))
     stats = {}
     for k, v in table.items():
-        if k in ("sample", "outcome", "status", "contact_flank"):
+        if k in ("sample", "outcome", "status", "contact_flank", "warm_start"):
             continue
         x = np.asarray(v, float)
         x = x[np.isfinite(x)]
@@ -555,7 +650,7 @@ def monte_carlo(study="baseline", n: int = 1024, *, vary: Mapping[str, Any] | No
                 engagement_limit: float = ENGAGEMENT_LIMIT,
                 process_index: int | None = None, process_count: int | None = None,
                 on_chunk: Callable[[int, int], None] | None = None,
-                figures: bool = True) -> MonteCarloResult:
+                figures: bool = True, warm_start: bool = True) -> MonteCarloResult:
     """Monte-Carlo of a synchroniser study over the chamfer alignment.
 
     - `study`: a name in `STUDIES` or a State 1 `Scenario`; `params`: `Params` (default set);
@@ -574,7 +669,12 @@ def monte_carlo(study="baseline", n: int = 1024, *, vary: Mapping[str, Any] | No
     - `process_index`, `process_count`: this process takes chunks k with
       k % count == index (default `jax.process_index()`, `jax.process_count()`); only with
       `out`, where the chunks of all processes meet;
-    - `on_chunk(k, n_chunks)`: called after chunk k is done (written, with `out`).
+    - `on_chunk(k, n_chunks)`: called after chunk k is done (written, with `out`);
+    - `warm_start`: start every sample from the state at `t_sync` of one run of the study
+      (`prefix_start`; used only where it provably changes nothing but the solver's step
+      sequence: no events before `t_sync`, and no sampled input changes that state), so the
+      batch solves only the engagement. The same samples to the solver's accuracy (~1e-8 s
+      in event times, the adaptive steps restart at t_sync); False runs each from t = 0.
 
     Returns a `MonteCarloResult`; `table` holds the chunks this process can see.
     """
@@ -611,8 +711,13 @@ def monte_carlo(study="baseline", n: int = 1024, *, vary: Mapping[str, Any] | No
     if out is not None:
         manifest = _manifest(study, scenario, params, config, inputs, int(n), int(seed),
                              sampler, chunk, horizon, engagement_limit)
+        manifest["warm_start"] = bool(warm_start)
         _prepare(out, manifest)
     mine = [k for k in range(n_chunks) if k % count == index]
+    start = None
+    if warm_start and any(not (out is not None and os.path.isfile(_chunk_path(out, k)))
+                          for k in mine):
+        start = prefix_start(params, scenario, inputs, values)
     results: dict[int, dict[str, np.ndarray]] = {}
     bar = None
     if progress:
@@ -632,9 +737,10 @@ def monte_carlo(study="baseline", n: int = 1024, *, vary: Mapping[str, Any] | No
         x = values[idx]
         if x.shape[0] < chunk:   # pad with the last sample: one shape, one compile
             x = np.concatenate([x, np.repeat(x[-1:], chunk - x.shape[0], axis=0)])
-        m = run_batch(params, scenario, inputs, x, config, full)
+        m = run_batch(params, scenario, inputs, x, config, full, start)
         data = {"sample": idx} | {i.column: values[idx, j] for j, i in enumerate(inputs)}
         data |= {key: v[:idx.size] for key, v in m.items()}
+        data["warm_start"] = np.full(idx.size, float(start is not None))
         if out is not None:
             _save_chunk(_chunk_path(out, k), data)
         results[k] = data
@@ -646,7 +752,7 @@ def monte_carlo(study="baseline", n: int = 1024, *, vary: Mapping[str, Any] | No
         bar.close()
     complete = len(results) == n_chunks
     columns = (["sample"] + [i.column for i in inputs] + list(METRICS)
-               + (list(SHIFT_METRICS) if full else []))
+               + (list(SHIFT_METRICS) if full else []) + ["warm_start"])
     table = {c: np.concatenate([results[k][c] for k in sorted(results)]) if results
              else np.zeros(0) for c in columns}
     summary = summarise(table, engagement_limit) if complete else None
