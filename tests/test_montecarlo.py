@@ -348,9 +348,10 @@ def test_gradient_of_expected_engagement_matches_fd(run16):
     alignments = jnp.asarray(t["chamfer_alignment"][rows])
     limit = float(np.mean(t["sync_engagement_s"][rows]))
     names = list(DESIGN)
+    study = _study()   # built outside the traced function: its horizon is static
 
     def f(x):
-        return jnp.stack(mc.expected_engagement(dict(zip(names, x, strict=True)), _study(),
+        return jnp.stack(mc.expected_engagement(dict(zip(names, x, strict=True)), study,
                                                 alignments, config=config, limit=limit))
 
     x0 = jnp.asarray(list(DESIGN.values()))
