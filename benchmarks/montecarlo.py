@@ -47,6 +47,13 @@ def ks_distance(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(fa - fb)))
 
 
+def _progress(res: dict) -> None:
+    """The figures so far on stderr (a long run that is stopped still reports)."""
+    import sys
+
+    print(json.dumps(res), file=sys.stderr, flush=True)
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -68,6 +75,7 @@ def main(argv=None) -> dict:
     res["compile_s"] = first - t_mc * chunk / n_mc
     res[f"time_{n_mc}_s"] = t_mc
     res["mc_sims_per_s"] = n_mc / t_mc
+    _progress(res)
 
     scenario = mc.horizon_scenario(study)
 
@@ -84,6 +92,7 @@ def main(argv=None) -> dict:
     t_single = (time.perf_counter() - t) / xs.size
     res["loop_sims_per_s"] = 1.0 / t_single
     res["throughput_ratio"] = res["mc_sims_per_s"] * t_single
+    _progress(res)
 
     # The same batch from t = 0 (no warm start): how much of the ratio is the shared prefix.
     cold = dict(chunk_size=chunk, progress=False, warm_start=False)
@@ -93,6 +102,7 @@ def main(argv=None) -> dict:
     t_cold = time.perf_counter() - t
     res["cold_start"] = {"n": chunk, "time_s": t_cold, "sims_per_s": chunk / t_cold,
                          "throughput_ratio": chunk / t_cold * t_single}
+    _progress(res)
 
     # The sweep: mid-points of n_sweep equal cells of one pitch.
     pitch = float(mc.sy.pitch(params.synchroniser))
@@ -115,6 +125,7 @@ def main(argv=None) -> dict:
         "all_finite": bool(np.all(np.isfinite(sweep)) and np.all(np.isfinite(eng)))}
     res["sweep"]["mean_within_ci"] = (abs(res["sweep"]["mean_difference_s"])
                                       <= res["sweep"]["mean_tolerance_s"])
+    _progress(res)
 
     t = time.perf_counter()
     big = mc.monte_carlo(study, n_mem, chunk_size=chunk, progress=False, seed=1)

@@ -364,5 +364,5 @@ def test_gradient_of_expected_engagement_matches_fd(run16):
         fd[:, j] = (np.asarray(f_j(x0 + e)) - np.asarray(f_j(x0 - e))) / (2 * h)
     print(names, jac, fd, sep="\n")
     assert np.all(np.isfinite(jac))
-    np.testing.assert_allclose(jac, fd, rtol=1e-3, atol=1e-3 * np.abs(fd).max(axis=1,
-                                                                           keepdims=True))
+    # Measured: agreement to ~2e-6 relative with fixed steps of 50 us.
+    np.testing.assert_allclose(jac, fd, rtol=1e-3, atol=0.0)
