@@ -756,7 +756,7 @@ def monte_carlo(study="baseline", n: int = 1024, *, vary: Mapping[str, Any] | No
     table = {c: np.concatenate([results[k][c] for k in sorted(results)]) if results
              else np.zeros(0) for c in columns}
     summary = summarise(table, engagement_limit) if complete else None
-    if complete and out is not None and index == 0:
+    if complete and out is not None:   # whichever process completes it (atomic writes)
         write_outputs(out, table, summary, pitch, figures=figures)
     return MonteCarloResult(table, summary, complete, out)
 
@@ -780,16 +780,19 @@ def _prepare(out: str, manifest: dict) -> None:
                           or old.get(k) != manifest[k])
             raise OutputError(f"--out {out}: holds a different Monte-Carlo run (differs in "
                               f"{', '.join(diff)}); choose a new folder or remove it")
-    elif os.path.isdir(out) and os.listdir(out):
+    elif os.path.isdir(out) and [f for f in os.listdir(out)
+                                 if not f.startswith(f".{MANIFEST}.partial-")]:
+        # (another process of the same run may be writing the manifest right now)
         raise OutputError(f"--out {out}: exists and is not a Monte-Carlo output (no "
                           f"{MANIFEST}); choose a new or empty folder")
     try:
-        os.makedirs(os.path.join(out, "chunks"), exist_ok=True)
+        os.makedirs(out, exist_ok=True)
         if not os.path.isfile(path):
             def write(tmp):
                 with open(tmp, "w") as f:
                     json.dump(manifest, f, indent=2, allow_nan=False)
-            replace_file(path, write)
+            replace_file(path, write)   # first: a folder with chunks/ always has its manifest
+        os.makedirs(os.path.join(out, "chunks"), exist_ok=True)
     except OSError as e:
         raise OutputError(f"--out {out}: cannot write in it: {e.strerror or e}") from None
 
