@@ -194,6 +194,7 @@ def test_split_by_process_index_and_merge(run16, tmp_path):
     _same(run16.table, merged.table)
 
 
+@pytest.mark.slow   # a prefix with another input set: another ~40 s compile
 def test_warm_start_only_where_the_inputs_do_not_reach_before_t_sync():
     from dctjax._params import Params
 
