@@ -367,3 +367,15 @@ def test_gradient_of_expected_engagement_matches_fd(run16):
     assert np.all(np.isfinite(jac))
     # Measured: agreement to ~2e-6 relative with fixed steps of 50 us.
     np.testing.assert_allclose(jac, fd, rtol=1e-3, atol=0.0)
+
+
+@pytest.mark.slow
+def test_full_horizon_runs_the_shift():
+    """The whole baseline study (synchroniser and shift): CL2 locks up where the single run
+    of the study does (measured 1.40836 s at the study's alignment; the alignment moves it by
+    < 1e-5 s)."""
+    r = mc.monte_carlo("baseline", 4, chunk_size=4, horizon="full", progress=False)
+    t = r.table
+    assert np.all(t["status"] == 0) and np.all(np.isfinite(t["cl2_lock_s"]))
+    np.testing.assert_allclose(t["cl2_lock_s"], 1.40836, atol=1e-4)
+    np.testing.assert_allclose(t["shift_duration_s"], t["cl2_lock_s"] - 0.95)
