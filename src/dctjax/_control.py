@@ -69,6 +69,9 @@ class ShiftSchedule(Parameters):
     lockup_ramp: Scalar = parameter(0.020, "s", _P4 + " (CL2 to p_max in ~20 ms; low)")
     throttle_recovery: Scalar = parameter(0.050, "s", _P4 + " (throttle back over ~50 ms; assumed)")
     edge: Scalar = parameter(0.002, "s", "estimate: rise time that replaces command steps, keeps guards continuous")
+    tip_in_time: Scalar = parameter(1.0e3, "s", "estimate: never (a throttle step for calibration experiments, e.g. a tip-in from cruise)", NONNEGATIVE)
+    tip_in_step: Scalar = parameter(0.0, "-", "estimate: none; throttle added from tip_in_time (the sum is not clipped to [0, 1])", (-1.0, 1.0, True))
+    tip_in_duration: Scalar = parameter(0.020, "s", "estimate: a pedal step in ~20 ms, as throttle_cut")
 
     def __check_init__(self):
         check_declared(self)  # each field's type and range before the checks across fields
@@ -141,11 +144,13 @@ def _throttle_base(s: ShiftSchedule, t) -> Scalar:
 
 
 def throttle_command(s: ShiftSchedule, t, t_lock) -> Scalar:
-    """Throttle command (fraction): held, cut in the inertia phase, restored after lock-up."""
+    """Throttle command (fraction): held, cut in the inertia phase, restored after lock-up, plus
+    the tip-in step (`tip_in_step` from `tip_in_time`; zero by default)."""
     base = _throttle_base(s, t)
     at_lock = _throttle_base(s, t_lock)
     restored = at_lock + (s.throttle - at_lock) * _ramp(t, t_lock, s.throttle_recovery)
-    return jnp.where(t >= t_lock, restored, base)
+    tip = s.tip_in_step * _ramp(t, s.tip_in_time, s.tip_in_duration)
+    return jnp.where(t >= t_lock, restored, base) + tip
 
 
 def synchroniser_command(s: ShiftSchedule, t) -> Scalar:

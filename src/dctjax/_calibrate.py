@@ -1,0 +1,910 @@
+"""Calibration: fit parameters to measured experiments (Levenberg-Marquardt, forward mode).
+
+**What is fitted.** Any parameter by the names `--set` takes (`driveline.K9`, `C7`,
+`clutch2.mu_dynamic`; `_overrides`), each through a transform: `log` (default; value =
+start * exp(x), for positive parameters, so x is the relative change) or `bounded` (value =
+lo + (hi - lo) * sigmoid(x)); ties (`K11=K9`: K11 takes K9's fitted value); and sensor nuisance
+parameters per channel, shared by the experiments that measure it (`delay` s, `gain`, `offset`
+in the channel's unit): the model's channel is `gain * y(t - delay) + offset`.
+
+**What it is fitted to.** Experiments, each a scenario (a TOML file: `scenario = "<name in
+SCENARIOS>"`, optional `fit_window = [t0, t1]` (s), and any overrides `with_overrides` accepts)
+and a measurement (`read_measurement`: CSV or MDF4). Channels (`CHANNELS`): coordinate speeds
+(`theta1_dot` ...), `output_torque`, shaft torques (`shaft_K7` ...) and clutch slips
+(`slip_CL1` ...), with the names and units of `signals.csv`. Each measured channel is checked
+and resampled (linear interpolation) onto the model's output grid inside the fit window.
+
+**How.** Residuals `(model - measured) / sigma` of every channel and experiment, concatenated;
+sigma per channel given or estimated from the data (`estimate_noise`). optimistix's
+Levenberg-Marquardt with a forward-mode Jacobian (`SolverConfig(adjoint="forward")`, constant
+steps so that the cost is smooth to round-off). At the optimum: the Gauss-Newton covariance
+scaled by the residual variance, standard errors, correlations, the Jacobian's singular values
+and directions, a verdict per parameter (`verdict`), the Fisher information by channel, and the
+residual structure per channel (RMS, lag-1 autocorrelation).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import os
+import re
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from ._dct import COORDINATES, LOCKS, dct_network
+from ._hybrid import SolverConfig
+from ._metrics import output_torque
+from ._overrides import _Names, toml_overrides, with_overrides
+from ._params import Params
+from ._simulate import SCENARIOS, Scenario, output_grid, simulate
+
+# --------------------------------------------------------------------------------------------
+# Channels
+
+_SPRINGS = ("K1", "K2", "K3", "K4", "K5", "K6", "K7", "K8", "K9", "K10", "K11")
+
+CHANNELS: dict[str, str] = {
+    **{f"{c}_dot": "rad/s" for c in COORDINATES},
+    "output_torque": "N m",
+    **{f"shaft_{k}": "N m" for k in _SPRINGS},
+    **{f"slip_{c}": "rad/s" for c in LOCKS},
+}
+"""Channel name -> the unit the model gives it in (as `signals.csv`)."""
+
+UNITS: dict[str, dict[str, float]] = {
+    "rad/s": {"rad/s": 1.0, "1/s": 1.0, "rpm": 2.0 * math.pi / 60.0,
+              "1/min": 2.0 * math.pi / 60.0},
+    "N m": {"N m": 1.0, "Nm": 1.0, "N*m": 1.0, "N.m": 1.0, "kN m": 1e3, "kNm": 1e3},
+    "s": {"s": 1.0, "ms": 1e-3},
+}
+"""Accepted measured units per model unit and their factor to it (rpm -> rad/s: 2 pi / 60)."""
+
+
+def _unit_factor(unit: str, expected: str, where: str) -> float:
+    norm = " ".join(unit.replace("\u00b7", " ").split())
+    table = UNITS[expected]
+    if norm in table:
+        return table[norm]
+    raise ValueError(f"{where}: unit {unit!r} is not one of {sorted(table)} (the channel is "
+                     f"in {expected})")
+
+
+def model_channel(result, params: Params, name: str) -> jax.Array:
+    """The model's channel `name` (`CHANNELS`) on the output grid, (N,), in its unit."""
+    if name == "output_torque":
+        return output_torque(result, params)
+    if name.endswith("_dot") and name[:-4] in COORDINATES:
+        return result.omega[:, COORDINATES.index(name[:-4])]
+    if name.startswith("slip_") and name[5:] in LOCKS:
+        return result.slip[:, LOCKS.index(name[5:])]
+    if name.startswith("shaft_"):
+        net = dct_network(params.driveline)
+        i = net.spring_names.index(name[6:])
+        return (result.theta @ net.spring_weights[i]) * net.stiffness[i]
+    raise ValueError(f"unknown channel {name!r}; known channels: {', '.join(CHANNELS)}")
+
+
+# --------------------------------------------------------------------------------------------
+# Measurements
+
+
+class Channel(eqx.Module):
+    """One measured channel: `time` (n,) s, strictly increasing; `values` (n,) in the model's
+    unit (`CHANNELS`); `source`: the file it came from (for errors and the report)."""
+
+    name: str = eqx.field(static=True)
+    time: np.ndarray
+    values: np.ndarray
+    source: str = eqx.field(static=True)
+
+
+def _check_channel(source: str, name: str, t, y) -> Channel:
+    where = f"{source}, channel {name!r}"
+    t, y = np.asarray(t, float), np.asarray(y, float)
+    if t.size < 2:
+        raise ValueError(f"{where}: needs at least 2 samples, got {t.size}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"{where}: time has {np.sum(~np.isfinite(t))} NaN/inf sample(s), "
+                         f"the first at row {int(np.flatnonzero(~np.isfinite(t))[0]) + 1}")
+    bad = ~np.isfinite(y)
+    if bad.any():
+        raise ValueError(f"{where}: {int(bad.sum())} NaN/inf value(s), the first at t = "
+                         f"{t[bad][0]:g} s (row {int(np.flatnonzero(bad)[0]) + 1})")
+    dt = np.diff(t)
+    if np.any(dt == 0):
+        i = int(np.flatnonzero(dt == 0)[0])
+        raise ValueError(f"{where}: duplicated time {t[i]:g} s (rows {i + 1} and {i + 2})")
+    if np.any(dt < 0):
+        i = int(np.flatnonzero(dt < 0)[0])
+        raise ValueError(f"{where}: time not increasing, {t[i]:g} s then {t[i + 1]:g} s "
+                         f"(rows {i + 1} and {i + 2})")
+    return Channel(name, t, y, source)
+
+
+_HEADER = re.compile(r"^\s*([^\[\]]+?)\s*\[\s*([^\[\]]*?)\s*\]\s*$")
+
+
+def read_csv(path: str, channels: Sequence[str] | None = None) -> dict[str, Channel]:
+    """Channels of a CSV file: a header row `time [s], NAME [UNIT], ...` (every column name
+    with its unit in brackets; names from `CHANNELS`, units from `UNITS`), then rows of numbers
+    (no empty cells). Columns not in `CHANNELS` are ignored unless `channels` names them.
+    `channels` (default: every known column) must all be present. `ValueError` naming the
+    file, the channel and the problem otherwise."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read the file: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not a UTF-8 text file ({e.reason})") from None
+    if not rows:
+        raise ValueError(f"{path}: empty file; expected a header 'time [s], NAME [UNIT], ...'")
+    header = []
+    for j, cell in enumerate(rows[0]):
+        m = _HEADER.match(cell)
+        if not m:
+            raise ValueError(f"{path}: column {j + 1} header {cell!r} is not 'NAME [UNIT]' "
+                             "(e.g. 'time [s]', 'output_torque [N m]')")
+        header.append((m.group(1), m.group(2)))
+    names = [n for n, _ in header]
+    if "time" not in names:
+        raise ValueError(f"{path}: no 'time [s]' column (columns: {', '.join(names)})")
+    wanted = [n for n in names if n in CHANNELS] if channels is None else list(channels)
+    for c in wanted:
+        if c not in CHANNELS:
+            raise ValueError(f"{path}, channel {c!r}: unknown channel; known channels: "
+                             f"{', '.join(CHANNELS)}")
+        if c not in names:
+            raise ValueError(f"{path}, channel {c!r}: missing (columns: {', '.join(names)})")
+    data = np.full((len(rows) - 1, len(header)), np.nan)
+    for i, row in enumerate(rows[1:]):
+        if len(row) != len(header):
+            raise ValueError(f"{path}: row {i + 2} has {len(row)} cells, the header "
+                             f"{len(header)}")
+        for j, cell in enumerate(row):
+            try:
+                data[i, j] = float(cell)
+            except ValueError:
+                raise ValueError(f"{path}, channel {names[j]!r}: row {i + 2}: {cell!r} is not "
+                                 "a number") from None
+    jt = names.index("time")
+    t = data[:, jt] * _unit_factor(header[jt][1], "s", f"{path}, channel 'time'")
+    out = {}
+    for c in wanted:
+        j = names.index(c)
+        factor = _unit_factor(header[j][1], CHANNELS[c], f"{path}, channel {c!r}")
+        out[c] = _check_channel(path, c, t, data[:, j] * factor)
+    return out
+
+
+def read_mdf(path: str, channels: Sequence[str]) -> dict[str, Channel]:
+    """Channels of an ASAM MDF file (MDF4, read with asammdf): each channel by its name, its
+    own time base (s) and its unit (`UNITS`; an empty unit is refused)."""
+    try:
+        import asammdf
+    except ImportError:
+        raise ValueError(f"{path}: reading MDF needs asammdf (pip install 'dctjax[mdf]')"
+                         ) from None
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: cannot read the file: no such file")
+    try:
+        mdf = asammdf.MDF(path)
+    except Exception as e:     # asammdf raises many types for a file that is not MDF
+        raise ValueError(f"{path}: not a readable MDF file: {e}") from None
+    try:
+        present = set(mdf.channels_db)
+        out = {}
+        for c in channels:
+            if c not in CHANNELS:
+                raise ValueError(f"{path}, channel {c!r}: unknown channel; known channels: "
+                                 f"{', '.join(CHANNELS)}")
+            if c not in present:
+                raise ValueError(f"{path}, channel {c!r}: missing (channels: "
+                                 f"{', '.join(sorted(n for n in present if n != 't'))})")
+            sig = mdf.get(c)
+            factor = _unit_factor(str(sig.unit or ""), CHANNELS[c], f"{path}, channel {c!r}")
+            out[c] = _check_channel(path, c, sig.timestamps, np.asarray(sig.samples) * factor)
+    finally:
+        mdf.close()
+    return out
+
+
+def read_measurement(path: str, channels: Sequence[str] | None = None) -> dict[str, Channel]:
+    """CSV (`read_csv`) or MDF (`.mf4`/`.mdf`, `read_mdf`; `channels` required) by suffix."""
+    if os.path.splitext(path)[1].lower() in (".mf4", ".mdf"):
+        if channels is None:
+            raise ValueError(f"{path}: an MDF file needs the channels to read (--channels)")
+        return read_mdf(path, channels)
+    return read_csv(path, channels)
+
+
+def write_csv(path: str, ts: np.ndarray, channels: dict[str, np.ndarray]) -> None:
+    """Write channels in `read_csv`'s format (time in s, channels in their `CHANNELS` unit)."""
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["time [s]"] + [f"{c} [{CHANNELS[c]}]" for c in channels])
+        for i in range(ts.size):
+            w.writerow([f"{ts[i]:.9g}"] + [f"{channels[c][i]:.9g}" for c in channels])
+
+
+NOISE_FLOOR = 1e-9
+"""Smallest noise level (in the channel's unit) an estimate may return (estimate: keeps a
+noise-free twin channel from a division by zero; such a channel then dominates the fit)."""
+
+
+def estimate_noise(values: np.ndarray) -> float:
+    """Noise standard deviation of a sampled signal from its second differences (a high-pass:
+    for white noise of sigma, `y[i+1] - 2 y[i] + y[i-1]` has a standard deviation of
+    sqrt(6) sigma, while a signal smooth on the sampling interval contributes little), taken
+    robustly (1.4826 x median absolute deviation). An estimate: it reads high if the sampling
+    is too coarse for the signal (shuffle at 7 Hz sampled at 1 kHz adds ~1e-3 of its
+    amplitude)."""
+    d2 = np.diff(np.asarray(values, float), 2)
+    mad = np.median(np.abs(d2 - np.median(d2)))
+    return max(1.4826 * mad / math.sqrt(6.0), NOISE_FLOOR)
+
+
+# --------------------------------------------------------------------------------------------
+# Experiments
+
+
+class Experiment(eqx.Module):
+    """A scenario and the channels measured in it, resampled onto the output grid.
+
+    `params`, `scenario`: the experiment's parameters and scenario (TOML overrides applied);
+    `channels`: names (static); `measured` (nc, n) in the channel units on the grid points
+    `index` (n,) (those in the fit window); `raw`: the channels as read (for the noise
+    estimate and the figures); `source`: "scenario.toml:measured.csv".
+    """
+
+    name: str = eqx.field(static=True)
+    params: Params
+    scenario: Scenario
+    channels: tuple[str, ...] = eqx.field(static=True)
+    index: np.ndarray
+    measured: np.ndarray
+    raw: dict
+    source: str = eqx.field(static=True)
+
+    @property
+    def ts(self) -> np.ndarray:
+        return output_grid(self.scenario)[self.index]
+
+
+def read_scenario(path: str, params: Params | None = None) -> tuple[Params, Scenario, tuple,
+                                                                   dict]:
+    """`(params, scenario, fit_window, overrides)` of a scenario TOML (module docstring)."""
+    values, origins = toml_overrides(path)
+    base = values.pop("scenario", None)
+    origin = origins.pop("scenario", path)
+    if not isinstance(base, str) or base not in SCENARIOS:
+        raise ValueError(f"{origin}: scenario = must name one of {sorted(SCENARIOS)}, got "
+                         f"{base!r}")
+    window = values.pop("fit_window", None)
+    w_origin = origins.pop("fit_window", path)
+    params, scenario = with_overrides(Params() if params is None else params,
+                                      SCENARIOS[base](), values, origins)
+    if window is None:
+        window = [0.0, scenario.t_end]
+    if (not isinstance(window, list) or len(window) != 2
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in window)
+            or not 0.0 <= window[0] < window[1] <= scenario.t_end):
+        raise ValueError(f"{w_origin}: fit_window must be [t0, t1] s with 0 <= t0 < t1 <= t_end "
+                         f"= {scenario.t_end:g} s, got {window!r}")
+    values["scenario"] = base
+    return params, scenario, (float(window[0]), float(window[1])), values
+
+
+def experiment(scenario_path: str, measured_path: str, channels: Sequence[str] | None = None,
+               params: Params | None = None) -> Experiment:
+    """Read and check one experiment; `channels` (default: every known column of a CSV)."""
+    p, sc, (t0, t1), _ = read_scenario(scenario_path, params)
+    data = read_measurement(measured_path, channels)
+    if not data:
+        raise ValueError(f"{measured_path}: no known channel (known: {', '.join(CHANNELS)})")
+    ts = output_grid(sc)
+    index = np.flatnonzero((ts >= t0 - 1e-12) & (ts <= t1 + 1e-12))
+    rows = []
+    for name, ch in data.items():
+        lo, hi = ch.time[0], ch.time[-1]
+        tol = 1e-9 + 1e-6 * sc.output_interval
+        if lo > t0 + tol or hi < t1 - tol:
+            raise ValueError(f"{measured_path}, channel {name!r}: covers {lo:g}..{hi:g} s, which "
+                             f"does not hold the fit window {t0:g}..{t1:g} s of "
+                             f"{scenario_path} (horizon 0..{sc.t_end:g} s)")
+        rows.append(np.interp(ts[index], ch.time, ch.values))
+    return Experiment(os.path.basename(scenario_path), p, sc, tuple(data), index,
+                      np.array(rows), data, f"{scenario_path}:{measured_path}")
+
+
+# --------------------------------------------------------------------------------------------
+# What is fitted
+
+
+class Transform(eqx.Module):
+    """Map between a fitted variable x (unconstrained) and a value; `scale` (> 0) relates a
+    standard error of x to one of the value's natural size in the verdicts."""
+
+    kind: str = eqx.field(static=True)         # "log", "bounded" or "linear"
+    lower: float = eqx.field(static=True, default=0.0)
+    upper: float = eqx.field(static=True, default=1.0)
+    scale: float = eqx.field(static=True, default=1.0)
+
+    def value(self, x, start):
+        if self.kind == "log":
+            return start * jnp.exp(x)
+        if self.kind == "bounded":
+            return self.lower + (self.upper - self.lower) * jax.nn.sigmoid(x)
+        return start + self.scale * x
+
+    def start(self, value: float) -> float:
+        if self.kind == "bounded":
+            u = (value - self.lower) / (self.upper - self.lower)
+            return float(np.log(u / (1.0 - u)))
+        return 0.0
+
+
+class FitParameter(eqx.Module):
+    """A fitted model parameter: `name` as given, `where` ("params"/"scenario") and `path`
+    (field names) from `_overrides`, `start` (its value in the first experiment), the
+    transform, and `tied` (names of further parameters set to the same value)."""
+
+    name: str = eqx.field(static=True)
+    where: str = eqx.field(static=True)
+    path: tuple[str, ...] = eqx.field(static=True)
+    start: float = eqx.field(static=True)
+    transform: Transform
+    tied: tuple[tuple[str, str, tuple[str, ...]], ...] = eqx.field(static=True, default=())
+
+
+class Nuisance(eqx.Module):
+    """A sensor parameter of a channel: `kind` "delay" (s), "gain" (-) or "offset" (channel
+    unit); `name` = "CHANNEL.KIND"."""
+
+    channel: str = eqx.field(static=True)
+    kind: str = eqx.field(static=True)
+    transform: Transform
+
+    @property
+    def name(self) -> str:
+        return f"{self.channel}.{self.kind}"
+
+    @property
+    def start(self) -> float:
+        return 1.0 if self.kind == "gain" else 0.0
+
+
+DELAY_SCALE = 1e-3
+"""s per unit of a delay's fitted variable (estimate: sensor delays are ms; it keeps the
+Jacobian's columns of similar size)."""
+
+
+def parse_fit(text: str) -> tuple[str, Transform]:
+    """`NAME`, `NAME:log` or `NAME:bounded:LO:HI` (a CLI `--fit`)."""
+    parts = text.split(":")
+    name = parts[0].strip()
+    if not name:
+        raise ValueError(f"--fit {text!r}: no parameter name")
+    if len(parts) == 1 or parts[1:] == ["log"]:
+        return name, Transform("log")
+    if parts[1] == "bounded" and len(parts) == 4:
+        try:
+            lo, hi = float(parts[2]), float(parts[3])
+        except ValueError:
+            raise ValueError(f"--fit {text!r}: bounds must be numbers") from None
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise ValueError(f"--fit {text!r}: bounds must be finite with LO < HI")
+        return name, Transform("bounded", lo, hi)
+    raise ValueError(f"--fit {text!r}: expected NAME, NAME:log or NAME:bounded:LO:HI")
+
+
+def _resolve(names: _Names, name: str):
+    leaf = names.resolve(name, None)
+    if leaf.field.metadata.get("shape", None) != ():
+        raise ValueError(f"--fit {name}: {leaf.label} is not a scalar parameter (only scalar "
+                         "parameters declared with a unit can be fitted)")
+    return leaf
+
+
+def fit_parameters(params: Params, scenario: Scenario, fits: Sequence[str | tuple[str, Transform]],
+                   ties: Sequence[str] = ()) -> tuple[FitParameter, ...]:
+    """Resolve `fits` (`parse_fit` strings or `(name, Transform)`) and `ties` (`"K11=K9"`)
+    against `params` and `scenario`. `ValueError` for unknown or ambiguous names, a tie to a
+    parameter not fitted, a parameter fitted or tied twice, or a log transform of a value
+    that is not > 0, or a start outside the bounds."""
+    names = _Names(params, scenario)
+    parsed = [parse_fit(f) if isinstance(f, str) else f for f in fits]
+    seen: dict[tuple[str, tuple[str, ...]], str] = {}
+    out, tied_to = [], {}
+    for text in ties:
+        if "=" not in text:
+            raise ValueError(f"--tie {text!r}: expected NAME=FITTED (e.g. K11=K9)")
+        a, b = (s.strip() for s in text.split("=", 1))
+        tied_to.setdefault(b, []).append(a)
+    resolved = {}
+    for name, _ in parsed:
+        leaf = _resolve(names, name)
+        key = (leaf.where, leaf.path)
+        if key in seen:
+            raise ValueError(f"--fit {name}: {'.'.join(leaf.path)} is fitted twice "
+                             f"(also as {seen[key]})")
+        seen[key] = name
+        resolved[name] = leaf
+    by_path = {(leaf.where, leaf.path): n for n, leaf in resolved.items()}
+    ties_of: dict[str, list[str]] = {}
+    for b, tied in tied_to.items():
+        target = _resolve(names, b)
+        hit = by_path.get((target.where, target.path))
+        if hit is None:
+            raise ValueError(f"--tie {tied[0]}={b}: {b} is not fitted (add --fit {b})")
+        ties_of.setdefault(hit, []).extend(tied)
+    tied_to = ties_of
+    for name, tr in parsed:
+        leaf = resolved[name]
+        start = float(np.asarray(leaf.current))
+        if tr.kind == "log" and not start > 0:
+            raise ValueError(f"--fit {name}: a log transform needs a value > 0, "
+                             f"{'.'.join(leaf.path)} = {start:g}; use "
+                             f"{name}:bounded:LO:HI")
+        if tr.kind == "bounded" and not tr.lower < start < tr.upper:
+            raise ValueError(f"--fit {name}: start {start:g} is not inside the bounds "
+                             f"({tr.lower:g}, {tr.upper:g})")
+        tied = []
+        for t in tied_to.get(name, []):
+            tl = _resolve(names, t)
+            key = (tl.where, tl.path)
+            if key in seen:
+                raise ValueError(f"--tie {t}={name}: {'.'.join(tl.path)} is already fitted or "
+                                 f"tied (as {seen[key]})")
+            seen[key] = t
+            tied.append((t, tl.where, tl.path))
+        out.append(FitParameter(name, leaf.where, leaf.path, start, tr, tuple(tied)))
+    return tuple(out)
+
+
+def parse_nuisance(text: str) -> tuple[Nuisance, ...]:
+    """`CHANNEL:delay,gain,offset` (any of the three; a CLI `--nuisance`)."""
+    if ":" not in text:
+        raise ValueError(f"--nuisance {text!r}: expected CHANNEL:delay,gain,offset")
+    channel, kinds = (s.strip() for s in text.split(":", 1))
+    if channel not in CHANNELS:
+        raise ValueError(f"--nuisance {text!r}: unknown channel {channel!r}; known channels: "
+                         f"{', '.join(CHANNELS)}")
+    out = []
+    for k in (s.strip() for s in kinds.split(",")):
+        if k == "delay":
+            out.append(Nuisance(channel, k, Transform("linear", scale=DELAY_SCALE)))
+        elif k == "gain":
+            out.append(Nuisance(channel, k, Transform("log")))
+        elif k == "offset":
+            out.append(Nuisance(channel, k, Transform("linear")))  # scaled by sigma later
+        else:
+            raise ValueError(f"--nuisance {text!r}: {k!r} is not delay, gain or offset")
+    return tuple(out)
+
+
+def _set(module, path, value):
+    return eqx.tree_at(lambda m: _get(m, path), module, value)
+
+
+def _get(module, path):
+    for p in path:
+        module = getattr(module, p)
+    return module
+
+
+# --------------------------------------------------------------------------------------------
+# The fit
+
+FIXED_STEP = 1e-4
+"""s: constant step of the calibration solves (`SolverConfig.fixed_step`): below Bosh3's
+stability limit of 1.4e-4 s for the ~1.96 kHz shaft mode (`SolverConfig`), so the residuals are
+smooth to round-off in the parameters; 5e-5 s changed the fitted values of the twin fit by
+much less than their standard errors (estimate from the two-parameter fit) at twice the cost."""
+
+IDENTIFIABLE_RSE = 0.10
+"""Verdict thresholds (estimates: a parameter known to 10 % is usable for design; beyond 50 %
+the data say little more than its order of magnitude). The relative standard error is that of
+the value for a log transform and that of the fitted variable's natural scale otherwise
+(delay: 1 ms, offset: the channel's noise level, bounded: the logit)."""
+WEAKLY_RSE = 0.50
+NULL_SINGULAR = 1e-8
+"""Singular values below this fraction of the largest span a null space: parameters with a
+loading > 0.5 on such a direction are not identifiable from these channels (estimate: ~sqrt of
+float64's resolution through the Gauss-Newton matrix)."""
+
+
+def verdict(rse: float, null_loading: float) -> str:
+    """'identifiable', 'weakly identifiable' or 'not identifiable' (thresholds above)."""
+    if null_loading > 0.5 or not np.isfinite(rse) or rse >= WEAKLY_RSE:
+        return "not identifiable"
+    return "identifiable" if rse < IDENTIFIABLE_RSE else "weakly identifiable"
+
+
+class Problem(eqx.Module):
+    """The assembled least-squares problem: experiments, fitted and nuisance parameters, noise
+    levels per channel (`sigma`, channel unit) and the solver config."""
+
+    experiments: tuple[Experiment, ...]
+    fits: tuple[FitParameter, ...]
+    nuisances: tuple[Nuisance, ...]
+    sigma: dict
+    config: SolverConfig
+
+    @property
+    def names(self) -> list[str]:
+        return [f.name for f in self.fits] + [n.name for n in self.nuisances]
+
+    def x0(self) -> np.ndarray:
+        return np.array([f.transform.start(f.start) for f in self.fits]
+                        + [0.0] * len(self.nuisances))
+
+    def values(self, x):
+        """Fitted values (model parameters then nuisances) from the variables x (p,)."""
+        out = [f.transform.value(x[i], f.start) for i, f in enumerate(self.fits)]
+        k = len(self.fits)
+        for j, n in enumerate(self.nuisances):
+            xi = x[k + j]
+            if n.kind == "offset":
+                out.append(self.sigma[n.channel] * xi)
+            else:
+                out.append(n.transform.value(xi, n.start))
+        return out
+
+    def apply(self, e: Experiment, values):
+        p, s = e.params, e.scenario
+        for f, v in zip(self.fits, values, strict=False):
+            for where, path in ((f.where, f.path),) + tuple((w, pa) for _, w, pa in f.tied):
+                if where == "params":
+                    p = _set(p, path, jnp.asarray(v, jnp.float64))
+                else:
+                    s = _set(s, path, jnp.asarray(v, jnp.float64))
+        return p, s
+
+    def predict(self, e: Experiment, x) -> jax.Array:
+        """Model channels of experiment `e` on its fit grid, sensor model applied, (nc, n)."""
+        values = self.values(x)
+        p, s = self.apply(e, values)
+        result = simulate(s, p, self.config)
+        ts = jnp.asarray(output_grid(e.scenario))
+        sensor = {(n.channel, n.kind): v for n, v in
+                  zip(self.nuisances, values[len(self.fits):], strict=True)}
+        rows = []
+        for c in e.channels:
+            y = model_channel(result, p, c)
+            delay = sensor.get((c, "delay"))
+            if delay is not None:   # y(t - delay), held at the first value before the start
+                y = jnp.interp(ts - delay, ts, y)
+            y = y[e.index] * sensor.get((c, "gain"), 1.0) + sensor.get((c, "offset"), 0.0)
+            rows.append(y)
+        return jnp.stack(rows)
+
+    def residuals(self, x) -> jax.Array:
+        """Weighted residuals (model - measured) / sigma of every experiment, concatenated."""
+        return jnp.concatenate([
+            ((self.predict(e, x) - e.measured) / jnp.array([self.sigma[c] for c in e.channels]
+                                                           )[:, None]).ravel()
+            for e in self.experiments])
+
+    def row_channels(self) -> list[tuple[int, str]]:
+        """(experiment index, channel) of every residual row, in `residuals`' order."""
+        return [(i, c) for i, e in enumerate(self.experiments) for c in e.channels
+                for _ in e.index]
+
+
+def problem(experiments: Sequence[Experiment], fits, ties=(), nuisance: Sequence[str] = (),
+            noise: dict | None = None, config: SolverConfig | None = None) -> Problem:
+    """Assemble and check a `Problem` (no solve). `noise`: channel -> sigma in its unit
+    (default: `estimate_noise` of the raw data, pooled over the experiments)."""
+    if not experiments:
+        raise ValueError("calibrate: no experiment (--experiment SCENARIO.toml:MEASURED)")
+    if not fits:
+        raise ValueError("calibrate: nothing to fit (--fit NAME)")
+    e0 = experiments[0]
+    fitted = fit_parameters(e0.params, e0.scenario, fits, ties)
+    nuis: list[Nuisance] = []
+    for text in nuisance:
+        for n in (parse_nuisance(text) if isinstance(text, str) else (text,)):
+            if n.name in [m.name for m in nuis]:
+                raise ValueError(f"--nuisance {n.name}: given twice")
+            if not any(n.channel in e.channels for e in experiments):
+                raise ValueError(f"--nuisance {n.name}: no experiment measures {n.channel!r}")
+            nuis.append(n)
+    measured = sorted({c for e in experiments for c in e.channels})
+    sigma = {}
+    for c in measured:
+        given = None if noise is None else noise.get(c)
+        if given is not None:
+            if not (isinstance(given, (int, float)) and np.isfinite(given) and given > 0):
+                raise ValueError(f"--noise {c}: must be a finite number > 0, got {given!r}")
+            sigma[c] = float(given)
+        else:
+            sigma[c] = float(np.median([estimate_noise(e.raw[c].values)
+                                        for e in experiments if c in e.channels]))
+    for c in (noise or {}):
+        if c not in measured:
+            raise ValueError(f"--noise {c}: no experiment measures this channel (measured: "
+                             f"{', '.join(measured)})")
+    n_phases = max(e.scenario.max_phases for e in experiments)
+    config = SolverConfig(adjoint="forward", fixed_step=FIXED_STEP,
+                          n_phases=n_phases) if config is None else config
+    return Problem(tuple(experiments), fitted, tuple(nuis), sigma, config)
+
+
+def _lag1(r: np.ndarray) -> float:
+    r = r - r.mean()
+    d = float(r @ r)
+    return float(r[1:] @ r[:-1] / d) if d > 0 else float("nan")
+
+
+def analyse(prob: Problem, x: np.ndarray, jac: np.ndarray, res: np.ndarray) -> dict:
+    """The report at the optimum x (p,): estimates, standard errors, correlations, singular
+    values and directions, verdicts, Fisher information by channel, residual structure."""
+    m, p = jac.shape
+    dof = max(m - p, 1)
+    s2 = float(res @ res) / dof          # residual variance (1 if the noise levels are right)
+    u, sv, vt = np.linalg.svd(jac, full_matrices=False)
+    null = sv < NULL_SINGULAR * sv[0]
+    inv = np.where(null, 0.0, 1.0 / np.where(null, 1.0, sv) ** 2)
+    cov_x = s2 * (vt.T * inv) @ vt       # pseudo-inverse of J^T J, scaled
+    se_x = np.sqrt(np.diag(cov_x))
+    null_loading = (vt[null] ** 2).sum(axis=0) if null.any() else np.zeros(p)
+    values = [float(v) for v in prob.values(jnp.asarray(x))]
+    # d value / d x for the standard errors of the values (delta method).
+    dvdx = np.asarray(jax.jacfwd(lambda z: jnp.stack(prob.values(z)))(jnp.asarray(x))).diagonal()
+    se_v = np.abs(dvdx) * se_x
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.sqrt(np.diag(cov_x))
+        corr = cov_x / np.outer(d, d)
+    kinds = [f.transform.kind for f in prob.fits] + [n.transform.kind for n in prob.nuisances]
+    rse = np.where(np.array(kinds) == "log", se_v / np.maximum(np.abs(values), 1e-300), se_x)
+    rse = np.where(null_loading > 0.5, np.inf, rse)
+    rows = prob.row_channels()
+    channels = sorted({c for _, c in rows})
+    fisher = {}
+    for c in channels:
+        sel = np.array([rc == c for _, rc in rows])
+        fisher[c] = np.einsum("ij,ij->j", jac[sel], jac[sel])
+    total = sum(fisher.values())
+    residual_structure = []
+    start = 0
+    for i, e in enumerate(prob.experiments):
+        for c in e.channels:
+            r = res[start:start + e.index.size]
+            start += e.index.size
+            residual_structure.append({
+                "experiment": e.source, "channel": c, "samples": int(r.size),
+                "weighted_rms": float(np.sqrt(np.mean(r**2))),
+                "rms": float(np.sqrt(np.mean(r**2)) * prob.sigma[c]),
+                "mean": float(np.mean(r) * prob.sigma[c]),
+                "lag1_autocorrelation": _lag1(r), "unit": CHANNELS[c], "index": i})
+    names = prob.names
+    params = {}
+    for j, n in enumerate(names):
+        params[n] = {
+            "estimate": values[j],
+            "start": (prob.fits[j].start if j < len(prob.fits)
+                      else prob.nuisances[j - len(prob.fits)].start),
+            "std_error": float(se_v[j]),
+            "relative_std_error": float(rse[j]),
+            "transform": kinds[j],
+            "verdict": verdict(float(rse[j]), float(null_loading[j])),
+            "tied": [t for t, _, _ in prob.fits[j].tied] if j < len(prob.fits) else [],
+            "fisher_share_by_channel": {c: float(fisher[c][j] / total[j]) if total[j] > 0
+                                        else 0.0 for c in channels},
+        }
+    return {
+        "parameters": params,
+        "names": names,
+        "correlation": corr.tolist(),
+        "singular_values": sv.tolist(),
+        "condition_number": float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf"),
+        "singular_directions": [{"singular_value": float(sv[k]),
+                                 "direction": dict(zip(names, vt[k].tolist(), strict=True))}
+                                for k in range(p)],
+        "residual_variance": s2,
+        "weighted_rms_residual": float(np.sqrt(np.mean(res**2))),
+        "residuals": int(m),
+        "residual_structure": residual_structure,
+        "noise": dict(prob.sigma),
+        "thresholds": {"identifiable_rse": IDENTIFIABLE_RSE, "weakly_rse": WEAKLY_RSE,
+                       "null_singular": NULL_SINGULAR},
+    }
+
+
+def _progress(**kw):
+    jax.debug.print("  LM step {}: cost {} (accepted {})", kw["num_steps"][1],
+                    kw["loss_last_accepted_step"][1], kw["accepted_steps"][1])
+
+
+class CalibrationError(RuntimeError):
+    """Levenberg-Marquardt did not converge or a solve failed (the report is not written)."""
+
+
+def solve(prob: Problem, max_steps: int = 40, rtol: float = 1e-6, atol: float = 1e-6,
+          progress: bool | Callable = True) -> dict:
+    """Fit `prob`; return the report (`analyse`) with the fit's statistics. Raises
+    `CalibrationError` if a model solve does not finish or LM does not converge."""
+    t0 = time.perf_counter()
+    verbose = (_progress if progress is True else progress) if progress else False
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=verbose)
+    sol = optx.least_squares(lambda x, _: prob.residuals(x), solver, jnp.asarray(prob.x0()),
+                             max_steps=max_steps, throw=False)
+    x = np.asarray(sol.value)
+    if sol.result != optx.RESULTS.successful:
+        raise CalibrationError(f"Levenberg-Marquardt did not converge in {max_steps} steps "
+                               f"({sol.result}); last values "
+                               f"{dict(zip(prob.names, map(float, prob.values(x)), strict=True))}")
+    jac, res = (np.asarray(a) for a in eqx.filter_jit(jax.jacfwd(
+        lambda z: (prob.residuals(z),) * 2, has_aux=True))(jnp.asarray(x)))
+    if not (np.all(np.isfinite(res)) and np.all(np.isfinite(jac))):
+        raise CalibrationError("non-finite residuals or Jacobian at the optimum: a model solve "
+                               "stopped early (raise the scenario's max_phases) or diverged")
+    report = analyse(prob, x, jac, res)
+    report["iterations"] = int(sol.stats["num_steps"])
+    report["fit_time_s"] = time.perf_counter() - t0
+    report["x"] = x.tolist()
+    return report
+
+
+# --------------------------------------------------------------------------------------------
+# Outputs
+
+
+def calibrated_overrides(prob: Problem, report: dict) -> dict[str, float]:
+    """Dotted names (those `with_overrides` accepts) -> fitted values, ties included."""
+    out = {}
+    for f in prob.fits:
+        v = report["parameters"][f.name]["estimate"]
+        out[".".join(f.path)] = v
+        for _, _, path in f.tied:
+            out[".".join(path)] = v
+    return out
+
+
+def _toml(report: dict, overrides: dict[str, float]) -> str:
+    lines = ["# Calibrated parameters (dctjax calibrate); load with",
+             "# dctjax simulate --config calibrated.toml. Standard errors in calibration.json."]
+    tables: dict[str, list[str]] = {}
+    for name, v in overrides.items():
+        head, _, last = name.rpartition(".")
+        tables.setdefault(head, []).append(f"{last} = {v!r}")
+    for head, body in tables.items():
+        lines += ([""] + ([f"[{head}]"] if head else []) + body)
+    return "\n".join(lines) + "\n"
+
+
+def plot(prob: Problem, report: dict, folder: str) -> list[str]:
+    """Figures: measured vs fitted and residuals per experiment and channel; correlations."""
+    from ._plots import _pyplot, _save
+
+    plt = _pyplot()
+    files = []
+    x = jnp.asarray(report["x"])
+    for i, e in enumerate(prob.experiments):
+        fitted = np.asarray(eqx.filter_jit(prob.predict)(e, x))
+        nc = len(e.channels)
+        fig, axes = plt.subplots(2, nc, figsize=(5 * nc, 6), squeeze=False, sharex=True)
+        for j, c in enumerate(e.channels):
+            axes[0, j].plot(e.ts, e.measured[j], ".", ms=2, label="measured")
+            axes[0, j].plot(e.ts, fitted[j], "-", label="fitted")
+            axes[0, j].set_title(f"{e.name}: {c}")
+            axes[0, j].set_ylabel(f"{c} [{CHANNELS[c]}]")
+            axes[0, j].legend()
+            axes[1, j].plot(e.ts, e.measured[j] - fitted[j], lw=0.7)
+            axes[1, j].set_ylabel(f"residual [{CHANNELS[c]}]")
+            axes[1, j].set_xlabel("time [s]")
+        files.append(_save(fig, folder, f"fit_{i + 1}.png"))
+    corr = np.array(report["correlation"], float)
+    names = report["names"]
+    fig, ax = plt.subplots(figsize=(1 + 0.7 * len(names), 0.8 + 0.6 * len(names)))
+    im = ax.imshow(np.nan_to_num(corr), vmin=-1, vmax=1, cmap="RdBu_r")
+    ax.set_xticks(range(len(names)), names, rotation=60, ha="right")
+    ax.set_yticks(range(len(names)), names)
+    fig.colorbar(im, ax=ax, label="correlation")
+    ax.set_title("Parameter correlations")
+    files.append(_save(fig, folder, "correlation.png"))
+    return files
+
+
+def calibrate(experiments: Sequence[Experiment | tuple[str, str]], fit: Sequence,
+              tie: Sequence[str] = (), nuisance: Sequence[str] = (), noise: dict | None = None,
+              out: str | None = None, channels: Sequence[str] | None = None,
+              params: Params | None = None, max_steps: int = 40, progress=True,
+              figures: bool = True, config: SolverConfig | None = None) -> dict:
+    """Fit parameters to experiments; write the report into `out` (if given).
+
+    `experiments`: `Experiment`s or `(scenario.toml, measured.csv|.mf4)` pairs; `fit`: names
+    (`parse_fit`); `tie`: `"K11=K9"`; `nuisance`: `"output_torque:delay,offset"`; `noise`:
+    channel -> sigma (default: estimated). `out`: a folder that receives `calibration.json`
+    (strict JSON: estimates, standard errors, correlations, verdicts, provenance),
+    `calibrated.toml` (`dctjax simulate --config`) and the figures, written atomically: every
+    input and the folder are checked before any solve, and nothing is written if the fit
+    fails. Returns the report. `ValueError` for a bad input, `CalibrationError` for a fit that
+    fails, `OutputError` for an output folder that cannot be written.
+    """
+    from ._report import OUTPUT_MARKER, OutputFolder, package_version, write_json
+
+    exps = [e if isinstance(e, Experiment) else experiment(e[0], e[1], channels, params)
+            for e in experiments]
+    prob = problem(exps, fit, tie, nuisance, noise, config)
+    folder = OutputFolder(out) if out is not None else None   # checked before the solve
+    try:
+        report = solve(prob, max_steps=max_steps, progress=progress)
+    except BaseException:
+        if folder is not None:
+            folder.discard()
+        raise
+    overrides = calibrated_overrides(prob, report)
+    report["calibrated_overrides"] = overrides
+    report["provenance"] = {
+        "dctjax_version": package_version(),
+        "experiments": [e.source for e in exps],
+        "fit": [f if isinstance(f, str) else f[0] for f in fit], "tie": list(tie),
+        "nuisance": [n if isinstance(n, str) else n.name for n in nuisance],
+        "noise_given": dict(noise or {}),
+        "solver_config": {f.name: getattr(prob.config, f.name)
+                          for f in dataclasses.fields(prob.config)},
+    }
+    if folder is None:
+        return report
+    with folder:
+        files = plot(prob, report, folder.path) if figures else []
+        report["figures"] = [os.path.join(out, os.path.basename(f)) for f in files]
+        with open(os.path.join(folder.path, "calibrated.toml"), "w") as f:
+            f.write(_toml(report, overrides))
+        write_json(os.path.join(folder.path, "calibration.json"), report)
+        if OUTPUT_MARKER != "calibration.json":   # lets a later run replace this folder
+            write_json(os.path.join(folder.path, OUTPUT_MARKER),
+                       {"calibration": "calibration.json"})
+    return report
+
+
+def summary(report: dict) -> str:
+    """A table of estimates, standard errors and verdicts for the console."""
+    lines = [f"{'parameter':<28} {'estimate':>12} {'std error':>11} {'rel':>7}  verdict"]
+    for n, r in report["parameters"].items():
+        lines.append(f"{n:<28} {r['estimate']:>12.6g} {r['std_error']:>11.3g} "
+                     f"{r['relative_std_error']:>7.2g}  {r['verdict']}")
+    lines.append(f"condition number {report['condition_number']:.3g}; weighted RMS residual "
+                 f"{report['weighted_rms_residual']:.3f}; {report['iterations']} LM steps; "
+                 f"{report['fit_time_s']:.1f} s")
+    return "\n".join(lines)
+
+
+def _model_data(scenario: Scenario, params: Params, channels: Sequence[str],
+                config: SolverConfig | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Model channels on the output grid (for twin data): `(ts, {name: values})`."""
+    config = SolverConfig(fixed_step=FIXED_STEP, n_phases=scenario.max_phases) \
+        if config is None else config
+    r = simulate(scenario, params, config)
+    return (output_grid(scenario),
+            {c: np.asarray(model_channel(r, params, c)) for c in channels})
+
+
+def twin_data(scenario_path: str, channels: Sequence[str], truth: dict[str, Any],
+              noise: dict[str, float], seed: int = 0, delay: dict | None = None,
+              offset: dict | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """A synthetic measurement: the model of a scenario TOML at `truth` (overrides), with a
+    sensor `delay` (s) and `offset` per channel and seeded Gaussian noise (sigma per channel)."""
+    p, sc, _, _ = read_scenario(scenario_path)
+    p, sc = with_overrides(p, sc, truth)
+    ts, data = _model_data(sc, p, channels)
+    rng = np.random.default_rng(seed)
+    out = {}
+    for c in channels:
+        y = data[c]
+        if delay and c in delay:
+            y = np.interp(ts - delay[c], ts, y)
+        y = y + (offset or {}).get(c, 0.0)
+        out[c] = y + noise[c] * rng.standard_normal(ts.size)
+    return ts, out
