@@ -15,8 +15,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 from dctjax import _calibrate as cal
 
 HERE = Path(__file__).parent / "examples"

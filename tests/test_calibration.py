@@ -1,30 +1,90 @@
-"""calibration/calibrate_driveline.py: tyre stiffness and damping from shift data."""
+"""dctjax.calibrate on the twin examples of calibration/ (slow: forward-mode Jacobians)."""
+
+import json
+import time
+import tomllib
 
 import numpy as np
 import pytest
 
-from calibration import calibrate_driveline as cal
+from calibration import calibrate_driveline as ex
+from calibration import make_example_data as data
+from dctjax._cli import main
+from dctjax._overrides import with_overrides
+from dctjax._params import Params
+from dctjax._simulate import clutch_shift_scenario
+
+FIT_TIME_LIMIT = 300.0
+"""s: the six-parameter, two-experiment fit on the project's 2-core CPU (acceptance target;
+the machine is shared, so a busy one can exceed it)."""
 
 
-# About 3 min (forward-mode Jacobian compile, ~10 Levenberg-Marquardt steps): slow set.
+def _within(report, k_se, rel=None):
+    for name, truth in data.TRUTH.items():
+        r = report["parameters"].get(name)
+        if r is None or r["verdict"] != "identifiable":
+            continue
+        err = r["estimate"] - truth
+        print(f"{name}: truth {truth:.6g} fitted {r['estimate']:.6g} +- {r['std_error']:.3g}"
+              f" ({err / r['std_error']:+.2f} SE)")
+        if rel is None:
+            assert abs(err) <= k_se * r["std_error"], name
+        else:
+            assert abs(err) <= rel * truth, name
+
+
 @pytest.mark.slow
-def test_synthetic_twin_recovers_the_tyre_stiffness_and_damping():
-    """A twin measurement (factors 1.25, 0.7, with 2 N m and 0.05 rad/s of noise) is fitted from
-    (1, 1): the factors come back within 1 % and within 4 standard errors, and the weighted RMS
-    residual is that of the noise (~1)."""
-    result = cal.fit(cal.synthetic_measurement(seed=1))
-    print(result)
-    f, e = np.array(result["factors"]), np.array(result["factor_std_errors"])
-    truth = np.array(cal.SYNTHETIC_TRUTH)
-    assert np.all(np.abs(f - truth) <= 0.01 * truth)
-    assert np.all(np.abs(f - truth) <= 4 * e)
-    assert 0.9 < result["weighted_rms_residual"] < 1.1
+def test_quick_twin_fit_through_the_cli_writes_a_loadable_toml(tmp_path, capsys):
+    """K9 = K11 and C9 = C10 from the shift: recovered within 2 SE; calibrated.toml loads."""
+    (toml, csv), = ex.experiments(("clutch_shift",))
+    out = tmp_path / "cal"
+    assert main(["calibrate", "--experiment", f"{toml}:{csv}", "--fit", "driveline.K9",
+                 "--fit", "driveline.C9", "--tie", "K11=K9", "--tie", "C10=C9",
+                 "--noise", "output_torque=2.0", "--noise", "theta1_dot=0.05",
+                 "--out", str(out)]) == 0
+    print(capsys.readouterr().out)
+    report = json.loads((out / "calibration.json").read_text())
+    _within(report, 2.0)
+    assert {"driveline.K9", "driveline.C9"} <= {k for k, r in report["parameters"].items()
+                            if r["verdict"] == "identifiable"}
+    overrides = tomllib.loads((out / "calibrated.toml").read_text())
+    params, _ = with_overrides(Params(), clutch_shift_scenario(), overrides)
+    k9 = report["parameters"]["driveline.K9"]["estimate"]
+    assert float(params.driveline.K9) == float(params.driveline.K11) == pytest.approx(k9)
+    assert (out / "correlation.png").exists() and (out / "fit_1.png").exists()
 
 
-def test_bad_noise_level_and_missing_columns_are_clear_errors(tmp_path):
-    with pytest.raises(ValueError, match="torque_sigma must be a finite value > 0"):
-        cal.fit({}, torque_sigma=0.0)
-    path = tmp_path / "m.csv"
-    path.write_text("t_s,engine_speed_radps\n0,300\n1,250\n")
-    with pytest.raises(ValueError, match="missing columns \\['output_torque_Nm'\\]"):
-        cal.read_measurement(path)
+@pytest.mark.slow
+def test_six_parameter_two_experiment_twin_fit(tmp_path):
+    """(a) + (c): K7, K8 = K10, K9 = K11, C7, C9 = C10, mu_dynamic (and C3) from the shift and
+    the tip-in: every identifiable one within 2 SE of the truth, C3 flagged, within 5 min."""
+    t0 = time.perf_counter()
+    report = ex.run(str(tmp_path / "cal"))
+    elapsed = time.perf_counter() - t0
+    print(f"fit time {elapsed:.1f} s")
+    from dctjax._calibrate import summary
+    print(summary(report))
+    _within(report, 2.0)
+    verdicts = {k: r["verdict"] for k, r in report["parameters"].items()}
+    assert verdicts["driveline.C3"] == "not identifiable"
+    assert sum(v == "identifiable" for v in verdicts.values()) >= 4
+    assert elapsed <= FIT_TIME_LIMIT
+
+
+@pytest.mark.slow
+def test_structural_mismatch_with_sensor_nuisances(tmp_path):
+    """(b): data with a 5 ms torque delay, a 15 N m offset and twice the model's gearbox
+    damping; with delay and offset fitted, the stiffnesses come back within 5 % and the
+    report shows the residual structure per channel."""
+    report = ex.run(str(tmp_path / "cal"), nuisance=("output_torque:delay,offset",),
+                    mismatch=True)
+    from dctjax._calibrate import summary
+    print(summary(report))
+    for s in report["residual_structure"]:
+        print(s)
+    for name in ("driveline.K8", "driveline.K9"):
+        r = report["parameters"][name]
+        assert r["estimate"] == pytest.approx(data.TRUTH[name], rel=0.05), name
+    delay = report["parameters"]["output_torque.delay"]["estimate"]
+    assert delay == pytest.approx(5e-3, abs=1e-3)
+    assert all(np.isfinite(s["lag1_autocorrelation"]) for s in report["residual_structure"])

@@ -9,6 +9,7 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
+from ._calibrate import calibrate as calibrate  # noqa: E402
 from ._clutch import WetClutch as WetClutch  # noqa: E402
 from ._control import ShiftSchedule as ShiftSchedule  # noqa: E402
 from ._control import cruise_schedule as cruise_schedule

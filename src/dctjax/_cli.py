@@ -1,4 +1,4 @@
-"""Command line: `dctjax simulate | reproduce | modes | params | demo`."""
+"""Command line: `dctjax simulate | reproduce | modes | params | demo | calibrate`."""
 
 from __future__ import annotations
 
@@ -201,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("demo", help="the main job: run the scenarios, write figures and metrics")
     p.add_argument("--out", default="out")
     p.set_defaults(func=_demo)
+    from ._calibrate_cli import register as register_calibrate
+    register_calibrate(sub, _error)
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:   # argparse has printed its message; return its status
