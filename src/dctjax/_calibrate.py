@@ -523,6 +523,21 @@ loading > 0.5 on such a direction are not identifiable from these channels (esti
 float64's resolution through the Gauss-Newton matrix)."""
 
 
+PRIOR_WEIGHT = 1e-3
+"""Weight of a weak prior on the fitted variables: residual rows `PRIOR_WEIGHT * x` (a prior
+standard deviation of 1000 in x: a factor e^1000 for a log transform). It leaves an identified
+parameter unchanged (its data term is >= 1e4 times larger in the twin fits) but pins a
+direction the data do not see, which LM otherwise wanders along without meeting its
+termination test (seen with C3: 40 steps at the noise level without converging). The
+report's standard errors and verdicts use the data's Jacobian alone."""
+
+TOLERANCE = 1e-4
+"""LM's rtol and atol (estimate): steps stop when the fitted variables change by < 1e-4 (a
+relative 1e-4 for a log transform, far below any standard error worth reporting) and the
+weighted residuals by < 1e-4 of a noise level. 1e-6 met round-off in the cost of the six-
+parameter fit (rejected steps at a constant cost)."""
+
+
 def verdict(rse: float, null_loading: float) -> str:
     """'identifiable', 'weakly identifiable' or 'not identifiable' (thresholds above)."""
     if null_loading > 0.5 or not np.isfinite(rse) or rse >= WEAKLY_RSE:
@@ -730,30 +745,31 @@ class CalibrationError(RuntimeError):
     """Levenberg-Marquardt did not converge or a solve failed (the report is not written)."""
 
 
-def solve(prob: Problem, max_steps: int = 40, rtol: float = 1e-6, atol: float = 1e-6,
-          progress: bool | Callable = True) -> dict:
-    """Fit `prob`; return the report (`analyse`) with the fit's statistics. Raises
-    `CalibrationError` if a model solve does not finish or LM does not converge."""
+def solve(prob: Problem, max_steps: int = 40, rtol: float = TOLERANCE, atol: float = TOLERANCE,
+          progress: bool | Callable = True) -> tuple[dict, np.ndarray]:
+    """Fit `prob`; return the report (`analyse`) with the fit's statistics (`converged`: False
+    if LM used `max_steps` without meeting its tolerances; the report is then that of the last
+    accepted values), and the weighted residuals (m,) there. Raises `CalibrationError` if a
+    residual or the Jacobian is not finite (a model solve stopped early or diverged)."""
     t0 = time.perf_counter()
     verbose = (_progress if progress is True else progress) if progress else False
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=verbose)
-    sol = optx.least_squares(lambda x, _: prob.residuals(x), solver, jnp.asarray(prob.x0()),
-                             max_steps=max_steps, throw=False)
+    sol = optx.least_squares(
+        lambda x, _: jnp.concatenate([prob.residuals(x), PRIOR_WEIGHT * x]), solver,
+        jnp.asarray(prob.x0()), max_steps=max_steps, throw=False)
     x = np.asarray(sol.value)
-    if sol.result != optx.RESULTS.successful:
-        raise CalibrationError(f"Levenberg-Marquardt did not converge in {max_steps} steps "
-                               f"({sol.result}); last values "
-                               f"{dict(zip(prob.names, map(float, prob.values(x)), strict=True))}")
     jac, res = (np.asarray(a) for a in eqx.filter_jit(jax.jacfwd(
         lambda z: (prob.residuals(z),) * 2, has_aux=True))(jnp.asarray(x)))
     if not (np.all(np.isfinite(res)) and np.all(np.isfinite(jac))):
         raise CalibrationError("non-finite residuals or Jacobian at the optimum: a model solve "
                                "stopped early (raise the scenario's max_phases) or diverged")
     report = analyse(prob, x, jac, res)
+    report["converged"] = bool(sol.result == optx.RESULTS.successful)
+    report["lm_result"] = str(sol.result)
     report["iterations"] = int(sol.stats["num_steps"])
     report["fit_time_s"] = time.perf_counter() - t0
     report["x"] = x.tolist()
-    return report
+    return report, res
 
 
 # --------------------------------------------------------------------------------------------
@@ -783,15 +799,19 @@ def _toml(report: dict, overrides: dict[str, float]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(prob: Problem, report: dict, folder: str) -> list[str]:
-    """Figures: measured vs fitted and residuals per experiment and channel; correlations."""
+def plot(prob: Problem, report: dict, residuals: np.ndarray, folder: str) -> list[str]:
+    """Figures: measured vs fitted and residuals per experiment and channel (the fitted
+    channels from the weighted `residuals` at the optimum, so no solve); correlations."""
     from ._plots import _pyplot, _save
 
     plt = _pyplot()
     files = []
-    x = jnp.asarray(report["x"])
+    start = 0
     for i, e in enumerate(prob.experiments):
-        fitted = np.asarray(eqx.filter_jit(prob.predict)(e, x))
+        n = e.index.size * len(e.channels)
+        r = residuals[start:start + n].reshape(len(e.channels), -1)
+        start += n
+        fitted = e.measured + r * np.array([prob.sigma[c] for c in e.channels])[:, None]
         nc = len(e.channels)
         fig, axes = plt.subplots(2, nc, figsize=(5 * nc, 6), squeeze=False, sharex=True)
         for j, c in enumerate(e.channels):
@@ -839,7 +859,7 @@ def calibrate(experiments: Sequence[Experiment | tuple[str, str]], fit: Sequence
     prob = problem(exps, fit, tie, nuisance, noise, config)
     folder = OutputFolder(out) if out is not None else None   # checked before the solve
     try:
-        report = solve(prob, max_steps=max_steps, progress=progress)
+        report, residuals = solve(prob, max_steps=max_steps, progress=progress)
     except BaseException:
         if folder is not None:
             folder.discard()
@@ -858,7 +878,7 @@ def calibrate(experiments: Sequence[Experiment | tuple[str, str]], fit: Sequence
     if folder is None:
         return report
     with folder:
-        files = plot(prob, report, folder.path) if figures else []
+        files = plot(prob, report, residuals, folder.path) if figures else []
         report["figures"] = [os.path.join(out, os.path.basename(f)) for f in files]
         with open(os.path.join(folder.path, "calibrated.toml"), "w") as f:
             f.write(_toml(report, overrides))
@@ -875,6 +895,9 @@ def summary(report: dict) -> str:
     for n, r in report["parameters"].items():
         lines.append(f"{n:<28} {r['estimate']:>12.6g} {r['std_error']:>11.3g} "
                      f"{r['relative_std_error']:>7.2g}  {r['verdict']}")
+    if not report.get("converged", True):
+        lines.append(f"NOT CONVERGED: {report['lm_result']} after {report['iterations']} "
+                     "steps; the values are the last accepted ones")
     lines.append(f"condition number {report['condition_number']:.3g}; weighted RMS residual "
                  f"{report['weighted_rms_residual']:.3f}; {report['iterations']} LM steps; "
                  f"{report['fit_time_s']:.1f} s")

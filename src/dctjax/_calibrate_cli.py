@@ -64,6 +64,9 @@ def run(args, error: Callable[..., int]) -> int:
         return error(f"writing {args.out} failed: {e}", 1)
     print(summary(report))
     print(f"wrote {args.out}/calibration.json and {args.out}/calibrated.toml")
+    if not report["converged"]:
+        return error("Levenberg-Marquardt did not converge (calibration.json \"converged\": "
+                     "false); raise --max-steps or fit fewer parameters", 1)
     return 0
 
 
