@@ -7,7 +7,7 @@ The example experiments are `examples/clutch_shift.toml` (the 3rd-to-4th upshift
 `examples/tip_in.toml` (a throttle step from cruise), with the twin measurements that
 `make_example_data` writes (the model at its `TRUTH` plus noise; generated here if absent).
 The full fit is the six driveline and clutch parameters of `FIT` with their ties, plus the
-tyre-side gear damping C3 that these channels do not see (the report should call it not
+damping C8, which Table 3 lists but no equation uses (the report must call it not
 identifiable); `--quick` fits the tyre stiffness and damping (K9 = K11, C9 = C10) from the
 shift alone. The same as a command:
 
@@ -24,7 +24,7 @@ from calibration import make_example_data as data
 from dctjax import _calibrate as cal
 
 FIT = ("driveline.K7", "driveline.K8", "driveline.K9", "driveline.C7", "driveline.C9",
-       "clutch2.mu_dynamic:bounded:0.05:0.3", "driveline.C3")
+       "clutch2.mu_dynamic:bounded:0.05:0.3", "driveline.C8")
 """Fitted parameters (log transform unless bounded; mu_dynamic within 0.05-0.3, estimate: the
 range of wet-clutch linings in ATF)."""
 

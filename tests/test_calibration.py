@@ -56,8 +56,9 @@ def test_quick_twin_fit_through_the_cli_writes_a_loadable_toml(tmp_path, capsys)
 
 @pytest.mark.slow
 def test_six_parameter_two_experiment_twin_fit(tmp_path):
-    """(a) + (c): K7, K8 = K10, K9 = K11, C7, C9 = C10, mu_dynamic (and C3) from the shift and
-    the tip-in: every identifiable one within 2 SE of the truth, C3 flagged, within 5 min."""
+    """(a) + (c): K7, K8 = K10, K9 = K11, C7, C9 = C10, mu_dynamic (and C8) from the shift and
+    the tip-in: every identifiable one within 2 SE of the truth, C8 (in no equation) flagged,
+    within 5 min."""
     t0 = time.perf_counter()
     report = ex.run(str(tmp_path / "cal"))
     elapsed = time.perf_counter() - t0
@@ -66,7 +67,7 @@ def test_six_parameter_two_experiment_twin_fit(tmp_path):
     print(summary(report))
     _within(report, 2.0)
     verdicts = {k: r["verdict"] for k, r in report["parameters"].items()}
-    assert verdicts["driveline.C3"] == "not identifiable"
+    assert verdicts["driveline.C8"] == "not identifiable"
     assert sum(v == "identifiable" for v in verdicts.values()) >= 4
     assert elapsed <= FIT_TIME_LIMIT
 

@@ -723,6 +723,8 @@ def analyse(prob: Problem, x: np.ndarray, jac: np.ndarray, res: np.ndarray) -> d
         "correlation": corr.tolist(),
         "singular_values": sv.tolist(),
         "condition_number": float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf"),
+        # Without the null directions: how well the parameters the data see are determined.
+        "condition_number_without_null": float(sv[0] / sv[~null][-1]),
         "singular_directions": [{"singular_value": float(sv[k]),
                                  "direction": dict(zip(names, vt[k].tolist(), strict=True))}
                                 for k in range(p)],
@@ -758,8 +760,12 @@ def solve(prob: Problem, max_steps: int = 40, rtol: float = TOLERANCE, atol: flo
         lambda x, _: jnp.concatenate([prob.residuals(x), PRIOR_WEIGHT * x]), solver,
         jnp.asarray(prob.x0()), max_steps=max_steps, throw=False)
     x = np.asarray(sol.value)
-    jac, res = (np.asarray(a) for a in eqx.filter_jit(jax.jacfwd(
-        lambda z: (prob.residuals(z),) * 2, has_aux=True))(jnp.asarray(x)))
+    # The Jacobian at the last accepted values from LM's own linearisation (its tangent part
+    # only: a second jacfwd of the residuals compiled for ~70 s in the six-parameter fit).
+    info = sol.state.f_info
+    m = info.residual.size - x.size                   # without the prior rows
+    jac = np.asarray(eqx.filter_jit(lambda op: op.as_matrix())(info.jac))[:m]
+    res = np.asarray(info.residual)[:m]
     if not (np.all(np.isfinite(res)) and np.all(np.isfinite(jac))):
         raise CalibrationError("non-finite residuals or Jacobian at the optimum: a model solve "
                                "stopped early (raise the scenario's max_phases) or diverged")
