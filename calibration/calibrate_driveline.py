@@ -51,7 +51,7 @@ def experiments(names, folder: Path = data.HERE, mismatch: bool = False):
 
 
 def run(out: str | None, quick: bool = False, nuisance=(), mismatch: bool = False,
-        max_steps: int = 40) -> dict:
+        max_steps: int = 100) -> dict:
     """The example fit (`FIT` from both experiments, or `QUICK_FIT` from the shift)."""
     names = ("clutch_shift",) if quick else tuple(data.EXPERIMENTS)
     return cal.calibrate(experiments(names, mismatch=mismatch),

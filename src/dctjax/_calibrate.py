@@ -738,6 +738,30 @@ def analyse(prob: Problem, x: np.ndarray, jac: np.ndarray, res: np.ndarray) -> d
     }
 
 
+def jacobian_once(f: Callable) -> Callable:
+    """`f` (x (p,) -> r (m,)) with a custom JVP that forms the whole forward-mode Jacobian
+    (`jax.jacfwd`: one solve carrying p tangents) and applies it to the tangent.
+
+    optimistix's LM linearises the residuals at every step (`jax.linearize`) and then
+    materialises the Jacobian from the linear function (a vmap over p tangents), so its
+    compiled step held the solve three times over (primal, linearisation, vmapped tangents;
+    ~3.5 min of compile for the six-parameter fit). With this JVP the step holds one jacfwd
+    of the solve and a matrix product."""
+    jf = jax.jacfwd(lambda x: (f(x),) * 2, has_aux=True)
+
+    @jax.custom_jvp
+    def g(x):
+        return f(x)
+
+    @g.defjvp
+    def g_jvp(primals, tangents):
+        (x,), (t,) = primals, tangents
+        jac, r = jf(x)
+        return r, jac @ t
+
+    return g
+
+
 def _progress(**kw):
     jax.debug.print("  LM step {}: cost {} (accepted {})", kw["num_steps"][1],
                     kw["loss_last_accepted_step"][1], kw["accepted_steps"][1])
@@ -747,7 +771,7 @@ class CalibrationError(RuntimeError):
     """Levenberg-Marquardt did not converge or a solve failed (the report is not written)."""
 
 
-def solve(prob: Problem, max_steps: int = 40, rtol: float = TOLERANCE, atol: float = TOLERANCE,
+def solve(prob: Problem, max_steps: int = 100, rtol: float = TOLERANCE, atol: float = TOLERANCE,
           progress: bool | Callable = True) -> tuple[dict, np.ndarray]:
     """Fit `prob`; return the report (`analyse`) with the fit's statistics (`converged`: False
     if LM used `max_steps` without meeting its tolerances; the report is then that of the last
@@ -756,8 +780,9 @@ def solve(prob: Problem, max_steps: int = 40, rtol: float = TOLERANCE, atol: flo
     t0 = time.perf_counter()
     verbose = (_progress if progress is True else progress) if progress else False
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=verbose)
+    residuals = jacobian_once(prob.residuals)
     sol = optx.least_squares(
-        lambda x, _: jnp.concatenate([prob.residuals(x), PRIOR_WEIGHT * x]), solver,
+        lambda x, _: jnp.concatenate([residuals(x), PRIOR_WEIGHT * x]), solver,
         jnp.asarray(prob.x0()), max_steps=max_steps, throw=False)
     x = np.asarray(sol.value)
     # The Jacobian at the last accepted values from LM's own linearisation (its tangent part
@@ -845,7 +870,7 @@ def plot(prob: Problem, report: dict, residuals: np.ndarray, folder: str) -> lis
 def calibrate(experiments: Sequence[Experiment | tuple[str, str]], fit: Sequence,
               tie: Sequence[str] = (), nuisance: Sequence[str] = (), noise: dict | None = None,
               out: str | None = None, channels: Sequence[str] | None = None,
-              params: Params | None = None, max_steps: int = 40, progress=True,
+              params: Params | None = None, max_steps: int = 100, progress=True,
               figures: bool = True, config: SolverConfig | None = None) -> dict:
     """Fit parameters to experiments; write the report into `out` (if given).
 

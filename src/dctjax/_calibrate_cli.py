@@ -87,7 +87,7 @@ def register(sub, error: Callable[..., int]) -> None:
     p.add_argument("--channels", help="comma-separated channels to fit (default: every known "
                    "column of the CSV; required for MDF)")
     p.add_argument("--params", help="parameter set to start from (default 'default')")
-    p.add_argument("--max-steps", type=int, default=40, help="Levenberg-Marquardt steps")
+    p.add_argument("--max-steps", type=int, default=100, help="most Levenberg-Marquardt steps (each ~1-2 s after the compile)")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--out", default="out/calibration", help="output folder (replaced "
                    "atomically if it holds an earlier output)")
