@@ -169,3 +169,34 @@ def test_mdf4_round_trip(tmp_path, toml):
         cal.experiment(toml, path, channels=["theta13_dot"])
     with pytest.raises(ValueError, match=r"an MDF file needs the channels"):
         cal.experiment(toml, path)
+
+
+def test_report_verdicts_and_calibrated_toml_without_a_solve(tmp_path, toml):
+    """`analyse` on a made-up Jacobian: a zero column (a parameter no channel sees) is not
+    identifiable and its standard error is 0 on the pseudo-inverse; calibrated.toml holds
+    only names `with_overrides` accepts, ties included."""
+    import tomllib
+
+    from dctjax._overrides import with_overrides
+    from dctjax._params import Params
+    from dctjax._simulate import clutch_shift_scenario
+
+    e = cal.experiment(toml, _good_csv(tmp_path / "m.csv"), channels=["output_torque"])
+    p = cal.problem([e], ["K9", "C9", "C8"], ["K11=K9"], noise={"output_torque": 2.0})
+    m = e.index.size
+    rng = np.random.default_rng(0)
+    jac = np.column_stack([50 * rng.standard_normal(m), 0.2 * rng.standard_normal(m),
+                           np.zeros(m)])
+    res = rng.standard_normal(m)
+    x = np.array([0.1, -0.2, 0.0])
+    report = cal.analyse(p, x, jac, res)
+    v = {k: r["verdict"] for k, r in report["parameters"].items()}
+    assert v == {"K9": "identifiable", "C9": "weakly identifiable", "C8": "not identifiable"}
+    assert report["parameters"]["K9"]["estimate"] == pytest.approx(20000 * np.exp(0.1))
+    assert report["condition_number"] == float("inf")
+    assert np.isfinite(report["condition_number_without_null"])
+    assert report["parameters"]["K9"]["fisher_share_by_channel"] == {"output_torque": 1.0}
+    text = cal._toml(p, report, cal.calibrated_overrides(p, report))
+    params, _ = with_overrides(Params(), clutch_shift_scenario(), tomllib.loads(text))
+    assert float(params.driveline.K11) == pytest.approx(20000 * np.exp(0.1))
+    assert "not identifiable" in text

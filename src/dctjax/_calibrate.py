@@ -818,13 +818,21 @@ def calibrated_overrides(prob: Problem, report: dict) -> dict[str, float]:
     return out
 
 
-def _toml(report: dict, overrides: dict[str, float]) -> str:
+def _toml(prob: Problem, report: dict, overrides: dict[str, float]) -> str:
     lines = ["# Calibrated parameters (dctjax calibrate); load with",
              "# dctjax simulate --config calibrated.toml. Standard errors in calibration.json."]
+    notes = {}
+    for f in prob.fits:
+        r = report["parameters"][f.name]
+        note = f"  # {r['verdict']}, std error {r['std_error']:.3g}"
+        if r["verdict"] == "not identifiable":
+            note += " (the data do not move it: about its start value)"
+        for path in (f.path,) + tuple(p for _, _, p in f.tied):
+            notes[".".join(path)] = note
     tables: dict[str, list[str]] = {}
     for name, v in overrides.items():
         head, _, last = name.rpartition(".")
-        tables.setdefault(head, []).append(f"{last} = {v!r}")
+        tables.setdefault(head, []).append(f"{last} = {v!r}{notes.get(name, '')}")
     for head, body in tables.items():
         lines += ([""] + ([f"[{head}]"] if head else []) + body)
     return "\n".join(lines) + "\n"
@@ -912,7 +920,7 @@ def calibrate(experiments: Sequence[Experiment | tuple[str, str]], fit: Sequence
         files = plot(prob, report, residuals, folder.path) if figures else []
         report["figures"] = [os.path.join(out, os.path.basename(f)) for f in files]
         with open(os.path.join(folder.path, "calibrated.toml"), "w") as f:
-            f.write(_toml(report, overrides))
+            f.write(_toml(prob, report, overrides))
         write_json(os.path.join(folder.path, "calibration.json"), report)
         if OUTPUT_MARKER != "calibration.json":   # lets a later run replace this folder
             write_json(os.path.join(folder.path, OUTPUT_MARKER),
