@@ -89,9 +89,18 @@ def test_structural_mismatch_with_sensor_nuisances(tmp_path):
     print(summary(report))
     for s in report["residual_structure"]:
         print(s)
-    for name in ("driveline.K8", "driveline.K9"):
+    # Measured on the shipped data: K7 -3.0 %, K8 +0.5 %, K9 -0.07 %; delay 5.06 ms, offset
+    # 14.8 N m; C7 takes up the missing gearbox damping (119 N m s/rad against 15).
+    for name in ("driveline.K7", "driveline.K8", "driveline.K9"):
         r = report["parameters"][name]
         assert r["estimate"] == pytest.approx(data.TRUTH[name], rel=0.05), name
     delay = report["parameters"]["output_torque.delay"]["estimate"]
     assert delay == pytest.approx(5e-3, abs=1e-3)
+    assert report["parameters"]["output_torque.offset"]["estimate"] == pytest.approx(15.0,
+                                                                                      abs=2.0)
     assert all(np.isfinite(s["lag1_autocorrelation"]) for s in report["residual_structure"])
+    # The structure the model cannot fit shows in the shift's torque (measured: 1.76 x the
+    # noise; the other channels ~1).
+    shift_torque = next(s for s in report["residual_structure"]
+                        if s["channel"] == "output_torque" and s["index"] == 0)
+    assert shift_torque["weighted_rms"] > 1.3
