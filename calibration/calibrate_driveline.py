@@ -33,6 +33,8 @@ TIES = ("K10=K8", "K11=K9", "C10=C9")
 
 QUICK_FIT = ("driveline.K9", "driveline.C9")
 QUICK_TIES = ("K11=K9", "C10=C9")
+QUICK_KNOWN = ("driveline.K9", "driveline.K11", "driveline.C9", "driveline.C10")
+"""The quick fit's parameters with their ties: the others are set to the twin's values."""
 
 
 def experiments(names, folder: Path = data.HERE, mismatch: bool = False):
@@ -54,7 +56,13 @@ def run(out: str | None, quick: bool = False, nuisance=(), mismatch: bool = Fals
         max_steps: int = 100) -> dict:
     """The example fit (`FIT` from both experiments, or `QUICK_FIT` from the shift)."""
     names = ("clutch_shift",) if quick else tuple(data.EXPERIMENTS)
-    return cal.calibrate(experiments(names, mismatch=mismatch),
+    pairs = experiments(names, mismatch=mismatch)
+    if quick:   # the other twin values are known: a scenario that sets them
+        import tempfile
+
+        known = Path(tempfile.mkdtemp(prefix="dctjax-quick-")) / "clutch_shift_known.toml"
+        pairs = [(data.known_scenario("clutch_shift", known, QUICK_KNOWN), pairs[0][1])]
+    return cal.calibrate(pairs,
                          QUICK_FIT if quick else FIT, QUICK_TIES if quick else TIES,
                          nuisance, noise=data.NOISE, out=out, max_steps=max_steps)
 

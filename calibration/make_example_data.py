@@ -41,6 +41,17 @@ MISMATCH = {"delay": {"output_torque": 5e-3}, "offset": {"output_torque": 15.0},
 """The structurally mismatched variant (`--mismatch`)."""
 
 
+def known_scenario(name: str, path: Path, fitted: tuple[str, ...]) -> str:
+    """Write a scenario TOML for experiment `name` that sets every `TRUTH` value not in
+    `fitted` (the parameters a smaller fit takes as known); returns its path."""
+    text = EXPERIMENTS[name].read_text()
+    lines = [f"{k} = {v!r}" for k, v in TRUTH.items() if k not in fitted]
+    head, _, rest = text.partition("\n[")   # top-level keys must precede any table
+    body = head + "\n" + "\n".join(lines) + "\n" + (("[" + rest) if rest else "")
+    path.write_text(body)
+    return str(path)
+
+
 def measurement(name: str, seed: int, mismatch: bool = False):
     """`(ts, channels)` of one example experiment, sampled every SAMPLE_INTERVAL."""
     truth = dict(TRUTH, **(MISMATCH["truth"] if mismatch else {}))

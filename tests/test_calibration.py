@@ -42,7 +42,8 @@ def _within(report, k_se, rel=None):
 @pytest.mark.slow
 def test_quick_twin_fit_through_the_cli_writes_a_loadable_toml(tmp_path, capsys):
     """K9 = K11 and C9 = C10 from the shift: recovered within 2 SE; calibrated.toml loads."""
-    (toml, csv), = ex.experiments(("clutch_shift",))
+    (_, csv), = ex.experiments(("clutch_shift",))
+    toml = data.known_scenario("clutch_shift", tmp_path / "known.toml", ex.QUICK_KNOWN)
     out = tmp_path / "cal"
     assert main(["calibrate", "--experiment", f"{toml}:{csv}", "--fit", "driveline.K9",
                  "--fit", "driveline.C9", "--tie", "K11=K9", "--tie", "C10=C9",
