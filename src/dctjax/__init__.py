@@ -17,6 +17,7 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
+from ._calibrate import calibrate as calibrate  # noqa: E402
 from ._clutch import WetClutch as WetClutch  # noqa: E402
 from ._control import ShiftSchedule as ShiftSchedule  # noqa: E402
 from ._control import cruise_schedule as cruise_schedule
@@ -32,7 +33,8 @@ from ._dct import state_locks as state_locks
 from ._driveline import Driveline as Driveline  # noqa: E402
 from ._engine import EngineMap as EngineMap  # noqa: E402
 from ._engine import engine_torque as engine_torque
-from ._hybrid import SimulationError as SimulationError  # noqa: E402
+from ._hybrid import BATCH_CONFIG as BATCH_CONFIG  # noqa: E402
+from ._hybrid import SimulationError as SimulationError
 from ._hybrid import SolverConfig as SolverConfig
 from ._hybrid import Status as Status
 from ._metrics import engagement_time as engagement_time  # noqa: E402
@@ -49,6 +51,10 @@ from ._modes import damping_ratios as damping_ratios  # noqa: E402
 from ._modes import natural_frequencies as natural_frequencies
 from ._modes import network_modes as network_modes
 from ._modes import shuffle_frequency as shuffle_frequency
+from ._montecarlo import Normal as Normal  # noqa: E402
+from ._montecarlo import Uniform as Uniform
+from ._montecarlo import expected_engagement as expected_engagement
+from ._montecarlo import monte_carlo as monte_carlo
 from ._network import Network as Network  # noqa: E402
 from ._network import NetworkBuilder as NetworkBuilder
 from ._network import constrained_accelerations as constrained_accelerations
