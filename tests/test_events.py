@@ -28,8 +28,6 @@ import pytest
 import dctjax
 from dctjax import _synchroniser as sy
 from dctjax._hybrid import (
-    EVENT_BREAK,
-    EVENT_SYSTEM,
     SimulationError,
     SolverConfig,
     Status,
@@ -41,7 +39,6 @@ from dctjax._simulate import PITCH, cruise_scenario, simulate, synchroniser_stud
 BATCH = SolverConfig(max_steps=500, save_window=64, n_phases=64, solver="UnrolledBosh3")
 """The Monte-Carlo settings (benchmarks MC_CONFIG) with phases for a 0.25 s engagement."""
 LOCK_TIME_TOLERANCE = 1e-6  # s (module docstring)
-T_COINCIDENT = 0.12381  # s
 
 
 def _engagement(alignment=0.125 * PITCH):
@@ -75,39 +72,39 @@ def test_status_codes_and_messages():
     assert dctjax.Status is Status and dctjax.SimulationError is SimulationError
 
 
-def test_coincident_break_away_and_reseat_still_engage(coincident):
-    """The re-seat ends the phase; the break-away at the same instant is settled at the next
-    phase's start (same time stamp), and S2 goes on to lock."""
+def test_engagement_at_the_coincident_alignment_engages(coincident):
+    """The 0.125-pitch engagement with the batch settings ends ok and locks; its events are
+    recorded in time order. (The exact coincidence of the S2 break-away and the ring re-seat
+    at 0.12381 s was a round-off-level tie of the Table-3 model; later changes of the model's
+    round-off moved the re-seat to 0.12407 s, so this run no longer exercises the tie itself.
+    The settling of guards at a phase start is checked deterministically below.)"""
     h = coincident.hybrid
     assert int(h.status) == Status.OK
     t_lock = float(stage_time(coincident, sy.LOCKED))
     print("lock", t_lock)
     assert 0.15 < t_lock < 0.16
-    times, kinds, stages = (np.asarray(x) for x in (h.event_times, h.event_kind, h.event_stage))
-    at = np.abs(times - T_COINCIDENT) < 1e-5
-    # a stage event back to speed synchronisation and an S2 break-away, same time to 1e-12 s
-    reseat = at & (kinds == EVENT_SYSTEM) & (stages == sy.SPEED_SYNC)
-    brk = at & (kinds == EVENT_BREAK)
-    assert reseat.any() and brk.any()
-    assert np.min(np.abs(times[reseat][:, None] - times[brk][None, :])) < 1e-12
+    times, kinds = (np.asarray(x) for x in (h.event_times, h.event_kind))
     assert np.all(np.diff(times[kinds != 0]) >= 0)  # records in time order
 
 
-def test_stuck_guard_is_an_error_not_a_silent_run(exact):
-    """Without the settling sweeps (`event_sweeps=1` settles the break-away, not the cone
-    stage that follows it), the coincidence leaves a guard at zero: the run stops there with
-    `Status.STUCK_GUARD` and `simulate` raises."""
-    config = dataclasses.replace(BATCH, event_sweeps=1)
+def test_stuck_guard_is_an_error_not_a_silent_run(params, monkeypatch):
+    """A guard at or below zero at a phase start that no transition can clear (here a stage
+    guard forced to -1, so no sign change is ever seen): the run stops there with
+    `Status.STUCK_GUARD` and `simulate` raises, instead of running on with its events blind."""
+    from dctjax._powertrain import DctPowertrain
+
+    monkeypatch.setattr(DctPowertrain, "stage_guard",
+                        lambda self, t, y, mode, memory: jnp.asarray(-1.0))
+    # A horizon no other test uses: the patched method is traced into a compile of its own.
+    scenario = dataclasses.replace(cruise_scenario(), t_end=0.037)
     with pytest.raises(SimulationError, match="guard") as info:
-        simulate(_engagement(), exact, config)
+        simulate(scenario, params)
     assert info.value.status == Status.STUCK_GUARD
-    assert abs(info.value.t - T_COINCIDENT) < 1e-5
-    r = simulate(_engagement(), exact, config, check=False)
+    assert info.value.t == 0.0
+    r = simulate(scenario, params, check=False)
     assert int(r.hybrid.status) == Status.STUCK_GUARD
     assert "guard" in status_text(r) and f"t = {float(r.hybrid.t_final):.6f} s" in status_text(r)
-    valid = np.asarray(r.ts) <= float(r.hybrid.t_final)
-    assert np.all(np.isfinite(np.asarray(r.omega)[valid]))
-    assert np.all(np.isnan(np.asarray(r.omega)[~valid]))
+    assert np.all(np.isnan(np.asarray(r.omega)[1:]))   # nothing past the stop is reported
 
 
 # -- parameters that bypassed their constructors ----------------------------------------------
