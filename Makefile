@@ -30,6 +30,7 @@ test: $(VENV)/.installed-test
 ## bench: speed, gradient cost, Monte-Carlo throughput, work-precision (benchmarks/results.json)
 bench: $(VENV)/.installed-test
 	$(BIN)/python -m benchmarks.run
+	$(BIN)/python -m benchmarks.montecarlo --out benchmarks/montecarlo.json
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache
