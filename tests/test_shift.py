@@ -160,7 +160,8 @@ def test_vmap_over_inertia_phase_pressure_equals_loop(params):
 
 
 def _schedule_vector(schedule):
-    """The schedule's 22 parameters as one vector, their names, lower bounds and a rebuild."""
+    """The schedule's parameters (every traced field, 25) as one vector, their names, lower
+    bounds and a rebuild."""
     arrs, static = eqx.partition(schedule, eqx.is_inexact_array)
     x0, unravel = ravel_pytree(arrs)
     fields = [f for f in dataclasses.fields(schedule)
@@ -192,7 +193,7 @@ def _richardson_fd(f, x0, i, h, lower):
 @pytest.mark.slow
 def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(params):
     """jax.grad of RMS jerk + torque-hole area matches finite differences to 1e-3 relative,
-    for all 22 schedule parameters, including those that move the CL1 break-away and the CL2
+    for every schedule parameter, including those that move the CL1 break-away and the CL2
     lock-up.
 
     Constant steps (`SolverConfig.fixed_step`, 5e-5 s) make the cost a smooth function of
@@ -210,7 +211,7 @@ def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(params):
     t_prep, prep_duration and max_pressure act only through the tail of CL1's 10 ms pressure
     lag 100 ms later, their whole effect on the cost is < 1e-9 of it, below what differences
     of a double-precision cost resolve, so they are checked on the second schedule, whose
-    preparation ends 5 ms before the torque phase (t_prep = 0.145 s): there all 22 are
+    preparation ends 5 ms before the torque phase (t_prep = 0.145 s): there all are
     checked. Parameters that have no effect on the run (t_sync with S2 engaged from the start,
     the fill pulse's duration when its pressure equals the kiss pressure, the lock-up ramp of a
     locked CL2) must give exactly zero from both.
@@ -363,7 +364,7 @@ def test_forward_and_reverse_mode_gradients_agree_with_constant_steps(params):
     """With constant steps the solution is a smooth function of every schedule parameter, and
     jax.jacfwd (diffrax ForwardMode) and jax.grad (recursive checkpointing, through the event
     times by the implicit function theorem) are two independent computations of its exact
-    derivative: they agree to 1e-8 relative for all 22 parameters (measured 1e-11; exact zeros
+    derivative: they agree to 1e-8 relative for all the schedule's parameters (measured 1e-11; exact zeros
     for the parameters with no effect on the 0.6 s run)."""
     scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
     window = cost_window(scenario)
