@@ -131,10 +131,7 @@ def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[st
     a2.plot(t, cols["slip_S2"] * g2, label="S2 slip x gamma2")
     a2.set(ylabel="slip (rad/s)")
     a2.legend(fontsize=8)
-    d = params.driveline
-    out_tq = (float(d.K7) * (cols["theta10B"] - cols["theta11"])
-              + float(d.C7) * (cols["theta10B_dot"] - cols["theta11_dot"]))
-    a3.plot(t, out_tq, "k", label="output torque (K7)")
+    a3.plot(t, _output_torque(cols, params), "k", label="output torque (K7)")
     a3.plot(t, cols["T_C1"], label="CL1 torque")
     a3.plot(t, cols["T_C2"], label="CL2 torque")
     a3.set(xlabel="time (s)", ylabel="torque (N m)")
