@@ -176,7 +176,8 @@ def shift_cost(result, params, window, reference=None, hole_smoothing=HOLE_SMOOT
     """
     start, end = window
     if reference is None:
-        reference = (max(0.0, start - REFERENCE_WINDOW), start)
+        # jnp, not max: the window may be a traced argument of a jitted cost.
+        reference = (jnp.maximum(0.0, start - REFERENCE_WINDOW), start)
     ts = result.ts
     dt = ts[1] - ts[0]
     w = _window(ts, start, end)
