@@ -3,6 +3,9 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 OUT ?= out
+# pytest workers: JAX compiles one module at a time on one core, so two workers use both cores
+# of the reference 2-core machine (JOBS=0 runs in one process).
+JOBS ?= 2
 
 .PHONY: demo test bench clean
 
@@ -25,7 +28,7 @@ demo: $(VENV)/.installed-run
 ## test: ruff, then the whole default test suite (slow studies excluded: make test PYTEST_ARGS="-m slow")
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check src tests benchmarks optimise calibration notebooks
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -n $(JOBS) --dist loadgroup $(PYTEST_ARGS)
 
 ## bench: speed, gradient cost, Monte-Carlo throughput, work-precision (benchmarks/results.json)
 bench: $(VENV)/.installed-test

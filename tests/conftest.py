@@ -47,3 +47,19 @@ def studies(params):
                                        "energy_residual_rel", "solver_steps")})
     return out
 
+
+
+# Parallel runs (`make test` runs pytest-xdist with `--dist loadgroup`): each module stays on one
+# worker, so its module-scoped fixtures and the functions it compiles are built once; the modules
+# that read the `studies` fixture share a worker, so the four studies are solved once.
+SHARED_FIXTURE_GROUPS = ("studies",)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("xdist_group"):
+            continue                      # a module that names its group shares it on purpose
+        fixtures = getattr(item, "fixturenames", ())
+        group = next((name for name in SHARED_FIXTURE_GROUPS if name in fixtures),
+                     item.nodeid.split("::")[0])
+        item.add_marker(pytest.mark.xdist_group(group))

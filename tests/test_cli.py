@@ -13,6 +13,9 @@ import pytest
 import dctjax
 from dctjax._cli import main
 
+# The short cruise that test_bad_input compiles too: one worker, one compile.
+pytestmark = pytest.mark.xdist_group("short-cruise")
+
 
 @pytest.fixture
 def _cli(capsys):
@@ -25,11 +28,11 @@ def _cli(capsys):
 
 def test_simulate_cruise_writes_metrics_csv_and_figures(tmp_path, _cli):
     out = tmp_path / "cruise"
-    r = _cli("simulate", "--scenario", "cruise", "--out", str(out), "--set", "t_end=0.1",
+    r = _cli("simulate", "--scenario", "cruise", "--out", str(out), "--set", "t_end=0.05",
              "--set", "K9=25000")
     assert r.returncode == 0, r.stderr
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["status"] == "ok" and metrics["t_end_s"] == 0.1
+    assert metrics["status"] == "ok" and metrics["t_end_s"] == 0.05
     assert metrics["energy_residual_rel"] < 1e-6
     with open(out / "signals.csv") as f:
         header = next(csv.reader(f))
@@ -50,18 +53,18 @@ def test_bad_override_is_a_clear_error(tmp_path, _cli):
 
 def test_toml_config(tmp_path, _cli):
     cfg = tmp_path / "c.toml"
-    cfg.write_text("t_end = 0.1\n[driveline]\nK9 = 30000.0\n")
+    cfg.write_text("t_end = 0.05\n[driveline]\nK9 = 30000.0\n")
     r = _cli("simulate", "--scenario", "cruise", "--out", str(tmp_path / "o"), "--config",
              str(cfg))
     assert r.returncode == 0, r.stderr
-    assert json.loads((tmp_path / "o" / "metrics.json").read_text())["t_end_s"] == 0.1
+    assert json.loads((tmp_path / "o" / "metrics.json").read_text())["t_end_s"] == 0.05
 
 
 def test_parameter_set_from_toml_and_command_line(tmp_path, _cli):
     """`parameter_set` in the TOML file selects the set, `--params` wins over it; the set
     is recorded in metrics.json's provenance."""
     cfg = tmp_path / "c.toml"
-    cfg.write_text('parameter_set = "paper-exact"\nt_end = 0.1\n')
+    cfg.write_text('parameter_set = "paper-exact"\nt_end = 0.05\n')
     r = _cli("simulate", "--scenario", "cruise", "--out", str(tmp_path / "a"), "--config",
              str(cfg))
     assert r.returncode == 0, r.stderr

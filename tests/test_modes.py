@@ -52,11 +52,20 @@ def test_bad_state():
         dctjax.natural_frequencies(dctjax.Params(), 5)
 
 
-def test_cli_modes_json_and_table():
-    out = subprocess.run([sys.executable, "-m", "dctjax._cli", "modes", "--state", "4", "--json"],
-                         capture_output=True, text=True, check=True).stdout
-    data = json.loads(out)
+def test_cli_modes_json_and_table(capsys):
+    # In-process: a subprocess would import JAX and compile the modal analysis again.
+    from dctjax._cli import main
+
+    assert main(["modes", "--state", "4", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
     assert data["state"] == 4 and data["dof"] == 12 and len(data["frequencies_hz"]) == 12
-    table = subprocess.run([sys.executable, "-m", "dctjax._cli", "modes", "--state", "1"],
-                           capture_output=True, text=True, check=True).stdout
+    assert main(["modes", "--state", "1"]) == 0
+    table = capsys.readouterr().out
     assert "13 degrees of freedom" in table and "rigid body" in table
+
+
+def test_module_entry_point_runs():
+    """`python -m dctjax._cli` works as a program (the console script calls the same `main`)."""
+    out = subprocess.run([sys.executable, "-m", "dctjax._cli", "--help"],
+                         capture_output=True, text=True, check=True).stdout
+    assert "modes" in out and "simulate" in out
