@@ -16,7 +16,7 @@ def params():
 
 @pytest.fixture(scope="session")
 def cruise(params):
-    """The 1 s cruise of the foundation issue: (scenario, result)."""
+    """The 1 s cruise in 3rd gear: (scenario, result)."""
     scenario = cruise_scenario()
     return scenario, simulate(scenario, params)
 

@@ -29,7 +29,7 @@ SHA256 = {
     "dymola2016_ref.csv": "83b8188cf93d3f5f6400c8071e4b4bb3481f5f7adec0515b30c288aff8bb3879",
     "dymola2016_in.csv": "fcc4dc544b490cbb81ba1151448d067083f0d5dc687c4ee616a0b2ae1e0847ad",
 }
-TOLERANCE = 0.02  # rad/s, the acceptance
+TOLERANCE = 0.02  # rad/s, the agreement asked of the stick-slip engine
 STEP_TIMES = (0.4, 0.9)  # s, clutch2 and clutch3 normal-force steps
 
 # The reference's clutch events, at its 1 ms resolution, read off its repeated times and speeds:

@@ -1,7 +1,8 @@
-"""The 3rd-to-4th clutch-to-clutch shift (clutch-shift issue): phases, stick-slip, smoothing,
+"""The 3rd-to-4th clutch-to-clutch shift: phases, stick-slip, smoothing,
 vmap, gradients."""
 
 import dataclasses
+import functools
 
 import equinox as eqx
 import jax
@@ -87,9 +88,10 @@ def test_stick_slip_breakaway_and_relock_exact(params):
 
 @pytest.fixture(scope="module")
 def smoothing_runs(params):
-    """Shift metrics at contact smoothing 0.02, 0.01 and 0.005 bar (one compiled function)."""
+    """Shift metrics at contact smoothing 0.02, 0.01 and 0.005 bar (the `shift` fixture's
+    compiled function: the smoothing is a traced parameter)."""
     scenario = clutch_shift_scenario()
-    run = jax.jit(lambda p: simulate(scenario, p))
+    run = functools.partial(simulate, scenario)
     values = []
     for scale in (0.02, 0.01, 0.005):
         p = eqx.tree_at(lambda p: (p.clutch1.contact_smoothing, p.clutch2.contact_smoothing),

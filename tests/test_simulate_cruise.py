@@ -1,4 +1,4 @@
-"""The first simulation: State 1 cruise in 3rd gear (foundation issue, item 6)."""
+"""The first simulation: State 1 cruise in 3rd gear."""
 
 import equinox as eqx
 import jax

@@ -1,4 +1,4 @@
-"""The S2 synchroniser (synchroniser issue): eqs 26-29, the stages, the paper's four studies,
+"""The S2 synchroniser: eqs 26-29, the stages, the paper's four studies,
 failed engagement, gradients and a vmap over chamfer alignment."""
 
 import dataclasses

@@ -339,6 +339,15 @@ def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Resul
                   scenario.output_interval)
 
 
+def _strongly_typed(tree):
+    """`tree` with every inexact array leaf of its own dtype but not weakly typed."""
+    def strong(x):
+        if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.inexact):
+            return jnp.asarray(x, dtype=x.dtype)
+        return x
+    return jax.tree.map(strong, tree)
+
+
 def simulate(scenario: Scenario | str = "cruise", params: Params | None = None,
              config: SolverConfig | None = None, check: bool = True) -> Result:
     """Simulate a scenario (a `Scenario` or the name of one in `SCENARIOS`).
@@ -361,8 +370,10 @@ def simulate(scenario: Scenario | str = "cruise", params: Params | None = None,
     params = Params() if params is None else params
     config = SolverConfig(n_phases=scenario.max_phases) if config is None else config
     # The name is static but changes nothing in the computation: drop it, so that studies of
-    # the same structure share one compiled function.
-    result = _simulate(params, dataclasses.replace(scenario, name=""), config)
+    # the same structure share one compiled function. A weakly typed leaf (`jnp.asarray(0.01)`
+    # set by `eqx.tree_at`) would be another compile of the same function: make it strong.
+    params, scenario = _strongly_typed((params, dataclasses.replace(scenario, name="")))
+    result = _simulate(params, scenario, config)
     status = result.hybrid.status
     if check and not isinstance(status, jax.core.Tracer) and int(status) != Status.OK:
         raise SimulationError(f"simulation of {scenario.name!r} failed: {status_text(result)}",
