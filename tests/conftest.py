@@ -51,15 +51,20 @@ def studies(params):
 
 # Parallel runs (`make test` runs pytest-xdist with `--dist loadgroup`): each module stays on one
 # worker, so its module-scoped fixtures and the functions it compiles are built once; the modules
-# that read the `studies` fixture share a worker, so the four studies are solved once.
+# that read the `studies` fixture share a worker, so the four studies are solved once (and tests
+# there that run a study's structure with other values reuse that compile). A module may name
+# its group itself (`pytestmark = pytest.mark.xdist_group(...)`) to share a compile with another.
 SHARED_FIXTURE_GROUPS = ("studies",)
 
 
 def pytest_collection_modifyitems(config, items):
+    module_group = {}
     for item in items:
-        if item.get_closest_marker("xdist_group"):
-            continue                      # a module that names its group shares it on purpose
+        module = item.nodeid.split("::")[0]
         fixtures = getattr(item, "fixturenames", ())
-        group = next((name for name in SHARED_FIXTURE_GROUPS if name in fixtures),
-                     item.nodeid.split("::")[0])
-        item.add_marker(pytest.mark.xdist_group(group))
+        shared = next((name for name in SHARED_FIXTURE_GROUPS if name in fixtures), None)
+        if shared or module not in module_group:
+            module_group[module] = shared or module_group.get(module, module)
+    for item in items:
+        if not item.get_closest_marker("xdist_group"):
+            item.add_marker(pytest.mark.xdist_group(module_group[item.nodeid.split("::")[0]]))

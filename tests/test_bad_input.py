@@ -27,7 +27,7 @@ from dctjax._simulate import (
     cruise_scenario,
 )
 
-# The short cruise that test_cli compiles too: one worker, one compile.
+# The 0.05 s cruise that test_cli and test_events compile too: one worker, one compile.
 pytestmark = pytest.mark.xdist_group("short-cruise")
 
 SHORT = ["--scenario", "cruise", "--set", "t_end=0.05"]   # the one compiled structure here

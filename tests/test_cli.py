@@ -13,7 +13,7 @@ import pytest
 import dctjax
 from dctjax._cli import main
 
-# The short cruise that test_bad_input compiles too: one worker, one compile.
+# The 0.05 s cruise that test_bad_input and test_events compile too: one worker, one compile.
 pytestmark = pytest.mark.xdist_group("short-cruise")
 
 

@@ -40,6 +40,9 @@ BATCH = SolverConfig(max_steps=500, save_window=64, n_phases=64, solver="Unrolle
 """The Monte-Carlo settings (benchmarks MC_CONFIG) with phases for a 0.25 s engagement."""
 LOCK_TIME_TOLERANCE = 1e-6  # s (module docstring)
 
+# The 0.05 s cruise that test_cli and test_bad_input compile too: one worker, one compile.
+pytestmark = pytest.mark.xdist_group("short-cruise")
+
 
 def _engagement(alignment=0.125 * PITCH):
     """S2 from t_sync = 0.05 s to its lock (~0.157 s), 0.25 s."""

@@ -13,7 +13,7 @@ import pytest
 from dctjax import _synchroniser as sy
 from dctjax._hybrid import SolverConfig
 from dctjax._metrics import engagement_time, scenario_metrics, stage_time, sync_lock_impulse
-from dctjax._simulate import simulate, synchroniser_study
+from dctjax._simulate import SCENARIOS, simulate, synchroniser_study
 
 SYN = sy.Synchroniser()
 
@@ -125,8 +125,9 @@ def _engagement(alignment=0.125 * np.pi / 20):
 
 
 def test_weak_cone_reports_premature_unblocking(params):
-    """Cone friction cut until the cone torque cannot hold the ring against the chamfer."""
-    scenario = _engagement()
+    """Cone friction cut until the cone torque cannot hold the ring against the chamfer (on the
+    baseline study, whose compiled solve the `studies` fixture has built)."""
+    scenario = SCENARIOS["baseline"]()
     weak = eqx.tree_at(lambda p: p.synchroniser.cone_friction, params, jnp.asarray(0.05))
     weak = eqx.tree_at(lambda p: p.synchroniser.cone_static_friction, weak, jnp.asarray(0.06))
     r = simulate(scenario, weak)
