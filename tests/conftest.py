@@ -51,10 +51,10 @@ def studies(params):
 
 # Parallel runs (`make test` runs pytest-xdist with `--dist loadgroup`): each module stays on one
 # worker, so its module-scoped fixtures and the functions it compiles are built once; the modules
-# that read the `studies` fixture share a worker, so the four studies are solved once (and tests
+# that read the `studies` (or the `cruise`) fixture share a worker, so it is solved once (and tests
 # there that run a study's structure with other values reuse that compile). A module may name
 # its group itself (`pytestmark = pytest.mark.xdist_group(...)`) to share a compile with another.
-SHARED_FIXTURE_GROUPS = ("studies",)
+SHARED_FIXTURE_GROUPS = ("studies", "cruise")
 
 
 def pytest_collection_modifyitems(config, items):
