@@ -176,7 +176,9 @@ STUDIES = ("baseline", "negative-flank", "high-speed", "late-sync")
 class Result(eqx.Module):
     """A simulation on its output grid (N points); NaN past `t_final` if the run stopped early.
 
-    Signals: `theta`, `omega`, `accelerations` (N, 14) rad, rad/s, rad/s^2; `actuators` (N, 3);
+    Signals: `theta`, `omega`, `accelerations` (N, 14) rad, rad/s, rad/s^2 (columns
+    `COORDINATES`); `actuators` (N, 14), the actuator states and held stage values of
+    `_powertrain.ACTUATORS` (read them by name, `actuator(name)`);
     `locks`, `directions` (N, 3); `lock_torques`, `coupling_torques` (N, 3) N m (the torque each
     of CL1, CL2, S2 transmits: friction while slipping, lock torque while locked);
     `slip` (N, 3) rad/s; `source_torques` (N, 3) = (T_E, T_V, T_I) N m (T_I: the S2 chamfer
