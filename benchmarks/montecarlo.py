@@ -12,7 +12,10 @@ after the solenoid command), with `monte_carlo`'s defaults (`batch_config`, chun
    from t = 0 (`warm_start=False`), to tell the batching's share from the warm start's;
 3. peak resident memory (`ru_maxrss`, the whole process) after N = 4096 in chunks of 256
    (target < 4 GiB);
-4. the 1024 Monte-Carlo engagement times against a dense deterministic sweep of 2048
+4. the count of non-finite values in the samples' metrics of the N = 1024 (and 4096) run
+   (`dctjax._montecarlo.non_finite_counts`, in `summary["non_finite"]`; target 0: every
+   sample engages, so every metric is defined);
+5. the 1024 Monte-Carlo engagement times against a dense deterministic sweep of 2048
    alignments (mid-points of 2048 equal cells of one pitch, the exact distribution to
    ~1/2048): the Monte-Carlo mean within the sweep mean's 95 % interval widened by the
    Monte-Carlo standard error, and the Kolmogorov-Smirnov distance (target <= 0.05).
@@ -75,6 +78,8 @@ def main(argv=None) -> dict:
     res["compile_s"] = first - t_mc * chunk / n_mc
     res[f"time_{n_mc}_s"] = t_mc
     res["mc_sims_per_s"] = n_mc / t_mc
+    # Non-finite values in the samples' metrics (`mc.non_finite_counts`; target 0).
+    res[f"non_finite_{n_mc}"] = run.summary["non_finite"]
     _progress(res)
 
     scenario = mc.horizon_scenario(study)
@@ -131,8 +136,11 @@ def main(argv=None) -> dict:
     big = mc.monte_carlo(study, n_mem, chunk_size=chunk, progress=False, seed=1)
     res[f"time_{n_mem}_s"] = time.perf_counter() - t
     res[f"all_ok_{n_mem}"] = bool(np.all(big.table["status"] == 0))
+    res[f"non_finite_{n_mem}"] = big.summary["non_finite"]
     res["peak_rss_GiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     res["targets"] = {"time_1024_le_30s": res.get("time_1024_s", math.inf) <= 30,
+                      "no_non_finite_metric_1024": res.get("non_finite_1024", {}).get(
+                          "total") == 0,
                       "ratio_ge_5": res["throughput_ratio"] >= 5,
                       "peak_rss_lt_4GiB": res["peak_rss_GiB"] < 4,
                       "ks_le_0.05": res["sweep"]["ks_distance"] <= 0.05,

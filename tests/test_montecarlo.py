@@ -153,6 +153,54 @@ def test_run_has_no_nan_and_writes_its_outputs(run16):
     assert set(header) >= set(mc.METRICS)
 
 
+def test_non_finite_count_counts_each_metric_value_and_not_the_inputs(run16):
+    """The count the run reports (summary.json, the CLI, the benchmark) is computed from the
+    table's metric columns: 0 on the run, and each value made non-finite in a copy counts."""
+    t = run16.table
+    assert mc.non_finite_counts(t) == {"total": 0, "samples": 0,
+                                       "by_metric": {k: 0 for k in mc.METRICS}}
+    with open(os.path.join(run16.out, "summary.json")) as f:
+        assert json.load(f)["non_finite"]["total"] == 0
+    bad = {k: np.array(v, copy=True) for k, v in t.items()}
+    bad["sync_engagement_s"][5] = np.nan
+    c = mc.non_finite_counts(bad)
+    assert c["total"] == 1 and c["samples"] == 1 and c["by_metric"]["sync_engagement_s"] == 1
+    bad["sync_lock_impulse_Nms"][5] = np.inf       # the same sample: 2 values, 1 sample
+    bad["indexing_s"][11] = -np.inf
+    c = mc.non_finite_counts(bad)
+    assert (c["total"], c["samples"]) == (3, 2)
+    bad["chamfer_alignment"][0] = np.nan           # an input, not a metric
+    assert mc.non_finite_counts(bad)["total"] == 3
+    assert mc.summarise(bad)["non_finite"]["total"] == 3
+
+
+def test_parquet_table_round_trips(run16):
+    """samples.parquet holds the same columns, in the same order, as samples.csv, with the
+    in-memory table's values (float64 exactly; outcome and flank as the CSV's text)."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(os.path.join(run16.out, "samples.parquet"))
+    with open(os.path.join(run16.out, "samples.csv")) as f:
+        header = f.readline().strip().split(",")
+        rows = [line.rstrip("\n").split(",") for line in f]
+    assert table.column_names == header == list(run16.table)
+    assert table.num_rows == len(rows) == N
+    for j, k in enumerate(header):
+        col = table.column(k).to_numpy(zero_copy_only=False)
+        csv_col = [r[j] for r in rows]
+        if k == "outcome":
+            expected = [mc.OUTCOMES[int(c)].value for c in run16.table[k]]
+            assert list(col) == csv_col == expected
+        elif k == "contact_flank":
+            expected = [mc.FLANKS[float(c)] for c in run16.table[k]]
+            assert list(col) == csv_col == expected
+        else:
+            np.testing.assert_array_equal(col, run16.table[k], err_msg=k)
+            assert col.dtype == run16.table[k].dtype, k
+            np.testing.assert_allclose(np.array(csv_col, float), col, rtol=1e-11, atol=0,
+                                       err_msg=k)
+
+
 def test_same_seed_same_samples_and_results(run16):
     again = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, progress=False)
     _same(run16.table, again.table)

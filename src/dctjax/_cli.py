@@ -194,6 +194,8 @@ def _montecarlo(args) -> int:
     s = result.summary
     eng = s["metrics"].get("sync_engagement_s", {})
     print(json.dumps({"n": s["n"], "solver_ok": s["solver_ok"],
+                      "non_finite_metric_values": s["non_finite"]["total"],
+                      "samples_with_non_finite_metrics": s["non_finite"]["samples"],
                       "sync_engagement_s": eng,
                       "probabilities": {k: round(v["p"], 6) for k, v in
                                         s["probabilities"].items()}}, indent=2))

@@ -551,11 +551,25 @@ def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def non_finite_counts(table: Mapping[str, np.ndarray]) -> dict:
+    """Non-finite values (NaN, +-inf) in the metric columns of `table` (`METRICS`, and
+    `SHIFT_METRICS` where present): `{"total": values, "samples": samples with at least one,
+    "by_metric": {column: values}}`. A metric is NaN where it is undefined (no lock: no
+    engagement time), so on a run in which every sample engages the total is 0; the inputs,
+    `sample` and `warm_start` are not metrics and are not counted."""
+    cols = [c for c in METRICS + SHIFT_METRICS if c in table]
+    if not cols:
+        return {"total": 0, "samples": 0, "by_metric": {}}
+    bad = np.stack([~np.isfinite(np.asarray(table[c], float)) for c in cols])
+    return {"total": int(bad.sum()), "samples": int(bad.any(axis=0).sum()),
+            "by_metric": {c: int(b.sum()) for c, b in zip(cols, bad, strict=True)}}
+
+
 def summarise(table: Mapping[str, np.ndarray], limit: float = ENGAGEMENT_LIMIT) -> dict:
     """Mean, std, 5/50/95 % quantiles of every numeric column (over its finite values, with
-    their count and the 95 % CI of the mean), and outcome probabilities with Wilson 95 %
+    their count and the 95 % CI of the mean), outcome probabilities with Wilson 95 %
     intervals: each outcome, negative flank, engagement longer than `limit` s (not engaged
-    counts as longer)."""
+    counts as longer), and the count of non-finite metric values (`non_finite_counts`)."""
     n = len(next(iter(table.values())))
     stats = {}
     for k, v in table.items():
@@ -584,7 +598,8 @@ def summarise(table: Mapping[str, np.ndarray], limit: float = ENGAGEMENT_LIMIT) 
     probs["negative flank"] = prob(np.asarray(table["contact_flank"]) < 0)
     probs[f"engagement > {limit:g} s"] = prob(~(eng <= limit))
     return {"n": n, "engagement_limit_s": limit, "solver_ok": int(np.sum(
-        np.asarray(table["status"]) == 0)), "metrics": stats, "probabilities": probs}
+        np.asarray(table["status"]) == 0)), "non_finite": non_finite_counts(table),
+        "metrics": stats, "probabilities": probs}
 
 
 # --- the run -------------------------------------------------------------------------------
