@@ -196,6 +196,15 @@ def test_report_verdicts_and_calibrated_toml_without_a_solve(tmp_path, toml):
     assert report["condition_number"] == float("inf")
     assert np.isfinite(report["condition_number_without_null"])
     assert report["parameters"]["K9"]["fisher_share_by_channel"] == {"output_torque": 1.0}
+    # Standard errors: s2 (J^T J)^-1 on the columns the data see, s2 on m - rank = m - 2
+    # degrees of freedom (the null column fits nothing), then the delta method (log: value).
+    s2 = float(res @ res) / (m - 2)
+    assert report["residual_variance"] == pytest.approx(s2, rel=1e-12)
+    se_x = np.sqrt(np.diag(s2 * np.linalg.inv(jac[:, :2].T @ jac[:, :2])))
+    for j, k in enumerate(("K9", "C9")):
+        r = report["parameters"][k]
+        assert r["std_error"] == pytest.approx(r["estimate"] * se_x[j], rel=1e-9), k
+    assert report["parameters"]["C8"]["std_error"] == 0.0
     text = cal._toml(p, report, cal.calibrated_overrides(p, report))
     params, _ = with_overrides(Params(), clutch_shift_scenario(), tomllib.loads(text))
     assert float(params.driveline.K11) == pytest.approx(20000 * np.exp(0.1))

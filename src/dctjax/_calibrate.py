@@ -665,10 +665,12 @@ def analyse(prob: Problem, x: np.ndarray, jac: np.ndarray, res: np.ndarray) -> d
     """The report at the optimum x (p,): estimates, standard errors, correlations, singular
     values and directions, verdicts, Fisher information by channel, residual structure."""
     m, p = jac.shape
-    dof = max(m - p, 1)
-    s2 = float(res @ res) / dof          # residual variance (1 if the noise levels are right)
     u, sv, vt = np.linalg.svd(jac, full_matrices=False)
     null = sv < NULL_SINGULAR * sv[0]
+    # Residual variance (1 if the noise levels are right) on m - rank degrees of freedom: a
+    # direction the data do not see (a null column) fits nothing and takes none.
+    dof = max(m - int(np.sum(~null)), 1)
+    s2 = float(res @ res) / dof
     inv = np.where(null, 0.0, 1.0 / np.where(null, 1.0, sv) ** 2)
     cov_x = s2 * (vt.T * inv) @ vt       # pseudo-inverse of J^T J, scaled
     se_x = np.sqrt(np.diag(cov_x))
