@@ -174,6 +174,19 @@ def test_non_finite_count_counts_each_metric_value_and_not_the_inputs(run16):
     assert mc.summarise(bad)["non_finite"]["total"] == 3
 
 
+def test_cli_prints_the_non_finite_count(run16, tmp_path, monkeypatch, capsys):
+    """The command prints the summary's count (here of a table with one NaN put in: the
+    run itself is the one of the fixture, not solved again)."""
+    bad = {k: np.array(v, copy=True) for k, v in run16.table.items()}
+    bad["interlock_relative_speed_radps"][3] = np.nan
+    monkeypatch.setattr(mc, "monte_carlo", lambda *a, **k: mc.MonteCarloResult(
+        bad, mc.summarise(bad), True, str(tmp_path)))
+    assert main(["montecarlo", "--out", str(tmp_path / "x"), "--no-progress"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["non_finite_metric_values"] == 1
+    assert printed["samples_with_non_finite_metrics"] == 1
+
+
 def test_parquet_table_round_trips(run16):
     """samples.parquet holds the same columns, in the same order, as samples.csv, with the
     in-memory table's values (float64 exactly; outcome and flank as the CSV's text)."""
