@@ -14,12 +14,15 @@ from dctjax._overrides import with_overrides
 from dctjax._params import Params
 from dctjax._simulate import clutch_shift_scenario
 
-TWIN_SE = 2.5
-"""Standard errors within which each identifiable parameter of the six-parameter twin fit must
-come back. The target is 2; with six parameters each inside 2 SE with 95 % probability, one of
-them outside is expected a quarter of the time, and on the shipped data C9 is at 2.17 SE (K7
--1.28, K8 -0.26, K9 +0.92, mu_dynamic +0.40; C7, weakly identifiable, -1.15)."""
-
+TWIN_COVERAGE = 0.9545
+"""Probability content of +-2 standard errors of one normal estimate (2 Phi(2) - 1). The
+six-parameter twin fit is checked with the joint confidence region of this content: with
+correct standard errors and correlations, z = (estimate - truth) / SE of its k parameters has
+d2 = z^T R^-1 z ~ chi2(k) (R: the report's correlation matrix), so d2 <= chi2.ppf(0.9545, k)
+(12.9 for k = 6) is "within 2 standard errors" for all of them together. Six separate 2-SE
+bounds would fail on correct standard errors a quarter of the time (1 - 0.9545^6 = 0.24 for
+independent ones), and a bound per parameter widened until the shipped data pass (2.5 SE
+before) checks nothing."""
 FIT_TIME_LIMIT = 300.0
 """s: the six-parameter, two-experiment fit on the project's 2-core CPU (acceptance target;
 the machine is shared, so a busy one can exceed it)."""
@@ -61,18 +64,51 @@ def test_quick_twin_fit_through_the_cli_writes_a_loadable_toml(tmp_path, capsys)
     assert (out / "correlation.png").exists() and (out / "fit_1.png").exists()
 
 
+def _joint_z(report):
+    """(names, z, d2) over the parameters with a twin value that the report does not call
+    not identifiable: z = (estimate - truth) / SE, d2 = z^T R^-1 z."""
+    names = [n for n in report["names"] if n in data.TRUTH
+             and report["parameters"][n]["verdict"] != "not identifiable"]
+    z = np.array([(report["parameters"][n]["estimate"] - data.TRUTH[n])
+                  / report["parameters"][n]["std_error"] for n in names])
+    j = [report["names"].index(n) for n in names]
+    corr = np.array(report["correlation"], float)[np.ix_(j, j)]
+    return names, z, float(z @ np.linalg.solve(corr, z))
+
+
 @pytest.mark.slow
 def test_six_parameter_two_experiment_twin_fit(tmp_path):
     """(a) + (c): K7, K8 = K10, K9 = K11, C7, C9 = C10, mu_dynamic (and C8) from the shift and
-    the tip-in: every identifiable one within 2 SE of the truth, C8 (in no equation) flagged,
-    within 5 min."""
+    the tip-in: converged, all six jointly within the 2-SE region of the truth
+    (`TWIN_COVERAGE`), C8 (in no equation) flagged, within 5 min.
+
+    On the shipped data (noise seeds 0 and 1) C9 is at +2.17 SE (K7 -1.28, K8 -0.26, K9 +0.92,
+    C7 -1.15, mu_dynamic +0.40): d2 = 7.7 on 6 degrees of freedom (P(chi2 > 7.7) = 0.26). That
+    is this noise: the Gauss-Newton step from the truth on the same noise, with a central
+    finite-difference Jacobian, predicts C9 at +2.18 SE; the same Jacobian gives every
+    standard error to 0.1 %; at the optimum the Gauss-Newton step is < 2e-5 SE (converged).
+    Refits on three further pairs of noise seeds (10/11, 20/21, 30/31, chosen before the
+    fits): largest |z| 0.97, 1.55 and 1.36 SE, d2 = 1.6, 5.6 and 3.8; with the shipped data
+    one of 24 deviations beyond 2 SE (1.1 expected) and a pooled d2 of 18.7 on 24 (P = 0.77):
+    the standard errors are not too small, and the 2.17 is chance."""
+    from scipy.stats import chi2
+
     t0 = time.perf_counter()
     report = ex.run(str(tmp_path / "cal"))
     elapsed = time.perf_counter() - t0
     print(f"fit time {elapsed:.1f} s")
     from dctjax._calibrate import summary
     print(summary(report))
-    _within(report, TWIN_SE)
+    names, z, d2 = _joint_z(report)
+    for n, zn in zip(names, z, strict=True):
+        r = report["parameters"][n]
+        print(f"{n}: truth {data.TRUTH[n]:.6g} fitted {r['estimate']:.6g} +- "
+              f"{r['std_error']:.3g} ({zn:+.2f} SE, {r['verdict']})")
+    limit = chi2.ppf(TWIN_COVERAGE, len(names))
+    print(f"d2 = {d2:.2f} on {len(names)} parameters (limit {limit:.2f}; "
+          f"P(chi2 > d2) = {chi2.sf(d2, len(names)):.2f})")
+    assert report["converged"]
+    assert len(names) == 6 and d2 <= limit
     verdicts = {k: r["verdict"] for k, r in report["parameters"].items()}
     assert verdicts["driveline.C8"] == "not identifiable"
     assert sum(v == "identifiable" for v in verdicts.values()) >= 4
