@@ -18,7 +18,10 @@ after the solenoid command), with `monte_carlo`'s defaults (`batch_config`, chun
 5. the 1024 Monte-Carlo engagement times against a dense deterministic sweep of 2048
    alignments (mid-points of 2048 equal cells of one pitch, the exact distribution to
    ~1/2048): the Monte-Carlo mean within the sweep mean's 95 % interval widened by the
-   Monte-Carlo standard error, and the Kolmogorov-Smirnov distance (target <= 0.05).
+   Monte-Carlo standard error, and the Kolmogorov-Smirnov distance (target <= 0.05);
+6. the per-sample gradients of the engagement time with respect to the design parameters of
+   `GRADIENT_DESIGN` over the same 1024 alignments (`mc.engagement_gradients`, forward mode,
+   in chunks): their time and count of non-finite values (target 0); `--no-gradients` skips it.
 
 `--quick` runs N = 64 / 128 / 256 instead (a smoke run; the targets are not judged).
 """
@@ -39,6 +42,11 @@ import dctjax  # noqa: F401  (float64)
 from dctjax import _montecarlo as mc
 from dctjax._params import Params
 from dctjax._simulate import SCENARIOS, simulate
+
+GRADIENT_DESIGN = ("synchroniser.chamfer_angle", "synchroniser.cone_angle",
+                   "synchroniser.cone_friction", "synchroniser.supply_pressure")
+"""The design parameters of the gradients (chamfer angle, cone angle, cone friction and the
+supply pressure that sets the actuator force), at their default values."""
 
 
 def ks_distance(a: np.ndarray, b: np.ndarray) -> float:
@@ -61,6 +69,8 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=None, help="write the figures as JSON here")
+    ap.add_argument("--no-gradients", action="store_true", help="skip the per-sample "
+                    "gradients (item 6)")
     args = ap.parse_args(argv)
     n_mc, n_sweep, n_mem = (64, 128, 256) if args.quick else (1024, 2048, 4096)
     chunk = 256 if not args.quick else 64
@@ -138,9 +148,31 @@ def main(argv=None) -> dict:
     res[f"all_ok_{n_mem}"] = bool(np.all(big.table["status"] == 0))
     res[f"non_finite_{n_mem}"] = big.summary["non_finite"]
     res["peak_rss_GiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    if not args.no_gradients:
+        design = {n: float(getattr(params.synchroniser, n.split(".")[1]))
+                  for n in GRADIENT_DESIGN}
+        al = run.table["chamfer_alignment"]
+        t = time.perf_counter()
+        mc.engagement_gradients(design, study, al[:chunk])   # compile
+        first = time.perf_counter() - t
+        t = time.perf_counter()
+        g = np.concatenate([np.asarray(mc.engagement_gradients(design, study,
+                                                               al[i:i + chunk])[1])
+                            for i in range(0, al.size, chunk)])
+        t_g = time.perf_counter() - t
+        bad = ~np.isfinite(g)
+        res["gradients"] = {"n": int(al.size), "design": list(design), "time_s": t_g,
+                            "compile_s": first - t_g * chunk / al.size,
+                            "non_finite": int(bad.sum()),
+                            "samples_with_non_finite": int(bad.any(axis=1).sum()),
+                            "mean": dict(zip(design, np.mean(g, axis=0).tolist(),
+                                             strict=True))}
+        _progress(res)
     res["targets"] = {"time_1024_le_30s": res.get("time_1024_s", math.inf) <= 30,
                       "no_non_finite_metric_1024": res.get("non_finite_1024", {}).get(
                           "total") == 0,
+                      "no_non_finite_gradient_1024": (res.get("gradients", {}).get("n") == 1024
+                                                      and res["gradients"]["non_finite"] == 0),
                       "ratio_ge_5": res["throughput_ratio"] >= 5,
                       "peak_rss_lt_4GiB": res["peak_rss_GiB"] < 4,
                       "ks_le_0.05": res["sweep"]["ks_distance"] <= 0.05,

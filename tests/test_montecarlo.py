@@ -431,6 +431,41 @@ def test_gradient_of_expected_engagement_matches_fd(run16):
 
 
 @pytest.mark.slow
+def test_per_sample_forward_gradients_match_fd(run16):
+    """`engagement_gradients` (forward mode, one row per sample) on the two alignments of the
+    reverse-mode test, against central differences of its own engagement times (the same
+    compiled function at shifted design values), with constant steps."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    scenario = mc.horizon_scenario(_study())
+    config = dataclasses.replace(mc.batch_config(scenario), fixed_step=5e-5)
+    t = run16.table
+    rows = [int(np.argmax(t["indexing_s"])), int(np.argmin(t["indexing_s"]))]
+    alignments = jnp.asarray(t["chamfer_alignment"][rows])
+    names = list(DESIGN)
+    x0 = np.array(list(DESIGN.values()))
+
+    def g(x):
+        times, jac = mc.engagement_gradients(dict(zip(names, x, strict=True)), _study(),
+                                             alignments, config=config)
+        return np.asarray(times), np.asarray(jac)
+
+    times, jac = g(x0)
+    assert jac.shape == (2, len(names)) and np.all(np.isfinite(jac))
+    np.testing.assert_allclose(times, t["sync_engagement_s"][rows], rtol=1e-4)
+    fd = np.zeros_like(jac)
+    for j in range(x0.size):
+        h = 1e-4 * x0[j]
+        e = np.zeros_like(x0)
+        e[j] = h
+        fd[:, j] = (g(x0 + e)[0] - g(x0 - e)[0]) / (2 * h)
+    print(names, jac, fd, sep="\n")
+    np.testing.assert_allclose(jac, fd, rtol=1e-3, atol=0.0)
+
+
+@pytest.mark.slow
 def test_full_horizon_runs_the_shift():
     """The whole baseline study (synchroniser and shift): CL2 locks up where the single run
     of the study does (measured 1.40836 s at the study's alignment; the alignment moves it by

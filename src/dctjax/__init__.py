@@ -53,6 +53,7 @@ from ._modes import network_modes as network_modes
 from ._modes import shuffle_frequency as shuffle_frequency
 from ._montecarlo import Normal as Normal  # noqa: E402
 from ._montecarlo import Uniform as Uniform
+from ._montecarlo import engagement_gradients as engagement_gradients
 from ._montecarlo import expected_engagement as expected_engagement
 from ._montecarlo import monte_carlo as monte_carlo
 from ._network import Network as Network  # noqa: E402

@@ -951,6 +951,12 @@ def expected_engagement(design: Mapping[str, Any], study, alignments, params=Non
     study = _study(study, params)
     scenario = horizon_scenario(study, horizon)
     config = batch_config(scenario, horizon) if config is None else config
+    keys, x = _design_keys(design, params, scenario)
+    return _expected(params, scenario, config, keys, x, jnp.asarray(alignments, jnp.float64),
+                     limit, scale)
+
+
+def _design_keys(design, params, scenario):
     from ._overrides import _Names
 
     names = _Names(params, scenario)
@@ -958,14 +964,13 @@ def expected_engagement(design: Mapping[str, Any], study, alignments, params=Non
     for name in design:
         leaf = names.resolve(name, None)
         keys.append((leaf.where, leaf.path))
-    keys = tuple(keys) + (("scenario", ("chamfer_alignment",)),)
     x = jnp.stack([jnp.asarray(v, jnp.float64) for v in design.values()]) if design else \
         jnp.zeros(0)
-    return _expected(params, scenario, config, keys, x, jnp.asarray(alignments, jnp.float64),
-                     limit, scale)
+    return tuple(keys) + (("scenario", ("chamfer_alignment",)),), x
 
 
-def _expected(params, scenario, config, keys, x, alignments, limit, scale):
+def _times(params, scenario, config, keys, x, alignments):
+    """Engagement times (s, (B,)) of the alignments, censored at the horizon."""
     from ._simulate import simulate
 
     def one(a):
@@ -974,5 +979,38 @@ def _expected(params, scenario, config, keys, x, alignments, limit, scale):
         t_lock = jnp.minimum(stage_time(r, sy.LOCKED, after=sc.schedule.t_sync), sc.t_end)
         return t_lock - sc.schedule.t_sync
 
-    t = jax.vmap(one)(alignments)
+    return jax.vmap(one)(alignments)
+
+
+def _expected(params, scenario, config, keys, x, alignments, limit, scale):
+    t = _times(params, scenario, config, keys, x, alignments)
     return jnp.mean(t), jnp.mean(jax.nn.sigmoid((t - limit) / scale))
+
+
+def engagement_gradients(design: Mapping[str, Any], study, alignments, params=None,
+                         config: SolverConfig | None = None, horizon: str = "engagement"):
+    """Per-sample engagement times T_i (s, (B,)) over the fixed `alignments` (rad, (B,)) and
+    their derivatives dT_i/d design (B, len(design)), in s per unit of each design value
+    (`design`: {name: value}, names as `--set`), in forward mode (`jax.jacfwd`: one batch
+    carrying a tangent per design value; `config` gets `adjoint="forward"`). The samples'
+    gradients whose mean `expected_engagement`'s `jax.grad` gives; T_i censored as there.
+    """
+    from ._params import Params
+
+    params = Params() if params is None else params
+    study = _study(study, params)
+    scenario = horizon_scenario(study, horizon)
+    config = batch_config(scenario, horizon) if config is None else config
+    config = dataclasses.replace(config, adjoint="forward")
+    keys, x = _design_keys(design, params, scenario)
+    return _gradients(params, scenario, config, keys, x, jnp.asarray(alignments, jnp.float64))
+
+
+@eqx.filter_jit
+def _gradients(params, scenario, config, keys, x, alignments):
+    def f(z):
+        t = _times(params, scenario, config, keys, z, alignments)
+        return t, t
+
+    jac, t = jax.jacfwd(f, has_aux=True)(x)
+    return t, jac
