@@ -153,6 +153,67 @@ def test_run_has_no_nan_and_writes_its_outputs(run16):
     assert set(header) >= set(mc.METRICS)
 
 
+def test_non_finite_count_counts_each_metric_value_and_not_the_inputs(run16):
+    """The count the run reports (summary.json, the CLI, the benchmark) is computed from the
+    table's metric columns: 0 on the run, and each value made non-finite in a copy counts."""
+    t = run16.table
+    assert mc.non_finite_counts(t) == {"total": 0, "samples": 0,
+                                       "by_metric": {k: 0 for k in mc.METRICS}}
+    with open(os.path.join(run16.out, "summary.json")) as f:
+        assert json.load(f)["non_finite"]["total"] == 0
+    bad = {k: np.array(v, copy=True) for k, v in t.items()}
+    bad["sync_engagement_s"][5] = np.nan
+    c = mc.non_finite_counts(bad)
+    assert c["total"] == 1 and c["samples"] == 1 and c["by_metric"]["sync_engagement_s"] == 1
+    bad["sync_lock_impulse_Nms"][5] = np.inf       # the same sample: 2 values, 1 sample
+    bad["indexing_s"][11] = -np.inf
+    c = mc.non_finite_counts(bad)
+    assert (c["total"], c["samples"]) == (3, 2)
+    bad["chamfer_alignment"][0] = np.nan           # an input, not a metric
+    assert mc.non_finite_counts(bad)["total"] == 3
+    assert mc.summarise(bad)["non_finite"]["total"] == 3
+
+
+def test_cli_prints_the_non_finite_count(run16, tmp_path, monkeypatch, capsys):
+    """The command prints the summary's count (here of a table with one NaN put in: the
+    run itself is the one of the fixture, not solved again)."""
+    bad = {k: np.array(v, copy=True) for k, v in run16.table.items()}
+    bad["interlock_relative_speed_radps"][3] = np.nan
+    monkeypatch.setattr(mc, "monte_carlo", lambda *a, **k: mc.MonteCarloResult(
+        bad, mc.summarise(bad), True, str(tmp_path)))
+    assert main(["montecarlo", "--out", str(tmp_path / "x"), "--no-progress"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["non_finite_metric_values"] == 1
+    assert printed["samples_with_non_finite_metrics"] == 1
+
+
+def test_parquet_table_round_trips(run16):
+    """samples.parquet holds the same columns, in the same order, as samples.csv, with the
+    in-memory table's values (float64 exactly; outcome and flank as the CSV's text)."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(os.path.join(run16.out, "samples.parquet"))
+    with open(os.path.join(run16.out, "samples.csv")) as f:
+        header = f.readline().strip().split(",")
+        rows = [line.rstrip("\n").split(",") for line in f]
+    assert table.column_names == header == list(run16.table)
+    assert table.num_rows == len(rows) == N
+    for j, k in enumerate(header):
+        col = table.column(k).to_numpy(zero_copy_only=False)
+        csv_col = [r[j] for r in rows]
+        if k == "outcome":
+            expected = [mc.OUTCOMES[int(c)].value for c in run16.table[k]]
+            assert list(col) == csv_col == expected
+        elif k == "contact_flank":
+            expected = [mc.FLANKS[float(c)] for c in run16.table[k]]
+            assert list(col) == csv_col == expected
+        else:
+            np.testing.assert_array_equal(col, run16.table[k], err_msg=k)
+            assert col.dtype == run16.table[k].dtype, k
+            np.testing.assert_allclose(np.array(csv_col, float), col, rtol=1e-11, atol=0,
+                                       err_msg=k)
+
+
 def test_same_seed_same_samples_and_results(run16):
     again = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, progress=False)
     _same(run16.table, again.table)
@@ -366,6 +427,41 @@ def test_gradient_of_expected_engagement_matches_fd(run16):
     print(names, jac, fd, sep="\n")
     assert np.all(np.isfinite(jac))
     # Measured: agreement to ~2e-6 relative with fixed steps of 50 us.
+    np.testing.assert_allclose(jac, fd, rtol=1e-3, atol=0.0)
+
+
+@pytest.mark.slow
+def test_per_sample_forward_gradients_match_fd(run16):
+    """`engagement_gradients` (forward mode, one row per sample) on the two alignments of the
+    reverse-mode test, against central differences of its own engagement times (the same
+    compiled function at shifted design values), with constant steps."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    scenario = mc.horizon_scenario(_study())
+    config = dataclasses.replace(mc.batch_config(scenario), fixed_step=5e-5)
+    t = run16.table
+    rows = [int(np.argmax(t["indexing_s"])), int(np.argmin(t["indexing_s"]))]
+    alignments = jnp.asarray(t["chamfer_alignment"][rows])
+    names = list(DESIGN)
+    x0 = np.array(list(DESIGN.values()))
+
+    def g(x):
+        times, jac = mc.engagement_gradients(dict(zip(names, x, strict=True)), _study(),
+                                             alignments, config=config)
+        return np.asarray(times), np.asarray(jac)
+
+    times, jac = g(x0)
+    assert jac.shape == (2, len(names)) and np.all(np.isfinite(jac))
+    np.testing.assert_allclose(times, t["sync_engagement_s"][rows], rtol=1e-4)
+    fd = np.zeros_like(jac)
+    for j in range(x0.size):
+        h = 1e-4 * x0[j]
+        e = np.zeros_like(x0)
+        e[j] = h
+        fd[:, j] = (g(x0 + e)[0] - g(x0 - e)[0]) / (2 * h)
+    print(names, jac, fd, sep="\n")
     np.testing.assert_allclose(jac, fd, rtol=1e-3, atol=0.0)
 
 

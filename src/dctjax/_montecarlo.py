@@ -551,11 +551,25 @@ def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def non_finite_counts(table: Mapping[str, np.ndarray]) -> dict:
+    """Non-finite values (NaN, +-inf) in the metric columns of `table` (`METRICS`, and
+    `SHIFT_METRICS` where present): `{"total": values, "samples": samples with at least one,
+    "by_metric": {column: values}}`. A metric is NaN where it is undefined (no lock: no
+    engagement time), so on a run in which every sample engages the total is 0; the inputs,
+    `sample` and `warm_start` are not metrics and are not counted."""
+    cols = [c for c in METRICS + SHIFT_METRICS if c in table]
+    if not cols:
+        return {"total": 0, "samples": 0, "by_metric": {}}
+    bad = np.stack([~np.isfinite(np.asarray(table[c], float)) for c in cols])
+    return {"total": int(bad.sum()), "samples": int(bad.any(axis=0).sum()),
+            "by_metric": {c: int(b.sum()) for c, b in zip(cols, bad, strict=True)}}
+
+
 def summarise(table: Mapping[str, np.ndarray], limit: float = ENGAGEMENT_LIMIT) -> dict:
     """Mean, std, 5/50/95 % quantiles of every numeric column (over its finite values, with
-    their count and the 95 % CI of the mean), and outcome probabilities with Wilson 95 %
+    their count and the 95 % CI of the mean), outcome probabilities with Wilson 95 %
     intervals: each outcome, negative flank, engagement longer than `limit` s (not engaged
-    counts as longer)."""
+    counts as longer), and the count of non-finite metric values (`non_finite_counts`)."""
     n = len(next(iter(table.values())))
     stats = {}
     for k, v in table.items():
@@ -584,7 +598,8 @@ def summarise(table: Mapping[str, np.ndarray], limit: float = ENGAGEMENT_LIMIT) 
     probs["negative flank"] = prob(np.asarray(table["contact_flank"]) < 0)
     probs[f"engagement > {limit:g} s"] = prob(~(eng <= limit))
     return {"n": n, "engagement_limit_s": limit, "solver_ok": int(np.sum(
-        np.asarray(table["status"]) == 0)), "metrics": stats, "probabilities": probs}
+        np.asarray(table["status"]) == 0)), "non_finite": non_finite_counts(table),
+        "metrics": stats, "probabilities": probs}
 
 
 # --- the run -------------------------------------------------------------------------------
@@ -936,6 +951,12 @@ def expected_engagement(design: Mapping[str, Any], study, alignments, params=Non
     study = _study(study, params)
     scenario = horizon_scenario(study, horizon)
     config = batch_config(scenario, horizon) if config is None else config
+    keys, x = _design_keys(design, params, scenario)
+    return _expected(params, scenario, config, keys, x, jnp.asarray(alignments, jnp.float64),
+                     limit, scale)
+
+
+def _design_keys(design, params, scenario):
     from ._overrides import _Names
 
     names = _Names(params, scenario)
@@ -943,14 +964,13 @@ def expected_engagement(design: Mapping[str, Any], study, alignments, params=Non
     for name in design:
         leaf = names.resolve(name, None)
         keys.append((leaf.where, leaf.path))
-    keys = tuple(keys) + (("scenario", ("chamfer_alignment",)),)
     x = jnp.stack([jnp.asarray(v, jnp.float64) for v in design.values()]) if design else \
         jnp.zeros(0)
-    return _expected(params, scenario, config, keys, x, jnp.asarray(alignments, jnp.float64),
-                     limit, scale)
+    return tuple(keys) + (("scenario", ("chamfer_alignment",)),), x
 
 
-def _expected(params, scenario, config, keys, x, alignments, limit, scale):
+def _times(params, scenario, config, keys, x, alignments):
+    """Engagement times (s, (B,)) of the alignments, censored at the horizon."""
     from ._simulate import simulate
 
     def one(a):
@@ -959,5 +979,38 @@ def _expected(params, scenario, config, keys, x, alignments, limit, scale):
         t_lock = jnp.minimum(stage_time(r, sy.LOCKED, after=sc.schedule.t_sync), sc.t_end)
         return t_lock - sc.schedule.t_sync
 
-    t = jax.vmap(one)(alignments)
+    return jax.vmap(one)(alignments)
+
+
+def _expected(params, scenario, config, keys, x, alignments, limit, scale):
+    t = _times(params, scenario, config, keys, x, alignments)
     return jnp.mean(t), jnp.mean(jax.nn.sigmoid((t - limit) / scale))
+
+
+def engagement_gradients(design: Mapping[str, Any], study, alignments, params=None,
+                         config: SolverConfig | None = None, horizon: str = "engagement"):
+    """Per-sample engagement times T_i (s, (B,)) over the fixed `alignments` (rad, (B,)) and
+    their derivatives dT_i/d design (B, len(design)), in s per unit of each design value
+    (`design`: {name: value}, names as `--set`), in forward mode (`jax.jacfwd`: one batch
+    carrying a tangent per design value; `config` gets `adjoint="forward"`). The samples'
+    gradients whose mean `expected_engagement`'s `jax.grad` gives; T_i censored as there.
+    """
+    from ._params import Params
+
+    params = Params() if params is None else params
+    study = _study(study, params)
+    scenario = horizon_scenario(study, horizon)
+    config = batch_config(scenario, horizon) if config is None else config
+    config = dataclasses.replace(config, adjoint="forward")
+    keys, x = _design_keys(design, params, scenario)
+    return _gradients(params, scenario, config, keys, x, jnp.asarray(alignments, jnp.float64))
+
+
+@eqx.filter_jit
+def _gradients(params, scenario, config, keys, x, alignments):
+    def f(z):
+        t = _times(params, scenario, config, keys, z, alignments)
+        return t, t
+
+    jac, t = jax.jacfwd(f, has_aux=True)(x)
+    return t, jac
