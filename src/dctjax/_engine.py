@@ -10,6 +10,7 @@ end values are held, as parameters.md advises.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -79,22 +80,62 @@ def _pchip_slopes(x, y):
     return jnp.concatenate([first[..., None], inner, last[..., None]], axis=-1)
 
 
-def pchip(x: Float[Array, " m"], y: Float[Array, "... m"], xq: Scalar) -> Float[Array, "..."]:
-    """Monotone cubic Hermite interpolation of y(x) at `xq`, end values held outside."""
+def _hermite(x, y, slopes, xq):
+    """Cubic Hermite interpolation of y(x) with the given knot `slopes`, at `xq` (end values
+    held outside).
+
+    The interval is picked by a one-hot mask, not by indexing with the traced interval number:
+    a traced index lowers to a clamped dynamic slice for each of the six knot values, and this
+    function is traced into every evaluation of the vector field (the engine map was a quarter
+    of the compiled program). Only the picked interval has a nonzero weight, so the sums are
+    exactly the picked values.
+    """
     xq = jnp.clip(xq, x[0], x[-1])
-    slopes = _pchip_slopes(x, y)
-    i = jnp.clip(jnp.searchsorted(x, xq, side="right") - 1, 0, x.shape[0] - 2)
-    h = x[i + 1] - x[i]
-    s = (xq - x[i]) / h
+    i = jnp.clip(jnp.searchsorted(x, xq, side="right", method="compare_all") - 1,
+                 0, x.shape[0] - 2)
+    one_hot = (jnp.arange(x.shape[0] - 1) == i).astype(x.dtype)
+
+    def pick(v):
+        return jnp.sum(v * one_hot, axis=-1)
+
+    x0, x1 = pick(x[:-1]), pick(x[1:])
+    h = x1 - x0
+    s = (xq - x0) / h
     h00 = (1 + 2 * s) * (1 - s) ** 2
     h10 = s * (1 - s) ** 2
     h01 = s**2 * (3 - 2 * s)
     h11 = s**2 * (s - 1)
-    return (h00 * y[..., i] + h10 * h * slopes[..., i] + h01 * y[..., i + 1]
-            + h11 * h * slopes[..., i + 1])
+    return (h00 * pick(y[..., :-1]) + h10 * h * pick(slopes[..., :-1])
+            + h01 * pick(y[..., 1:]) + h11 * h * pick(slopes[..., 1:]))
 
 
-def engine_torque(engine: EngineMap, speed, throttle) -> Scalar:
-    """Mean engine torque (N m) at `speed` (rad/s) and `throttle` (fraction 0..1); Figure 2."""
-    along_speed = pchip(engine.speeds, engine.torque, speed)       # (nt,)
-    return pchip(engine.throttles, along_speed, throttle)
+def pchip(x: Float[Array, " m"], y: Float[Array, "... m"], xq: Scalar) -> Float[Array, "..."]:
+    """Monotone cubic Hermite interpolation of y(x) at `xq`, end values held outside."""
+    return _hermite(x, y, _pchip_slopes(x, y), xq)
+
+
+class EngineTable(eqx.Module):
+    """An `EngineMap` prepared for repeated evaluation (`engine_table`): the PCHIP slopes of the
+    table along speed, (nt, ns) N m s/rad, which depend on the map alone, computed once; the
+    slopes along throttle depend on the speed and are computed at each evaluation."""
+
+    speeds: Float[Array, " ns"]
+    throttles: Float[Array, " nt"]
+    torque: Float[Array, "nt ns"]
+    torque_speed_slopes: Float[Array, "nt ns"]
+
+
+def engine_table(engine: EngineMap) -> EngineTable:
+    """`engine` with its speed-direction slopes computed (differentiable in the map)."""
+    return EngineTable(engine.speeds, engine.throttles, engine.torque,
+                       _pchip_slopes(engine.speeds, engine.torque))
+
+
+def engine_torque(engine: EngineMap | EngineTable, speed, throttle) -> Scalar:
+    """Mean engine torque (N m) at `speed` (rad/s) and `throttle` (fraction 0..1); Figure 2.
+
+    `engine` is the map, or the same map prepared by `engine_table` (the same values, for a
+    function evaluated many times such as the vector field)."""
+    table = engine if isinstance(engine, EngineTable) else engine_table(engine)
+    along_speed = _hermite(table.speeds, table.torque, table.torque_speed_slopes, speed)  # (nt,)
+    return pchip(table.throttles, along_speed, throttle)

@@ -17,7 +17,7 @@ from ._control import (
     throttle_command,
 )
 from ._dct import COORDINATE_INDEX, STATE_LOCKS, dct_network, rigid_speeds
-from ._engine import engine_torque
+from ._engine import EngineTable, engine_table, engine_torque
 from ._hybrid import AbstractSystem, Memory, Mode, State, angles, evaluate, work_names
 from ._network import Network, free_forces, lock_velocity_reset, quasi_static_angles
 from ._params import Params
@@ -87,10 +87,14 @@ class DctPowertrain(AbstractSystem):
     chamfer_alignment: jax.Array = 0.0  # rad, see `_synchroniser` (Alignment)
     # bar: CL1's shift-preparation level, set by `make_powertrain` (`preparation_pressure`).
     cl1_slip_pressure: jax.Array = jnp.nan
+    # `params.engine` prepared once (`engine_table`), set by `make_powertrain`; None: the map
+    # itself, prepared at each evaluation (same values, a larger compiled program).
+    engine: EngineTable | None = None
 
     def source_torques(self, t, y: State, mode: Mode, memory: Memory):
         omega = y.omega
-        t_e = engine_torque(self.params.engine, omega[ENGINE], y.actuators[THR])  # Figure 2
+        engine = self.params.engine if self.engine is None else self.engine
+        t_e = engine_torque(engine, omega[ENGINE], y.actuators[THR])             # Figure 2
         wheel = 0.5 * (omega[WHEEL1] + omega[WHEEL2])
         t_v = road_load(self.params.vehicle, wheel)                             # eq. 21
         return jnp.stack([t_e, t_v, self._s2_parts(t, y, mode, memory)[2]])
@@ -314,7 +318,8 @@ def make_powertrain(params: Params, schedule: ShiftSchedule, chamfer_alignment,
     `engine_speed` (rad/s) the initial engine speed, which sets CL1's preparation level."""
     return DctPowertrain(dct_network(params.driveline), params, schedule,
                          jnp.asarray(chamfer_alignment, jnp.float64),
-                         preparation_pressure(params, schedule, engine_speed))
+                         preparation_pressure(params, schedule, engine_speed),
+                         engine_table(params.engine))
 
 
 def initial_state(system: DctPowertrain, state: int, engine_speed, t0, memory: Memory):
