@@ -227,6 +227,14 @@ class AbstractSystem(eqx.Module):
     def actuator_rates(self, t, y: State, mode: Mode, memory: Memory) -> jax.Array:
         """Time derivative of the actuator states (na,)."""
 
+    def forces(self, t, y: State, mode: Mode, memory: Memory):
+        """`(source_torques, (dynamic, static) capacities)`, what `evaluate` asks for. A system
+        whose sources and capacities share an intermediate (a component's contact force)
+        overrides this to compute it once: it is traced into every evaluation of the vector
+        field, its guards and its transitions."""
+        return (self.source_torques(t, y, mode, memory),
+                self.capacities(t, y, mode, memory))
+
     def stage_guard(self, t, y: State, mode: Mode, memory: Memory) -> jax.Array:
         """Guard of system-specific stage changes (positive until the change). None by default."""
         return jnp.asarray(jnp.inf)
@@ -442,8 +450,7 @@ def work_names(net: Network) -> tuple[str, ...]:
 def evaluate(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
              slip_offset: float = 1e-7) -> Evaluation:
     net = system.network
-    src = system.source_torques(t, y, mode, memory)
-    dyn, stat = system.capacities(t, y, mode, memory)
+    src, (dyn, stat) = system.forces(t, y, mode, memory)
     friction = mode.directions * dyn
     force = free_forces(net, angles(t, y, memory), y.omega, src, friction, mode.locks)
     accel, lam = constrained_accelerations(net, force, mode.locks)

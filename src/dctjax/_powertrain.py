@@ -92,20 +92,24 @@ class DctPowertrain(AbstractSystem):
     engine: EngineTable | None = None
 
     def source_torques(self, t, y: State, mode: Mode, memory: Memory):
-        omega = y.omega
-        engine = self.params.engine if self.engine is None else self.engine
-        t_e = engine_torque(engine, omega[ENGINE], y.actuators[THR])             # Figure 2
-        wheel = 0.5 * (omega[WHEEL1] + omega[WHEEL2])
-        t_v = road_load(self.params.vehicle, wheel)                             # eq. 21
-        return jnp.stack([t_e, t_v, self._s2_parts(t, y, mode, memory)[2]])
+        return self.forces(t, y, mode, memory)[0]
 
     def capacities(self, t, y: State, mode: Mode, memory: Memory):
-        p1, p2 = y.actuators[P1], y.actuators[P2]
+        return self.forces(t, y, mode, memory)[1]
+
+    def forces(self, t, y: State, mode: Mode, memory: Memory):
+        # S2's parts (sleeve force, cone and chamfer torques) feed both its chamfer drive T_I
+        # and its capacities: computed once.
+        s2_dyn, s2_stat, s2_drive = self._s2_parts(t, y, mode, memory)
+        omega, a = y.omega, y.actuators
+        engine = self.params.engine if self.engine is None else self.engine
+        t_e = engine_torque(engine, omega[ENGINE], a[THR])                       # Figure 2
+        wheel = 0.5 * (omega[WHEEL1] + omega[WHEEL2])
+        t_v = road_load(self.params.vehicle, wheel)                             # eq. 21
         c1, c2 = self.params.clutch1, self.params.clutch2
-        s2_dyn, s2_stat, _ = self._s2_parts(t, y, mode, memory)
-        dyn = jnp.stack([dynamic_torque(c1, p1), dynamic_torque(c2, p2), s2_dyn])
-        stat = jnp.stack([static_torque(c1, p1), static_torque(c2, p2), s2_stat])
-        return dyn, stat
+        dyn = jnp.stack([dynamic_torque(c1, a[P1]), dynamic_torque(c2, a[P2]), s2_dyn])
+        stat = jnp.stack([static_torque(c1, a[P1]), static_torque(c2, a[P2]), s2_stat])
+        return jnp.stack([t_e, t_v, s2_drive]), (dyn, stat)
 
     # -- synchroniser -------------------------------------------------------------------------
 
@@ -119,17 +123,21 @@ class DctPowertrain(AbstractSystem):
         return sy.wrap_alignment(s, self.chamfer_alignment + self._psi(t, y, memory)
                                  - y.actuators[PSI0])
 
-    def _sleeve(self, y, mode):
-        """Sleeve speed x' (m/s) of the stage and the sleeve force F (N) on the ring or chamfer."""
+    def _sleeve_speed(self, y, mode):
+        """Sleeve speed x' (m/s) of the stage: held on the ring, led by the chamfer."""
         s = self.params.synchroniser
         a = y.actuators
         slip = self.network.coupling_weights[S2] @ y.omega
         lead = sy.chamfer_lead(s)
         stage = mode.stage
-        x_dot = jnp.select([stage == sy.SPEED_SYNC, stage == sy.RING_UNBLOCK,
-                            stage == sy.INDEXING],
-                           [0.0, -a[SYNC_DIR] * lead * slip, a[FLANK] * lead * slip], a[V])
-        return x_dot, sy.sleeve_force(s, x_dot, a[VALVE])
+        return jnp.select([stage == sy.SPEED_SYNC, stage == sy.RING_UNBLOCK,
+                           stage == sy.INDEXING],
+                          [0.0, -a[SYNC_DIR] * lead * slip, a[FLANK] * lead * slip], a[V])
+
+    def _sleeve(self, y, mode):
+        """Sleeve speed x' (m/s) of the stage and the sleeve force F (N) on the ring or chamfer."""
+        x_dot = self._sleeve_speed(y, mode)
+        return x_dot, sy.sleeve_force(self.params.synchroniser, x_dot, y.actuators[VALVE])
 
     def _s2_parts(self, t, y, mode, memory):
         """S2 friction capacity (dynamic, static; N m) and chamfer drive T_I (N m) of the stage.
@@ -287,7 +295,7 @@ class DctPowertrain(AbstractSystem):
         cmd = self.commands(t, memory)
         s = self.params.synchroniser
         a = y.actuators
-        x_dot, _ = self._sleeve(y, mode)
+        x_dot = self._sleeve_speed(y, mode)
         force = sy.sleeve_force(s, a[V], a[VALVE])
         stop = sy.end_stop_force(s, a[X], a[V])
         free = (mode.stage == sy.FREE_FLY) | (mode.stage == sy.SECOND_FREE_FLY)
