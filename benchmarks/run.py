@@ -191,6 +191,9 @@ def main(argv=None):
     res["forward_s"] = t_fwd
     res["forward_compile_s"] = first - t_fwd
     res["forward_steps"] = int(np.sum(np.asarray(r.hybrid.num_steps)))
+    # The size of the program XLA compiles: a machine-independent companion of the compile
+    # time, which drifts with the machine's load.
+    res["forward_stablehlo_lines"] = fwd.lower(params, scenario).as_text().count("\n")
     ours = np.asarray(r.omega[:, 0])
     # The same method with its stages unrolled (`_solvers.UnrolledBosh3`, the Monte-Carlo
     # solver) instead of diffrax's stage loop: what the unrolling buys, and what it costs.
@@ -313,7 +316,8 @@ def main(argv=None):
           f"{res['device']}; gradient and work-precision on {res['gradient_study']}, "
           "Monte-Carlo over chamfer alignment (engagement, 0.86 s)")
     print(f"forward            {t_fwd * 1e3:9.1f} ms  steps {res['forward_steps']}  "
-          f"compile {res['forward_compile_s']:.1f} s")
+          f"compile {res['forward_compile_s']:.1f} s  "
+          f"({res['forward_stablehlo_lines']} StableHLO lines)")
     s = res["forward_unrolled_bosh3"]
     print(f"forward, UnrolledBosh3 {s['time_s'] * 1e3:.1f} ms  steps {s['steps']}  "
           f"({t_fwd / s['time_s']:.2f}x faster than the default)  compile {s['compile_s']:.1f} s"
