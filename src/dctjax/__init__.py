@@ -19,7 +19,8 @@ _jax.config.update("jax_enable_x64", True)
 
 from ._calibrate import calibrate as calibrate  # noqa: E402
 from ._clutch import WetClutch as WetClutch  # noqa: E402
-from ._control import ShiftSchedule as ShiftSchedule  # noqa: E402
+from ._control import ProfileSchedule as ProfileSchedule  # noqa: E402
+from ._control import ShiftSchedule as ShiftSchedule
 from ._control import cruise_schedule as cruise_schedule
 from ._dct import COORDINATE_LABELS as COORDINATE_LABELS  # noqa: E402
 from ._dct import COORDINATES as COORDINATES
@@ -60,6 +61,9 @@ from ._network import NetworkBuilder as NetworkBuilder
 from ._network import constrained_accelerations as constrained_accelerations
 from ._network import lock_velocity_reset as lock_velocity_reset
 from ._network import network_accelerations as network_accelerations
+from ._optimise import Study as Study  # noqa: E402
+from ._optimise import load_study as load_study
+from ._optimise import optimise_shift as optimise_shift
 from ._overrides import with_overrides as with_overrides  # noqa: E402
 from ._parameter import parameter_table as parameter_table  # noqa: E402
 from ._params import PARAMETER_SETS as PARAMETER_SETS

@@ -1,4 +1,5 @@
-"""Command line: `dctjax simulate | reproduce | montecarlo | calibrate | modes | params | demo`."""
+"""Command line: `dctjax simulate | reproduce | montecarlo | calibrate | optimise | modes | params |
+demo`."""
 
 from __future__ import annotations
 
@@ -60,7 +61,10 @@ def _run(args) -> int:
             origins[name] = f"--set {item}"
         # Every value applied, then validated together (their order does not matter).
         base = parameter_set(set_name or "default")
-        params, scenario = with_overrides(base, SCENARIOS[args.scenario](), overrides, origins)
+        from ._optimise import profile_scenario  # knot profiles in the file: ProfileSchedule
+
+        scenario = profile_scenario(SCENARIOS[args.scenario](), overrides)
+        params, scenario = with_overrides(base, scenario, overrides, origins)
         OutputFolder(args.out).discard()   # an unwritable --out is found before the solve
     except ValueError as e:
         return _error(e)
@@ -255,6 +259,8 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_demo)
     from ._calibrate_cli import register as register_calibrate
     register_calibrate(sub, _error)
+    from ._optimise_cli import register as register_optimise
+    register_optimise(sub, _error)
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:   # argparse has printed its message; return its status

@@ -14,8 +14,10 @@ from the section 3 clutch values).
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._custom_types import Scalar
 from ._parameter import NONNEGATIVE, Parameters, check_declared, check_value, parameter
@@ -162,3 +164,80 @@ def cruise_schedule(throttle: float = 0.2) -> ShiftSchedule:
     """A schedule that never shifts: CL1 closed, CL2 open, S2 in neutral, constant throttle."""
     far = 1.0e3
     return ShiftSchedule(throttle=throttle, t_sync=far, t_prep=far, t_fill=far, t_torque=far + 0.1)
+
+
+# --- knot profiles ------------------------------------------------------------------------
+
+
+def _knots(unit: str, source: str, bounds=NONNEGATIVE):
+    """A required, keyword-only array `parameter` (one value a knot; shapes checked together
+    by `ProfileSchedule`)."""
+    from ._parameter import _to_float64
+
+    return eqx.field(kw_only=True, converter=_to_float64,
+                     metadata=dict(unit=unit, source=source, bounds=bounds, shape=None, doc=""))
+
+
+class ProfileSchedule(ShiftSchedule):
+    """A `ShiftSchedule` whose CL1, CL2 and throttle commands are knot profiles.
+
+    At the knot times `knot_times` (s, (n,), increasing) the commands take the knot values
+    (`cl1_knots`, `cl2_knots` bar, `throttle_knots` fraction, each (n,)); between two knots
+    they move by a C2 smootherstep (`_ramp`), so the lagged pressures stay C3 and the event
+    guards smooth, as with the ramp schedule; before the first knot and after the last they
+    hold. Phase 4 stays an event: from the CL2 lock-up, CL2 rises to `max_pressure` over
+    `lockup_ramp` (never below its profile) and the throttle returns to `throttle` over
+    `throttle_recovery`, as in `clutch2_command` and `throttle_command`. The synchroniser
+    command and the tip-in step are those of the ramp schedule. The inherited ramp fields
+    other than these keep their meaning for the metrics (`t_prep`, `t_torque` and `t_fill`
+    mark the nominal phases and set the reference windows) but do not shape the commands.
+    """
+
+    knot_times: jax.Array = _knots("s", "design: knot times of the command profiles")
+    cl1_knots: jax.Array = _knots("bar", "design: CL1 pressure command at the knots")
+    cl2_knots: jax.Array = _knots("bar", "design: CL2 pressure command at the knots")
+    throttle_knots: jax.Array = _knots("-", "design: throttle command at the knots",
+                                       (0.0, 1.0, True))
+
+    def __check_init__(self):
+        check_declared(self)
+        if isinstance(self.knot_times, jax.core.Tracer):
+            return
+        n = np.shape(self.knot_times)
+        if len(n) != 1 or n[0] < 2:
+            raise ValueError(f"ProfileSchedule.knot_times: expected a list of at least 2 "
+                             f"times, got shape {n}")
+        for name in ("cl1_knots", "cl2_knots", "throttle_knots"):
+            if np.shape(getattr(self, name)) != n:
+                raise ValueError(f"ProfileSchedule.{name}: expected {n[0]} values (one a "
+                                 f"knot time), got shape {np.shape(getattr(self, name))}")
+        for name in ("cl1_knots", "cl2_knots"):
+            check_value(f"ProfileSchedule.{name}", getattr(self, name),
+                        (0.0, float(self.max_pressure), True), None)
+        gaps = np.diff(np.asarray(self.knot_times))
+        if not np.all(gaps > 0):
+            raise ValueError("ProfileSchedule.knot_times: must be strictly increasing, got "
+                             f"{np.asarray(self.knot_times).tolist()}")
+
+
+def knot_profile(times, values, t) -> Scalar:
+    """The knot profile through `values` at `times` ((n,) each), at time `t` (s): a C2
+    smootherstep from each knot to the next, constant outside the knots."""
+    steps = _ramp(t, times[:-1], times[1:] - times[:-1])
+    return values[0] + jnp.sum((values[1:] - values[:-1]) * steps)
+
+
+def profile_commands(s: ProfileSchedule, t, t_lock) -> jax.Array:
+    """(p_CL1 bar, p_CL2 bar, throttle, S2 solenoid) commands of a `ProfileSchedule` at `t`,
+    given the CL2 lock-up time `t_lock` (s; a large value before it happens)."""
+    p1 = knot_profile(s.knot_times, s.cl1_knots, t)
+    base = knot_profile(s.knot_times, s.cl2_knots, t)
+    at_lock = knot_profile(s.knot_times, s.cl2_knots, t_lock)
+    lockup = at_lock + (s.max_pressure - at_lock) * _ramp(t, t_lock, s.lockup_ramp)
+    p2 = jnp.where(t >= t_lock, jnp.maximum(base, lockup), base)
+    thr = knot_profile(s.knot_times, s.throttle_knots, t)
+    thr_lock = knot_profile(s.knot_times, s.throttle_knots, t_lock)
+    restored = thr_lock + (s.throttle - thr_lock) * _ramp(t, t_lock, s.throttle_recovery)
+    tip = s.tip_in_step * _ramp(t, s.tip_in_time, s.tip_in_duration)
+    thr = jnp.where(t >= t_lock, restored, thr) + tip
+    return jnp.stack([p1, p2, thr, synchroniser_command(s, t)])

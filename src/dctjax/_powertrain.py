@@ -10,9 +10,11 @@ import numpy as np
 from . import _synchroniser as sy
 from ._clutch import dynamic_torque, pressure_for_static_torque, pressure_rate, static_torque
 from ._control import (
+    ProfileSchedule,
     ShiftSchedule,
     clutch1_command,
     clutch2_command,
+    profile_commands,
     synchroniser_command,
     throttle_command,
 )
@@ -274,6 +276,8 @@ class DctPowertrain(AbstractSystem):
     def commands(self, t, memory: Memory):
         """(p_CL1, p_CL2, throttle, S2 solenoid) commands at time t, given the event memory."""
         t_lock = memory.lock_time[CL2]
+        if isinstance(self.schedule, ProfileSchedule):   # a Python (trace-time) choice
+            return profile_commands(self.schedule, t, t_lock)
         return jnp.stack([clutch1_command(self.schedule, t, self.cl1_slip_pressure),
                           clutch2_command(self.schedule, t, t_lock),
                           throttle_command(self.schedule, t, t_lock),
