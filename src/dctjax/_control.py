@@ -178,46 +178,52 @@ def _knots(unit: str, source: str, bounds=NONNEGATIVE):
                      metadata=dict(unit=unit, source=source, bounds=bounds, shape=None, doc=""))
 
 
+PROFILES = ("cl1", "cl2", "throttle")
+"""The command profiles of a `ProfileSchedule`: CL1 and CL2 pressure (bar), throttle (-)."""
+
+
 class ProfileSchedule(ShiftSchedule):
     """A `ShiftSchedule` whose CL1, CL2 and throttle commands are knot profiles.
 
-    At the knot times `knot_times` (s, (n,), increasing) the commands take the knot values
-    (`cl1_knots`, `cl2_knots` bar, `throttle_knots` fraction, each (n,)); between two knots
-    they move by a C2 smootherstep (`_ramp`), so the lagged pressures stay C3 and the event
-    guards smooth, as with the ramp schedule; before the first knot and after the last they
-    hold. Phase 4 stays an event: from the CL2 lock-up, CL2 rises to `max_pressure` over
-    `lockup_ramp` (never below its profile) and the throttle returns to `throttle` over
-    `throttle_recovery`, as in `clutch2_command` and `throttle_command`. The synchroniser
-    command and the tip-in step are those of the ramp schedule. The inherited ramp fields
-    other than these keep their meaning for the metrics (`t_prep`, `t_torque` and `t_fill`
-    mark the nominal phases and set the reference windows) but do not shape the commands.
+    Each profile `P` in `PROFILES` has its knot times `P_times` (s, (n_P,), increasing, at
+    least 2) and values `P_knots` (bar for the clutches, fraction for the throttle, (n_P,)).
+    At a knot the command takes its value; between two knots it moves by a C2 smootherstep
+    (`_ramp`), so the lagged pressures stay C3 and the event guards smooth, as with the ramp
+    schedule; before the first knot and after the last it holds. Phase 4 stays an event: from
+    the CL2 lock-up, CL2 rises to `max_pressure` over `lockup_ramp` (never below its profile)
+    and the throttle returns to `throttle` over `throttle_recovery`, as in `clutch2_command`
+    and `throttle_command`. The synchroniser command and the tip-in step are the ramp
+    schedule's. The inherited ramp fields keep their meaning for the metrics (`t_prep`,
+    `t_torque`, `t_fill` mark the nominal phases and set the reference windows) but do not
+    shape the commands.
     """
 
-    knot_times: jax.Array = _knots("s", "design: knot times of the command profiles")
-    cl1_knots: jax.Array = _knots("bar", "design: CL1 pressure command at the knots")
-    cl2_knots: jax.Array = _knots("bar", "design: CL2 pressure command at the knots")
-    throttle_knots: jax.Array = _knots("-", "design: throttle command at the knots",
+    cl1_times: jax.Array = _knots("s", "design: CL1 profile knot times")
+    cl1_knots: jax.Array = _knots("bar", "design: CL1 pressure command at its knots")
+    cl2_times: jax.Array = _knots("s", "design: CL2 profile knot times")
+    cl2_knots: jax.Array = _knots("bar", "design: CL2 pressure command at its knots")
+    throttle_times: jax.Array = _knots("s", "design: throttle profile knot times")
+    throttle_knots: jax.Array = _knots("-", "design: throttle command at its knots",
                                        (0.0, 1.0, True))
 
     def __check_init__(self):
         check_declared(self)
-        if isinstance(self.knot_times, jax.core.Tracer):
+        if isinstance(self.cl1_times, jax.core.Tracer):
             return
-        n = np.shape(self.knot_times)
-        if len(n) != 1 or n[0] < 2:
-            raise ValueError(f"ProfileSchedule.knot_times: expected a list of at least 2 "
-                             f"times, got shape {n}")
-        for name in ("cl1_knots", "cl2_knots", "throttle_knots"):
-            if np.shape(getattr(self, name)) != n:
-                raise ValueError(f"ProfileSchedule.{name}: expected {n[0]} values (one a "
-                                 f"knot time), got shape {np.shape(getattr(self, name))}")
-        for name in ("cl1_knots", "cl2_knots"):
-            check_value(f"ProfileSchedule.{name}", getattr(self, name),
+        for p in PROFILES:
+            times, knots = np.asarray(getattr(self, f"{p}_times")), getattr(self, f"{p}_knots")
+            if times.ndim != 1 or times.size < 2:
+                raise ValueError(f"ProfileSchedule.{p}_times: expected a list of at least 2 "
+                                 f"times, got shape {times.shape}")
+            if np.shape(knots) != times.shape:
+                raise ValueError(f"ProfileSchedule.{p}_knots: expected {times.size} values "
+                                 f"(one a knot time), got shape {np.shape(knots)}")
+            if not np.all(np.diff(times) > 0):
+                raise ValueError(f"ProfileSchedule.{p}_times: must be strictly increasing, "
+                                 f"got {times.tolist()}")
+        for p in ("cl1", "cl2"):
+            check_value(f"ProfileSchedule.{p}_knots", getattr(self, f"{p}_knots"),
                         (0.0, float(self.max_pressure), True), None)
-        gaps = np.diff(np.asarray(self.knot_times))
-        if not np.all(gaps > 0):
-            raise ValueError("ProfileSchedule.knot_times: must be strictly increasing, got "
-                             f"{np.asarray(self.knot_times).tolist()}")
 
 
 def knot_profile(times, values, t) -> Scalar:
@@ -230,13 +236,13 @@ def knot_profile(times, values, t) -> Scalar:
 def profile_commands(s: ProfileSchedule, t, t_lock) -> jax.Array:
     """(p_CL1 bar, p_CL2 bar, throttle, S2 solenoid) commands of a `ProfileSchedule` at `t`,
     given the CL2 lock-up time `t_lock` (s; a large value before it happens)."""
-    p1 = knot_profile(s.knot_times, s.cl1_knots, t)
-    base = knot_profile(s.knot_times, s.cl2_knots, t)
-    at_lock = knot_profile(s.knot_times, s.cl2_knots, t_lock)
+    p1 = knot_profile(s.cl1_times, s.cl1_knots, t)
+    base = knot_profile(s.cl2_times, s.cl2_knots, t)
+    at_lock = knot_profile(s.cl2_times, s.cl2_knots, t_lock)
     lockup = at_lock + (s.max_pressure - at_lock) * _ramp(t, t_lock, s.lockup_ramp)
     p2 = jnp.where(t >= t_lock, jnp.maximum(base, lockup), base)
-    thr = knot_profile(s.knot_times, s.throttle_knots, t)
-    thr_lock = knot_profile(s.knot_times, s.throttle_knots, t_lock)
+    thr = knot_profile(s.throttle_times, s.throttle_knots, t)
+    thr_lock = knot_profile(s.throttle_times, s.throttle_knots, t_lock)
     restored = thr_lock + (s.throttle - thr_lock) * _ramp(t, t_lock, s.throttle_recovery)
     tip = s.tip_in_step * _ramp(t, s.tip_in_time, s.tip_in_duration)
     thr = jnp.where(t >= t_lock, restored, thr) + tip

@@ -42,7 +42,7 @@ import numpy as np
 import optax
 
 from . import _synchroniser as sy
-from ._control import ProfileSchedule, ShiftSchedule, knot_profile, profile_commands
+from ._control import PROFILES, ProfileSchedule, ShiftSchedule, knot_profile, profile_commands
 from ._hybrid import NEVER, SolverConfig, Status
 from ._metrics import (
     output_torque,
@@ -64,19 +64,21 @@ from ._simulate import SCENARIOS, Scenario, simulate
 class DesignSpace(eqx.Module):
     """What the optimiser may change.
 
-    `knots` knot times spread evenly over [`window_start`, `window_end`] (s); the CL1 and CL2
-    pressures at every knot are free, the throttle knots if `throttle`, `t_sync` within
+    `knots` knot times a profile over [`window_start`, `window_start + window_length`] (s),
+    placed by `placement` (`knot_grids`: "schedule" or "even"); the CL1 and CL2 pressures at
+    every knot but the first are free, the throttle knots if `throttle`, `t_sync` within
     [`t_sync_min`, `t_sync_max`] (s) if `t_sync`. A window start of 0 means the study's shift
     preparation `t_prep`.
     """
 
-    knots: int = setting(8, "-", "estimate: ~70 ms apart over the 0.5 s shift window, finer "
-                         "than the 250 ms inertia phase, coarser than the 50 ms torque phase",
+    knots: int = setting(8, "-", "issue: about 8 a profile (with placement 'schedule' at "
+                         "least the window's ends and the ramp schedule's breakpoints in it)",
                          (2, 64, True), kind=int)
     window_start: float = setting(0.0, "s", "0: the study's t_prep (the start of the shift "
                                   "preparation)", (0.0, 60.0, True))
     window_length: float = setting(0.5, "s", "estimate: the baseline shift lasts 0.46 s "
                                    "(preparation to CL2 lock-up)", (0.01, 10.0, True))
+    placement: str = eqx.field(static=True, default="schedule")
     throttle: bool = eqx.field(static=True, default=True)
     t_sync: bool = eqx.field(static=True, default=True)
     t_sync_min: float = setting(0.0, "s", "0: the end of the start's torque-reference "
@@ -159,6 +161,7 @@ class Solver(eqx.Module):
                                 "(SolverConfig.fixed_step)", (0.0, 1.4e-4, True))
 
 
+PLACEMENTS = ("schedule", "even")
 STUDY_CHOICES = tuple(sorted(set(SCENARIOS) - {"cruise"}))
 
 
@@ -224,7 +227,11 @@ def study_from_dict(data: dict, origin: str = "study") -> Study:
                 raise ValueError(f"{origin}: [{table}] unknown key {key!r}; allowed: "
                                  f"{', '.join(fields)}")
             f = fields[key]
-            if "bounds" not in f.metadata:
+            if key == "placement":
+                if value not in PLACEMENTS:
+                    raise ValueError(f"{origin}: [{table}] {key}: allowed "
+                                     f"{', '.join(map(repr, PLACEMENTS))}, got {value!r}")
+            elif "bounds" not in f.metadata:
                 if not isinstance(value, bool):
                     raise ValueError(f"{origin}: [{table}] {key}: allowed true or false, got "
                                      f"{value!r}")
@@ -280,11 +287,38 @@ PROJECTION_INTERVAL = 5e-4
 knot profile (the studies' output interval)."""
 
 
-def knot_times(study: Study, scenario: Scenario) -> np.ndarray:
-    """(knots,) s: the knot times of the design."""
+def _breakpoints(s: ShiftSchedule) -> dict[str, list[float]]:
+    """The times (s) at which each ramp command of `s` starts or ends a ramp before lock-up."""
+    ti = float(s.t_inertia)
+    cl1 = [s.t_prep, s.t_prep + s.prep_duration, s.t_torque, ti, ti + s.edge]
+    cl2 = [s.t_fill, s.t_fill + s.edge, s.t_torque, ti, ti + s.inertia_ramp]
+    if float(s.fill_pulse_pressure) != float(s.cl2_kiss_pressure):
+        cl2 += [s.t_fill + s.fill_pulse_duration, s.t_fill + s.fill_pulse_duration + s.edge]
+    throttle = [ti, ti + s.throttle_cut]
+    return {"cl1": [float(t) for t in cl1], "cl2": [float(t) for t in cl2],
+            "throttle": [float(t) for t in throttle]}
+
+
+def knot_grids(study: Study, schedule: ShiftSchedule) -> dict[str, np.ndarray]:
+    """Knot times (s) of each profile over the window [start, start + window_length].
+
+    `placement = "schedule"`: the window's ends and the ramp schedule's own breakpoints inside
+    it (so that its projection is exact where the knots can carry it), then, while fewer than
+    `knots`, a knot in the middle of the widest gap; `"even"`: `knots` evenly spaced."""
     d = study.design
-    start = d.window_start if d.window_start > 0 else float(scenario.schedule.t_prep)
-    return np.linspace(start, start + d.window_length, d.knots)
+    a = d.window_start if d.window_start > 0 else float(schedule.t_prep)
+    b = a + d.window_length
+    if d.placement == "even":
+        grid = np.linspace(a, b, d.knots)
+        return {p: grid.copy() for p in PROFILES}
+    out = {}
+    for p, times in _breakpoints(schedule).items():
+        t = sorted({round(x, 12) for x in [a, b] + times if a <= x <= b})
+        while len(t) < d.knots:
+            k = int(np.argmax(np.diff(t)))
+            t.insert(k + 1, 0.5 * (t[k] + t[k + 1]))
+        out[p] = np.asarray(t)
+    return out
 
 
 def _basis(times: np.ndarray, ts: np.ndarray) -> np.ndarray:
@@ -295,31 +329,30 @@ def _basis(times: np.ndarray, ts: np.ndarray) -> np.ndarray:
         jnp.asarray(ts))) for e in eye], axis=1)
 
 
-def project_schedule(schedule: ShiftSchedule, times: np.ndarray, slip_pressure: float
-                     ) -> ProfileSchedule:
+def project_schedule(schedule: ShiftSchedule, grids: dict[str, np.ndarray],
+                     slip_pressure: float) -> ProfileSchedule:
     """The ramp `schedule`'s CL1, CL2 and throttle commands before lock-up, fitted by least
-    squares on [first knot, last knot] and clipped to the allowed ranges, as a
-    `ProfileSchedule` with the same other fields. `slip_pressure` (bar) is CL1's preparation
-    level (`_powertrain.preparation_pressure`)."""
+    squares on each profile's [first knot, last knot] (the first knot exactly: it also holds
+    before the window) and clipped to the allowed ranges, as a `ProfileSchedule` with the same
+    other fields. `slip_pressure` (bar) is CL1's preparation level
+    (`_powertrain.preparation_pressure`)."""
     from ._control import _clutch2_base, _throttle_base, clutch1_command
 
-    ts = np.arange(times[0], times[-1] + 0.5 * PROJECTION_INTERVAL, PROJECTION_INTERVAL)
-    B = _basis(times, ts)
-    tj = jnp.asarray(ts)
-    p1 = np.asarray(jax.vmap(lambda t: clutch1_command(schedule, t, slip_pressure))(tj))
-    p2 = np.asarray(jax.vmap(lambda t: _clutch2_base(schedule, t))(tj))
-    th = np.asarray(jax.vmap(lambda t: _throttle_base(schedule, t))(tj))
-    pmax = float(schedule.max_pressure)
-    # The first knot is the command there (it also holds before the window, so it is not a
-    # design variable); the others are the least-squares fit of the rest.
-    fit = []
-    for y in (p1, p2, th):
+    commands = {"cl1": lambda t: clutch1_command(schedule, t, slip_pressure),
+                "cl2": lambda t: _clutch2_base(schedule, t),
+                "throttle": lambda t: _throttle_base(schedule, t)}
+    upper = {"cl1": float(schedule.max_pressure), "cl2": float(schedule.max_pressure),
+             "throttle": 1.0}
+    fields = {f.name: getattr(schedule, f.name) for f in dataclasses.fields(ShiftSchedule)}
+    for p in PROFILES:
+        times = grids[p]
+        ts = np.arange(times[0], times[-1] + 0.5 * PROJECTION_INTERVAL, PROJECTION_INTERVAL)
+        B = _basis(times, ts)
+        y = np.asarray(jax.vmap(commands[p])(jnp.asarray(ts)))
         rest = np.linalg.lstsq(B[:, 1:], y - y[0] * B[:, 0], rcond=None)[0]
-        fit.append(np.concatenate([[y[0]], rest]))
-    fields = {f.name: getattr(schedule, f.name) for f in dataclasses.fields(schedule)}
-    return ProfileSchedule(**fields, knot_times=times, cl1_knots=np.clip(fit[0], 0.0, pmax),
-                           cl2_knots=np.clip(fit[1], 0.0, pmax),
-                           throttle_knots=np.clip(fit[2], 0.0, 1.0))
+        fields[f"{p}_times"] = times
+        fields[f"{p}_knots"] = np.clip(np.concatenate([[y[0]], rest]), 0.0, upper[p])
+    return ProfileSchedule(**fields)
 
 
 # --- the design vector ---------------------------------------------------------------------
@@ -334,69 +367,54 @@ T_SYNC_SCALE = 0.1
 
 
 class Design(eqx.Module):
-    """Maps the normalised design vector u to a `ProfileSchedule` and back."""
+    """Maps the normalised design vector u to a `ProfileSchedule` and back: every knot value
+    but each profile's first (the command before the window), the throttle's only if
+    `throttle`, then t_sync if `t_sync`, each divided by its scale."""
 
     start: ProfileSchedule
     throttle: bool = eqx.field(static=True)
     t_sync: bool = eqx.field(static=True)
 
     @property
-    def n(self) -> int:
-        return int(np.size(self.start.knot_times))
+    def profiles(self) -> tuple[str, ...]:
+        return PROFILES if self.throttle else PROFILES[:2]
+
+    def sizes(self) -> dict[str, int]:
+        return {p: int(np.size(getattr(self.start, f"{p}_knots"))) - 1 for p in self.profiles}
 
     def names(self) -> list[str]:
-        """The design variables: every knot but the first (the command before the window)
-        of each profile, and t_sync."""
-        free = range(1, self.n)
-        out = [f"cl1_knots[{i}]" for i in free] + [f"cl2_knots[{i}]" for i in free]
-        if self.throttle:
-            out += [f"throttle_knots[{i}]" for i in free]
-        if self.t_sync:
-            out.append("t_sync")
-        return out
+        out = [f"{p}_knots[{i}]" for p, m in self.sizes().items() for i in range(1, m + 1)]
+        return out + (["t_sync"] if self.t_sync else [])
 
     def scales(self) -> np.ndarray:
-        s = [PRESSURE_SCALE] * (2 * self.n - 2)
-        if self.throttle:
-            s += [THROTTLE_SCALE] * (self.n - 1)
-        if self.t_sync:
-            s.append(T_SYNC_SCALE)
-        return np.asarray(s)
+        unit = {"cl1": PRESSURE_SCALE, "cl2": PRESSURE_SCALE, "throttle": THROTTLE_SCALE}
+        s = [unit[p] for p, m in self.sizes().items() for _ in range(m)]
+        return np.asarray(s + ([T_SYNC_SCALE] if self.t_sync else []))
 
     def vector(self, s: ProfileSchedule) -> np.ndarray:
-        parts = [np.asarray(s.cl1_knots)[1:], np.asarray(s.cl2_knots)[1:]]
-        if self.throttle:
-            parts.append(np.asarray(s.throttle_knots)[1:])
+        parts = [np.asarray(getattr(s, f"{p}_knots"))[1:] for p in self.profiles]
         if self.t_sync:
             parts.append(np.atleast_1d(np.asarray(s.t_sync)))
         return np.concatenate(parts) / self.scales()
 
     def schedule(self, u) -> ProfileSchedule:
         x = u * jnp.asarray(self.scales())
-        m = self.n - 1
-        st = self.start
-        leaves = [jnp.asarray(st.cl1_knots).at[1:].set(x[:m]),
-                  jnp.asarray(st.cl2_knots).at[1:].set(x[m:2 * m])]
-        where = [lambda s: s.cl1_knots, lambda s: s.cl2_knots]
-        k = 2 * m
-        if self.throttle:
-            leaves.append(jnp.asarray(st.throttle_knots).at[1:].set(x[k:k + m]))
-            where.append(lambda s: s.throttle_knots)
+        leaves, where, k = [], [], 0
+        for p, m in self.sizes().items():
+            leaves.append(jnp.asarray(getattr(self.start, f"{p}_knots")).at[1:].set(x[k:k + m]))
+            where.append(lambda s, p=p: getattr(s, f"{p}_knots"))
             k += m
         if self.t_sync:
             leaves.append(x[k])
             where.append(lambda s: s.t_sync)
-        return eqx.tree_at(lambda s: [w(s) for w in where], st, leaves)
+        return eqx.tree_at(lambda s: [w(s) for w in where], self.start, leaves)
 
     def bounds(self, study: Study, t_sync_floor: float) -> tuple[np.ndarray, np.ndarray]:
         """Box of the normalised design; `t_sync_floor` (s) is used when `t_sync_min` is 0."""
-        pmax = float(self.start.max_pressure)
-        m = self.n - 1
-        lo = [0.0] * (2 * m)
-        hi = [pmax] * (2 * m)
-        if self.throttle:
-            lo += [0.0] * m
-            hi += [1.0] * m
+        top = {"cl1": float(self.start.max_pressure), "cl2": float(self.start.max_pressure),
+               "throttle": 1.0}
+        lo = [0.0 for p, m in self.sizes().items() for _ in range(m)]
+        hi = [top[p] for p, m in self.sizes().items() for _ in range(m)]
         if self.t_sync:
             lo.append(study.design.t_sync_min or t_sync_floor)
             hi.append(study.design.t_sync_max)
@@ -474,7 +492,7 @@ def run_metrics(result, params: Params, schedule: ProfileSchedule, windows: Wind
 def cl1_fall_time(schedule: ProfileSchedule, fall: float) -> jax.Array:
     """s: when the CL1 command first falls `fall` bar below `max_pressure` (linear
     interpolation on a `PROJECTION_INTERVAL` grid over the knots; the last knot if never)."""
-    t0, t1 = schedule.knot_times[0], schedule.knot_times[-1]
+    t0, t1 = schedule.cl1_times[0], schedule.cl1_times[-1]
     n = 2048
     ts = t0 + (t1 - t0) * jnp.linspace(0.0, 1.0, n)
     p = jax.vmap(lambda t: profile_commands(schedule, t, NEVER)[0])(ts)
@@ -488,11 +506,11 @@ def cl1_fall_time(schedule: ProfileSchedule, fall: float) -> jax.Array:
 
 
 def pressure_rates(schedule: ProfileSchedule) -> jax.Array:
-    """bar/s, (2 (n - 1),): the peak command rate between neighbouring knots of CL1 and CL2
-    (a smootherstep's peak slope is 15/8 of the mean)."""
-    dt = jnp.diff(schedule.knot_times)
-    return jnp.concatenate([jnp.abs(jnp.diff(schedule.cl1_knots)),
-                            jnp.abs(jnp.diff(schedule.cl2_knots))]) * 1.875 / jnp.tile(dt, 2)
+    """bar/s, (n_cl1 - 1 + n_cl2 - 1,): the peak command rate between neighbouring knots of
+    CL1 and CL2 (a smootherstep's peak slope is 15/8 of its mean)."""
+    return jnp.concatenate([
+        1.875 * jnp.abs(jnp.diff(getattr(schedule, f"{p}_knots")))
+        / jnp.diff(getattr(schedule, f"{p}_times")) for p in ("cl1", "cl2")])
 
 
 # --- the problem ---------------------------------------------------------------------------
@@ -516,11 +534,12 @@ class Problem:
         system = make_powertrain(self.params, self.ramp, self.scenario.chamfer_alignment,
                                  engine)
         self.slip_pressure = float(system.cl1_slip_pressure)
-        times = knot_times(study, self.scenario)
-        if times[-1] >= sv.horizon:
-            raise ValueError(f"[design] window_length: the last knot ({times[-1]:g} s) must be "
+        grids = knot_grids(study, self.ramp)
+        last = max(float(g[-1]) for g in grids.values())
+        if last >= sv.horizon:
+            raise ValueError(f"[design] window_length: the last knot ({last:g} s) must be "
                              f"before the horizon ([solver] horizon = {sv.horizon:g} s)")
-        self.start = project_schedule(self.ramp, times, self.slip_pressure)
+        self.start = project_schedule(self.ramp, grids, self.slip_pressure)
         self.design = Design(self.start, study.design.throttle, study.design.t_sync)
         self.u0 = self.design.vector(self.start)
         self.lower, self.upper = self.design.bounds(study, reference_window(self.ramp)[1])
@@ -652,9 +671,9 @@ class Problem:
         return {k: np.asarray(v) for k, v in self._lanes_jit(jnp.asarray(u), w).items()}
 
     def initial_multipliers(self) -> dict[str, np.ndarray]:
-        n = self.design.n
+        n = int(np.size(pressure_rates(self.start)))
         return {"shift_duration": np.zeros(()), "cl2_energy": np.zeros(()),
-                "pressure_rate": np.zeros(2 * (n - 1)), "sync_before_cl1": np.zeros(())}
+                "pressure_rate": np.zeros(n), "sync_before_cl1": np.zeros(())}
 
     def update_multipliers(self, mult, g, penalty):
         return {k: np.maximum(0.0, np.asarray(mult[k]) + penalty
@@ -801,9 +820,9 @@ STUDY_FILE = "study.toml"
 
 def profile_scenario(scenario: Scenario, overrides: dict) -> Scenario:
     """`scenario` with a `ProfileSchedule` built from the knot values among `overrides`
-    (`schedule.knot_times`, `cl1_knots`, `cl2_knots`, `throttle_knots`, flattened names), or
+    (`schedule.cl1_times`, `cl1_knots`, ... `throttle_knots`, flattened names), or
     unchanged if there are none; `ValueError` naming what is missing."""
-    keys = ("knot_times", "cl1_knots", "cl2_knots", "throttle_knots")
+    keys = tuple(f"{p}_{k}" for p in PROFILES for k in ("times", "knots"))
     found = {k: v for name, v in overrides.items() for k in keys
              if name in (k, f"schedule.{k}", f"scenario.schedule.{k}")}
     if not found:
