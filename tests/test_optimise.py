@@ -1,32 +1,244 @@
-"""optimise/optimise_shift.py: projected Adam on the shift schedule."""
+"""`_optimise` (dctjax optimise, optimise_shift): study validation, the knot profiles and their
+projection, the schedule TOML, the CLI; in the slow set the gradient against finite
+differences and an interrupted run resumed."""
 
-import json
+import dataclasses
+import os
+import subprocess
+import sys
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from optimise import optimise_shift as opt
+import dctjax
+from dctjax import ProfileSchedule, ShiftSchedule
+from dctjax._cli import main
+from dctjax._control import _clutch2_base, _throttle_base, clutch1_command, profile_commands
+from dctjax._hybrid import NEVER
+from dctjax._optimise import (
+    Problem,
+    knot_grids,
+    load_study,
+    optimise,
+    profile_scenario,
+    project_schedule,
+    schedule_toml,
+    study_from_dict,
+    study_toml,
+)
+from dctjax._overrides import toml_overrides, with_overrides
+
+# --- study validation (no solve) -----------------------------------------------------------
 
 
-# About 2 min (gradient compile, 4 gradient evaluations, the figure): slow set.
+@pytest.mark.parametrize("data, message", [
+    ({"studdy": "baseline"}, "unknown key 'studdy'"),
+    ({"study": "cruise"}, "study: allowed"),
+    ({"parameter_set": "nope"}, "parameter_set: allowed"),
+    ({"desing": {}}, r"unknown table \[desing\]"),
+    ({"design": {"knot": 8}}, r"\[design\] unknown key 'knot'; allowed: knots"),
+    ({"design": {"knots": 1}}, r"\[design\] knots: allowed an integer in \[2, 64\]"),
+    ({"design": {"knots": 8.5}}, r"\[design\] knots: allowed an integer"),
+    ({"design": {"throttle": 1}}, r"\[design\] throttle: allowed true or false"),
+    ({"design": {"placement": "random"}}, r"\[design\] placement: allowed 'schedule', 'even'"),
+    ({"design": {"t_sync_min": 0.9, "t_sync_max": 0.8}}, "t_sync_min = 0.9 s must be <="),
+    ({"optimiser": {"learning_rate": 2.0}}, r"\[optimiser\] learning_rate: allowed a number "
+                                            r"in \[1e-06, 1\]"),
+    ({"optimiser": {"max_steps": "many"}}, r"\[optimiser\] max_steps: allowed an integer"),
+    ({"constraints": {"cl2_energy_allowance": -0.1}}, r"cl2_energy_allowance: allowed"),
+    ({"robust": {"quantile": 1.5}}, r"\[robust\] quantile: allowed a number in \[0, 1\]"),
+    ({"solver": {"fixed_step": 1e-3}}, r"\[solver\] fixed_step: allowed"),
+])
+def test_study_errors_name_the_key_and_the_allowed_range(data, message):
+    with pytest.raises(ValueError, match=message):
+        study_from_dict(data, "s.toml")
+
+
+def test_study_toml_round_trip(tmp_path):
+    study = study_from_dict({"study": "late-sync", "design": {"knots": 6, "throttle": False},
+                             "objective": {"vdv": 0.5}, "robust": {"alignments": 4}})
+    path = tmp_path / "s.toml"
+    path.write_text(study_toml(study))
+    assert load_study(str(path)) == study
+
+
+def test_shipped_studies_load():
+    folder = os.path.join(os.path.dirname(__file__), "..", "optimise")
+    names = sorted(f for f in os.listdir(folder) if f.endswith(".toml"))
+    assert {"baseline.toml", "late_sync.toml", "robust.toml"} <= set(names)
+    for name in names:
+        load_study(os.path.join(folder, name))
+
+
+def test_cli_bad_config_is_exit_2_without_traceback(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('study = "baseline"\n[optimiser]\nlearning_rate = -1\n')
+    assert main(["optimise", "--config", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "learning_rate: allowed" in err and "Traceback" not in err
+    assert main(["optimise", "--config", str(tmp_path / "missing.toml"), "--out",
+                 str(tmp_path / "o")]) == 2
+    assert "cannot read the file" in capsys.readouterr().err
+    assert main(["optimise", "--resume", str(tmp_path)]) == 2   # no checkpoint, no study
+    assert main(["optimise", "--steps", "-1", "--out", str(tmp_path / "o")]) == 2
+
+
+def test_cli_help_from_another_folder(tmp_path):
+    env = dict(os.environ)
+    src = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src")
+    env["PYTHONPATH"] = os.pathsep.join([src, env.get("PYTHONPATH", "")])
+    out = subprocess.run([sys.executable, "-m", "dctjax._cli", "optimise", "--help"],
+                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "--resume" in out.stdout and "best_schedule.toml" in out.stdout
+
+
+# --- knot profiles (no solve) --------------------------------------------------------------
+
+
+def _profile(**kw):
+    base = {f.name: getattr(ShiftSchedule(), f.name) for f in dataclasses.fields(ShiftSchedule)}
+    knots = dict(cl1_times=[1.0, 1.1], cl1_knots=[10.0, 0.0], cl2_times=[1.0, 1.1],
+                 cl2_knots=[0.0, 5.0], throttle_times=[1.0, 1.1], throttle_knots=[0.2, 0.0])
+    return ProfileSchedule(**(base | knots | kw))
+
+
+@pytest.mark.parametrize("kw, message", [
+    (dict(cl1_knots=[10.0, 0.0, 1.0]), "cl1_knots: expected 2 values"),
+    (dict(cl2_times=[1.1, 1.0]), "cl2_times: must be strictly increasing"),
+    (dict(cl2_knots=[0.0, 11.0]), r"cl2_knots: allowed range \[0, 10\]"),
+    (dict(throttle_knots=[0.2, 1.5]), "throttle_knots: allowed range"),
+    (dict(cl1_times=[1.0]), "cl1_times: expected a list of at least 2"),
+])
+def test_profile_schedule_rejects_bad_knots(kw, message):
+    with pytest.raises(ValueError, match=message):
+        _profile(**kw)
+
+
+def test_profile_meets_its_knots_and_holds_outside():
+    s = _profile(cl1_times=[1.0, 1.05, 1.1], cl1_knots=[10.0, 3.0, 0.5])
+    for t, v in ((0.5, 10.0), (1.0, 10.0), (1.05, 3.0), (1.1, 0.5), (2.0, 0.5)):
+        assert float(profile_commands(s, t, NEVER)[0]) == pytest.approx(v, abs=1e-12)
+    # monotone between knots (a smootherstep), no overshoot
+    ts = jnp.linspace(1.0, 1.1, 201)
+    p = np.asarray(jax.vmap(lambda t: profile_commands(s, t, NEVER)[0])(ts))
+    assert np.all(np.diff(p) <= 1e-12)
+
+
+def test_projection_of_the_paper_schedule_is_exact_at_the_breakpoint_knots():
+    """With knots at the ramp schedule's breakpoints the projected commands equal the ramp
+    commands before lock-up (to round-off) over the whole window: every ramp of Figure 5
+    spans exactly one knot interval."""
+    study = study_from_dict({"study": "baseline"})
+    ramp = dctjax.baseline_scenario().schedule
+    grids = knot_grids(study, ramp)
+    assert all(len(g) == 8 for g in grids.values())
+    slip = 2.6723
+    prof = project_schedule(ramp, grids, slip)
+    ts = jnp.linspace(0.0, 1.8, 3601)
+    c = np.asarray(jax.vmap(lambda t: profile_commands(prof, t, NEVER))(ts))
+    ref = np.asarray(jax.vmap(lambda t: jnp.stack([clutch1_command(ramp, t, slip),
+                                                   _clutch2_base(ramp, t),
+                                                   _throttle_base(ramp, t)]))(ts))
+    assert np.max(np.abs(c[:, :3] - ref)) < 1e-9
+
+
+def test_even_placement_cannot_carry_the_paper_schedule():
+    """The projection error is reported, not hidden: with 8 even knots the fit misses the
+    50 ms torque phase by bars."""
+    study = study_from_dict({"study": "baseline", "design": {"placement": "even"}})
+    ramp = dctjax.baseline_scenario().schedule
+    prof = project_schedule(ramp, knot_grids(study, ramp), 2.6723)
+    ts = jnp.linspace(0.95, 1.45, 501)
+    err = np.max(np.abs(np.asarray(jax.vmap(lambda t: profile_commands(prof, t, NEVER)[1])(ts)
+                                   - jax.vmap(lambda t: _clutch2_base(ramp, t))(ts))))
+    assert err > 0.5
+
+
+def test_schedule_toml_runs_with_simulate_config(tmp_path):
+    """The written schedule loads through `dctjax simulate --config`'s path into the same
+    ProfileSchedule (`profile_scenario` then `with_overrides`)."""
+    study = study_from_dict({"study": "baseline"})
+    sc = dctjax.baseline_scenario()
+    prof = project_schedule(sc.schedule, knot_grids(study, sc.schedule), 2.6723)
+    prof = dataclasses.replace(prof, t_sync=0.6543)
+    path = tmp_path / "best.toml"
+    path.write_text(schedule_toml(study, sc, prof))
+    overrides, origins = toml_overrides(str(path))
+    overrides.pop("parameter_set")
+    _, loaded = with_overrides(dctjax.Params(), profile_scenario(sc, overrides), overrides,
+                               origins)
+    assert isinstance(loaded.schedule, ProfileSchedule)
+    for f in dataclasses.fields(prof):
+        assert np.allclose(np.asarray(getattr(loaded.schedule, f.name)),
+                           np.asarray(getattr(prof, f.name)), rtol=1e-11), f.name
+    with pytest.raises(ValueError, match="missing cl2_times"):
+        profile_scenario(sc, {"schedule.cl1_times": [1.0, 1.1], "schedule.cl1_knots": [1, 2]})
+
+
+# --- slow: one small problem, compiled once ------------------------------------------------
+
+SMALL = {"study": "clutch-shift", "design": {"knots": 5, "throttle": False, "t_sync": False,
+                                            "window_length": 0.4},
+         "solver": {"horizon": 0.6, "fixed_step": 1e-4},
+         "optimiser": {"learning_rate": 0.01, "max_steps": 3}}
+"""The clutch shift (S2 engaged, so no t_sync) to 0.6 s, CL1 and CL2 knots only, constant
+steps of 1e-4 s (the cost is then smooth to round-off: `SolverConfig.fixed_step`)."""
+
+
+@pytest.fixture(scope="module")
+def small():
+    return Problem(study_from_dict(SMALL))
+
+
 @pytest.mark.slow
-def test_three_adam_steps_lower_the_shift_cost(tmp_path):
-    result = opt.run(steps=3, learning_rate=0.03, out=tmp_path, horizon=0.7)
-    costs = [h["cost"] for h in result["history"]]
+def test_gradient_matches_central_differences(small):
+    """jax.grad of the augmented Lagrangian (objective, plus the penalty of the constraints
+    with multipliers 1) matches Richardson-extrapolated central differences for a CL1 knot
+    in the torque phase, a CL2 knot of the inertia phase and the CL2 torque-phase knot."""
+    mult = {k: np.ones_like(v) for k, v in small.initial_multipliers().items()}
+    names = small.design.names()
+    u0 = small.u0.copy()
+    (al, _), grad = small.value_and_grad(u0, mult, 10.0)
+    grad = np.asarray(grad)
+
+    def f(u):
+        return float(small.lagrangian(u, mult, 10.0)[0])
+
+    checked = []
+    for name in ("cl1_knots[2]", "cl2_knots[3]", "cl2_knots[4]"):
+        i = names.index(name)
+        h = 1e-3
+        d = []
+        for step in (h, h / 2):
+            e = np.zeros_like(u0)
+            e[i] = step
+            d.append((f(u0 + e) - f(u0 - e)) / (2 * step))
+        fd = (4 * d[1] - d[0]) / 3
+        print(f"{name}: grad {grad[i]:+.8e} fd {fd:+.8e}")
+        checked.append((name, grad[i], fd))
+    assert np.isfinite(float(al))
+    for name, g, fd in checked:
+        assert abs(g - fd) <= 2e-3 * abs(fd) + 1e-6, (name, g, fd)
+
+
+@pytest.mark.slow
+def test_interrupted_run_resumed_ends_as_an_uninterrupted_one(small, tmp_path):
+    os.makedirs(tmp_path / "a")
+    os.makedirs(tmp_path / "b")
+    whole = optimise(small, steps=3, folder=str(tmp_path / "a"), progress=False)
+    part = optimise(small, steps=3, folder=str(tmp_path / "b"), progress=False, stop_after=1)
+    assert part["stop_reason"] == "interrupted" and len(part["history"]) == 1
+    resumed = optimise(small, steps=3, folder=str(tmp_path / "b"), resume=True,
+                       progress=False)
+    assert [h["step"] for h in resumed["history"]] == [h["step"] for h in whole["history"]]
+    for a, b in zip(whole["history"], resumed["history"], strict=True):
+        assert a["x"] == b["x"]
+        assert a["lagrangian"] == b["lagrangian"]
+        assert a["multipliers"] == b["multipliers"]
+    assert resumed["best"]["x"] == whole["best"]["x"]
+    costs = [h["objective"] for h in whole["history"]]
     print(costs)
     assert costs[-1] < costs[0]
-    assert result["best"]["cost"] <= min(costs)
-    lo, hi = opt._bounds(opt.make_cost(horizon=0.7)[1].schedule)
-    for h in result["history"]:
-        assert np.all(np.array(h["x"]) >= lo) and np.all(np.array(h["x"]) <= hi)
-        assert np.all(np.isfinite(h["grad"]))
-    saved = json.loads((tmp_path / "optimise.json").read_text())
-    assert saved["history"][0]["cost"] == costs[0]
-    assert (tmp_path / "optimise.png").stat().st_size > 10_000
-
-
-def test_bad_arguments_are_rejected():
-    with pytest.raises(SystemExit):
-        opt.main(["--steps", "-1"])
-    with pytest.raises(SystemExit):
-        opt.main(["--learning-rate", "2"])

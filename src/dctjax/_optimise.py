@@ -53,7 +53,7 @@ from ._metrics import (
     vehicle_acceleration,
     vehicle_jerk,
 )
-from ._parameter import setting
+from ._parameter import Parameters, setting
 from ._params import Params
 from ._powertrain import make_powertrain
 from ._simulate import SCENARIOS, Scenario, simulate
@@ -61,7 +61,7 @@ from ._simulate import SCENARIOS, Scenario, simulate
 # --- settings ------------------------------------------------------------------------------
 
 
-class DesignSpace(eqx.Module):
+class DesignSpace(Parameters):
     """What the optimiser may change.
 
     `knots` knot times a profile over [`window_start`, `window_start + window_length`] (s),
@@ -89,7 +89,7 @@ class DesignSpace(eqx.Module):
                                 "paper's schedule (1.1 s)", (0.0, 60.0, True))
 
 
-class Objective(eqx.Module):
+class Objective(Parameters):
     """Weights (-) of the objective's terms, each divided by its start value."""
 
     rms_jerk: float = setting(1.0, "-", "issue target: RMS jerk", (0.0, 1e6, True))
@@ -102,7 +102,7 @@ class Objective(eqx.Module):
                              (0.0, 1e6, True))
 
 
-class Constraints(eqx.Module):
+class Constraints(Parameters):
     """Limits of the design; a non-positive `shift_duration` means the start's duration."""
 
     shift_duration: float = setting(0.0, "s", "0: no longer than the starting schedule's "
@@ -120,7 +120,7 @@ class Constraints(eqx.Module):
                                    "after the latest allowed lock-up", (0.0, 10.0, True))
 
 
-class Optimiser(eqx.Module):
+class Optimiser(Parameters):
     """Projected Adam on the augmented Lagrangian, with the stopping rule."""
 
     learning_rate: float = setting(0.01, "-", "estimate: 1 % of each design scale a step "
@@ -139,7 +139,7 @@ class Optimiser(eqx.Module):
                                      "constraint is below this", (0.0, 1e6, True))
 
 
-class Robust(eqx.Module):
+class Robust(Parameters):
     """Chamfer alignments (evenly over one tooth pitch from the study's own) and their
     aggregate."""
 
@@ -150,7 +150,7 @@ class Robust(eqx.Module):
     quantile_weight: float = setting(0.0, "-", "0: the mean alone", (0.0, 1e6, True))
 
 
-class Solver(eqx.Module):
+class Solver(Parameters):
     """The study's horizon and output grid for the optimisation."""
 
     horizon: float = setting(1.8, "s", "the studies' own horizon: 0.39 s past the baseline "
@@ -616,8 +616,9 @@ class Problem:
                                       if r.quantile_weight > 0 else 0.0)
         return terms
 
-    def _evaluate(self, u):
-        lanes = self._lanes(u, self.windows)
+    def _evaluate(self, u, lanes=None):
+        """(terms, constraints g, lanes) at u; `lanes` if already simulated."""
+        lanes = self._lanes(u, self.windows) if lanes is None else lanes
         terms = self._aggregate(lanes)
         sched = self.design.schedule(u)
         c = self.study.constraints
@@ -648,8 +649,8 @@ class Problem:
         ref = self._aggregate({k: jnp.asarray(v) for k, v in self.reference.items()})
         return sum(w * terms[k] / ref[k] for k, w in self.weights().items() if w > 0)
 
-    def _lagrangian(self, u, multipliers, penalty):
-        terms, g, lanes = self._evaluate(u)
+    def _lagrangian(self, u, multipliers, penalty, lanes=None):
+        terms, g, lanes = self._evaluate(u, lanes)
         f = self.objective(terms)
         al = f
         for k in CONSTRAINTS:
@@ -663,6 +664,13 @@ class Problem:
         """(Lagrangian, (objective, terms, constraints, lanes)), gradient with respect to u."""
         mult = {k: jnp.asarray(v) for k, v in multipliers.items()}
         return self._vg(jnp.asarray(u), mult, jnp.asarray(penalty))
+
+    def lagrangian(self, u, multipliers, penalty):
+        """(Lagrangian, (objective, terms, constraints, lanes)) at u, forward only (the
+        compiled run of `evaluate`, then the cheap algebra eagerly)."""
+        lanes = self._lanes_jit(jnp.asarray(u), self.windows)
+        mult = {k: jnp.asarray(v) for k, v in multipliers.items()}
+        return self._lagrangian(jnp.asarray(u), mult, jnp.asarray(penalty), lanes)
 
     def evaluate(self, u, windows: Windows | None = None) -> dict:
         """The lanes' metrics (numpy) at u, forward only (the compiled run the reference
