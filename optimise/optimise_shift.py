@@ -30,16 +30,19 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.cmaes < 0:
         p.error(f"--cmaes: allowed >= 0, got {a.cmaes}")
+    from dctjax._optimise import Problem
+
     study = dctjax.load_study(a.config)
-    record = dctjax.optimise_shift(study, a.out, steps=a.steps, verify_alignments=a.verify)
+    problem = Problem(study)
+    record = dctjax.optimise_shift(study, a.out, steps=a.steps, verify_alignments=a.verify,
+                                   problem=problem)
     h0, best = record["history"][0], record["best"]
     print(f"objective {h0['objective']:.4f} -> {best['objective']:.4f} (step {best['step']}, "
           f"{record['stop_reason']}, {record['wall_seconds']:.0f} s)")
     if a.cmaes > 0:
         from dctjax._compare import compare, plot_comparison
-        from dctjax._optimise import Problem
 
-        c = compare(Problem(study), record, budget_factor=a.cmaes)
+        c = compare(problem, record, budget_factor=a.cmaes)
         with open(os.path.join(a.out, "comparison.json"), "w") as f:
             json.dump(c, f, indent=1, default=float)
         plot_comparison(os.path.join(a.out, "comparison.png"), c)

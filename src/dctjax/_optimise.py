@@ -45,6 +45,7 @@ from . import _synchroniser as sy
 from ._control import PROFILES, ProfileSchedule, ShiftSchedule, knot_profile, profile_commands
 from ._hybrid import NEVER, SolverConfig, Status
 from ._metrics import (
+    REFERENCE_WINDOW,
     output_torque,
     reference_window,
     shift_times,
@@ -550,7 +551,13 @@ class Problem:
             alignments = a0 + pitch * np.arange(k) / k
         self.alignments = jnp.asarray(alignments, jnp.float64)
         self.config = self._config() if config is None else config
-        self._windows_partial = (float(self.ramp.t_prep), reference_window(self.ramp))
+        # The torque level's reference: the REFERENCE_WINDOW before the earliest activity any
+        # design may have (the lower bound of t_sync, the preparation, the fill), so that no
+        # design puts its synchroniser transient into the level.
+        end = min(float(self.lower[-1] * T_SYNC_SCALE) if study.design.t_sync else np.inf,
+                  reference_window(self.ramp)[1])
+        self._windows_partial = (float(self.ramp.t_prep),
+                                 (max(0.0, end - REFERENCE_WINDOW), end))
         self._lanes_jit = jax.jit(self._lanes)
         self.reference = self._reference()
         self.windows = self._windows(self.duration_budget)
@@ -1033,13 +1040,15 @@ def _prepare_folder(out: str, resume: bool) -> None:
 def optimise_shift(study: Study | str | dict = "baseline", out: str | None = None, *,
                    resume: bool = False, steps: int | None = None, progress: bool = True,
                    params: Params | None = None, verify_alignments: int = 0,
-                   figures: bool = True, stop_after: int | None = None) -> dict:
+                   figures: bool = True, stop_after: int | None = None,
+                   problem: Problem | None = None) -> dict:
     """Optimise the shift of `study` (a `Study`, a study TOML path, nested tables, or the
     name of a study, with the defaults) and, with `out`, write `optimise.json`,
     `best_schedule.toml`, `start_schedule.toml`, `metrics.md` and the figures there (a
     checkpoint after every step; `resume=True` continues the run in `out`). `steps` overrides
     the study's step cap; `verify_alignments` > 0 re-simulates start and best over that many
-    unseen alignments on the horizon + 0.5 s. Returns the record written to optimise.json."""
+    unseen alignments on the horizon + 0.5 s; `problem`, the study's compiled `Problem` if one
+    is at hand. Returns the record written to optimise.json."""
     from ._report import provenance, replace_file, write_json
 
     if isinstance(study, str) and study.endswith(".toml"):
@@ -1062,7 +1071,7 @@ def optimise_shift(study: Study | str | dict = "baseline", out: str | None = Non
             replace_file(os.path.join(out, STUDY_FILE),
                          lambda p: open(p, "w").write(study_toml(study)))
     t0 = time.perf_counter()
-    problem = Problem(study, params)
+    problem = Problem(study, params) if problem is None else problem
     setup_s = time.perf_counter() - t0
     record = optimise(problem, steps, out, resume, progress, stop_after)
     record["setup_seconds"] = setup_s
