@@ -72,8 +72,9 @@ class DesignSpace(Parameters):
     preparation `t_prep`.
     """
 
-    knots: int = setting(8, "-", "issue: about 8 a profile (with placement 'schedule' at "
-                         "least the window's ends and the ramp schedule's breakpoints in it)",
+    knots: int = setting(8, "-", "estimate: about 8 a profile, ~60 ms apart (with "
+                         "placement 'schedule' at least the window's ends and the ramp "
+                         "schedule's breakpoints in it)",
                          (2, 64, True), kind=int)
     window_start: float = setting(0.0, "s", "0: the study's t_prep (the start of the shift "
                                   "preparation)", (0.0, 60.0, True))
@@ -93,10 +94,10 @@ class DesignSpace(Parameters):
 class Objective(Parameters):
     """Weights (-) of the objective's terms, each divided by its start value."""
 
-    rms_jerk: float = setting(1.0, "-", "issue target: RMS jerk", (0.0, 1e6, True))
+    rms_jerk: float = setting(1.0, "-", "estimate: the shift-quality target, RMS jerk", (0.0, 1e6, True))
     vdv: float = setting(0.0, "-", "estimate: off (the jerk term covers comfort)",
                          (0.0, 1e6, True))
-    torque_hole_area: float = setting(1.0, "-", "issue target: torque-hole area",
+    torque_hole_area: float = setting(1.0, "-", "estimate: the shift-quality target, torque-hole area",
                                       (0.0, 1e6, True))
     torque_hole_depth: float = setting(0.0, "-", "estimate: off", (0.0, 1e6, True))
     shuffle: float = setting(0.0, "-", "estimate: off (its window is reported)",
@@ -108,7 +109,7 @@ class Constraints(Parameters):
 
     shift_duration: float = setting(0.0, "s", "0: no longer than the starting schedule's "
                                     "(CL2 lock-up after the nominal t_prep)", (0.0, 10.0, True))
-    cl2_energy_allowance: float = setting(0.05, "-", "issue: CL2 friction energy at most +5 % "
+    cl2_energy_allowance: float = setting(0.05, "-", "estimate: thermal load, CL2 friction energy at most +5 % "
                                           "of the start", (0.0, 10.0, True))
     pressure_rate_limit: float = setting(500.0, "bar/s", "estimate: slew rate of a wet-clutch "
                                          "proportional valve, ~10 bar in 20 ms",
@@ -126,7 +127,7 @@ class Optimiser(Parameters):
 
     learning_rate: float = setting(0.01, "-", "estimate: 1 % of each design scale a step "
                                    "(0.1 bar, 1 ms of t_sync, 0.01 throttle)", (1e-6, 1.0, True))
-    max_steps: int = setting(60, "-", "issue: converge within 60 gradient steps",
+    max_steps: int = setting(60, "-", "estimate: a budget of 60 gradient steps (~4 min on 2 cores)",
                              (0, 100000, True), kind=int)
     penalty: float = setting(10.0, "-", "estimate: PHR penalty on the normalised constraints",
                              (1e-6, 1e6, True))
