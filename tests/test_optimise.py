@@ -242,3 +242,21 @@ def test_interrupted_run_resumed_ends_as_an_uninterrupted_one(small, tmp_path):
     costs = [h["objective"] for h in whole["history"]]
     print(costs)
     assert costs[-1] < costs[0]
+
+
+@pytest.mark.slow
+def test_cmaes_runs_on_the_same_objective(small):
+    """CMA-ES sees the gradient method's objective: at the start it is the sum of the weights
+    (each term over its start value), with the start's violation; its best-so-far curve counts
+    one simulation a candidate and never rises."""
+    pytest.importorskip("cmaes", reason="the CMA-ES comparison needs the cmaes extra")
+    from dctjax._compare import penalised, run_cmaes
+
+    cost, f, v = penalised(small, small.u0)
+    assert f == pytest.approx(2.0, rel=1e-12)
+    assert v == pytest.approx(small.violation(small._evaluate(
+        jnp.asarray(small.u0), small._lanes_jit(jnp.asarray(small.u0), small.windows))[1]))
+    run = run_cmaes(small, 8, population=4, progress=False)
+    assert run["simulations"] == 8 and [n for n, _ in run["curve"]] == list(range(1, 9))
+    best = [b for _, b in run["curve"]]
+    assert all(b2 <= b1 for b1, b2 in zip(best, best[1:], strict=False))
