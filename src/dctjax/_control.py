@@ -14,8 +14,10 @@ from the section 3 clutch values).
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._custom_types import Scalar
 from ._parameter import NONNEGATIVE, Parameters, check_declared, check_value, parameter
@@ -162,3 +164,86 @@ def cruise_schedule(throttle: float = 0.2) -> ShiftSchedule:
     """A schedule that never shifts: CL1 closed, CL2 open, S2 in neutral, constant throttle."""
     far = 1.0e3
     return ShiftSchedule(throttle=throttle, t_sync=far, t_prep=far, t_fill=far, t_torque=far + 0.1)
+
+
+# --- knot profiles ------------------------------------------------------------------------
+
+
+def _knots(unit: str, source: str, bounds=NONNEGATIVE):
+    """A required, keyword-only array `parameter` (one value a knot; shapes checked together
+    by `ProfileSchedule`)."""
+    from ._parameter import _to_float64
+
+    return eqx.field(kw_only=True, converter=_to_float64,
+                     metadata=dict(unit=unit, source=source, bounds=bounds, shape=None, doc=""))
+
+
+PROFILES = ("cl1", "cl2", "throttle")
+"""The command profiles of a `ProfileSchedule`: CL1 and CL2 pressure (bar), throttle (-)."""
+
+
+class ProfileSchedule(ShiftSchedule):
+    """A `ShiftSchedule` whose CL1, CL2 and throttle commands are knot profiles.
+
+    Each profile `P` in `PROFILES` has its knot times `P_times` (s, (n_P,), increasing, at
+    least 2) and values `P_knots` (bar for the clutches, fraction for the throttle, (n_P,)).
+    At a knot the command takes its value; between two knots it moves by a C2 smootherstep
+    (`_ramp`), so the lagged pressures stay C3 and the event guards smooth, as with the ramp
+    schedule; before the first knot and after the last it holds. Phase 4 stays an event: from
+    the CL2 lock-up, CL2 rises to `max_pressure` over `lockup_ramp` (never below its profile)
+    and the throttle returns to `throttle` over `throttle_recovery`, as in `clutch2_command`
+    and `throttle_command`. The synchroniser command and the tip-in step are the ramp
+    schedule's. The inherited ramp fields keep their meaning for the metrics (`t_prep`,
+    `t_torque`, `t_fill` mark the nominal phases and set the reference windows) but do not
+    shape the commands.
+    """
+
+    cl1_times: jax.Array = _knots("s", "design: CL1 profile knot times")
+    cl1_knots: jax.Array = _knots("bar", "design: CL1 pressure command at its knots")
+    cl2_times: jax.Array = _knots("s", "design: CL2 profile knot times")
+    cl2_knots: jax.Array = _knots("bar", "design: CL2 pressure command at its knots")
+    throttle_times: jax.Array = _knots("s", "design: throttle profile knot times")
+    throttle_knots: jax.Array = _knots("-", "design: throttle command at its knots",
+                                       (0.0, 1.0, True))
+
+    def __check_init__(self):
+        check_declared(self)
+        if isinstance(self.cl1_times, jax.core.Tracer):
+            return
+        for p in PROFILES:
+            times, knots = np.asarray(getattr(self, f"{p}_times")), getattr(self, f"{p}_knots")
+            if times.ndim != 1 or times.size < 2:
+                raise ValueError(f"ProfileSchedule.{p}_times: expected a list of at least 2 "
+                                 f"times, got shape {times.shape}")
+            if np.shape(knots) != times.shape:
+                raise ValueError(f"ProfileSchedule.{p}_knots: expected {times.size} values "
+                                 f"(one a knot time), got shape {np.shape(knots)}")
+            if not np.all(np.diff(times) > 0):
+                raise ValueError(f"ProfileSchedule.{p}_times: must be strictly increasing, "
+                                 f"got {times.tolist()}")
+        for p in ("cl1", "cl2"):
+            check_value(f"ProfileSchedule.{p}_knots", getattr(self, f"{p}_knots"),
+                        (0.0, float(self.max_pressure), True), None)
+
+
+def knot_profile(times, values, t) -> Scalar:
+    """The knot profile through `values` at `times` ((n,) each), at time `t` (s): a C2
+    smootherstep from each knot to the next, constant outside the knots."""
+    steps = _ramp(t, times[:-1], times[1:] - times[:-1])
+    return values[0] + jnp.sum((values[1:] - values[:-1]) * steps)
+
+
+def profile_commands(s: ProfileSchedule, t, t_lock) -> jax.Array:
+    """(p_CL1 bar, p_CL2 bar, throttle, S2 solenoid) commands of a `ProfileSchedule` at `t`,
+    given the CL2 lock-up time `t_lock` (s; a large value before it happens)."""
+    p1 = knot_profile(s.cl1_times, s.cl1_knots, t)
+    base = knot_profile(s.cl2_times, s.cl2_knots, t)
+    at_lock = knot_profile(s.cl2_times, s.cl2_knots, t_lock)
+    lockup = at_lock + (s.max_pressure - at_lock) * _ramp(t, t_lock, s.lockup_ramp)
+    p2 = jnp.where(t >= t_lock, jnp.maximum(base, lockup), base)
+    thr = knot_profile(s.throttle_times, s.throttle_knots, t)
+    thr_lock = knot_profile(s.throttle_times, s.throttle_knots, t_lock)
+    restored = thr_lock + (s.throttle - thr_lock) * _ramp(t, t_lock, s.throttle_recovery)
+    tip = s.tip_in_step * _ramp(t, s.tip_in_time, s.tip_in_duration)
+    thr = jnp.where(t >= t_lock, restored, thr) + tip
+    return jnp.stack([p1, p2, thr, synchroniser_command(s, t)])
