@@ -25,9 +25,10 @@ $(VENV)/.installed-test: $(BIN)/python pyproject.toml
 demo: $(VENV)/.installed-run
 	$(BIN)/dctjax demo --out $(OUT)
 
-## test: ruff, then the whole default test suite (slow studies excluded: make test PYTEST_ARGS="-m slow")
+## test: ruff (lint and format check), then the whole default test suite (slow studies excluded: make test PYTEST_ARGS="-m slow")
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check src tests benchmarks optimise calibration notebooks
+	$(BIN)/ruff format --check src tests benchmarks optimise calibration
 	$(BIN)/python -m pytest -n $(JOBS) --dist loadgroup $(PYTEST_ARGS)
 
 ## bench: speed, gradient cost, Monte-Carlo throughput, work-precision (benchmarks/results.json)

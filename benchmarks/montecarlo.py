@@ -43,8 +43,12 @@ from dctjax import _montecarlo as mc
 from dctjax._params import Params
 from dctjax._simulate import SCENARIOS, simulate
 
-GRADIENT_DESIGN = ("synchroniser.chamfer_angle", "synchroniser.cone_angle",
-                   "synchroniser.cone_friction", "synchroniser.supply_pressure")
+GRADIENT_DESIGN = (
+    "synchroniser.chamfer_angle",
+    "synchroniser.cone_angle",
+    "synchroniser.cone_friction",
+    "synchroniser.supply_pressure",
+)
 """The design parameters of the gradients (chamfer angle, cone angle, cone friction and the
 supply pressure that sets the actuator force), at their default values."""
 
@@ -69,15 +73,19 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=None, help="write the figures as JSON here")
-    ap.add_argument("--no-gradients", action="store_true", help="skip the per-sample "
-                    "gradients (item 6)")
+    ap.add_argument(
+        "--no-gradients", action="store_true", help="skip the per-sample gradients (item 6)"
+    )
     args = ap.parse_args(argv)
     n_mc, n_sweep, n_mem = (64, 128, 256) if args.quick else (1024, 2048, 4096)
     chunk = 256 if not args.quick else 64
     params = Params()
     study = SCENARIOS["baseline"]()
-    res = {"machine": "shared 2-core CPU (timings vary with the other users' load)",
-           "devices": len(jax.local_devices()), "chunk_size": chunk}
+    res = {
+        "machine": "shared 2-core CPU (timings vary with the other users' load)",
+        "devices": len(jax.local_devices()),
+        "chunk_size": chunk,
+    }
 
     t = time.perf_counter()
     mc.monte_carlo(study, chunk, chunk_size=chunk, progress=False, seed=99)
@@ -115,8 +123,12 @@ def main(argv=None) -> dict:
     t = time.perf_counter()
     mc.monte_carlo(study, chunk, seed=0, **cold)
     t_cold = time.perf_counter() - t
-    res["cold_start"] = {"n": chunk, "time_s": t_cold, "sims_per_s": chunk / t_cold,
-                         "throughput_ratio": chunk / t_cold * t_single}
+    res["cold_start"] = {
+        "n": chunk,
+        "time_s": t_cold,
+        "sims_per_s": chunk / t_cold,
+        "throughput_ratio": chunk / t_cold * t_single,
+    }
     _progress(res)
 
     # The sweep: mid-points of n_sweep equal cells of one pitch.
@@ -125,21 +137,31 @@ def main(argv=None) -> dict:
     cells = ((np.arange(n_sweep) + 0.5) / n_sweep - 0.5) * pitch
     config = mc.batch_config(scenario)
     start = mc.prefix_start(params, scenario, inputs, cells[:, None])
-    sweep = np.concatenate([mc.run_batch(params, scenario, inputs, cells[i:i + chunk, None],
-                                         config, start=start)["sync_engagement_s"]
-                            for i in range(0, n_sweep, chunk)])
+    sweep = np.concatenate(
+        [
+            mc.run_batch(params, scenario, inputs, cells[i : i + chunk, None], config, start=start)[
+                "sync_engagement_s"
+            ]
+            for i in range(0, n_sweep, chunk)
+        ]
+    )
     eng = run.table["sync_engagement_s"]
     se_sweep = np.std(sweep, ddof=1) / math.sqrt(sweep.size)
     se_mc = np.std(eng, ddof=1) / math.sqrt(eng.size)
     res["sweep"] = {
-        "n": n_sweep, "mean_s": float(np.mean(sweep)), "std_s": float(np.std(sweep, ddof=1)),
-        "mc_mean_s": float(np.mean(eng)), "mc_std_s": float(np.std(eng, ddof=1)),
+        "n": n_sweep,
+        "mean_s": float(np.mean(sweep)),
+        "std_s": float(np.std(sweep, ddof=1)),
+        "mc_mean_s": float(np.mean(eng)),
+        "mc_std_s": float(np.std(eng, ddof=1)),
         "mean_difference_s": float(np.mean(eng) - np.mean(sweep)),
         "mean_tolerance_s": float(1.96 * math.hypot(se_sweep, se_mc)),
         "ks_distance": ks_distance(eng, sweep),
-        "all_finite": bool(np.all(np.isfinite(sweep)) and np.all(np.isfinite(eng)))}
-    res["sweep"]["mean_within_ci"] = (abs(res["sweep"]["mean_difference_s"])
-                                      <= res["sweep"]["mean_tolerance_s"])
+        "all_finite": bool(np.all(np.isfinite(sweep)) and np.all(np.isfinite(eng))),
+    }
+    res["sweep"]["mean_within_ci"] = (
+        abs(res["sweep"]["mean_difference_s"]) <= res["sweep"]["mean_tolerance_s"]
+    )
     _progress(res)
 
     t = time.perf_counter()
@@ -149,34 +171,41 @@ def main(argv=None) -> dict:
     res[f"non_finite_{n_mem}"] = big.summary["non_finite"]
     res["peak_rss_GiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     if not args.no_gradients:
-        design = {n: float(getattr(params.synchroniser, n.split(".")[1]))
-                  for n in GRADIENT_DESIGN}
+        design = {n: float(getattr(params.synchroniser, n.split(".")[1])) for n in GRADIENT_DESIGN}
         al = run.table["chamfer_alignment"]
         t = time.perf_counter()
-        mc.engagement_gradients(design, study, al[:chunk])   # compile
+        mc.engagement_gradients(design, study, al[:chunk])  # compile
         first = time.perf_counter() - t
         t = time.perf_counter()
-        g = np.concatenate([np.asarray(mc.engagement_gradients(design, study,
-                                                               al[i:i + chunk])[1])
-                            for i in range(0, al.size, chunk)])
+        g = np.concatenate(
+            [
+                np.asarray(mc.engagement_gradients(design, study, al[i : i + chunk])[1])
+                for i in range(0, al.size, chunk)
+            ]
+        )
         t_g = time.perf_counter() - t
         bad = ~np.isfinite(g)
-        res["gradients"] = {"n": int(al.size), "design": list(design), "time_s": t_g,
-                            "compile_s": first - t_g * chunk / al.size,
-                            "non_finite": int(bad.sum()),
-                            "samples_with_non_finite": int(bad.any(axis=1).sum()),
-                            "mean": dict(zip(design, np.mean(g, axis=0).tolist(),
-                                             strict=True))}
+        res["gradients"] = {
+            "n": int(al.size),
+            "design": list(design),
+            "time_s": t_g,
+            "compile_s": first - t_g * chunk / al.size,
+            "non_finite": int(bad.sum()),
+            "samples_with_non_finite": int(bad.any(axis=1).sum()),
+            "mean": dict(zip(design, np.mean(g, axis=0).tolist(), strict=True)),
+        }
         _progress(res)
-    res["targets"] = {"time_1024_le_30s": res.get("time_1024_s", math.inf) <= 30,
-                      "no_non_finite_metric_1024": res.get("non_finite_1024", {}).get(
-                          "total") == 0,
-                      "no_non_finite_gradient_1024": (res.get("gradients", {}).get("n") == 1024
-                                                      and res["gradients"]["non_finite"] == 0),
-                      "ratio_ge_5": res["throughput_ratio"] >= 5,
-                      "peak_rss_lt_4GiB": res["peak_rss_GiB"] < 4,
-                      "ks_le_0.05": res["sweep"]["ks_distance"] <= 0.05,
-                      "mean_within_ci": res["sweep"]["mean_within_ci"]}
+    res["targets"] = {
+        "time_1024_le_30s": res.get("time_1024_s", math.inf) <= 30,
+        "no_non_finite_metric_1024": res.get("non_finite_1024", {}).get("total") == 0,
+        "no_non_finite_gradient_1024": (
+            res.get("gradients", {}).get("n") == 1024 and res["gradients"]["non_finite"] == 0
+        ),
+        "ratio_ge_5": res["throughput_ratio"] >= 5,
+        "peak_rss_lt_4GiB": res["peak_rss_GiB"] < 4,
+        "ks_le_0.05": res["sweep"]["ks_distance"] <= 0.05,
+        "mean_within_ci": res["sweep"]["mean_within_ci"],
+    }
     print(json.dumps(res, indent=2))
     if args.out:
         with open(args.out, "w") as f:

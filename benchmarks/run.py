@@ -114,8 +114,9 @@ def scipy_hybrid(params, scenario, rtol, atol, max_step=np.inf):
     integration time (s), which excludes compiling the jitted right-hand side, guard and
     transition (they are called once first).
     """
-    system = make_powertrain(params, scenario.schedule, scenario.chamfer_alignment,
-                             scenario.engine_speed)
+    system = make_powertrain(
+        params, scenario.schedule, scenario.chamfer_alignment, scenario.engine_speed
+    )
     net = system.network
     n_phases = scenario.max_phases
     memory = fresh_memory(3, net.size)
@@ -138,6 +139,7 @@ def scipy_hybrid(params, scenario, rtol, atol, max_step=np.inf):
         _, md, mm, _ = args_of(m)
         y, md, mm, _, _ = _transition(system, t, unravel(x), md, mm, jnp.asarray(True), 1e-7)
         return ravel_pytree(y)[0], ravel_pytree((md, mm))[0]
+
     transition = jax.jit(_step)
     ts = output_grid(scenario)
     t, x = 0.0, np.asarray(flat0)
@@ -147,18 +149,28 @@ def scipy_hybrid(params, scenario, rtol, atol, max_step=np.inf):
     omega1 = np.full(ts.shape, np.nan)
     nfev = steps = 0
     for _ in range(n_phases):
+
         def ev(tt, xx, m=m):
             return float(guard(tt, xx, m))
+
         ev.terminal, ev.direction = True, -1
-        sol = solve_ivp(lambda tt, xx, m=m: np.asarray(rhs(tt, xx, m)),
-                        (t, scenario.t_end), x, method="RK45", rtol=rtol, atol=atol,
-                        max_step=max_step, events=ev, dense_output=True)
+        sol = solve_ivp(
+            lambda tt, xx, m=m: np.asarray(rhs(tt, xx, m)),
+            (t, scenario.t_end),
+            x,
+            method="RK45",
+            rtol=rtol,
+            atol=atol,
+            max_step=max_step,
+            events=ev,
+            dense_output=True,
+        )
         nfev += sol.nfev
         steps += len(sol.t) - 1
         t_stop = sol.t[-1]
         sel = (ts >= t) & (ts <= t_stop)
         if sel.any():
-            omega1[sel] = sol.sol(ts[sel])[net.size]       # omega[0] follows theta in State
+            omega1[sel] = sol.sol(ts[sel])[net.size]  # omega[0] follows theta in State
         if sol.status != 1:
             break
         x_new, m_new = transition(t_stop, sol.y[:, -1], m)
@@ -173,15 +185,20 @@ def main(argv=None):
     args = ap.parse_args(argv)
     params = Params()
     study = SCENARIOS["baseline"]()
-    engagement = dataclasses.replace(synchroniser_study("engagement"), t_end=0.86,
-                                     max_phases=24)
+    engagement = dataclasses.replace(synchroniser_study("engagement"), t_end=0.86, max_phases=24)
     shift = clutch_shift_scenario()
     if args.quick:
         study = dataclasses.replace(engagement, t_end=0.75)
         shift = dataclasses.replace(shift, t_end=0.3)
     config = SolverConfig(n_phases=study.max_phases)
-    res: dict = {"study": study.name, "t_end_s": study.t_end, "rtol": config.rtol,
-                 "atol": config.atol, "solver": config.solver, "device": str(jax.devices()[0])}
+    res: dict = {
+        "study": study.name,
+        "t_end_s": study.t_end,
+        "rtol": config.rtol,
+        "atol": config.atol,
+        "solver": config.solver,
+        "device": str(jax.devices()[0]),
+    }
     scenario = study
 
     # 1-2. Forward and compile.
@@ -197,19 +214,27 @@ def main(argv=None):
     ours = np.asarray(r.omega[:, 0])
     # The same method with its stages unrolled (`_solvers.UnrolledBosh3`, the Monte-Carlo
     # solver) instead of diffrax's stage loop: what the unrolling buys, and what it costs.
-    fwd_alt = eqx.filter_jit(lambda p, s: simulate(
-        s, p, SolverConfig(n_phases=study.max_phases, solver="UnrolledBosh3")))
+    fwd_alt = eqx.filter_jit(
+        lambda p, s: simulate(s, p, SolverConfig(n_phases=study.max_phases, solver="UnrolledBosh3"))
+    )
     r_alt, first = _first_call(fwd_alt, params, scenario)
     t_alt = _time(fwd_alt, params, scenario)
     res["forward_unrolled_bosh3"] = {
-        "time_s": t_alt, "compile_s": first - t_alt,
+        "time_s": t_alt,
+        "compile_s": first - t_alt,
         "steps": int(np.sum(np.asarray(r_alt.hybrid.num_steps))),
-        "max_engine_speed_deviation_radps": float(np.nanmax(np.abs(
-            np.asarray(r_alt.omega[:, 0]) - ours)))}
+        "max_engine_speed_deviation_radps": float(
+            np.nanmax(np.abs(np.asarray(r_alt.omega[:, 0]) - ours))
+        ),
+    }
     w, steps, nfev, dt = scipy_hybrid(params, scenario, config.rtol, config.atol)
-    res["scipy"] = {"time_s": dt, "steps": steps, "rhs_evaluations": nfev,
-                    "ratio_to_dctjax": dt / t_fwd,
-                    "max_engine_speed_deviation_radps": float(np.nanmax(np.abs(w - ours)))}
+    res["scipy"] = {
+        "time_s": dt,
+        "steps": steps,
+        "rhs_evaluations": nfev,
+        "ratio_to_dctjax": dt / t_fwd,
+        "max_engine_speed_deviation_radps": float(np.nanmax(np.abs(w - ours))),
+    }
     if not args.quick:
         # The paper's max step 1e-5 s: 1e5 steps per simulated second at ~1 ms a step here, so
         # it is timed over the first `short` s (steady driving, no event) and scaled to t_end.
@@ -217,10 +242,12 @@ def main(argv=None):
         sc_short = dataclasses.replace(scenario, t_end=short)
         _, steps, nfev, dt = scipy_hybrid(params, sc_short, config.rtol, config.atol, 1e-5)
         res["scipy_max_step_1e-5"] = {
-            "time_s": dt * scenario.t_end / short, "steps": int(steps * scenario.t_end / short),
+            "time_s": dt * scenario.t_end / short,
+            "steps": int(steps * scenario.t_end / short),
             "rhs_evaluations": int(nfev * scenario.t_end / short),
             "ratio_to_dctjax": dt * scenario.t_end / short / t_fwd,
-            "note": f"timed over the first {short} s and scaled to {scenario.t_end} s"}
+            "note": f"timed over the first {short} s and scaled to {scenario.t_end} s",
+        }
 
     # 3. Gradient of the shift cost with respect to all schedule parameters.
     scenario = shift
@@ -234,6 +261,7 @@ def main(argv=None):
         def cost(x):
             sc = eqx.tree_at(lambda s: s.schedule, scenario, eqx.combine(unravel(x), static))
             return shift_cost(simulate(sc, params, cfg), params, window)
+
         return cost
 
     cost = cost_with(config)
@@ -242,37 +270,52 @@ def main(argv=None):
     g_rev, first = _first_call(grad_j, x0)
     t_cost, t_grad = _time_against(cost_j, grad_j, x0)
     n_par = int(x0.shape[0])
-    res["gradient"] = {"parameters": n_par, "time_s": t_grad, "compile_s": first - t_grad,
-                       "ratio_to_forward": t_grad / t_cost,
-                       "finite_differences_s": (n_par + 1) * t_cost,
-                       "speedup_vs_finite_differences": (n_par + 1) * t_cost / t_grad}
+    res["gradient"] = {
+        "parameters": n_par,
+        "time_s": t_grad,
+        "compile_s": first - t_grad,
+        "ratio_to_forward": t_grad / t_cost,
+        "finite_differences_s": (n_par + 1) * t_cost,
+        "speedup_vs_finite_differences": (n_par + 1) * t_cost / t_grad,
+    }
     short_j = jax.jit(jax.grad(cost_with(GRADIENT_CONFIG)))
     g_short, first = _first_call(short_j, x0)
     t_cost_short, t_short = _time_against(cost_j, short_j, x0)
-    t_cost_same = t_cost_short   # a forward solve with GRADIENT_CONFIG's solver
+    t_cost_same = t_cost_short  # a forward solve with GRADIENT_CONFIG's solver
     if GRADIENT_CONFIG.solver != config.solver:
-        cost_same = jax.jit(cost_with(SolverConfig(n_phases=shift.max_phases,
-                                                   solver=GRADIENT_CONFIG.solver)))
+        cost_same = jax.jit(
+            cost_with(SolverConfig(n_phases=shift.max_phases, solver=GRADIENT_CONFIG.solver))
+        )
         jax.block_until_ready(cost_same(x0))
         t_cost_same, _ = _time_against(cost_same, short_j, x0)
     res["gradient_short_phases"] = {
-        "config": {"max_steps": GRADIENT_CONFIG.max_steps,
-                   "checkpoints": GRADIENT_CONFIG.checkpoints,
-                   "n_phases": GRADIENT_CONFIG.n_phases, "solver": GRADIENT_CONFIG.solver},
-        "time_s": t_short, "compile_s": first - t_short,
-        "ratio_to_forward": t_short / t_cost_short, "forward_s": t_cost_short,
+        "config": {
+            "max_steps": GRADIENT_CONFIG.max_steps,
+            "checkpoints": GRADIENT_CONFIG.checkpoints,
+            "n_phases": GRADIENT_CONFIG.n_phases,
+            "solver": GRADIENT_CONFIG.solver,
+        },
+        "time_s": t_short,
+        "compile_s": first - t_short,
+        "ratio_to_forward": t_short / t_cost_short,
+        "forward_s": t_cost_short,
         "ratio_to_forward_same_solver": t_short / t_cost_same,
         # Relative to the largest component: the weak ones carry the adaptive step
         # sequence's noise (~1e-8 of the cost), which differs between the two settings.
-        "max_difference_to_default_rel_to_max": _rel_to_max(g_short, g_rev)}
-    jac_j = jax.jit(jax.jacfwd(cost_with(
-        SolverConfig(n_phases=shift.max_phases, adjoint="forward"))))
+        "max_difference_to_default_rel_to_max": _rel_to_max(g_short, g_rev),
+    }
+    jac_j = jax.jit(
+        jax.jacfwd(cost_with(SolverConfig(n_phases=shift.max_phases, adjoint="forward")))
+    )
     g_fwd, first = _first_call(jac_j, x0)
     t_cost_jac, t_jac = _time_against(cost_j, jac_j, x0)
     res["gradient_forward_mode"] = {
-        "time_s": t_jac, "compile_s": first - t_jac, "ratio_to_forward": t_jac / t_cost_jac,
+        "time_s": t_jac,
+        "compile_s": first - t_jac,
+        "ratio_to_forward": t_jac / t_cost_jac,
         "forward_s": t_cost_jac,
-        "max_difference_to_reverse_rel_to_max": _rel_to_max(g_fwd, g_rev)}
+        "max_difference_to_reverse_rel_to_max": _rel_to_max(g_fwd, g_rev),
+    }
 
     # 4. Monte-Carlo throughput over the chamfer alignment.
     single_config = SolverConfig(n_phases=engagement.max_phases, solver=MC_CONFIG.solver)
@@ -286,73 +329,109 @@ def main(argv=None):
     single = jax.jit(one)
     jax.block_until_ready(single(0.1 * pitch))
     t_single = _time(single, 0.1 * pitch)
-    mc = {"config": {"max_steps": MC_CONFIG.max_steps, "save_window": MC_CONFIG.save_window,
-                     "n_phases": MC_CONFIG.n_phases}}
-    for n in ((1, 4) if args.quick else (1, 16, 64, 256)):
+    mc = {
+        "config": {
+            "max_steps": MC_CONFIG.max_steps,
+            "save_window": MC_CONFIG.save_window,
+            "n_phases": MC_CONFIG.n_phases,
+        }
+    }
+    for n in (1, 4) if args.quick else (1, 16, 64, 256):
         batch = jax.jit(jax.vmap(lambda a: one(a, MC_CONFIG)))
         xs = jnp.linspace(-0.5, 0.5, n, endpoint=False) * pitch
         status = np.asarray(jax.block_until_ready(batch(xs))[2])  # compile run
         t_b = _time(batch, xs, repeat=2 if n >= 64 else 3)
-        mc[str(n)] = {"vmap_s": t_b, "vmap_sims_per_s": n / t_b,
-                      "loop_sims_per_s": 1.0 / t_single, "ratio": (n / t_b) * t_single,
-                      "all_ok": bool(np.all(status == 0))}
+        mc[str(n)] = {
+            "vmap_s": t_b,
+            "vmap_sims_per_s": n / t_b,
+            "loop_sims_per_s": 1.0 / t_single,
+            "ratio": (n / t_b) * t_single,
+            "all_ok": bool(np.all(status == 0)),
+        }
     res["monte_carlo"] = mc
     res["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
     # 5. Work-precision.
     ref = simulate(scenario, params, SolverConfig(rtol=1e-11, atol=1e-11, max_steps=400000))
     wp = []
-    for tol in ((1e-4, 1e-8) if args.quick else (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8)):
+    for tol in (1e-4, 1e-8) if args.quick else (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8):
         cfg = SolverConfig(rtol=tol, atol=tol)
         f = eqx.filter_jit(lambda p, s, cfg=cfg: simulate(s, p, cfg))
         rr = jax.block_until_ready(f(params, scenario))
         err = float(np.nanmax(np.abs(np.asarray(rr.omega) - np.asarray(ref.omega))))
-        wp.append({"rtol": tol, "time_s": _time(f, params, scenario),
-                   "steps": int(np.sum(np.asarray(rr.hybrid.num_steps))),
-                   "max_speed_error_radps": err, "status": int(rr.hybrid.status)})
+        wp.append(
+            {
+                "rtol": tol,
+                "time_s": _time(f, params, scenario),
+                "steps": int(np.sum(np.asarray(rr.hybrid.num_steps))),
+                "max_speed_error_radps": err,
+                "status": int(rr.hybrid.status),
+            }
+        )
     res["work_precision"] = wp
 
-    print(f"study {res['study']} ({res['t_end_s']} s), {res['solver']} rtol=atol={config.rtol}, "
-          f"{res['device']}; gradient and work-precision on {res['gradient_study']}, "
-          "Monte-Carlo over chamfer alignment (engagement, 0.86 s)")
-    print(f"forward            {t_fwd * 1e3:9.1f} ms  steps {res['forward_steps']}  "
-          f"compile {res['forward_compile_s']:.1f} s  "
-          f"({res['forward_stablehlo_lines']} StableHLO lines)")
+    print(
+        f"study {res['study']} ({res['t_end_s']} s), {res['solver']} rtol=atol={config.rtol}, "
+        f"{res['device']}; gradient and work-precision on {res['gradient_study']}, "
+        "Monte-Carlo over chamfer alignment (engagement, 0.86 s)"
+    )
+    print(
+        f"forward            {t_fwd * 1e3:9.1f} ms  steps {res['forward_steps']}  "
+        f"compile {res['forward_compile_s']:.1f} s  "
+        f"({res['forward_stablehlo_lines']} StableHLO lines)"
+    )
     s = res["forward_unrolled_bosh3"]
-    print(f"forward, UnrolledBosh3 {s['time_s'] * 1e3:.1f} ms  steps {s['steps']}  "
-          f"({t_fwd / s['time_s']:.2f}x faster than the default)  compile {s['compile_s']:.1f} s"
-          f"  max |dw1| {s['max_engine_speed_deviation_radps']:.2e} rad/s")
+    print(
+        f"forward, UnrolledBosh3 {s['time_s'] * 1e3:.1f} ms  steps {s['steps']}  "
+        f"({t_fwd / s['time_s']:.2f}x faster than the default)  compile {s['compile_s']:.1f} s"
+        f"  max |dw1| {s['max_engine_speed_deviation_radps']:.2e} rad/s"
+    )
     for label in ("scipy", "scipy_max_step_1e-5"):
         if label in res:
             s = res[label]
-            print(f"{label:<19}{s['time_s'] * 1e3:9.1f} ms  steps {s['steps']}  rhs "
-                  f"{s['rhs_evaluations']}  ratio {s['ratio_to_dctjax']:.1f}x  "
-                  + (f"max |dw1| {s['max_engine_speed_deviation_radps']:.2e} rad/s"
-                     if "note" not in s else s["note"]))
+            print(
+                f"{label:<19}{s['time_s'] * 1e3:9.1f} ms  steps {s['steps']}  rhs "
+                f"{s['rhs_evaluations']}  ratio {s['ratio_to_dctjax']:.1f}x  "
+                + (
+                    f"max |dw1| {s['max_engine_speed_deviation_radps']:.2e} rad/s"
+                    if "note" not in s
+                    else s["note"]
+                )
+            )
     g = res["gradient"]
-    print(f"gradient ({g['parameters']} params) {g['time_s'] * 1e3:.1f} ms = "
-          f"{g['ratio_to_forward']:.1f} forward; FD {g['finite_differences_s'] * 1e3:.0f} ms "
-          f"({g['speedup_vs_finite_differences']:.1f}x slower); compile {g['compile_s']:.1f} s")
+    print(
+        f"gradient ({g['parameters']} params) {g['time_s'] * 1e3:.1f} ms = "
+        f"{g['ratio_to_forward']:.1f} forward; FD {g['finite_differences_s'] * 1e3:.0f} ms "
+        f"({g['speedup_vs_finite_differences']:.1f}x slower); compile {g['compile_s']:.1f} s"
+    )
     g = res["gradient_short_phases"]
-    print(f"gradient, short phases {g['config']} {g['time_s'] * 1e3:.1f} ms = "
-          f"{g['ratio_to_forward']:.1f} forward ({g['ratio_to_forward_same_solver']:.1f} forward "
-          f"solves with its solver); compile {g['compile_s']:.1f} s; max rel. "
-          f"difference to the default {g['max_difference_to_default_rel_to_max']:.1e} of max |grad|")
+    print(
+        f"gradient, short phases {g['config']} {g['time_s'] * 1e3:.1f} ms = "
+        f"{g['ratio_to_forward']:.1f} forward ({g['ratio_to_forward_same_solver']:.1f} forward "
+        f"solves with its solver); compile {g['compile_s']:.1f} s; max rel. "
+        f"difference to the default {g['max_difference_to_default_rel_to_max']:.1e} of max |grad|"
+    )
     g = res["gradient_forward_mode"]
-    print(f"gradient, forward mode {g['time_s'] * 1e3:.1f} ms = {g['ratio_to_forward']:.1f} "
-          f"forward; compile {g['compile_s']:.1f} s; max rel. difference to reverse "
-          f"{g['max_difference_to_reverse_rel_to_max']:.1e} of max |grad|")
+    print(
+        f"gradient, forward mode {g['time_s'] * 1e3:.1f} ms = {g['ratio_to_forward']:.1f} "
+        f"forward; compile {g['compile_s']:.1f} s; max rel. difference to reverse "
+        f"{g['max_difference_to_reverse_rel_to_max']:.1e} of max |grad|"
+    )
     print(f"Monte-Carlo batch config {mc['config']}")
     for n, m in mc.items():
         if n == "config":
             continue
-        print(f"vmap N={n:>4}: {m['vmap_sims_per_s']:8.2f} sims/s vs loop "
-              f"{m['loop_sims_per_s']:.2f} sims/s  ratio {m['ratio']:.2f}"
-              + ("" if m["all_ok"] else "  (some lanes failed)"))
+        print(
+            f"vmap N={n:>4}: {m['vmap_sims_per_s']:8.2f} sims/s vs loop "
+            f"{m['loop_sims_per_s']:.2f} sims/s  ratio {m['ratio']:.2f}"
+            + ("" if m["all_ok"] else "  (some lanes failed)")
+        )
     print(f"peak RSS {res['peak_rss_MiB']:.0f} MiB")
     for w in wp:
-        print(f"rtol {w['rtol']:.0e}: {w['time_s'] * 1e3:8.1f} ms  steps {w['steps']:6d}  "
-              f"max speed error {w['max_speed_error_radps']:.2e} rad/s  status {w['status']}")
+        print(
+            f"rtol {w['rtol']:.0e}: {w['time_s'] * 1e3:8.1f} ms  steps {w['steps']:6d}  "
+            f"max speed error {w['max_speed_error_radps']:.2e} rad/s  status {w['status']}"
+        )
     with open(args.out, "w") as f:
         json.dump(res, f, indent=2)
     return res

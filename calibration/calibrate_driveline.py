@@ -23,8 +23,15 @@ from pathlib import Path
 from calibration import make_example_data as data
 from dctjax import _calibrate as cal
 
-FIT = ("driveline.K7", "driveline.K8", "driveline.K9", "driveline.C7", "driveline.C9",
-       "clutch2.mu_dynamic:bounded:0.05:0.3", "driveline.C8")
+FIT = (
+    "driveline.K7",
+    "driveline.K8",
+    "driveline.K9",
+    "driveline.C7",
+    "driveline.C9",
+    "clutch2.mu_dynamic:bounded:0.05:0.3",
+    "driveline.C8",
+)
 """Fitted parameters (log transform unless bounded; mu_dynamic within 0.05-0.3, estimate: the
 range of wet-clutch linings in ATF)."""
 
@@ -52,36 +59,48 @@ def experiments(names, folder: Path = data.HERE, mismatch: bool = False):
     return pairs
 
 
-def run(out: str | None, quick: bool = False, nuisance=(), mismatch: bool = False,
-        max_steps: int = 100) -> dict:
+def run(
+    out: str | None, quick: bool = False, nuisance=(), mismatch: bool = False, max_steps: int = 100
+) -> dict:
     """The example fit (`FIT` from both experiments, or `QUICK_FIT` from the shift)."""
     names = ("clutch_shift",) if quick else tuple(data.EXPERIMENTS)
     pairs = experiments(names, mismatch=mismatch)
-    if quick:   # the other twin values are known: a scenario that sets them
+    if quick:  # the other twin values are known: a scenario that sets them
         import tempfile
 
         known = Path(tempfile.mkdtemp(prefix="dctjax-quick-")) / "clutch_shift_known.toml"
         pairs = [(data.known_scenario("clutch_shift", known, QUICK_KNOWN), pairs[0][1])]
-    return cal.calibrate(pairs,
-                         QUICK_FIT if quick else FIT, QUICK_TIES if quick else TIES,
-                         nuisance, noise=data.NOISE, out=out, max_steps=max_steps)
+    return cal.calibrate(
+        pairs,
+        QUICK_FIT if quick else FIT,
+        QUICK_TIES if quick else TIES,
+        nuisance,
+        noise=data.NOISE,
+        out=out,
+        max_steps=max_steps,
+    )
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")
-    p.add_argument("--mismatch", action="store_true", help="fit the mismatched data (sensor "
-                   "delay and offset, another gearbox damping) with delay and offset nuisances")
+    p.add_argument(
+        "--mismatch",
+        action="store_true",
+        help="fit the mismatched data (sensor "
+        "delay and offset, another gearbox damping) with delay and offset nuisances",
+    )
     p.add_argument("--out", default="out/calibration")
     a = p.parse_args(argv)
-    report = run(a.out, a.quick, ("output_torque:delay,offset",) if a.mismatch else (),
-                 a.mismatch)
+    report = run(a.out, a.quick, ("output_torque:delay,offset",) if a.mismatch else (), a.mismatch)
     print(cal.summary(report))
     for name, value in data.TRUTH.items():
         r = report["parameters"].get(name)
         if r is not None:
-            print(f"{name}: truth {value:.6g}, fitted {r['estimate']:.6g} +- "
-                  f"{r['std_error']:.3g} ({(r['estimate'] - value) / r['std_error']:+.2f} SE)")
+            print(
+                f"{name}: truth {value:.6g}, fitted {r['estimate']:.6g} +- "
+                f"{r['std_error']:.3g} ({(r['estimate'] - value) / r['std_error']:+.2f} SE)"
+            )
     return report
 
 

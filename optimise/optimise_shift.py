@@ -25,8 +25,13 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--steps", type=int)
     p.add_argument("--verify", type=int, default=0)
-    p.add_argument("--cmaes", type=float, default=0.0, metavar="FACTOR",
-                   help="also run CMA-ES with FACTOR x the gradient run's simulations")
+    p.add_argument(
+        "--cmaes",
+        type=float,
+        default=0.0,
+        metavar="FACTOR",
+        help="also run CMA-ES with FACTOR x the gradient run's simulations",
+    )
     a = p.parse_args(argv)
     if a.cmaes < 0:
         p.error(f"--cmaes: allowed >= 0, got {a.cmaes}")
@@ -34,11 +39,14 @@ def main(argv=None) -> int:
 
     study = dctjax.load_study(a.config)
     problem = Problem(study)
-    record = dctjax.optimise_shift(study, a.out, steps=a.steps, verify_alignments=a.verify,
-                                   problem=problem)
+    record = dctjax.optimise_shift(
+        study, a.out, steps=a.steps, verify_alignments=a.verify, problem=problem
+    )
     h0, best = record["history"][0], record["best"]
-    print(f"objective {h0['objective']:.4f} -> {best['objective']:.4f} (step {best['step']}, "
-          f"{record['stop_reason']}, {record['wall_seconds']:.0f} s)")
+    print(
+        f"objective {h0['objective']:.4f} -> {best['objective']:.4f} (step {best['step']}, "
+        f"{record['stop_reason']}, {record['wall_seconds']:.0f} s)"
+    )
     if a.cmaes > 0:
         from dctjax._compare import compare, plot_comparison
 
@@ -46,11 +54,13 @@ def main(argv=None) -> int:
         with open(os.path.join(a.out, "comparison.json"), "w") as f:
             json.dump(c, f, indent=1, default=float)
         plot_comparison(os.path.join(a.out, "comparison.png"), c)
-        print(f"gradient: {c['gradient_final_objective']:.4f} after "
-              f"{c['gradient_curve'][-1][0]:.0f} simulations (ratio {c['gradient_ratio']:.2f}); "
-              f"CMA-ES: {c['cmaes_final_objective']:.4f} after {c['cmaes']['simulations']}; "
-              f"to CMA-ES's final cost: gradient {c['gradient_simulations_to_cmaes_final']}, "
-              f"CMA-ES {c['cmaes_simulations_to_its_final']} simulations")
+        print(
+            f"gradient: {c['gradient_final_objective']:.4f} after "
+            f"{c['gradient_curve'][-1][0]:.0f} simulations (ratio {c['gradient_ratio']:.2f}); "
+            f"CMA-ES: {c['cmaes_final_objective']:.4f} after {c['cmaes']['simulations']}; "
+            f"to CMA-ES's final cost: gradient {c['gradient_simulations_to_cmaes_final']}, "
+            f"CMA-ES {c['cmaes_simulations_to_its_final']} simulations"
+        )
     return 0
 
 

@@ -24,8 +24,9 @@ def cruise(params):
 @pytest.fixture(scope="session")
 def short_cruise():
     """A 0.3 s cruise for gradient and vmap checks (same model, shorter horizon)."""
-    return Scenario(name="cruise", state=1, t_end=0.3, output_interval=0.01,
-                    schedule=cruise_schedule(0.2))
+    return Scenario(
+        name="cruise", state=1, t_end=0.3, output_interval=0.01, schedule=cruise_schedule(0.2)
+    )
 
 
 @pytest.fixture(scope="session")
@@ -40,13 +41,27 @@ def studies(params):
         m.update(study_extras(result, m, scenario.schedule))
         out[name] = (scenario, result, m)
     for name, (_, _, m) in out.items():
-        print(name, {k: m[k] for k in ("sync_outcome", "speed_sync_s", "ring_unblock_s",
-                                       "free_fly_s", "indexing_s", "sync_lock_s",
-                                       "sleeve_max_backtravel_mm", "torque_hole_Nm",
-                                       "torque_hole_area_Nms", "cl1_stick_slip_s",
-                                       "energy_residual_rel", "solver_steps")})
+        print(
+            name,
+            {
+                k: m[k]
+                for k in (
+                    "sync_outcome",
+                    "speed_sync_s",
+                    "ring_unblock_s",
+                    "free_fly_s",
+                    "indexing_s",
+                    "sync_lock_s",
+                    "sleeve_max_backtravel_mm",
+                    "torque_hole_Nm",
+                    "torque_hole_area_Nms",
+                    "cl1_stick_slip_s",
+                    "energy_residual_rel",
+                    "solver_steps",
+                )
+            },
+        )
     return out
-
 
 
 # Parallel runs (`make test` runs pytest-xdist with `--dist loadgroup`): each module stays on one

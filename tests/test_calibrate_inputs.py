@@ -34,41 +34,57 @@ def test_a_good_csv_is_resampled_onto_the_output_grid(tmp_path, toml):
     e = cal.experiment(toml, _good_csv(tmp_path / "m.csv"))
     assert e.channels == ("output_torque", "theta1_dot")
     assert e.ts[0] == pytest.approx(0.3) and e.ts[-1] == pytest.approx(0.8)
-    assert e.ts.size == 501                      # 1 ms grid over the fit window
+    assert e.ts.size == 501  # 1 ms grid over the fit window
     np.testing.assert_allclose(e.measured[0], 200 + e.ts, rtol=1e-12)
 
 
 def test_units_are_converted(tmp_path, toml):
     path = _good_csv(tmp_path / "m.csv", header="time [ms],output_torque [kN m],theta1_dot [rpm]")
     with pytest.raises(ValueError, match="does not hold the fit window"):
-        cal.experiment(toml, path)               # 0..0.8 ms: far short of the window
+        cal.experiment(toml, path)  # 0..0.8 ms: far short of the window
     t = np.linspace(0, 800, 9)
     rows = "\n".join(f"{a},{0.2},{3000}" for a in t)
-    path = _csv(tmp_path / "u.csv", "time [ms],output_torque [kN m],theta1_dot [rpm]\n"
-                + rows + "\n")
+    path = _csv(
+        tmp_path / "u.csv", "time [ms],output_torque [kN m],theta1_dot [rpm]\n" + rows + "\n"
+    )
     e = cal.experiment(toml, path)
     np.testing.assert_allclose(e.measured[0], 200.0)
     np.testing.assert_allclose(e.measured[1], 3000 * 2 * np.pi / 60)
 
 
-@pytest.mark.parametrize("text, match", [
-    ("time [s],output_torque [N m]\n0,1\n0.5,nan\n0.8,2\n",
-     r"m.csv, channel 'output_torque': 1 NaN/inf value\(s\), the first at t = 0.5 s"),
-    ("time [s],output_torque [N m]\n0,1\n0.5,1\n0.4,1\n0.8,2\n",
-     r"m.csv, channel 'output_torque': time not increasing, 0.5 s then 0.4 s"),
-    ("time [s],output_torque [N m]\n0,1\n0.5,1\n0.5,1\n0.8,2\n",
-     r"m.csv, channel 'output_torque': duplicated time 0.5 s"),
-    ("time [s],output_torque [bar]\n0,1\n0.8,2\n",
-     r"m.csv, channel 'output_torque': unit 'bar' is not one of"),
-    ("time [s],output_torque\n0,1\n0.8,2\n", r"m.csv: column 2 header 'output_torque' is not"),
-    ("t [s],output_torque [N m]\n0,1\n0.8,2\n", r"m.csv: no 'time \[s\]' column"),
-    ("time [s],output_torque [N m]\n0,1\n0.8,abc\n",
-     r"m.csv, channel 'output_torque': row 3: 'abc' is not a number"),
-    ("time [s],output_torque [N m]\n0,1\n0.1,2\n",
-     r"m.csv, channel 'output_torque': covers 0..0.1 s, which does not hold the fit window "
-     r"0.3..0.8 s"),
-    ("time [s],engine [rad/s]\n0,1\n0.8,2\n", r"m.csv: no known channel"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        (
+            "time [s],output_torque [N m]\n0,1\n0.5,nan\n0.8,2\n",
+            r"m.csv, channel 'output_torque': 1 NaN/inf value\(s\), the first at t = 0.5 s",
+        ),
+        (
+            "time [s],output_torque [N m]\n0,1\n0.5,1\n0.4,1\n0.8,2\n",
+            r"m.csv, channel 'output_torque': time not increasing, 0.5 s then 0.4 s",
+        ),
+        (
+            "time [s],output_torque [N m]\n0,1\n0.5,1\n0.5,1\n0.8,2\n",
+            r"m.csv, channel 'output_torque': duplicated time 0.5 s",
+        ),
+        (
+            "time [s],output_torque [bar]\n0,1\n0.8,2\n",
+            r"m.csv, channel 'output_torque': unit 'bar' is not one of",
+        ),
+        ("time [s],output_torque\n0,1\n0.8,2\n", r"m.csv: column 2 header 'output_torque' is not"),
+        ("t [s],output_torque [N m]\n0,1\n0.8,2\n", r"m.csv: no 'time \[s\]' column"),
+        (
+            "time [s],output_torque [N m]\n0,1\n0.8,abc\n",
+            r"m.csv, channel 'output_torque': row 3: 'abc' is not a number",
+        ),
+        (
+            "time [s],output_torque [N m]\n0,1\n0.1,2\n",
+            r"m.csv, channel 'output_torque': covers 0..0.1 s, which does not hold the fit window "
+            r"0.3..0.8 s",
+        ),
+        ("time [s],engine [rad/s]\n0,1\n0.8,2\n", r"m.csv: no known channel"),
+    ],
+)
 def test_bad_measurements_are_clear_errors(tmp_path, toml, text, match):
     with pytest.raises(ValueError, match=match):
         cal.experiment(toml, _csv(tmp_path / "m.csv", text))
@@ -82,12 +98,17 @@ def test_a_missing_or_unknown_channel_is_named(tmp_path, toml):
         cal.experiment(toml, path, channels=["torque"])
 
 
-@pytest.mark.parametrize("text, match", [
-    ('scenario = "nope"\n', r"scenario = must name one of"),
-    ('scenario = "clutch-shift"\nt_end = 0.8\nfit_window = [0.3, 0.9]\n',
-     r"fit_window must be \[t0, t1\] s with 0 <= t0 < t1 <= t_end = 0.8 s"),
-    ('scenario = "clutch-shift"\nK99 = 1\n', r"unknown parameter 'K99'"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ('scenario = "nope"\n', r"scenario = must name one of"),
+        (
+            'scenario = "clutch-shift"\nt_end = 0.8\nfit_window = [0.3, 0.9]\n',
+            r"fit_window must be \[t0, t1\] s with 0 <= t0 < t1 <= t_end = 0.8 s",
+        ),
+        ('scenario = "clutch-shift"\nK99 = 1\n', r"unknown parameter 'K99'"),
+    ],
+)
 def test_bad_scenarios_are_clear_errors(tmp_path, text, match):
     with pytest.raises(ValueError, match=match):
         cal.read_scenario(_csv(tmp_path / "s.toml", text))
@@ -111,8 +132,13 @@ def test_bad_fit_specifications(tmp_path, toml):
             cal.problem([e], fits, ties, nuis)
     with pytest.raises(ValueError, match=r"--noise output_torque: must be a finite number > 0"):
         cal.problem([e], ["K9"], noise={"output_torque": 0.0})
-    p = cal.problem([e], ["K9", "C9"], ["K11=K9", "C10=C9"], ["output_torque:delay,offset"],
-                    noise={"output_torque": 2.0})
+    p = cal.problem(
+        [e],
+        ["K9", "C9"],
+        ["K11=K9", "C10=C9"],
+        ["output_torque:delay,offset"],
+        noise={"output_torque": 2.0},
+    )
     assert p.names == ["K9", "C9", "output_torque.delay", "output_torque.offset"]
     assert p.fits[0].tied[0][2] == ("driveline", "K11")
     assert p.sigma["output_torque"] == 2.0 and p.sigma["theta1_dot"] == cal.NOISE_FLOOR
@@ -130,13 +156,19 @@ def test_cli_bad_inputs_exit_2_and_write_nothing(tmp_path, toml, capsys):
     out = tmp_path / "out"
     cases = [
         (["--experiment", f"{toml}:{bad}", "--fit", "K9"], "duplicated time 0.5 s"),
-        (["--experiment", f"{toml}:{_good_csv(tmp_path / 'g.csv')}", "--fit", "K99"],
-         "unknown parameter 'K99'"),
+        (
+            ["--experiment", f"{toml}:{_good_csv(tmp_path / 'g.csv')}", "--fit", "K99"],
+            "unknown parameter 'K99'",
+        ),
         (["--experiment", f"{toml}", "--fit", "K9"], "expected SCENARIO.toml:MEASURED"),
-        (["--experiment", f"{toml}:{tmp_path / 'none.csv'}", "--fit", "K9"],
-         "none.csv: cannot read the file"),
-        (["--experiment", f"{toml}:{tmp_path / 'g.csv'}", "--fit", "K9", "--noise", "x"],
-         "expected CHANNEL=SIGMA"),
+        (
+            ["--experiment", f"{toml}:{tmp_path / 'none.csv'}", "--fit", "K9"],
+            "none.csv: cannot read the file",
+        ),
+        (
+            ["--experiment", f"{toml}:{tmp_path / 'g.csv'}", "--fit", "K9", "--noise", "x"],
+            "expected CHANNEL=SIGMA",
+        ),
     ]
     for args, match in cases:
         assert main(["calibrate", *args, "--out", str(out)]) == 2
@@ -153,12 +185,18 @@ def test_cli_help(capsys):
 
 
 def test_mdf4_round_trip(tmp_path, toml):
-    asammdf = pytest.importorskip("asammdf", reason="asammdf not installed (pip install "
-                                  "'dctjax[mdf]'): the MDF import cannot be tested")
+    asammdf = pytest.importorskip(
+        "asammdf",
+        reason="asammdf not installed (pip install 'dctjax[mdf]'): the MDF import cannot be tested",
+    )
     t = np.linspace(0.0, 0.8, 401)
     mdf = asammdf.MDF(version="4.10")
-    mdf.append([asammdf.Signal(200 + t, t, name="output_torque", unit="N m"),
-                asammdf.Signal(np.full(t.size, 3000.0), t, name="theta1_dot", unit="rpm")])
+    mdf.append(
+        [
+            asammdf.Signal(200 + t, t, name="output_torque", unit="N m"),
+            asammdf.Signal(np.full(t.size, 3000.0), t, name="theta1_dot", unit="rpm"),
+        ]
+    )
     path = str(tmp_path / "m.mf4")
     mdf.save(path, overwrite=True)
     mdf.close()
@@ -185,8 +223,7 @@ def test_report_verdicts_and_calibrated_toml_without_a_solve(tmp_path, toml):
     p = cal.problem([e], ["K9", "C9", "C8"], ["K11=K9"], noise={"output_torque": 2.0})
     m = e.index.size
     rng = np.random.default_rng(0)
-    jac = np.column_stack([50 * rng.standard_normal(m), 0.2 * rng.standard_normal(m),
-                           np.zeros(m)])
+    jac = np.column_stack([50 * rng.standard_normal(m), 0.2 * rng.standard_normal(m), np.zeros(m)])
     res = rng.standard_normal(m)
     x = np.array([0.1, -0.2, 0.0])
     report = cal.analyse(p, x, jac, res)

@@ -34,8 +34,10 @@ def _within(report, k_se, rel=None):
         if r is None or r["verdict"] != "identifiable":
             continue
         err = r["estimate"] - truth
-        print(f"{name}: truth {truth:.6g} fitted {r['estimate']:.6g} +- {r['std_error']:.3g}"
-              f" ({err / r['std_error']:+.2f} SE)")
+        print(
+            f"{name}: truth {truth:.6g} fitted {r['estimate']:.6g} +- {r['std_error']:.3g}"
+            f" ({err / r['std_error']:+.2f} SE)"
+        )
         if rel is None:
             assert abs(err) <= k_se * r["std_error"], name
         else:
@@ -45,18 +47,39 @@ def _within(report, k_se, rel=None):
 @pytest.mark.slow
 def test_quick_twin_fit_through_the_cli_writes_a_loadable_toml(tmp_path, capsys):
     """K9 = K11 and C9 = C10 from the shift: recovered within 2 SE; calibrated.toml loads."""
-    (_, csv), = ex.experiments(("clutch_shift",))
+    ((_, csv),) = ex.experiments(("clutch_shift",))
     toml = data.known_scenario("clutch_shift", tmp_path / "known.toml", ex.QUICK_KNOWN)
     out = tmp_path / "cal"
-    assert main(["calibrate", "--experiment", f"{toml}:{csv}", "--fit", "driveline.K9",
-                 "--fit", "driveline.C9", "--tie", "K11=K9", "--tie", "C10=C9",
-                 "--noise", "output_torque=2.0", "--noise", "theta1_dot=0.05",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "--experiment",
+                f"{toml}:{csv}",
+                "--fit",
+                "driveline.K9",
+                "--fit",
+                "driveline.C9",
+                "--tie",
+                "K11=K9",
+                "--tie",
+                "C10=C9",
+                "--noise",
+                "output_torque=2.0",
+                "--noise",
+                "theta1_dot=0.05",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     print(capsys.readouterr().out)
     report = json.loads((out / "calibration.json").read_text())
     _within(report, 2.0)
-    assert {"driveline.K9", "driveline.C9"} <= {k for k, r in report["parameters"].items()
-                            if r["verdict"] == "identifiable"}
+    assert {"driveline.K9", "driveline.C9"} <= {
+        k for k, r in report["parameters"].items() if r["verdict"] == "identifiable"
+    }
     overrides = tomllib.loads((out / "calibrated.toml").read_text())
     params, _ = with_overrides(Params(), clutch_shift_scenario(), overrides)
     k9 = report["parameters"]["driveline.K9"]["estimate"]
@@ -67,10 +90,18 @@ def test_quick_twin_fit_through_the_cli_writes_a_loadable_toml(tmp_path, capsys)
 def _joint_z(report):
     """(names, z, d2) over the parameters with a twin value that the report does not call
     not identifiable: z = (estimate - truth) / SE, d2 = z^T R^-1 z."""
-    names = [n for n in report["names"] if n in data.TRUTH
-             and report["parameters"][n]["verdict"] != "not identifiable"]
-    z = np.array([(report["parameters"][n]["estimate"] - data.TRUTH[n])
-                  / report["parameters"][n]["std_error"] for n in names])
+    names = [
+        n
+        for n in report["names"]
+        if n in data.TRUTH and report["parameters"][n]["verdict"] != "not identifiable"
+    ]
+    z = np.array(
+        [
+            (report["parameters"][n]["estimate"] - data.TRUTH[n])
+            / report["parameters"][n]["std_error"]
+            for n in names
+        ]
+    )
     j = [report["names"].index(n) for n in names]
     corr = np.array(report["correlation"], float)[np.ix_(j, j)]
     return names, z, float(z @ np.linalg.solve(corr, z))
@@ -98,15 +129,20 @@ def test_six_parameter_two_experiment_twin_fit(tmp_path):
     elapsed = time.perf_counter() - t0
     print(f"fit time {elapsed:.1f} s")
     from dctjax._calibrate import summary
+
     print(summary(report))
     names, z, d2 = _joint_z(report)
     for n, zn in zip(names, z, strict=True):
         r = report["parameters"][n]
-        print(f"{n}: truth {data.TRUTH[n]:.6g} fitted {r['estimate']:.6g} +- "
-              f"{r['std_error']:.3g} ({zn:+.2f} SE, {r['verdict']})")
+        print(
+            f"{n}: truth {data.TRUTH[n]:.6g} fitted {r['estimate']:.6g} +- "
+            f"{r['std_error']:.3g} ({zn:+.2f} SE, {r['verdict']})"
+        )
     limit = chi2.ppf(TWIN_COVERAGE, len(names))
-    print(f"d2 = {d2:.2f} on {len(names)} parameters (limit {limit:.2f}; "
-          f"P(chi2 > d2) = {chi2.sf(d2, len(names)):.2f})")
+    print(
+        f"d2 = {d2:.2f} on {len(names)} parameters (limit {limit:.2f}; "
+        f"P(chi2 > d2) = {chi2.sf(d2, len(names)):.2f})"
+    )
     assert report["converged"]
     assert len(names) == 6 and d2 <= limit
     verdicts = {k: r["verdict"] for k, r in report["parameters"].items()}
@@ -120,9 +156,9 @@ def test_structural_mismatch_with_sensor_nuisances(tmp_path):
     """(b): data with a 5 ms torque delay, a 15 N m offset and twice the model's gearbox
     damping; with delay and offset fitted, the stiffnesses come back within 5 % and the
     report shows the residual structure per channel."""
-    report = ex.run(str(tmp_path / "cal"), nuisance=("output_torque:delay,offset",),
-                    mismatch=True)
+    report = ex.run(str(tmp_path / "cal"), nuisance=("output_torque:delay,offset",), mismatch=True)
     from dctjax._calibrate import summary
+
     print(summary(report))
     for s in report["residual_structure"]:
         print(s)
@@ -133,11 +169,13 @@ def test_structural_mismatch_with_sensor_nuisances(tmp_path):
         assert r["estimate"] == pytest.approx(data.TRUTH[name], rel=0.05), name
     delay = report["parameters"]["output_torque.delay"]["estimate"]
     assert delay == pytest.approx(5e-3, abs=1e-3)
-    assert report["parameters"]["output_torque.offset"]["estimate"] == pytest.approx(15.0,
-                                                                                      abs=2.0)
+    assert report["parameters"]["output_torque.offset"]["estimate"] == pytest.approx(15.0, abs=2.0)
     assert all(np.isfinite(s["lag1_autocorrelation"]) for s in report["residual_structure"])
     # The structure the model cannot fit shows in the shift's torque (measured: 1.76 x the
     # noise; the other channels ~1).
-    shift_torque = next(s for s in report["residual_structure"]
-                        if s["channel"] == "output_torque" and s["index"] == 0)
+    shift_torque = next(
+        s
+        for s in report["residual_structure"]
+        if s["channel"] == "output_torque" and s["index"] == 0
+    )
     assert shift_torque["weighted_rms"] > 1.3

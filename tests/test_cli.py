@@ -23,13 +23,23 @@ def _cli(capsys):
         code = main(list(args))
         out, err = capsys.readouterr()
         return SimpleNamespace(returncode=code, stdout=out, stderr=err)
+
     return run
 
 
 def test_simulate_cruise_writes_metrics_csv_and_figures(tmp_path, _cli):
     out = tmp_path / "cruise"
-    r = _cli("simulate", "--scenario", "cruise", "--out", str(out), "--set", "t_end=0.05",
-             "--set", "K9=25000")
+    r = _cli(
+        "simulate",
+        "--scenario",
+        "cruise",
+        "--out",
+        str(out),
+        "--set",
+        "t_end=0.05",
+        "--set",
+        "K9=25000",
+    )
     assert r.returncode == 0, r.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "ok" and metrics["t_end_s"] == 0.05
@@ -54,8 +64,7 @@ def test_bad_override_is_a_clear_error(tmp_path, _cli):
 def test_toml_config(tmp_path, _cli):
     cfg = tmp_path / "c.toml"
     cfg.write_text("t_end = 0.05\n[driveline]\nK9 = 30000.0\n")
-    r = _cli("simulate", "--scenario", "cruise", "--out", str(tmp_path / "o"), "--config",
-             str(cfg))
+    r = _cli("simulate", "--scenario", "cruise", "--out", str(tmp_path / "o"), "--config", str(cfg))
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "o" / "metrics.json").read_text())["t_end_s"] == 0.05
 
@@ -65,23 +74,34 @@ def test_parameter_set_from_toml_and_command_line(tmp_path, _cli):
     is recorded in metrics.json's provenance."""
     cfg = tmp_path / "c.toml"
     cfg.write_text('parameter_set = "paper-exact"\nt_end = 0.05\n')
-    r = _cli("simulate", "--scenario", "cruise", "--out", str(tmp_path / "a"), "--config",
-             str(cfg))
+    r = _cli("simulate", "--scenario", "cruise", "--out", str(tmp_path / "a"), "--config", str(cfg))
     assert r.returncode == 0, r.stderr
     prov = json.loads((tmp_path / "a" / "metrics.json").read_text())["provenance"]
     assert prov["parameters"]["driveline"]["shaft_damping_ratio"] == 0.0
-    r = _cli("simulate", "--scenario", "cruise", "--out", str(tmp_path / "b"), "--config",
-             str(cfg), "--params", "default")
+    r = _cli(
+        "simulate",
+        "--scenario",
+        "cruise",
+        "--out",
+        str(tmp_path / "b"),
+        "--config",
+        str(cfg),
+        "--params",
+        "default",
+    )
     assert r.returncode == 0, r.stderr
     prov = json.loads((tmp_path / "b" / "metrics.json").read_text())["provenance"]
     assert prov["parameters"]["driveline"]["shaft_damping_ratio"] == 0.02
 
 
-@pytest.mark.parametrize("args, match", [
-    (("simulate", "--params", "table-4"), "parameter set: allowed names"),
-    (("modes", "--state", "2", "--params", "table-4"), "parameter set: allowed names"),
-    (("params", "--params", "nope"), "parameter set: allowed names"),
-])
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (("simulate", "--params", "table-4"), "parameter set: allowed names"),
+        (("modes", "--state", "2", "--params", "table-4"), "parameter set: allowed names"),
+        (("params", "--params", "nope"), "parameter set: allowed names"),
+    ],
+)
 def test_bad_parameter_set_is_exit_2(tmp_path, _cli, args, match):
     r = _cli(*args, "--out", str(tmp_path / "o")) if args[0] == "simulate" else _cli(*args)
     assert r.returncode == 2 and match in r.stderr and "Traceback" not in r.stderr + r.stdout
@@ -90,8 +110,7 @@ def test_bad_parameter_set_is_exit_2(tmp_path, _cli, args, match):
 def test_toml_parameter_set_must_be_a_string(tmp_path, _cli):
     cfg = tmp_path / "c.toml"
     cfg.write_text("parameter_set = 3\n")
-    r = _cli("simulate", "--scenario", "cruise", "--out", str(tmp_path / "o"), "--config",
-             str(cfg))
+    r = _cli("simulate", "--scenario", "cruise", "--out", str(tmp_path / "o"), "--config", str(cfg))
     assert r.returncode == 2 and "parameter_set must be a string" in r.stderr
     assert str(cfg) in r.stderr
 
@@ -101,9 +120,10 @@ def test_modes_prints_damping_ratios(_cli):
     assert r.returncode == 0
     data = json.loads(r.stdout)
     assert len(data["damping_ratios"]) == len(data["frequencies_hz"]) == data["dof"]
-    assert data["damping_ratios"][0] is None        # the rigid-body mode
-    high = [z for f, z in zip(data["frequencies_hz"], data["damping_ratios"], strict=True)
-            if f > 100.0]
+    assert data["damping_ratios"][0] is None  # the rigid-body mode
+    high = [
+        z for f, z in zip(data["frequencies_hz"], data["damping_ratios"], strict=True) if f > 100.0
+    ]
     assert min(high) >= 0.018
     r = _cli("modes", "--state", "2", "--params", "paper-exact")
     assert r.returncode == 0 and "paper-exact" in r.stdout and "damping ratio" in r.stdout

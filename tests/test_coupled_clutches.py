@@ -90,11 +90,15 @@ def test_speeds_match_dymola(reference, run):
     assert np.all(np.isfinite(ours))
     dev = np.abs(ours - ref)
     k, j = np.unravel_index(np.argmax(dev), dev.shape)
-    print(f"\nmax |w - w_ref| = {dev[k, j]:.5f} rad/s at t = {ts[k]:.3f} s on J{j + 1} "
-          f"(ours {ours[k, j]:.5f}, Dymola {ref[k, j]:.5f})")
+    print(
+        f"\nmax |w - w_ref| = {dev[k, j]:.5f} rad/s at t = {ts[k]:.3f} s on J{j + 1} "
+        f"(ours {ours[k, j]:.5f}, Dymola {ref[k, j]:.5f})"
+    )
     for i in range(4):
-        print(f"  J{i + 1}: max {dev[:, i].max():.5f} rad/s at t = {ts[np.argmax(dev[:, i])]:.3f} s,"
-              f" rms {np.sqrt(np.mean(dev[:, i] ** 2)):.5f} rad/s")
+        print(
+            f"  J{i + 1}: max {dev[:, i].max():.5f} rad/s at t = {ts[np.argmax(dev[:, i])]:.3f} s,"
+            f" rms {np.sqrt(np.mean(dev[:, i] ** 2)):.5f} rad/s"
+        )
     assert dev.max() < TOLERANCE
 
 
@@ -106,8 +110,7 @@ def test_event_sequence(run):
     assert [(k, c) for _, k, c in events] == [(k, c) for _, k, c in REFERENCE_EVENTS]
     times = np.array([e[0] for e in events])
     assert np.all(np.diff(times) > 0)
-    np.testing.assert_allclose(times, [e[0] for e in REFERENCE_EVENTS],
-                               atol=EVENT_TIME_TOLERANCE)
+    np.testing.assert_allclose(times, [e[0] for e in REFERENCE_EVENTS], atol=EVENT_TIME_TOLERANCE)
     # No event coincides with a step: the steps are segment boundaries, not events.
     assert np.min(np.abs(times[:, None] - np.array(STEP_TIMES)[None, :])) > 1e-3
 
@@ -117,9 +120,11 @@ def test_energy_balance(run):
     work = run["work"]  # (N, 5): source, clutch1..3, lock impacts
     residual = run["energy_residual"]
     scale = np.max(np.abs(work[:, 0]))
-    print(f"\nsource work {work[-1, 0]:.6f} J (max |.| {scale:.6f} J), dissipated "
-          f"{work[-1, 1:4].round(6)} J, impacts {work[-1, 4]:.3e} J; "
-          f"max |residual| {np.max(np.abs(residual)):.3e} J")
+    print(
+        f"\nsource work {work[-1, 0]:.6f} J (max |.| {scale:.6f} J), dissipated "
+        f"{work[-1, 1:4].round(6)} J, impacts {work[-1, 4]:.3e} J; "
+        f"max |residual| {np.max(np.abs(residual)):.3e} J"
+    )
     assert np.all(work[-1, 1:] >= -1e-9)
     assert np.max(np.abs(residual)) <= 1e-6 * scale
 

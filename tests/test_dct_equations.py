@@ -19,12 +19,49 @@ import dctjax
 
 jax.config.update("jax_enable_x64", True)
 
-NAMES = ("th1", "th2", "th3", "th4", "th5A", "th7", "th8A", "th9", "th10B",
-         "th11", "th12", "th13", "th14", "th15")
+NAMES = (
+    "th1",
+    "th2",
+    "th3",
+    "th4",
+    "th5A",
+    "th7",
+    "th8A",
+    "th9",
+    "th10B",
+    "th11",
+    "th12",
+    "th13",
+    "th14",
+    "th15",
+)
 FIELDS = (
-    [f"I{i}" for i in ("1", "2", "3", "4", "5A", "5B", "6", "7", "8A", "8B", "9", "10A", "10B",
-                       "10C", "11", "12", "13", "14", "15")]
-    + [f"K{i}" for i in range(1, 12)] + [f"C{i}" for i in range(1, 11)]
+    [
+        f"I{i}"
+        for i in (
+            "1",
+            "2",
+            "3",
+            "4",
+            "5A",
+            "5B",
+            "6",
+            "7",
+            "8A",
+            "8B",
+            "9",
+            "10A",
+            "10B",
+            "10C",
+            "11",
+            "12",
+            "13",
+            "14",
+            "15",
+        )
+    ]
+    + [f"K{i}" for i in range(1, 12)]
+    + [f"C{i}" for i in range(1, 11)]
     + [f"gamma{i}" for i in range(1, 5)]
 )
 LOCKS = {1: (1.0, 0.0, 0.0), 2: (1.0, 0.0, 1.0), 3: (0.0, 0.0, 1.0), 4: (0.0, 1.0, 1.0)}
@@ -47,43 +84,57 @@ def _lumped(q):
 
 def _eqs_1_2(q, x, v, a, TE):
     a.th1 = (TE - q.K1 * (x.th1 - x.th2)) / q.I1  # eq 1
-    a.th2 = (q.K1 * (x.th1 - x.th2) - q.K2 * (x.th2 - x.th3)
-             - q.C1 * (v.th2 - v.th3)) / q.I2  # eq 2
+    a.th2 = (
+        q.K1 * (x.th1 - x.th2) - q.K2 * (x.th2 - x.th3) - q.C1 * (v.th2 - v.th3)
+    ) / q.I2  # eq 2
 
 
 def _eq_4(q, x, v, a):
     L = _lumped(q)
-    a.th5A = (q.K3 * (x.th4 - x.th5A)  # eq 4, K3(th4 - th5A) (= th3 - th5A in States 1-2)
-              - q.K4 / q.gamma1 * (x.th5A / q.gamma1 - q.gamma3 * x.th10B)
-              - q.C3 * v.th5A) / L.G1
+    a.th5A = (
+        q.K3 * (x.th4 - x.th5A)  # eq 4, K3(th4 - th5A) (= th3 - th5A in States 1-2)
+        - q.K4 / q.gamma1 * (x.th5A / q.gamma1 - q.gamma3 * x.th10B)
+        - q.C3 * v.th5A
+    ) / L.G1
 
 
 def _eq_8_15(q, x, v, a, th9):
     """Eq 8 with th9 = theta9 (S2 open), eq 15 with th9 = theta8A/gamma2 (S2 locked)."""
     L = _lumped(q)
-    a.th10B = (q.gamma4 * q.K6 * (th9 - q.gamma4 * x.th10B)
-               + q.gamma3 * q.K4 * (x.th5A / q.gamma1 - q.gamma3 * x.th10B)
-               - L.CFD * v.th10B
-               - q.K7 * (x.th10B - x.th11) - q.C7 * (v.th10B - v.th11)) / L.FD
+    a.th10B = (
+        q.gamma4 * q.K6 * (th9 - q.gamma4 * x.th10B)
+        + q.gamma3 * q.K4 * (x.th5A / q.gamma1 - q.gamma3 * x.th10B)
+        - L.CFD * v.th10B
+        - q.K7 * (x.th10B - x.th11)
+        - q.C7 * (v.th10B - v.th11)
+    ) / L.FD
 
 
 def _eqs_9_13(q, x, v, a, TV):
-    a.th11 = (q.K7 * (x.th10B - x.th11) + q.C7 * (v.th10B - v.th11)
-              - q.K8 * (x.th11 - x.th12) - q.K10 * (x.th11 - x.th14)) / q.I11  # eq 9
-    a.th12 = (q.K8 * (x.th11 - x.th12) - q.K9 * (x.th12 - x.th13)
-              - q.C9 * (v.th12 - v.th13)) / q.I12  # eq 10
+    a.th11 = (
+        q.K7 * (x.th10B - x.th11)
+        + q.C7 * (v.th10B - v.th11)
+        - q.K8 * (x.th11 - x.th12)
+        - q.K10 * (x.th11 - x.th14)
+    ) / q.I11  # eq 9
+    a.th12 = (
+        q.K8 * (x.th11 - x.th12) - q.K9 * (x.th12 - x.th13) - q.C9 * (v.th12 - v.th13)
+    ) / q.I12  # eq 10
     a.th13 = (q.K9 * (x.th12 - x.th13) + q.C9 * (v.th12 - v.th13) - TV / 2) / q.I13  # eq 11
-    a.th14 = (q.K10 * (x.th11 - x.th14) - q.K11 * (x.th14 - x.th15)
-              - q.C10 * (v.th14 - v.th15)) / q.I14  # eq 12
+    a.th14 = (
+        q.K10 * (x.th11 - x.th14) - q.K11 * (x.th14 - x.th15) - q.C10 * (v.th14 - v.th15)
+    ) / q.I14  # eq 12
     a.th15 = (q.K11 * (x.th14 - x.th15) + q.C10 * (v.th14 - v.th15) - TV / 2) / q.I15  # eq 13
 
 
 def _eq_14(q, x, v, a, th7):
     """Eq 14 (th7 = theta7), eq 20 in State 4 (th7 = theta3)."""
     L = _lumped(q)
-    a.th8A = (q.K5 * (th7 - x.th8A)
-              - q.K6 / q.gamma2 * (x.th8A / q.gamma2 - q.gamma4 * x.th10B)
-              - q.C4 * v.th8A) / L.G2S
+    a.th8A = (
+        q.K5 * (th7 - x.th8A)
+        - q.K6 / q.gamma2 * (x.th8A / q.gamma2 - q.gamma4 * x.th10B)
+        - q.C4 * v.th8A
+    ) / L.G2S
 
 
 def _cl1_lock(q, x, v, a):
@@ -104,8 +155,13 @@ def state1(q, x, v, T):
     TE, _TC1, TC2, TS2, TV = T  # T_C1 is carried by the lock
     L, a = _lumped(q), SimpleNamespace()
     _eqs_1_2(q, x, v, a, TE)
-    a.th3 = (q.K2 * (x.th2 - x.th3) + q.C1 * (v.th2 - v.th3) - q.K3 * (x.th3 - x.th5A)
-             - q.C2 * (v.th3 - v.th7) - TC2) / (q.I3 + q.I4)  # eq 3
+    a.th3 = (
+        q.K2 * (x.th2 - x.th3)
+        + q.C1 * (v.th2 - v.th3)
+        - q.K3 * (x.th3 - x.th5A)
+        - q.C2 * (v.th3 - v.th7)
+        - TC2
+    ) / (q.I3 + q.I4)  # eq 3
     a.th4 = a.th3  # CL1 locked
     _eq_4(q, x, v, a)
     a.th7 = (TC2 - q.K5 * (x.th7 - x.th8A) + q.C2 * (v.th3 - v.th7)) / q.I7  # eq 5
@@ -121,8 +177,13 @@ def state2(q, x, v, T):
     TE, _TC1, TC2, _TS2, TV = T  # T_C1, T_S2 carried by the locks
     a = SimpleNamespace()
     _eqs_1_2(q, x, v, a, TE)
-    a.th3 = (q.K2 * (x.th2 - x.th3) + q.C1 * (v.th2 - v.th3) - q.K3 * (x.th3 - x.th5A)
-             - q.C2 * (v.th3 - v.th7) - TC2) / (q.I3 + q.I4)  # eq 3
+    a.th3 = (
+        q.K2 * (x.th2 - x.th3)
+        + q.C1 * (v.th2 - v.th3)
+        - q.K3 * (x.th3 - x.th5A)
+        - q.C2 * (v.th3 - v.th7)
+        - TC2
+    ) / (q.I3 + q.I4)  # eq 3
     a.th4 = a.th3  # CL1 locked
     _eq_4(q, x, v, a)
     a.th7 = (TC2 - q.K5 * (x.th7 - x.th8A) + q.C2 * (v.th3 - v.th7)) / q.I7  # eq 5
@@ -154,8 +215,13 @@ def state4(q, x, v, T):
     TE, TC1, _TC2, _TS2, TV = T
     a = SimpleNamespace()
     _eqs_1_2(q, x, v, a, TE)
-    a.th3 = (q.K2 * (x.th2 - x.th3) + q.C1 * (v.th2 - v.th3) - q.K5 * (x.th3 - x.th8A)
-             + q.C2 * (v.th4 - v.th3) - TC1) / (q.I3 + q.I7)  # eq 18
+    a.th3 = (
+        q.K2 * (x.th2 - x.th3)
+        + q.C1 * (v.th2 - v.th3)
+        - q.K5 * (x.th3 - x.th8A)
+        + q.C2 * (v.th4 - v.th3)
+        - TC1
+    ) / (q.I3 + q.I7)  # eq 18
     a.th7 = a.th3  # CL2 locked
     a.th4 = (TC1 - q.K3 * (x.th4 - x.th5A) - q.C2 * (v.th4 - v.th3)) / q.I4  # eq 19 (fixed K3)
     _eq_4(q, x, v, a)
@@ -218,8 +284,9 @@ def _reference(state, q, theta, omega, torques, beta=0.0):
         shafts = dict(vars(q))
         shafts.update({f"K{i}": 0.0 for i in range(8, 12)})
         shafts.update({f"C{i}": 0.0 for i in range(1, 11)})
-        a2, lock2 = TRANSCRIPTIONS[state](SimpleNamespace(**shafts), _ns(beta * omega),
-                                          _ns(0.0 * omega), 0.0 * torques)
+        a2, lock2 = TRANSCRIPTIONS[state](
+            SimpleNamespace(**shafts), _ns(beta * omega), _ns(0.0 * omega), 0.0 * torques
+        )
         acc = acc + np.array([getattr(a2, n) for n in NAMES])
         lock = lock + np.array(lock2, dtype=float)
     return acc, lock
@@ -231,7 +298,12 @@ def test_coordinates_and_paper_values():
     assert all(jnp.asarray(getattr(p, n)).dtype == jnp.float64 for n in FIELDS)
     v = _paper_values()
     assert (v["I13"], v["K5"], v["C2"], v["gamma2"], v["gamma3"]) == (
-        67.56, 870000.0, 0.049, 1.08, 3.14)
+        67.56,
+        870000.0,
+        0.049,
+        1.08,
+        3.14,
+    )
 
 
 @pytest.mark.parametrize("pset", ["paper", "scaled", "structural"])
@@ -242,7 +314,7 @@ def test_accelerations_match_paper_equations(state, pset):
     values = _param_sets()["scaled" if pset == "scaled" else "paper"]
     q = SimpleNamespace(**values)
     ratio, f_ref = (0.02, 100.0) if pset == "structural" else (0.0, 100.0)
-    beta = 2 * ratio / (2 * np.pi * f_ref)   # stiffness-proportional, Driveline docstring
+    beta = 2 * ratio / (2 * np.pi * f_ref)  # stiffness-proportional, Driveline docstring
     params = dctjax.Driveline(**values, shaft_damping_ratio=ratio, shaft_damping_frequency=f_ref)
     locks = LOCKS[state]
     rng = np.random.default_rng(1000 * state + (pset == "scaled"))
@@ -253,10 +325,10 @@ def test_accelerations_match_paper_equations(state, pset):
         acc, lock = (np.asarray(y) for y in dctjax.powertrain_accelerations(params, *args))
         ref_acc, ref_lock = _reference(state, q, theta, omega, torques, beta)
         assert acc.shape == (14,) and lock.shape == (3,)
-        np.testing.assert_allclose(acc, ref_acc, rtol=1e-9,
-                                   atol=1e-9 * np.max(np.abs(ref_acc)))
-        np.testing.assert_allclose(lock, ref_lock, rtol=1e-9,
-                                   atol=1e-9 * (np.max(np.abs(ref_lock)) + 1.0))
+        np.testing.assert_allclose(acc, ref_acc, rtol=1e-9, atol=1e-9 * np.max(np.abs(ref_acc)))
+        np.testing.assert_allclose(
+            lock, ref_lock, rtol=1e-9, atol=1e-9 * (np.max(np.abs(ref_lock)) + 1.0)
+        )
         for flag, torque in zip(locks, lock, strict=True):
             if not flag:
                 assert torque == 0.0  # unlocked coupling: no lock torque
@@ -266,12 +338,12 @@ def test_accelerations_match_paper_equations(state, pset):
         if locks[1]:
             assert acc[i["th7"]] == pytest.approx(acc[i["th3"]], rel=1e-12, abs=1e-9)
         if locks[2]:
-            assert acc[i["th9"]] == pytest.approx(acc[i["th8A"]] / q.gamma2, rel=1e-12,
-                                                  abs=1e-9)
+            assert acc[i["th9"]] == pytest.approx(acc[i["th8A"]] / q.gamma2, rel=1e-12, abs=1e-9)
         j_acc, j_lock = (np.asarray(y) for y in jitted(params, *args))
         np.testing.assert_allclose(j_acc, acc, rtol=1e-12, atol=1e-12 * np.max(np.abs(acc)))
-        np.testing.assert_allclose(j_lock, lock, rtol=1e-12,
-                                   atol=1e-12 * (np.max(np.abs(lock)) + 1.0))
+        np.testing.assert_allclose(
+            j_lock, lock, rtol=1e-12, atol=1e-12 * (np.max(np.abs(lock)) + 1.0)
+        )
 
 
 def test_friction_of_locked_coupling_is_ignored():
@@ -279,8 +351,12 @@ def test_friction_of_locked_coupling_is_ignored():
     q = SimpleNamespace(**_paper_values())
     rng = np.random.default_rng(7)
     theta, omega, torques = _random_state(rng, q, LOCKS[2])
-    p, x, v, locks = dctjax.Driveline(), jnp.asarray(theta), jnp.asarray(omega), jnp.asarray(
-        LOCKS[2])
+    p, x, v, locks = (
+        dctjax.Driveline(),
+        jnp.asarray(theta),
+        jnp.asarray(omega),
+        jnp.asarray(LOCKS[2]),
+    )
     a0, l0 = (np.asarray(y) for y in dctjax.powertrain_accelerations(p, x, v, torques, locks))
     torques[[1, 3]] += 500.0  # T_C1 and T_S2
     a1, l1 = (np.asarray(y) for y in dctjax.powertrain_accelerations(p, x, v, torques, locks))
@@ -300,10 +376,12 @@ def test_lock_torque_reproduces_locked_motion(locked, opened, slot):
     for _ in range(5):
         theta, omega, torques = _random_state(rng, q, (1.0, 1.0, 1.0))
         x, v = jnp.asarray(theta), jnp.asarray(omega)
-        a0, l0 = dctjax.powertrain_accelerations(p, x, v, jnp.asarray(torques),
-                                                 jnp.asarray(LOCKS[locked]))
+        a0, l0 = dctjax.powertrain_accelerations(
+            p, x, v, jnp.asarray(torques), jnp.asarray(LOCKS[locked])
+        )
         torques[slot] = float(l0[slot - 1])  # lock index = torque index - 1
-        a1, _ = dctjax.powertrain_accelerations(p, x, v, jnp.asarray(torques),
-                                                jnp.asarray(LOCKS[opened]))
+        a1, _ = dctjax.powertrain_accelerations(
+            p, x, v, jnp.asarray(torques), jnp.asarray(LOCKS[opened])
+        )
         a0 = np.asarray(a0)
         np.testing.assert_allclose(np.asarray(a1), a0, rtol=1e-9, atol=1e-9 * np.max(np.abs(a0)))

@@ -13,8 +13,9 @@ def test_map_reproduces_the_table(params):
     e = params.engine
     for i, th in enumerate(_THROTTLES):
         for j, w in enumerate(_SPEEDS):
-            assert float(dctjax.engine_torque(e, float(w), th)) == pytest.approx(_TORQUE[i][j],
-                                                                                abs=1e-9)
+            assert float(dctjax.engine_torque(e, float(w), th)) == pytest.approx(
+                _TORQUE[i][j], abs=1e-9
+            )
 
 
 def test_map_is_smooth_monotone_and_held_outside(params):
@@ -22,11 +23,13 @@ def test_map_is_smooth_monotone_and_held_outside(params):
     ws = jnp.linspace(80.0, 700.0, 2001)
     tq = jax.vmap(lambda w: dctjax.engine_torque(e, w, 0.37))(ws)
     dtq = jax.grad(lambda w: dctjax.engine_torque(e, w, 0.37))
-    for knot in _SPEEDS[1:-1]:                                 # C1: no kink at the knots
+    for knot in _SPEEDS[1:-1]:  # C1: no kink at the knots
         assert float(dtq(knot - 1e-7)) == pytest.approx(float(dtq(knot + 1e-7)), abs=1e-5)
-    lo = np.minimum(np.asarray(jax.vmap(lambda w: dctjax.engine_torque(e, w, 0.3))(ws)),
-                    np.asarray(jax.vmap(lambda w: dctjax.engine_torque(e, w, 0.4))(ws)))
-    assert np.all(np.asarray(tq) >= lo - 1e-9)              # monotone in throttle
+    lo = np.minimum(
+        np.asarray(jax.vmap(lambda w: dctjax.engine_torque(e, w, 0.3))(ws)),
+        np.asarray(jax.vmap(lambda w: dctjax.engine_torque(e, w, 0.4))(ws)),
+    )
+    assert np.all(np.asarray(tq) >= lo - 1e-9)  # monotone in throttle
     assert float(dctjax.engine_torque(e, 50.0, 1.0)) == pytest.approx(110.0)
     assert float(dctjax.engine_torque(e, 800.0, 0.0)) == pytest.approx(-28.0)
     assert float(jax.grad(dctjax.engine_torque, argnums=2)(e, 300.0, 0.25)) > 0
@@ -34,7 +37,7 @@ def test_map_is_smooth_monotone_and_held_outside(params):
 
 def test_road_load_eq21(params):
     v = params.vehicle
-    wheel = 300.0 / (1.45 * 3.14)                            # parameters.md s.1 table
+    wheel = 300.0 / (1.45 * 3.14)  # parameters.md s.1 table
     assert float(dctjax.vehicle_speed(v, wheel)) == pytest.approx(19.77, abs=0.01)
     expected = (0.5 * 1.2 * 2.2 * 0.30 * (0.3 * wheel) ** 2 + 1500 * 9.81 * 0.015) * 0.30
     assert float(dctjax.road_load(v, wheel)) == pytest.approx(expected, rel=1e-12)
@@ -42,4 +45,5 @@ def test_road_load_eq21(params):
     graded = dctjax.Vehicle(grade=0.05)
     extra = 1500 * 9.81 * np.sin(0.05) * 0.30
     assert float(dctjax.road_load(graded, wheel) - dctjax.road_load(v, wheel)) == pytest.approx(
-        extra)
+        extra
+    )

@@ -46,8 +46,11 @@ pytestmark = pytest.mark.xdist_group("short-cruise")
 
 def _engagement(alignment=0.125 * PITCH):
     """S2 from t_sync = 0.05 s to its lock (~0.157 s), 0.25 s."""
-    return dataclasses.replace(synchroniser_study("engagement", t_sync=0.05, alignment=alignment),
-                               t_end=0.25, max_phases=64)
+    return dataclasses.replace(
+        synchroniser_study("engagement", t_sync=0.05, alignment=alignment),
+        t_end=0.25,
+        max_phases=64,
+    )
 
 
 def _with_alignment(scenario, a):
@@ -96,8 +99,9 @@ def test_stuck_guard_is_an_error_not_a_silent_run(params, monkeypatch):
     `Status.STUCK_GUARD` and `simulate` raises, instead of running on with its events blind."""
     from dctjax._powertrain import DctPowertrain
 
-    monkeypatch.setattr(DctPowertrain, "stage_guard",
-                        lambda self, t, y, mode, memory: jnp.asarray(-1.0))
+    monkeypatch.setattr(
+        DctPowertrain, "stage_guard", lambda self, t, y, mode, memory: jnp.asarray(-1.0)
+    )
     # A horizon no other test uses: the patched method is traced into a compile of its own.
     scenario = dataclasses.replace(cruise_scenario(), t_end=0.037)
     with pytest.raises(SimulationError, match="guard") as info:
@@ -107,10 +111,11 @@ def test_stuck_guard_is_an_error_not_a_silent_run(params, monkeypatch):
     r = simulate(scenario, params, check=False)
     assert int(r.hybrid.status) == Status.STUCK_GUARD
     assert "guard" in status_text(r) and f"t = {float(r.hybrid.t_final):.6f} s" in status_text(r)
-    assert np.all(np.isnan(np.asarray(r.omega)[1:]))   # nothing past the stop is reported
+    assert np.all(np.isnan(np.asarray(r.omega)[1:]))  # nothing past the stop is reported
 
 
 # -- parameters that bypassed their constructors ----------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def short():
@@ -131,8 +136,9 @@ def test_nan_k9_via_tree_at_fails_at_once_naming_it(params, short):
         simulate(short, _k9(params, np.nan), check=False)
     # Under jax.jit (a traced parameter) too.
     with pytest.raises(Exception, match=r"Params\.driveline\.K9"):
-        jax.block_until_ready(jax.jit(lambda p: simulate(short, p).omega[-1, 0])(
-            _k9(params, np.nan)))
+        jax.block_until_ready(
+            jax.jit(lambda p: simulate(short, p).omega[-1, 0])(_k9(params, np.nan))
+        )
     # Out of the declared range, not only NaN.
     with pytest.raises(Exception, match=r"Params\.driveline\.K9"):
         simulate(short, _k9(params, -1.0))
@@ -165,8 +171,13 @@ def test_cli_reports_a_failed_run_without_traceback(monkeypatch, capsys, tmp_pat
     from dctjax import _cli, _simulate
 
     def failing(*args, **kwargs):
-        raise SimulationError("simulation of 'cruise' failed: " + Status.NON_FINITE.message
-                              + "; stopped at t = 0.010000 s", Status.NON_FINITE, 0.01)
+        raise SimulationError(
+            "simulation of 'cruise' failed: "
+            + Status.NON_FINITE.message
+            + "; stopped at t = 0.010000 s",
+            Status.NON_FINITE,
+            0.01,
+        )
 
     monkeypatch.setattr(_simulate, "simulate", failing)
     code = _cli.main(["simulate", "--scenario", "cruise", "--out", str(tmp_path)])
@@ -178,9 +189,11 @@ def test_cli_reports_a_failed_run_without_traceback(monkeypatch, capsys, tmp_pat
 
 # -- single runs against batches --------------------------------------------------------------
 
+
 def _lock_times(scenario, params, config, alignments, batched):
     def one(a):
         return stage_time(simulate(_with_alignment(scenario, a), params, config), sy.LOCKED)
+
     if batched:
         return np.asarray(jax.jit(jax.vmap(one))(alignments))
     return np.asarray(jax.jit(lambda xs: jax.lax.map(one, xs))(alignments))
@@ -202,11 +215,15 @@ def test_coincident_case_single_vmap_and_batches_agree(exact, config):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("config", [
-    BATCH,
-    SolverConfig(max_steps=400, save_window=32, n_phases=96),
-    SolverConfig(max_steps=100, checkpoints=100, n_phases=240, solver="Bosh3"),
-], ids=["monte-carlo", "short-phases", "gradient"])
+@pytest.mark.parametrize(
+    "config",
+    [
+        BATCH,
+        SolverConfig(max_steps=400, save_window=32, n_phases=96),
+        SolverConfig(max_steps=100, checkpoints=100, n_phases=240, solver="Bosh3"),
+    ],
+    ids=["monte-carlo", "short-phases", "gradient"],
+)
 def test_random_alignments_single_equals_batched(exact, config):
     """256 random alignments over one pitch: run one at a time (`lax.map`) and as one batch,
     every run ends ok and the lock times agree."""
@@ -217,9 +234,11 @@ def test_random_alignments_single_equals_batched(exact, config):
     single = _lock_times(scenario, params, config, alignments, False)
     batched = _lock_times(scenario, params, config, alignments, True)
     worst = int(np.argmax(np.abs(single - batched)))
-    print(f"max |single - batched| = {abs(single[worst] - batched[worst]):.3e} s at "
-          f"{float(alignments[worst]) / PITCH:.4f} pitch; lock times {single.min():.4f}.."
-          f"{single.max():.4f} s")
+    print(
+        f"max |single - batched| = {abs(single[worst] - batched[worst]):.3e} s at "
+        f"{float(alignments[worst]) / PITCH:.4f} pitch; lock times {single.min():.4f}.."
+        f"{single.max():.4f} s"
+    )
     assert np.all(single < 0.25) and np.all(batched < 0.25)  # every lane engaged
     np.testing.assert_allclose(batched, single, rtol=0, atol=LOCK_TIME_TOLERANCE)
 

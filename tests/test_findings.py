@@ -25,6 +25,7 @@ structural damping is measured against; `paper_exact` gives 67,095 in comparison
 
 # -- structural damping and modes (no solve) ------------------------------------------------
 
+
 @pytest.mark.parametrize("state", [1, 2, 3, 4])
 def test_modes_above_the_reference_have_the_configured_damping(params, state):
     d = params.driveline
@@ -43,7 +44,7 @@ def test_shuffle_modes_move_less_than_5_percent_against_paper_exact(params, stat
     f0 = np.asarray(dctjax.natural_frequencies(exact, state)[0])
     f1 = np.asarray(dctjax.natural_frequencies(params, state)[0])
     z0, z1 = damping_ratios(exact, state), damping_ratios(params, state)
-    shuffle = (f0 > 0) & (f0 < 20.0)    # the 2.3 Hz and 6-12 Hz shuffle modes
+    shuffle = (f0 > 0) & (f0 < 20.0)  # the 2.3 Hz and 6-12 Hz shuffle modes
     assert shuffle.sum() == 2
     np.testing.assert_allclose(f1[shuffle], f0[shuffle], rtol=0.05)
     np.testing.assert_allclose(z1[shuffle], z0[shuffle], rtol=0.05)
@@ -62,7 +63,8 @@ def test_paper_exact_is_table3_alone(params):
     k = {n: float(getattr(params.driveline, n)) for n in ("K1", "K5", "K7")}
     for name, stiffness in k.items():
         assert float(net1.damping[net1.damper_names.index("C" + name)]) == pytest.approx(
-            beta * stiffness, rel=1e-12)
+            beta * stiffness, rel=1e-12
+        )
     assert dctjax.parameter_set("paper_exact").driveline.shaft_damping_ratio == 0.0
     with pytest.raises(ValueError, match="parameter set: allowed names"):
         dctjax.parameter_set("table-4")
@@ -75,7 +77,8 @@ def test_cl1_preparation_holds_the_engine_torque(params, speed):
     p = preparation_pressure(params, s, speed)
     torque = float(dctjax.engine_torque(params.engine, speed, s.throttle))
     assert float(static_torque(params.clutch1, p)) == pytest.approx(
-        float(s.cl1_slip_margin) * torque, rel=1e-9)
+        float(s.cl1_slip_margin) * torque, rel=1e-9
+    )
     assert float(dynamic_torque(params.clutch1, p)) > torque
 
 
@@ -89,16 +92,17 @@ def test_engagement_outcome_classes():
     locked = sy.LOCKED
     assert engagement_outcome(True, True, locked, 2.0) is EngagementOutcome.PARTIAL_CLASH
     assert engagement_outcome(True, True, locked, -2.0) is EngagementOutcome.PARTIAL_CLASH
-    assert engagement_outcome(True, True, locked, 0.5 * PARTIAL_CLASH_SPEED) is \
-        EngagementOutcome.CLEAN
+    assert (
+        engagement_outcome(True, True, locked, 0.5 * PARTIAL_CLASH_SPEED) is EngagementOutcome.CLEAN
+    )
     assert engagement_outcome(True, False, locked, 40.0) is EngagementOutcome.CLASH
     assert engagement_outcome(False, False, sy.SPEED_SYNC, np.nan) is EngagementOutcome.BLOCK_OUT
-    assert engagement_outcome(False, True, sy.INDEXING, np.nan) is \
-        EngagementOutcome.NOT_ENGAGED
+    assert engagement_outcome(False, True, sy.INDEXING, np.nan) is EngagementOutcome.NOT_ENGAGED
     assert all(o.message for o in EngagementOutcome)
 
 
 # -- the four studies --------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("name", ["baseline", "negative-flank", "high-speed"])
 def test_no_cl1_breakaway_between_sync_lock_and_torque_phase(studies, name):
@@ -118,7 +122,8 @@ def test_late_sync_deeper_torque_hole_at_the_beginning_of_shifting(studies):
     print(b["torque_hole_Nm"], late["torque_hole_Nm"])
     assert late["torque_hole_Nm"] >= 1.1 * b["torque_hole_Nm"]
     assert late["torque_hole_Nm"] == pytest.approx(
-        max(late["preparation_dip_Nm"], late["shift_hole_Nm"]))
+        max(late["preparation_dip_Nm"], late["shift_hole_Nm"])
+    )
 
 
 def test_late_sync_larger_torque_hole_area(studies):
@@ -127,11 +132,15 @@ def test_late_sync_larger_torque_hole_area(studies):
     assert late["torque_hole_area_Nms"] > b["torque_hole_area_Nms"]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the shift cost is RMS jerk + hole area; the RMS jerk (38.3 of the 121.3 of the baseline, "
-    "37.3 in late-sync) is set by the inertia phase and the CL2 lock-up, which the synchroniser "
-    "timing does not change, and the hole area (+8 %) is the smaller part: the cost rises by "
-    "0.6 %, not the 2 % asked"))
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "the shift cost is RMS jerk + hole area; the RMS jerk (38.3 of the 121.3 of the baseline, "
+        "37.3 in late-sync) is set by the inertia phase and the CL2 lock-up, which the synchroniser "
+        "timing does not change, and the hole area (+8 %) is the smaller part: the cost rises by "
+        "0.6 %, not the 2 % asked"
+    ),
+)
 def test_late_sync_worsens_the_shift_cost(studies):
     b, late = studies["baseline"][2], studies["late-sync"][2]
     assert late["shift_cost"] >= 1.02 * b["shift_cost"]
@@ -143,11 +152,15 @@ def test_high_speed_less_vibration_after_synchronisation(studies):
     assert h["post_sync_vibration_rms_Nm"] < b["post_sync_vibration_rms_Nm"]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the post-shift shuffle is set off by the step of the CL2 torque at lock-up (230 N m "
-    "sliding to ~116 N m locked within 10 ms at both speeds: the schedule sets it, not the "
-    "speed); the paper's cause, clutch damping that grows with speed, is in none of eqs 1-25. "
-    "Amplitude 3.77 rad/s at 400 rad/s against 3.35 rad/s"))
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "the post-shift shuffle is set off by the step of the CL2 torque at lock-up (230 N m "
+        "sliding to ~116 N m locked within 10 ms at both speeds: the schedule sets it, not the "
+        "speed); the paper's cause, clutch damping that grows with speed, is in none of eqs 1-25. "
+        "Amplitude 3.77 rad/s at 400 rad/s against 3.35 rad/s"
+    ),
+)
 def test_high_speed_smaller_post_shift_shuffle(studies):
     b, h = studies["baseline"][2], studies["high-speed"][2]
     assert h["post_shift_amplitude_radps"] < b["post_shift_amplitude_radps"]
@@ -174,7 +187,7 @@ def test_negative_flank_opposes_the_relative_speed(studies):
     assert n["sleeve_max_backtravel_mm"] > 0.0
     assert n["sync_lock_s"] > b["sync_lock_s"]
     v0, v1 = n["indexing_relative_speed_radps"], n["interlock_relative_speed_radps"]
-    assert v0 * v1 < 0                      # the opposing torque reverses psi'
+    assert v0 * v1 < 0  # the opposing torque reverses psi'
     # The positive flank drives psi' on in its own sense (the paper's 'aids indexing').
     w0, w1 = b["indexing_relative_speed_radps"], b["interlock_relative_speed_radps"]
     assert w0 * w1 > 0 and abs(w1) > abs(w0)
@@ -198,9 +211,18 @@ def test_verdicts_for_every_statement(studies):
     for st, verdict, figure, reason in checked:
         assert isinstance(verdict, Verdict) and figure
         if verdict is not Verdict.REPRODUCED:
-            assert reason, st.paper                # every miss says why
-    stats = {k: {"steps": 1, "forward_s": 0.1, "lock": 0, "break-away": 0,
-                 "slip reversal": 0, "stage": 5} for k in metrics}
+            assert reason, st.paper  # every miss says why
+    stats = {
+        k: {
+            "steps": 1,
+            "forward_s": 0.1,
+            "lock": 0,
+            "break-away": 0,
+            "slip reversal": 0,
+            "stage": 5,
+        }
+        for k in metrics
+    }
     text = comparison_markdown({"default": (metrics, stats)})
     assert "default: verdict" in text and text.count("\n| ") > len(STATEMENTS)
 
@@ -211,8 +233,13 @@ def test_reproduce_writes_both_parameter_sets_and_the_overlays(tmp_path):
     assert set(results) == {"default", "paper-exact"}
     text = (tmp_path / "comparison.md").read_text()
     assert "default: verdict" in text and "paper-exact: verdict" in text
-    for name in ("fig2_engine_map.png", "fig7_negative_flank.png", "fig8_flanks.png",
-                 "fig9_high_speed.png", "fig10_late_sync.png"):
+    for name in (
+        "fig2_engine_map.png",
+        "fig7_negative_flank.png",
+        "fig8_flanks.png",
+        "fig9_high_speed.png",
+        "fig10_late_sync.png",
+    ):
         assert (tmp_path / name).stat().st_size > 10_000
     for name in STUDIES:
         assert (tmp_path / name / "metrics.json").exists()

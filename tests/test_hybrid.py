@@ -13,8 +13,14 @@ from dctjax._hybrid import EventRootFinder
 def _root(level, atol, newton_steps):
     """Root of cos(t) - level on [0, 2] (falling through zero, like a guard)."""
     solver = EventRootFinder(rtol=0.0, atol=atol, flip=True, newton_steps=newton_steps)
-    sol = optx.root_find(lambda t, a: jnp.cos(t) - a, solver, jnp.asarray(2.0), args=level,
-                         options=dict(lower=0.0, upper=2.0), throw=False)
+    sol = optx.root_find(
+        lambda t, a: jnp.cos(t) - a,
+        solver,
+        jnp.asarray(2.0),
+        args=level,
+        options=dict(lower=0.0, upper=2.0),
+        throw=False,
+    )
     return sol.value, sol.result
 
 
@@ -32,6 +38,7 @@ def test_newton_steps_take_a_coarse_bracket_to_round_off():
 def test_root_is_smooth_in_the_parameter_and_its_gradient_is_the_implicit_one():
     """The polished root follows the parameter smoothly (finite differences at h = 1e-7 see
     no bisection steps), and jax.grad gives d t*/d a = -1 / sin(t*)."""
+
     def t_star(a):
         return _root(a, 1e-3, 2)[0]
 
@@ -61,9 +68,17 @@ def test_fixed_steps_keep_their_size_when_the_interval_changes():
     from dctjax._hybrid import FixedSteps
 
     def grid(t1):
-        sol = dfx.diffeqsolve(dfx.ODETerm(lambda t, y, a: -y), dfx.Bosh3(), 0.0, t1, 0.3,
-                              jnp.asarray(1.0), stepsize_controller=FixedSteps(),
-                              saveat=dfx.SaveAt(steps=True), max_steps=16)
+        sol = dfx.diffeqsolve(
+            dfx.ODETerm(lambda t, y, a: -y),
+            dfx.Bosh3(),
+            0.0,
+            t1,
+            0.3,
+            jnp.asarray(1.0),
+            stepsize_controller=FixedSteps(),
+            saveat=dfx.SaveAt(steps=True),
+            max_steps=16,
+        )
         ts = np.asarray(sol.ts)
         return ts[np.isfinite(ts)]
 
@@ -76,9 +91,19 @@ def _van_der_pol(solver, mu, saveat):
 
     def field(t, y, args):
         return jnp.stack([y[1], args * (1 - y[0] ** 2) * y[1] - y[0]])
-    return dfx.diffeqsolve(dfx.ODETerm(field), solver, 0.0, 6.0, 1e-3, jnp.array([2.0, 0.0]),
-                           args=mu, saveat=saveat, max_steps=20000,
-                           stepsize_controller=dfx.PIDController(rtol=1e-8, atol=1e-8))
+
+    return dfx.diffeqsolve(
+        dfx.ODETerm(field),
+        solver,
+        0.0,
+        6.0,
+        1e-3,
+        jnp.array([2.0, 0.0]),
+        args=mu,
+        saveat=saveat,
+        max_steps=20000,
+        stepsize_controller=dfx.PIDController(rtol=1e-8, atol=1e-8),
+    )
 
 
 def test_unrolled_bosh3_is_diffrax_bosh3():
@@ -98,5 +123,7 @@ def test_unrolled_bosh3_is_diffrax_bosh3():
 
     def end(solver):
         return jax.grad(lambda mu: _van_der_pol(solver, mu, dfx.SaveAt(t1=True)).ys[0, 0])(
-            jnp.asarray(3.0))
+            jnp.asarray(3.0)
+        )
+
     assert float(end(UnrolledBosh3())) == pytest.approx(float(end(dfx.Bosh3())), rel=1e-11)

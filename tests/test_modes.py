@@ -35,6 +35,7 @@ def test_shuffle_modes(params):
 def test_modes_satisfy_the_eigenproblem(params):
     net = dctjax.dct_network(params.driveline)
     from dctjax._network import stiffness_matrix
+
     K = np.asarray(stiffness_matrix(net))
     M = np.diag(np.asarray(net.inertia))
     freq, shapes = (np.asarray(x) for x in dctjax.natural_frequencies(params, 4))
@@ -66,6 +67,7 @@ def test_cli_modes_json_and_table(capsys):
 
 def test_module_entry_point_runs():
     """`python -m dctjax._cli` works as a program (the console script calls the same `main`)."""
-    out = subprocess.run([sys.executable, "-m", "dctjax._cli", "--help"],
-                         capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "dctjax._cli", "--help"], capture_output=True, text=True, check=True
+    ).stdout
     assert "modes" in out and "simulate" in out

@@ -92,25 +92,28 @@ def test_alignment_default_covers_one_pitch():
     assert np.all((x[:, 1] >= 0.11) & (x[:, 1] < 0.13))
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--n", "0"], "n: allowed an integer 1"),
-    (["--study", "cruise"], "study: allowed names"),
-    (["--vary", "K9"], "--vary expects name=distribution"),
-    (["--vary", "cone_friction=normal(0.12)"], "expected two numbers"),
-    (["--vary", "cone_friction=normal(0.12, 0.5)"], "outside the allowed range"),
-    (["--vary", "cone_friction=uniform(0.1, 0.2)"], "not a valid model"),
-    (["--vary", "t_end=uniform(0.5, 0.6)"], "static setting"),
-    (["--vary", "no_such=uniform(0, 1)"], "unknown parameter"),
-    (["--horizon", "later"], "horizon: allowed"),
-    (["--sampler", "halton"], "sampler: allowed"),
-    (["--chunk", "0"], "chunk size"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--n", "0"], "n: allowed an integer 1"),
+        (["--study", "cruise"], "study: allowed names"),
+        (["--vary", "K9"], "--vary expects name=distribution"),
+        (["--vary", "cone_friction=normal(0.12)"], "expected two numbers"),
+        (["--vary", "cone_friction=normal(0.12, 0.5)"], "outside the allowed range"),
+        (["--vary", "cone_friction=uniform(0.1, 0.2)"], "not a valid model"),
+        (["--vary", "t_end=uniform(0.5, 0.6)"], "static setting"),
+        (["--vary", "no_such=uniform(0, 1)"], "unknown parameter"),
+        (["--horizon", "later"], "horizon: allowed"),
+        (["--sampler", "halton"], "sampler: allowed"),
+        (["--chunk", "0"], "chunk size"),
+    ],
+)
 def test_bad_input_is_exit_2_with_a_message(argv, message, tmp_path, capsys):
     out = tmp_path / "mc"
     assert main(["montecarlo", "--out", str(out), "--no-progress", *argv]) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
-    assert not out.exists()   # refused before anything was written
+    assert not out.exists()  # refused before anything was written
 
 
 def test_a_folder_of_something_else_is_refused(tmp_path, capsys):
@@ -129,14 +132,19 @@ def test_run_has_no_nan_and_writes_its_outputs(run16):
     np.testing.assert_array_equal(t["sample"], np.arange(N))
     assert np.all(t["status"] == 0)
     for k in mc.METRICS:
-        assert np.all(np.isfinite(t[k])), k   # every lane locked: every metric is defined
+        assert np.all(np.isfinite(t[k])), k  # every lane locked: every metric is defined
     assert set(np.unique(t["contact_flank"])) <= {-1.0, 0.0, 1.0}
     out = run16.out
-    for name in ("samples.csv", "summary.json", "manifest.json", "engagement_distribution.png",
-                 "times_vs_alignment.png", "outcome_vs_alignment.png"):
+    for name in (
+        "samples.csv",
+        "summary.json",
+        "manifest.json",
+        "engagement_distribution.png",
+        "times_vs_alignment.png",
+        "outcome_vs_alignment.png",
+    ):
         assert os.path.isfile(os.path.join(out, name)), name
-    assert sorted(os.listdir(os.path.join(out, "chunks"))) == ["chunk_00000.npz",
-                                                               "chunk_00001.npz"]
+    assert sorted(os.listdir(os.path.join(out, "chunks"))) == ["chunk_00000.npz", "chunk_00001.npz"]
     with open(os.path.join(out, "summary.json")) as f:
         s = json.loads(f.read(), parse_constant=lambda c: pytest.fail(f"non-strict {c}"))
     assert s["n"] == N and s["solver_ok"] == N
@@ -157,19 +165,22 @@ def test_non_finite_count_counts_each_metric_value_and_not_the_inputs(run16):
     """The count the run reports (summary.json, the CLI, the benchmark) is computed from the
     table's metric columns: 0 on the run, and each value made non-finite in a copy counts."""
     t = run16.table
-    assert mc.non_finite_counts(t) == {"total": 0, "samples": 0,
-                                       "by_metric": {k: 0 for k in mc.METRICS}}
+    assert mc.non_finite_counts(t) == {
+        "total": 0,
+        "samples": 0,
+        "by_metric": {k: 0 for k in mc.METRICS},
+    }
     with open(os.path.join(run16.out, "summary.json")) as f:
         assert json.load(f)["non_finite"]["total"] == 0
     bad = {k: np.array(v, copy=True) for k, v in t.items()}
     bad["sync_engagement_s"][5] = np.nan
     c = mc.non_finite_counts(bad)
     assert c["total"] == 1 and c["samples"] == 1 and c["by_metric"]["sync_engagement_s"] == 1
-    bad["sync_lock_impulse_Nms"][5] = np.inf       # the same sample: 2 values, 1 sample
+    bad["sync_lock_impulse_Nms"][5] = np.inf  # the same sample: 2 values, 1 sample
     bad["indexing_s"][11] = -np.inf
     c = mc.non_finite_counts(bad)
     assert (c["total"], c["samples"]) == (3, 2)
-    bad["chamfer_alignment"][0] = np.nan           # an input, not a metric
+    bad["chamfer_alignment"][0] = np.nan  # an input, not a metric
     assert mc.non_finite_counts(bad)["total"] == 3
     assert mc.summarise(bad)["non_finite"]["total"] == 3
 
@@ -179,8 +190,11 @@ def test_cli_prints_the_non_finite_count(run16, tmp_path, monkeypatch, capsys):
     run itself is the one of the fixture, not solved again)."""
     bad = {k: np.array(v, copy=True) for k, v in run16.table.items()}
     bad["interlock_relative_speed_radps"][3] = np.nan
-    monkeypatch.setattr(mc, "monte_carlo", lambda *a, **k: mc.MonteCarloResult(
-        bad, mc.summarise(bad), True, str(tmp_path)))
+    monkeypatch.setattr(
+        mc,
+        "monte_carlo",
+        lambda *a, **k: mc.MonteCarloResult(bad, mc.summarise(bad), True, str(tmp_path)),
+    )
     assert main(["montecarlo", "--out", str(tmp_path / "x"), "--no-progress"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["non_finite_metric_values"] == 1
@@ -210,8 +224,7 @@ def test_parquet_table_round_trips(run16):
         else:
             np.testing.assert_array_equal(col, run16.table[k], err_msg=k)
             assert col.dtype == run16.table[k].dtype, k
-            np.testing.assert_allclose(np.array(csv_col, float), col, rtol=1e-11, atol=0,
-                                       err_msg=k)
+            np.testing.assert_allclose(np.array(csv_col, float), col, rtol=1e-11, atol=0, err_msg=k)
 
 
 def test_same_seed_same_samples_and_results(run16):
@@ -229,14 +242,22 @@ def test_resume_after_an_interrupted_run(run16, tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False,
-                       on_chunk=interrupt)
+        mc.monte_carlo(
+            _study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False, on_chunk=interrupt
+        )
     assert os.listdir(os.path.join(out, "chunks")) == ["chunk_00000.npz"]
     assert not os.path.exists(os.path.join(out, "summary.json"))
     done = []
-    resumed = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False,
-                             on_chunk=lambda k, n: done.append(k))
-    assert done == [1]   # chunk 0 was taken from the folder
+    resumed = mc.monte_carlo(
+        _study(),
+        N,
+        seed=3,
+        chunk_size=CHUNK,
+        out=out,
+        progress=False,
+        on_chunk=lambda k, n: done.append(k),
+    )
+    assert done == [1]  # chunk 0 was taken from the folder
     _same(run16.table, resumed.table)
     # The same folder with another seed is another run: refused, nothing changed.
     with pytest.raises(OutputError, match="different Monte-Carlo run"):
@@ -246,22 +267,42 @@ def test_resume_after_an_interrupted_run(run16, tmp_path):
 def test_split_by_process_index_and_merge(run16, tmp_path):
     """The file-based split: process i of 2 takes every other chunk; the merge finds all."""
     out = str(tmp_path / "run")
-    first = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False,
-                           process_index=1, process_count=2, figures=False)
+    first = mc.monte_carlo(
+        _study(),
+        N,
+        seed=3,
+        chunk_size=CHUNK,
+        out=out,
+        progress=False,
+        process_index=1,
+        process_count=2,
+        figures=False,
+    )
     assert not first.complete and list(first.table["sample"]) == list(range(8, 16))
-    merged = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False,
-                            process_index=0, process_count=2, figures=False)
+    merged = mc.monte_carlo(
+        _study(),
+        N,
+        seed=3,
+        chunk_size=CHUNK,
+        out=out,
+        progress=False,
+        process_index=0,
+        process_count=2,
+        figures=False,
+    )
     assert merged.complete
     _same(run16.table, merged.table)
 
 
-@pytest.mark.slow   # a prefix with another input set: another ~40 s compile
+@pytest.mark.slow  # a prefix with another input set: another ~40 s compile
 def test_warm_start_only_where_the_inputs_do_not_reach_before_t_sync():
     from dctjax._params import Params
 
     params, scenario = Params(), mc.horizon_scenario(_study())
-    for vary, warm in (({"cone_friction": "uniform(0.11, 0.13)"}, True),
-                       ({"engine_speed": "uniform(290, 310)"}, False)):
+    for vary, warm in (
+        ({"cone_friction": "uniform(0.11, 0.13)"}, True),
+        ({"engine_speed": "uniform(290, 310)"}, False),
+    ):
         inputs = mc.resolve_inputs(params, scenario, vary)
         values = mc.draw(inputs, 8, 0, "sobol", 2 * np.pi / 40)
         start = mc.prefix_start(params, scenario, inputs, values)
@@ -270,22 +311,24 @@ def test_warm_start_only_where_the_inputs_do_not_reach_before_t_sync():
             assert float(start.t0) == pytest.approx(0.1)
 
 
-@pytest.mark.slow   # the cold batch: another ~60 s compile
+@pytest.mark.slow  # the cold batch: another ~60 s compile
 def test_warm_start_equals_cold_start(run16):
     assert np.all(run16.table["warm_start"] == 1)
-    cold = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, progress=False,
-                          warm_start=False)
+    cold = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, progress=False, warm_start=False)
     assert np.all(cold.table["warm_start"] == 0)
     assert np.all(cold.table["solver_steps"] > run16.table["solver_steps"])
     skip = ("warm_start", "solver_steps")
     # The adaptive steps restart at t_sync: the same to the solver's accuracy.
-    _same({k: v for k, v in run16.table.items() if k not in skip},
-          {k: v for k, v in cold.table.items() if k not in skip},
-          rtol=SOLVER_RTOL, atol=SOLVER_ATOL)
+    _same(
+        {k: v for k, v in run16.table.items() if k not in skip},
+        {k: v for k, v in cold.table.items() if k not in skip},
+        rtol=SOLVER_RTOL,
+        atol=SOLVER_ATOL,
+    )
     np.testing.assert_array_equal(run16.table["outcome"], cold.table["outcome"])
 
 
-@pytest.mark.slow   # a second batch shape: another ~60 s compile
+@pytest.mark.slow  # a second batch shape: another ~60 s compile
 def test_chunked_equals_unchunked(run16):
     whole = mc.monte_carlo(_study(), N, seed=3, chunk_size=N, progress=False)
     # One batch of 16 against two of 8: XLA may vectorise differently, so to round-off.
@@ -307,11 +350,20 @@ _CHILD = textwrap.dedent("""
 
 
 def _child(code, env_extra=None, timeout=600):
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
-        [os.path.join(ROOT, "src"), ROOT, os.environ.get("PYTHONPATH", "")]))
+    env = dict(
+        os.environ,
+        PYTHONPATH=os.pathsep.join(
+            [os.path.join(ROOT, "src"), ROOT, os.environ.get("PYTHONPATH", "")]
+        ),
+    )
     env.update(env_extra or {})
-    return subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-c", code],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 def _wait(proc, timeout=600):
@@ -326,15 +378,21 @@ def test_sharded_over_two_devices_gives_the_same_samples(run16, tmp_path):
     code = _CHILD.format(setup="", n=N, chunk=CHUNK, out=out)
     log = _wait(_child(code, {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}))
     assert "DEVICES 2 COMPLETE True" in log, log
-    merged = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False,
-                            figures=False)
+    merged = mc.monte_carlo(
+        _study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False, figures=False
+    )
     # Sharding changes XLA's compiled program (the batch is split, the loops' predicates are
     # reduced across devices): the same samples to the solver's accuracy, with a slightly
     # different step sequence (measured: solver steps within 0.4 %).
-    np.testing.assert_allclose(merged.table.pop("solver_steps"),
-                               run16.table["solver_steps"], rtol=0.01)
-    _same({k: v for k, v in run16.table.items() if k != "solver_steps"}, merged.table,
-          rtol=SOLVER_RTOL, atol=SOLVER_ATOL)
+    np.testing.assert_allclose(
+        merged.table.pop("solver_steps"), run16.table["solver_steps"], rtol=0.01
+    )
+    _same(
+        {k: v for k, v in run16.table.items() if k != "solver_steps"},
+        merged.table,
+        rtol=SOLVER_RTOL,
+        atol=SOLVER_ATOL,
+    )
     np.testing.assert_array_equal(run16.table["outcome"], merged.table["outcome"])
     np.testing.assert_array_equal(run16.table["contact_flank"], merged.table["contact_flank"])
 
@@ -353,13 +411,24 @@ def test_two_process_jax_distributed_run(run16, tmp_path):
     port = _free_port()
     procs = []
     for i in range(2):
-        setup = ("import jax; jax.distributed.initialize("
-                 f"coordinator_address='127.0.0.1:{port}', num_processes=2, process_id={i})")
+        setup = (
+            "import jax; jax.distributed.initialize("
+            f"coordinator_address='127.0.0.1:{port}', num_processes=2, process_id={i})"
+        )
         procs.append(_child(_CHILD.format(setup=setup, n=N, chunk=CHUNK, out=out)))
     logs = [_wait(p) for p in procs]
     assert all("DEVICES 1" in log for log in logs), logs
-    merged = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False,
-                            figures=False, process_index=0, process_count=1)
+    merged = mc.monte_carlo(
+        _study(),
+        N,
+        seed=3,
+        chunk_size=CHUNK,
+        out=out,
+        progress=False,
+        figures=False,
+        process_index=0,
+        process_count=1,
+    )
     assert merged.complete
     _same(run16.table, merged.table, rtol=1e-9)
 
@@ -376,20 +445,26 @@ def test_vectorised_metrics_match_synchroniser_metrics(run16):
     scenario = mc.horizon_scenario(_study())
     config = mc.batch_config(scenario)
     for i in (0, int(np.argmax(run16.table["sleeve_max_backtravel_mm"]))):
-        sc = eqx.tree_at(lambda s: s.chamfer_alignment, scenario,
-                         run16.table["chamfer_alignment"][i])
+        sc = eqx.tree_at(
+            lambda s: s.chamfer_alignment, scenario, run16.table["chamfer_alignment"][i]
+        )
         m = synchroniser_metrics(simulate(sc, Params(), config), sc)
         assert mc.OUTCOMES[int(run16.table["outcome"][i])].value == m["sync_outcome"]
         flank = mc.FLANKS[float(run16.table["contact_flank"][i])]
         assert flank == m["contact_flank"]
         for k in mc.METRICS:
             if k in m and not isinstance(m[k], str):
-                np.testing.assert_allclose(run16.table[k][i], m[k], rtol=SOLVER_RTOL,
-                                           atol=SOLVER_ATOL, err_msg=k)
+                np.testing.assert_allclose(
+                    run16.table[k][i], m[k], rtol=SOLVER_RTOL, atol=SOLVER_ATOL, err_msg=k
+                )
 
 
-DESIGN = {"synchroniser.chamfer_angle": 65.0, "synchroniser.cone_angle": 7.0,
-          "synchroniser.cone_friction": 0.12, "synchroniser.supply_pressure": 20.0}
+DESIGN = {
+    "synchroniser.chamfer_angle": 65.0,
+    "synchroniser.cone_angle": 7.0,
+    "synchroniser.cone_friction": 0.12,
+    "synchroniser.supply_pressure": 20.0,
+}
 
 
 @pytest.mark.slow
@@ -410,11 +485,14 @@ def test_gradient_of_expected_engagement_matches_fd(run16):
     alignments = jnp.asarray(t["chamfer_alignment"][rows])
     limit = float(np.mean(t["sync_engagement_s"][rows]))
     names = list(DESIGN)
-    study = _study()   # built outside the traced function: its horizon is static
+    study = _study()  # built outside the traced function: its horizon is static
 
     def f(x):
-        return jnp.stack(mc.expected_engagement(dict(zip(names, x, strict=True)), study,
-                                                alignments, config=config, limit=limit))
+        return jnp.stack(
+            mc.expected_engagement(
+                dict(zip(names, x, strict=True)), study, alignments, config=config, limit=limit
+            )
+        )
 
     x0 = jnp.asarray(list(DESIGN.values()))
     f_j = jax.jit(f)
@@ -448,8 +526,9 @@ def test_per_sample_forward_gradients_match_fd(run16):
     x0 = np.array(list(DESIGN.values()))
 
     def g(x):
-        times, jac = mc.engagement_gradients(dict(zip(names, x, strict=True)), _study(),
-                                             alignments, config=config)
+        times, jac = mc.engagement_gradients(
+            dict(zip(names, x, strict=True)), _study(), alignments, config=config
+        )
         return np.asarray(times), np.asarray(jac)
 
     times, jac = g(x0)

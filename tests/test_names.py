@@ -13,8 +13,20 @@ from dctjax._powertrain import ACTUATORS
 
 SRC = pathlib.Path(dctjax.__file__).parent
 ANALYSIS = ("_metrics.py", "_report.py", "_plots.py", "_reproduce.py", "_modes.py", "_cli.py")
-SIGNALS = ("theta", "omega", "accelerations", "actuators", "source_torques", "lock_torques",
-           "coupling_torques", "slip", "locks", "directions", "static_capacity", "shapes")
+SIGNALS = (
+    "theta",
+    "omega",
+    "accelerations",
+    "actuators",
+    "source_torques",
+    "lock_torques",
+    "coupling_torques",
+    "slip",
+    "locks",
+    "directions",
+    "static_capacity",
+    "shapes",
+)
 # A signal array indexed by a literal number in some axis: `omega[:, 11]`, `omega[last, 0]`.
 RAW = re.compile(r"\b(?:" + "|".join(SIGNALS) + r")\[[^\]\n]*?\b\d+\s*\]")
 

@@ -33,32 +33,44 @@ from dctjax._overrides import toml_overrides, with_overrides
 # --- study validation (no solve) -----------------------------------------------------------
 
 
-@pytest.mark.parametrize("data, message", [
-    ({"studdy": "baseline"}, "unknown key 'studdy'"),
-    ({"study": "cruise"}, "study: allowed"),
-    ({"parameter_set": "nope"}, "parameter_set: allowed"),
-    ({"desing": {}}, r"unknown table \[desing\]"),
-    ({"design": {"knot": 8}}, r"\[design\] unknown key 'knot'; allowed: knots"),
-    ({"design": {"knots": 1}}, r"\[design\] knots: allowed an integer in \[2, 64\]"),
-    ({"design": {"knots": 8.5}}, r"\[design\] knots: allowed an integer"),
-    ({"design": {"throttle": 1}}, r"\[design\] throttle: allowed true or false"),
-    ({"design": {"placement": "random"}}, r"\[design\] placement: allowed 'schedule', 'even'"),
-    ({"design": {"t_sync_min": 0.9, "t_sync_max": 0.8}}, "t_sync_min = 0.9 s must be <="),
-    ({"optimiser": {"learning_rate": 2.0}}, r"\[optimiser\] learning_rate: allowed a number "
-                                            r"in \[1e-06, 1\]"),
-    ({"optimiser": {"max_steps": "many"}}, r"\[optimiser\] max_steps: allowed an integer"),
-    ({"constraints": {"cl2_energy_allowance": -0.1}}, r"cl2_energy_allowance: allowed"),
-    ({"robust": {"quantile": 1.5}}, r"\[robust\] quantile: allowed a number in \[0, 1\]"),
-    ({"solver": {"fixed_step": 1e-3}}, r"\[solver\] fixed_step: allowed"),
-])
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        ({"studdy": "baseline"}, "unknown key 'studdy'"),
+        ({"study": "cruise"}, "study: allowed"),
+        ({"parameter_set": "nope"}, "parameter_set: allowed"),
+        ({"desing": {}}, r"unknown table \[desing\]"),
+        ({"design": {"knot": 8}}, r"\[design\] unknown key 'knot'; allowed: knots"),
+        ({"design": {"knots": 1}}, r"\[design\] knots: allowed an integer in \[2, 64\]"),
+        ({"design": {"knots": 8.5}}, r"\[design\] knots: allowed an integer"),
+        ({"design": {"throttle": 1}}, r"\[design\] throttle: allowed true or false"),
+        ({"design": {"placement": "random"}}, r"\[design\] placement: allowed 'schedule', 'even'"),
+        ({"design": {"t_sync_min": 0.9, "t_sync_max": 0.8}}, "t_sync_min = 0.9 s must be <="),
+        (
+            {"optimiser": {"learning_rate": 2.0}},
+            r"\[optimiser\] learning_rate: allowed a number "
+            r"in \[1e-06, 1\]",
+        ),
+        ({"optimiser": {"max_steps": "many"}}, r"\[optimiser\] max_steps: allowed an integer"),
+        ({"constraints": {"cl2_energy_allowance": -0.1}}, r"cl2_energy_allowance: allowed"),
+        ({"robust": {"quantile": 1.5}}, r"\[robust\] quantile: allowed a number in \[0, 1\]"),
+        ({"solver": {"fixed_step": 1e-3}}, r"\[solver\] fixed_step: allowed"),
+    ],
+)
 def test_study_errors_name_the_key_and_the_allowed_range(data, message):
     with pytest.raises(ValueError, match=message):
         study_from_dict(data, "s.toml")
 
 
 def test_study_toml_round_trip(tmp_path):
-    study = study_from_dict({"study": "late-sync", "design": {"knots": 6, "throttle": False},
-                             "objective": {"vdv": 0.5}, "robust": {"alignments": 4}})
+    study = study_from_dict(
+        {
+            "study": "late-sync",
+            "design": {"knots": 6, "throttle": False},
+            "objective": {"vdv": 0.5},
+            "robust": {"alignments": 4},
+        }
+    )
     path = tmp_path / "s.toml"
     path.write_text(study_toml(study))
     assert load_study(str(path)) == study
@@ -78,10 +90,12 @@ def test_cli_bad_config_is_exit_2_without_traceback(tmp_path, capsys):
     assert main(["optimise", "--config", str(bad), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "learning_rate: allowed" in err and "Traceback" not in err
-    assert main(["optimise", "--config", str(tmp_path / "missing.toml"), "--out",
-                 str(tmp_path / "o")]) == 2
+    assert (
+        main(["optimise", "--config", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")])
+        == 2
+    )
     assert "cannot read the file" in capsys.readouterr().err
-    assert main(["optimise", "--resume", str(tmp_path)]) == 2   # no checkpoint, no study
+    assert main(["optimise", "--resume", str(tmp_path)]) == 2  # no checkpoint, no study
     assert main(["optimise", "--steps", "-1", "--out", str(tmp_path / "o")]) == 2
 
 
@@ -89,8 +103,14 @@ def test_cli_help_from_another_folder(tmp_path):
     env = dict(os.environ)
     src = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src")
     env["PYTHONPATH"] = os.pathsep.join([src, env.get("PYTHONPATH", "")])
-    out = subprocess.run([sys.executable, "-m", "dctjax._cli", "optimise", "--help"],
-                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "dctjax._cli", "optimise", "--help"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr
     assert "--resume" in out.stdout and "best_schedule.toml" in out.stdout
 
@@ -100,18 +120,27 @@ def test_cli_help_from_another_folder(tmp_path):
 
 def _profile(**kw):
     base = {f.name: getattr(ShiftSchedule(), f.name) for f in dataclasses.fields(ShiftSchedule)}
-    knots = dict(cl1_times=[1.0, 1.1], cl1_knots=[10.0, 0.0], cl2_times=[1.0, 1.1],
-                 cl2_knots=[0.0, 5.0], throttle_times=[1.0, 1.1], throttle_knots=[0.2, 0.0])
+    knots = dict(
+        cl1_times=[1.0, 1.1],
+        cl1_knots=[10.0, 0.0],
+        cl2_times=[1.0, 1.1],
+        cl2_knots=[0.0, 5.0],
+        throttle_times=[1.0, 1.1],
+        throttle_knots=[0.2, 0.0],
+    )
     return ProfileSchedule(**(base | knots | kw))
 
 
-@pytest.mark.parametrize("kw, message", [
-    (dict(cl1_knots=[10.0, 0.0, 1.0]), "cl1_knots: expected 2 values"),
-    (dict(cl2_times=[1.1, 1.0]), "cl2_times: must be strictly increasing"),
-    (dict(cl2_knots=[0.0, 11.0]), r"cl2_knots: allowed range \[0, 10\]"),
-    (dict(throttle_knots=[0.2, 1.5]), "throttle_knots: allowed range"),
-    (dict(cl1_times=[1.0]), "cl1_times: expected a list of at least 2"),
-])
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        (dict(cl1_knots=[10.0, 0.0, 1.0]), "cl1_knots: expected 2 values"),
+        (dict(cl2_times=[1.1, 1.0]), "cl2_times: must be strictly increasing"),
+        (dict(cl2_knots=[0.0, 11.0]), r"cl2_knots: allowed range \[0, 10\]"),
+        (dict(throttle_knots=[0.2, 1.5]), "throttle_knots: allowed range"),
+        (dict(cl1_times=[1.0]), "cl1_times: expected a list of at least 2"),
+    ],
+)
 def test_profile_schedule_rejects_bad_knots(kw, message):
     with pytest.raises(ValueError, match=message):
         _profile(**kw)
@@ -139,9 +168,13 @@ def test_projection_of_the_paper_schedule_is_exact_at_the_breakpoint_knots():
     prof = project_schedule(ramp, grids, slip)
     ts = jnp.linspace(0.0, 1.8, 3601)
     c = np.asarray(jax.vmap(lambda t: profile_commands(prof, t, NEVER))(ts))
-    ref = np.asarray(jax.vmap(lambda t: jnp.stack([clutch1_command(ramp, t, slip),
-                                                   _clutch2_base(ramp, t),
-                                                   _throttle_base(ramp, t)]))(ts))
+    ref = np.asarray(
+        jax.vmap(
+            lambda t: jnp.stack(
+                [clutch1_command(ramp, t, slip), _clutch2_base(ramp, t), _throttle_base(ramp, t)]
+            )
+        )(ts)
+    )
     assert np.max(np.abs(c[:, :3] - ref)) < 1e-9
 
 
@@ -152,8 +185,14 @@ def test_even_placement_cannot_carry_the_paper_schedule():
     ramp = dctjax.baseline_scenario().schedule
     prof = project_schedule(ramp, knot_grids(study, ramp), 2.6723)
     ts = jnp.linspace(0.95, 1.45, 501)
-    err = np.max(np.abs(np.asarray(jax.vmap(lambda t: profile_commands(prof, t, NEVER)[1])(ts)
-                                   - jax.vmap(lambda t: _clutch2_base(ramp, t))(ts))))
+    err = np.max(
+        np.abs(
+            np.asarray(
+                jax.vmap(lambda t: profile_commands(prof, t, NEVER)[1])(ts)
+                - jax.vmap(lambda t: _clutch2_base(ramp, t))(ts)
+            )
+        )
+    )
     assert err > 0.5
 
 
@@ -168,22 +207,26 @@ def test_schedule_toml_runs_with_simulate_config(tmp_path):
     path.write_text(schedule_toml(study, sc, prof))
     overrides, origins = toml_overrides(str(path))
     overrides.pop("parameter_set")
-    _, loaded = with_overrides(dctjax.Params(), profile_scenario(sc, overrides), overrides,
-                               origins)
+    _, loaded = with_overrides(dctjax.Params(), profile_scenario(sc, overrides), overrides, origins)
     assert isinstance(loaded.schedule, ProfileSchedule)
     for f in dataclasses.fields(prof):
-        assert np.allclose(np.asarray(getattr(loaded.schedule, f.name)),
-                           np.asarray(getattr(prof, f.name)), rtol=1e-11), f.name
+        assert np.allclose(
+            np.asarray(getattr(loaded.schedule, f.name)),
+            np.asarray(getattr(prof, f.name)),
+            rtol=1e-11,
+        ), f.name
     with pytest.raises(ValueError, match="missing cl2_times"):
         profile_scenario(sc, {"schedule.cl1_times": [1.0, 1.1], "schedule.cl1_knots": [1, 2]})
 
 
 # --- slow: one small problem, compiled once ------------------------------------------------
 
-SMALL = {"study": "clutch-shift", "design": {"knots": 5, "throttle": False, "t_sync": False,
-                                            "window_length": 0.4},
-         "solver": {"horizon": 0.6, "fixed_step": 1e-4},
-         "optimiser": {"learning_rate": 0.01, "max_steps": 3}}
+SMALL = {
+    "study": "clutch-shift",
+    "design": {"knots": 5, "throttle": False, "t_sync": False, "window_length": 0.4},
+    "solver": {"horizon": 0.6, "fixed_step": 1e-4},
+    "optimiser": {"learning_rate": 0.01, "max_steps": 3},
+}
 """The clutch shift (S2 engaged, so no t_sync) to 0.6 s, CL1 and CL2 knots only, constant
 steps of 1e-4 s (the cost is then smooth to round-off: `SolverConfig.fixed_step`)."""
 
@@ -241,8 +284,7 @@ def test_interrupted_run_resumed_ends_as_an_uninterrupted_one(small, tmp_path):
     whole = optimise(small, steps=3, folder=str(tmp_path / "a"), progress=False)
     part = optimise(small, steps=3, folder=str(tmp_path / "b"), progress=False, stop_after=1)
     assert part["stop_reason"] == "interrupted" and len(part["history"]) == 1
-    resumed = optimise(small, steps=3, folder=str(tmp_path / "b"), resume=True,
-                       progress=False)
+    resumed = optimise(small, steps=3, folder=str(tmp_path / "b"), resume=True, progress=False)
     assert [h["step"] for h in resumed["history"]] == [h["step"] for h in whole["history"]]
     for a, b in zip(whole["history"], resumed["history"], strict=True):
         assert a["x"] == b["x"]
@@ -264,8 +306,13 @@ def test_cmaes_runs_on_the_same_objective(small):
 
     cost, f, v = penalised(small, small.u0)
     assert f == pytest.approx(2.0, rel=1e-12)
-    assert v == pytest.approx(small.violation(small._evaluate(
-        jnp.asarray(small.u0), small._lanes_jit(jnp.asarray(small.u0), small.windows))[1]))
+    assert v == pytest.approx(
+        small.violation(
+            small._evaluate(
+                jnp.asarray(small.u0), small._lanes_jit(jnp.asarray(small.u0), small.windows)
+            )[1]
+        )
+    )
     run = run_cmaes(small, 8, population=4, progress=False)
     assert run["simulations"] == 8 and [n for n, _ in run["curve"]] == list(range(1, 9))
     best = [b for _, b in run["curve"]]

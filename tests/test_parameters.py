@@ -23,14 +23,25 @@ def test_paper_values():
     d = dctjax.Driveline()
     assert float(d.I13) == 67.56 and float(d.K1) == 94250.0 and float(d.C9) == 40.0
     assert (float(d.gamma1), float(d.gamma2), float(d.gamma3), float(d.gamma4)) == (
-        1.45, 1.08, 3.14, 3.14)
+        1.45,
+        1.08,
+        3.14,
+        3.14,
+    )
 
 
-@pytest.mark.parametrize("field, value, words", [
-    ("I3", 0.0, "> 0"), ("I13", -1.0, "> 0"), ("K9", math.nan, "finite"),
-    ("K4", math.inf, "finite"), ("C9", -0.1, ">= 0"), ("gamma2", 0.0, "> 0"),
-    ("K9", [1.0, 2.0], "shape"),
-])
+@pytest.mark.parametrize(
+    "field, value, words",
+    [
+        ("I3", 0.0, "> 0"),
+        ("I13", -1.0, "> 0"),
+        ("K9", math.nan, "finite"),
+        ("K4", math.inf, "finite"),
+        ("C9", -0.1, ">= 0"),
+        ("gamma2", 0.0, "> 0"),
+        ("K9", [1.0, 2.0], "shape"),
+    ],
+)
 def test_bad_driveline_value_names_the_field(field, value, words):
     with pytest.raises(ValueError, match=rf"Driveline\.{field}\b.*") as e:
         dctjax.Driveline(**{field: value})
@@ -62,24 +73,26 @@ def test_bad_vehicle_engine_clutch_schedule():
 
 def test_clutch_derived_values():
     c = WetClutch()
-    assert float(mean_radius(c)) == pytest.approx(0.0854, abs=5e-5)   # parameters.md s.3
+    assert float(mean_radius(c)) == pytest.approx(0.0854, abs=5e-5)  # parameters.md s.3
     assert float(kiss_pressure(c)) == pytest.approx(1.1667, abs=1e-4)
 
 
 def test_leaves_are_differentiable_and_batchable():
     d = dctjax.Driveline()
-    f = jax.grad(lambda k: dctjax.natural_frequencies(
-        eqx.tree_at(lambda p: p.K9, d, k), 4)[0][2])
+    f = jax.grad(lambda k: dctjax.natural_frequencies(eqx.tree_at(lambda p: p.K9, d, k), 4)[0][2])
     assert jnp.isfinite(f(d.K9)) and f(d.K9) > 0  # stiffer tyre, higher shuffle mode
-    freqs = jax.vmap(lambda k: dctjax.natural_frequencies(
-        eqx.tree_at(lambda p: p.K9, d, k), 1)[0])(jnp.array([1e4, 2e4, 4e4]))
+    freqs = jax.vmap(lambda k: dctjax.natural_frequencies(eqx.tree_at(lambda p: p.K9, d, k), 1)[0])(
+        jnp.array([1e4, 2e4, 4e4])
+    )
     assert freqs.shape == (3, 13) and bool(jnp.all(jnp.diff(freqs[:, 3]) > 0))
 
 
 def test_overrides_by_name_path_and_errors():
-    p, s = with_overrides(dctjax.Params(), cruise_scenario(),
-                          {"K9": 2.5e4, "schedule.throttle": 0.3, "t_end": 0.5,
-                           "vehicle.mass": 1600})
+    p, s = with_overrides(
+        dctjax.Params(),
+        cruise_scenario(),
+        {"K9": 2.5e4, "schedule.throttle": 0.3, "t_end": 0.5, "vehicle.mass": 1600},
+    )
     assert float(p.driveline.K9) == 2.5e4 and float(s.schedule.throttle) == 0.3
     assert s.t_end == 0.5 and float(p.vehicle.mass) == 1600.0
     with pytest.raises(ValueError, match="unknown parameter 'K99'"):

@@ -28,14 +28,26 @@ def shift(params):
 
 def test_shift_phases_and_lockup(shift, params):
     _, r, m = shift
-    print({k: m[k] for k in ("torque_phase_s", "inertia_phase_s", "cl2_lock_s",
-                             "engine_speed_after_lockup_radps", "engine_speed_4th_ratio_radps",
-                             "post_shift_frequency_hz", "energy_residual_rel")})
+    print(
+        {
+            k: m[k]
+            for k in (
+                "torque_phase_s",
+                "inertia_phase_s",
+                "cl2_lock_s",
+                "engine_speed_after_lockup_radps",
+                "engine_speed_4th_ratio_radps",
+                "post_shift_frequency_hz",
+                "energy_residual_rel",
+            )
+        }
+    )
     assert int(r.hybrid.status) == 0
     assert 0.040 <= m["torque_phase_s"] <= 0.060
     assert 0.200 <= m["inertia_phase_s"] <= 0.300
-    kinds = list(zip(np.asarray(r.hybrid.event_coupling), np.asarray(r.hybrid.event_kind),
-                     strict=True))
+    kinds = list(
+        zip(np.asarray(r.hybrid.event_coupling), np.asarray(r.hybrid.event_kind), strict=True)
+    )
     assert (CL2, EVENT_LOCK) in kinds
     # Engine speed after lock-up, averaged over one shuffle period, on the 4th-gear ratio.
     assert abs(m["engine_speed_after_lockup_radps"] / m["engine_speed_4th_ratio_radps"] - 1) < 0.01
@@ -46,7 +58,7 @@ def test_shift_phases_and_lockup(shift, params):
 def test_shift_energy_account_includes_clutches(shift):
     _, r, m = shift
     names = list(r.work_names)
-    assert float(r.work[-1, names.index("dissipated_CL2")]) > 1000.0   # CL2 slips 76 rad/s
+    assert float(r.work[-1, names.index("dissipated_CL2")]) > 1000.0  # CL2 slips 76 rad/s
     assert float(r.work[-1, names.index("dissipated_CL1")]) >= 0.0
     assert m["energy_residual_rel"] < 1e-4
 
@@ -59,6 +71,7 @@ class _PressureDip(DctPowertrain):
     def commands(self, t, memory):
         def ramp(a, d):
             return jnp.clip((t - a) / d, 0.0, 1.0)
+
         p1 = 10.0 + (self.dip - 10.0) * ramp(0.05, 0.03) + (10.0 - self.dip) * ramp(0.12, 0.03)
         return jnp.stack([p1, jnp.zeros(()), jnp.asarray(self.schedule.throttle), jnp.zeros(())])
 
@@ -69,10 +82,14 @@ def test_stick_slip_breakaway_and_relock_exact(params):
     memory = fresh_memory(3, 14)
     y0, mode0 = initial_state(system, 1, 300.0, 0.0, memory)
     ts = jnp.linspace(0.0, 0.4, 401)
-    sol = jax.jit(simulate_hybrid, static_argnums=(6,))(system, y0, mode0, 0.0, 0.4, ts,
-                                                         SolverConfig())
-    events = [(float(t), int(c), int(k)) for t, c, k in zip(
-        sol.event_times, sol.event_coupling, sol.event_kind, strict=True) if k]
+    sol = jax.jit(simulate_hybrid, static_argnums=(6,))(
+        system, y0, mode0, 0.0, 0.4, ts, SolverConfig()
+    )
+    events = [
+        (float(t), int(c), int(k))
+        for t, c, k in zip(sol.event_times, sol.event_coupling, sol.event_kind, strict=True)
+        if k
+    ]
     print(events)
     # Capacity falls below the ~67 N m CL1 carries once the lagged pressure is under 2.3 bar.
     assert events[0][1:] == (CL1, EVENT_BREAK) and 0.05 < events[0][0] < 0.12
@@ -81,7 +98,7 @@ def test_stick_slip_breakaway_and_relock_exact(params):
     net = system.network
     slip = np.asarray(sol.ys.omega @ net.coupling_weights[CL1])
     locked = np.asarray(sol.locks[:, CL1]) == 1.0
-    assert np.max(slip[~locked]) > 1.0                # it really slipped (engine flare)
+    assert np.max(slip[~locked]) > 1.0  # it really slipped (engine flare)
     # While stuck, the slip is exactly held by the lock, not a small creep.
     assert np.max(np.abs(slip[locked])) < 1e-9
 
@@ -94,8 +111,11 @@ def smoothing_runs(params):
     run = functools.partial(simulate, scenario)
     values = []
     for scale in (0.02, 0.01, 0.005):
-        p = eqx.tree_at(lambda p: (p.clutch1.contact_smoothing, p.clutch2.contact_smoothing),
-                        params, (jnp.asarray(scale), jnp.asarray(scale)))
+        p = eqx.tree_at(
+            lambda p: (p.clutch1.contact_smoothing, p.clutch2.contact_smoothing),
+            params,
+            (jnp.asarray(scale), jnp.asarray(scale)),
+        )
         values.append(scenario_metrics(run(p), p, scenario))
     for k in values[0]:
         if isinstance(values[0][k], float):
@@ -104,8 +124,10 @@ def smoothing_runs(params):
     return values
 
 
-@pytest.mark.parametrize("key", ["cl2_lock_s", "shift_duration_s", "torque_hole_area_Nms",
-                                 "clutch2_energy_J", "shift_cost"])
+@pytest.mark.parametrize(
+    "key",
+    ["cl2_lock_s", "shift_duration_s", "torque_hole_area_Nms", "clutch2_energy_J", "shift_cost"],
+)
 def test_smoothing_scale_converges(smoothing_runs, key):
     a, b, c = (v[key] for v in smoothing_runs)
     assert abs(c - b) < abs(b - a)
@@ -158,7 +180,7 @@ def test_vmap_over_inertia_phase_pressure_equals_loop(params):
     looped = jnp.stack([one(p) for p in pressures])
     np.testing.assert_allclose(batched[:, :2], looped[:, :2], rtol=1e-6)
     np.testing.assert_allclose(batched[:, 2], looped[:, 2], rtol=1e-5)
-    assert bool(jnp.all(jnp.diff(batched[:, 0]) < 0))   # more pressure, earlier lock-up
+    assert bool(jnp.all(jnp.diff(batched[:, 0]) < 0))  # more pressure, earlier lock-up
 
 
 def _schedule_vector(schedule):
@@ -166,8 +188,9 @@ def _schedule_vector(schedule):
     bounds and a rebuild."""
     arrs, static = eqx.partition(schedule, eqx.is_inexact_array)
     x0, unravel = ravel_pytree(arrs)
-    fields = [f for f in dataclasses.fields(schedule)
-              if eqx.is_inexact_array(getattr(schedule, f.name))]
+    fields = [
+        f for f in dataclasses.fields(schedule) if eqx.is_inexact_array(getattr(schedule, f.name))
+    ]
     lower = np.array([f.metadata["bounds"][0] for f in fields])
     return x0, [f.name for f in fields], lower, lambda x: eqx.combine(unravel(x), static)
 
@@ -251,11 +274,16 @@ def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(params):
         rel = np.abs(grad - fd) / np.maximum(np.abs(fd), 1e-300)
         print(f"schedule {label}: cost {float(f(x0)[0]):.6f}")
         for n, g, d, r in zip(names, grad, fd, rel, strict=True):
-            print(f"  {n:24s} grad {g:+.8e}  fd {d:+.8e}  rel {r:.1e}"
-                  + ("  (not checked here)" if n in skip else ""))
+            print(
+                f"  {n:24s} grad {g:+.8e}  fd {d:+.8e}  rel {r:.1e}"
+                + ("  (not checked here)" if n in skip else "")
+            )
         assert np.all(np.isfinite(grad))
-        failed += [f"{label}: {n}" for n, g, d in zip(names, grad, fd, strict=True)
-                   if n not in skip and not abs(g - d) <= 1e-3 * abs(d)]
+        failed += [
+            f"{label}: {n}"
+            for n, g, d in zip(names, grad, fd, strict=True)
+            if n not in skip and not abs(g - d) <= 1e-3 * abs(d)
+        ]
         for n in ("t_sync", "fill_pulse_duration", "lockup_ramp"):
             i = names.index(n)
             assert grad[i] == 0.0 and fd[i] == 0.0, n
@@ -317,8 +345,10 @@ def test_grad_with_adaptive_steps_matches_fd_where_fd_resolves_it(params):
     bound = np.maximum(1e-3 * np.abs(fd), 3 * noise / steps)
     print(f"cost {c0:.6f}, FD noise {noise:.1e}")
     for n, g, d, b in zip(names, grad, fd, bound, strict=True):
-        print(f"{n:24s} grad {g:+.6e}  fd {d:+.6e}  diff {abs(g - d):.1e}  bound {b:.1e}"
-              + ("  (1e-3 relative)" if b == 1e-3 * abs(d) else "  (FD error bound)"))
+        print(
+            f"{n:24s} grad {g:+.6e}  fd {d:+.6e}  diff {abs(g - d):.1e}  bound {b:.1e}"
+            + ("  (1e-3 relative)" if b == 1e-3 * abs(d) else "  (FD error bound)")
+        )
     assert np.all(np.isfinite(grad))
     assert noise < 1e-8 * abs(c0)
     assert np.all(np.abs(grad - fd) <= bound)
@@ -344,8 +374,13 @@ def test_short_phases_give_the_same_shift(shift, params):
     e0, e1 = e0[e0 < 1e5], e1[e1 < 1e5]
     assert e0.shape == e1.shape and np.max(np.abs(e0 - e1)) < 1e-6
     assert np.max(np.abs(np.asarray(r0.omega) - np.asarray(r1.omega))) < 1e-3
-    for k in ("torque_phase_s", "inertia_phase_s", "torque_hole_area_Nms", "rms_jerk_mps3",
-              "shift_cost"):
+    for k in (
+        "torque_phase_s",
+        "inertia_phase_s",
+        "torque_hole_area_Nms",
+        "rms_jerk_mps3",
+        "shift_cost",
+    ):
         assert m1[k] == pytest.approx(m0[k], rel=1e-5), k
 
 
@@ -377,6 +412,7 @@ def test_forward_and_reverse_mode_gradients_agree_with_constant_steps(params):
         def f(x):
             sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))
             return shift_cost(simulate(sc, params, config), params, window)
+
         return f
 
     forward = np.asarray(jax.jit(jax.jacfwd(cost(SolverConfig(adjoint="forward", **kw))))(x0))
@@ -403,6 +439,7 @@ def test_run_out_of_phases_keeps_what_it_did(shift, params):
     ts = np.asarray(r.ts)
     kept = ts < t_final
     assert kept.sum() > 10
-    np.testing.assert_allclose(np.asarray(r.omega)[kept], np.asarray(full.omega)[kept],
-                               rtol=0, atol=1e-9)
+    np.testing.assert_allclose(
+        np.asarray(r.omega)[kept], np.asarray(full.omega)[kept], rtol=0, atol=1e-9
+    )
     assert np.all(np.isnan(np.asarray(r.omega)[ts > t_final]))

@@ -15,7 +15,7 @@ from dctjax._simulate import simulate
 def test_cruise_runs_and_energy_balances(cruise):
     _, r = cruise
     assert int(r.hybrid.status) == 0
-    assert not np.any(np.asarray(r.hybrid.event_kind))    # no state change in a cruise
+    assert not np.any(np.asarray(r.hybrid.event_kind))  # no state change in a cruise
     engine_work = float(r.work[-1, 0])
     assert engine_work > 1e4
     assert np.nanmax(np.abs(np.asarray(r.energy_residual))) < 1e-6 * engine_work
@@ -37,12 +37,19 @@ def _rigid_body_engine_speed(params, throttle, w0, t_end):
     g1, g2, g3, g4 = (float(x) for x in (d.gamma1, d.gamma2, d.gamma3, d.gamma4))
     wheel = 1 / (g1 * g3)
     free = float(d.C2 / (d.C2 + d.C4))
-    inertia = (float(d.I1 + d.I2 + d.I3 + d.I4) + float(d.I5A + (d.I5B + d.I6) / g1**2)
-               + float(d.I9) * (g4 * wheel) ** 2
-               + float(d.I10B + g3**2 * d.I10A + g4**2 * d.I10C) * wheel**2
-               + float(d.I11 + d.I12 + d.I13 + d.I14 + d.I15) * wheel**2)
-    damping = (float(d.C2) * (1 - free) ** 2 + float(d.C4) * free**2 + float(d.C3)
-               + (g3 * float(d.C5) + g4 * float(d.C6)) * wheel**2)
+    inertia = (
+        float(d.I1 + d.I2 + d.I3 + d.I4)
+        + float(d.I5A + (d.I5B + d.I6) / g1**2)
+        + float(d.I9) * (g4 * wheel) ** 2
+        + float(d.I10B + g3**2 * d.I10A + g4**2 * d.I10C) * wheel**2
+        + float(d.I11 + d.I12 + d.I13 + d.I14 + d.I15) * wheel**2
+    )
+    damping = (
+        float(d.C2) * (1 - free) ** 2
+        + float(d.C4) * free**2
+        + float(d.C3)
+        + (g3 * float(d.C5) + g4 * float(d.C6)) * wheel**2
+    )
 
     def rhs(t, w):
         t_e = float(dctjax.engine_torque(params.engine, w[0], throttle))
@@ -56,7 +63,7 @@ def test_engine_speed_matches_rigid_body_estimate(cruise, params):
     scenario, r = cruise
     estimate = _rigid_body_engine_speed(params, 0.2, 300.0, scenario.t_end)
     final = float(r.omega[-1, 0])
-    assert final - 300.0 > 3.0          # the car accelerates (about +5 rad/s, parameters.md)
+    assert final - 300.0 > 3.0  # the car accelerates (about +5 rad/s, parameters.md)
     assert abs(final / estimate - 1) < 0.01
 
 
@@ -72,6 +79,7 @@ def test_no_startup_ringing(cruise, params):
     scenario, _ = cruise
     r = simulate(scenario, params, SolverConfig(rtol=1e-10, atol=1e-10))
     from dctjax._report import spring_torques
+
     net = dctjax.dct_network(params.driveline)
     # Start-up ringing shows in the first 0.2 s; over the whole second the free-wheel line's
     # lagged response to the accelerating engine (time constant ~0.4 s) is not a quadratic.
@@ -102,11 +110,13 @@ def speed_of(params, short_cruise):
     The throttle is evaluated at 0.25, between the map's knots: at a knot (0.2) the C1 map has
     a jump in curvature and a central difference is only first-order accurate.
     """
+
     def f(x):
         k9, c9, th = x
         p = eqx.tree_at(lambda p: (p.driveline.K9, p.driveline.C9), params, (k9, c9))
         sc = eqx.tree_at(lambda s: s.schedule.throttle, short_cruise, th)
         return _final_vehicle_speed(p, sc, ONE_PHASE)
+
     return jax.jit(f), jax.jit(jax.grad(f))
 
 
@@ -130,8 +140,9 @@ def test_vmap_over_throttle_equals_loop(params, short_cruise):
     throttles = jnp.linspace(0.1, 0.45, 8)
 
     def f(th):
-        return _final_vehicle_speed(params, eqx.tree_at(lambda s: s.schedule.throttle,
-                                                        short_cruise, th), ONE_PHASE)
+        return _final_vehicle_speed(
+            params, eqx.tree_at(lambda s: s.schedule.throttle, short_cruise, th), ONE_PHASE
+        )
 
     batched = jax.jit(jax.vmap(f))(throttles)
     one = jax.jit(f)

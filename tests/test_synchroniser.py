@@ -20,9 +20,12 @@ SYN = sy.Synchroniser()
 
 # -- equations --------------------------------------------------------------------------------
 
+
 def test_cone_torque_per_newton_matches_table1():
     """eq. 26 line 2: f_C R_C / sin(alpha) = 0.12 * 0.0475 / sin 7 deg = 0.04677 N m/N."""
-    assert float(sy.cone_torque(SYN, 1.0)) == pytest.approx(0.12 * 0.0475 / math.sin(math.radians(7)))
+    assert float(sy.cone_torque(SYN, 1.0)) == pytest.approx(
+        0.12 * 0.0475 / math.sin(math.radians(7))
+    )
     assert float(sy.cone_torque(SYN, 1.0)) == pytest.approx(0.04677, abs=1e-5)
 
 
@@ -35,7 +38,7 @@ def test_indexing_torque_eq29_all_four_lines():
     assert float(sy.indexing_torque(SYN, f, 1.0, -1.0)) == pytest.approx(line2)
     assert float(sy.indexing_torque(SYN, f, -1.0, 1.0)) == pytest.approx(-line1)
     assert float(sy.indexing_torque(SYN, f, -1.0, -1.0)) == pytest.approx(-line2)
-    assert line1 / f == pytest.approx(0.02511, abs=1e-5)     # parameters.md s.5
+    assert line1 / f == pytest.approx(0.02511, abs=1e-5)  # parameters.md s.5
     # The split used in the vector field reproduces eq. 29: mean -+ half.
     mean, half = (float(x) for x in sy.chamfer_torque_parts(SYN, f))
     assert mean - half == pytest.approx(line1) and mean + half == pytest.approx(line2)
@@ -57,21 +60,25 @@ def test_chamber_pressures_free_fly_speed():
     p_a, p_b = sy.chamber_pressures(SYN, 0.0, 1.0)
     assert float(p_a) == pytest.approx(20.0) and float(p_b) == pytest.approx(0.0)
     p_a, p_b = sy.chamber_pressures(SYN, 0.2, 1.0)
-    assert float(p_a) < 20.0 and float(p_b) > 0.0    # drop in A, back-pressure in B (Fig 4b)
+    assert float(p_a) < 20.0 and float(p_b) > 0.0  # drop in A, back-pressure in B (Fig 4b)
 
 
-@pytest.mark.parametrize("field, value, match", [
-    ("cone_angle", 95.0, r"Synchroniser.cone_angle: allowed range \(0, 90\]"),
-    ("supply_pressure", -1.0, r"Synchroniser.supply_pressure: allowed range > 0"),
-    ("dog_contact", 2.0e-3, "sleeve travel out of order"),
-    ("cone_static_friction", 0.1, "Synchroniser.cone_static_friction"),
-])
+@pytest.mark.parametrize(
+    "field, value, match",
+    [
+        ("cone_angle", 95.0, r"Synchroniser.cone_angle: allowed range \(0, 90\]"),
+        ("supply_pressure", -1.0, r"Synchroniser.supply_pressure: allowed range > 0"),
+        ("dog_contact", 2.0e-3, "sleeve travel out of order"),
+        ("cone_static_friction", 0.1, "Synchroniser.cone_static_friction"),
+    ],
+)
 def test_bad_synchroniser_values_raise(field, value, match):
     with pytest.raises(ValueError, match=match):
         sy.Synchroniser(**{field: value})
 
 
 # -- the four studies (one compiled function) ------------------------------------------------
+
 
 def _stage_order(result):
     h = result.hybrid
@@ -101,10 +108,14 @@ def test_high_speed_longer_sync_similar_unblocking(studies):
     assert abs(h["ring_unblock_s"] / b["ring_unblock_s"] - 1) < 0.30
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "paper: indexing changes only marginally with speed; here 8.5 ms at 400 rad/s against 6.2 "
-    "ms at 300 rad/s (+36 %): the sleeve meets the flank at a different point and with a "
-    "smaller relative speed (-2.4 against -2.9 rad/s), and indexing time follows both"))
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "paper: indexing changes only marginally with speed; here 8.5 ms at 400 rad/s against 6.2 "
+        "ms at 300 rad/s (+36 %): the sleeve meets the flank at a different point and with a "
+        "smaller relative speed (-2.4 against -2.9 rad/s), and indexing time follows both"
+    ),
+)
 def test_high_speed_indexing_within_30_percent(studies):
     b, h = studies["baseline"][2], studies["high-speed"][2]
     assert abs(h["indexing_s"] / b["indexing_s"] - 1) < 0.30
@@ -119,9 +130,11 @@ def test_negative_flank_pushes_sleeve_back(studies):
 
 # -- short engagement runs: failure outcome, gradients, vmap ---------------------------------
 
+
 def _engagement(alignment=0.125 * np.pi / 20):
-    return dataclasses.replace(synchroniser_study("engagement", alignment=alignment),
-                               t_end=0.86, max_phases=64)
+    return dataclasses.replace(
+        synchroniser_study("engagement", alignment=alignment), t_end=0.86, max_phases=64
+    )
 
 
 def test_weak_cone_reports_premature_unblocking(params):
@@ -157,15 +170,22 @@ def test_gradients_of_engagement_match_fd(params):
         sc = eqx.tree_at(lambda s: s.schedule.t_sync, scenario, x[0])
         p = eqx.tree_at(lambda p: p.synchroniser.supply_pressure, params, x[1])
         r = simulate(sc, p, config)
-        return jnp.stack([engagement_time(r, sc.schedule), sync_lock_impulse(r),
-                          stage_time(r, sy.LOCKED)])
+        return jnp.stack(
+            [engagement_time(r, sc.schedule), sync_lock_impulse(r), stage_time(r, sy.LOCKED)]
+        )
 
     x0 = jnp.asarray([0.70, 20.0])
     jac = np.asarray(jax.jit(jax.jacrev(f))(x0))
     fj = jax.jit(f)
     steps = np.array([1e-4, 1e-3])
-    fd = np.stack([(np.asarray(fj(x0.at[i].add(steps[i]))) - np.asarray(fj(x0.at[i].add(-steps[i]))))
-                   / (2 * steps[i]) for i in range(2)], axis=1)
+    fd = np.stack(
+        [
+            (np.asarray(fj(x0.at[i].add(steps[i]))) - np.asarray(fj(x0.at[i].add(-steps[i]))))
+            / (2 * steps[i])
+            for i in range(2)
+        ],
+        axis=1,
+    )
     value = np.asarray(fj(x0))
     print("value", value, "jacobian", jac, "fd", fd, sep="\n")
     assert np.all(np.isfinite(jac))
@@ -189,8 +209,7 @@ def test_vmap_over_16_alignments_shows_both_flanks(params):
 
     def run(a):
         r = simulate(eqx.tree_at(lambda s: s.chamfer_alignment, scenario, a), params)
-        return (r.actuators[-1, 11], r.actuators[-1, 9], stage_time(r, sy.LOCKED),
-                r.hybrid.status)
+        return (r.actuators[-1, 11], r.actuators[-1, 9], stage_time(r, sy.LOCKED), r.hybrid.status)
 
     flank, back, t_lock, status = (np.asarray(x) for x in jax.jit(jax.vmap(run))(alignments))
     print(np.c_[np.asarray(alignments) / pitch, flank, back, t_lock])

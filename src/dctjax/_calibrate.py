@@ -61,8 +61,7 @@ CHANNELS: dict[str, str] = {
 """Channel name -> the unit the model gives it in (as `signals.csv`)."""
 
 UNITS: dict[str, dict[str, float]] = {
-    "rad/s": {"rad/s": 1.0, "1/s": 1.0, "rpm": 2.0 * math.pi / 60.0,
-              "1/min": 2.0 * math.pi / 60.0},
+    "rad/s": {"rad/s": 1.0, "1/s": 1.0, "rpm": 2.0 * math.pi / 60.0, "1/min": 2.0 * math.pi / 60.0},
     "N m": {"N m": 1.0, "Nm": 1.0, "N*m": 1.0, "N.m": 1.0, "kN m": 1e3, "kNm": 1e3},
     "s": {"s": 1.0, "ms": 1e-3},
 }
@@ -74,8 +73,9 @@ def _unit_factor(unit: str, expected: str, where: str) -> float:
     table = UNITS[expected]
     if norm in table:
         return table[norm]
-    raise ValueError(f"{where}: unit {unit!r} is not one of {sorted(table)} (the channel is "
-                     f"in {expected})")
+    raise ValueError(
+        f"{where}: unit {unit!r} is not one of {sorted(table)} (the channel is in {expected})"
+    )
 
 
 def model_channel(result, params: Params, name: str) -> jax.Array:
@@ -113,20 +113,26 @@ def _check_channel(source: str, name: str, t, y) -> Channel:
     if t.size < 2:
         raise ValueError(f"{where}: needs at least 2 samples, got {t.size}")
     if not np.all(np.isfinite(t)):
-        raise ValueError(f"{where}: time has {np.sum(~np.isfinite(t))} NaN/inf sample(s), "
-                         f"the first at row {int(np.flatnonzero(~np.isfinite(t))[0]) + 1}")
+        raise ValueError(
+            f"{where}: time has {np.sum(~np.isfinite(t))} NaN/inf sample(s), "
+            f"the first at row {int(np.flatnonzero(~np.isfinite(t))[0]) + 1}"
+        )
     bad = ~np.isfinite(y)
     if bad.any():
-        raise ValueError(f"{where}: {int(bad.sum())} NaN/inf value(s), the first at t = "
-                         f"{t[bad][0]:g} s (row {int(np.flatnonzero(bad)[0]) + 1})")
+        raise ValueError(
+            f"{where}: {int(bad.sum())} NaN/inf value(s), the first at t = "
+            f"{t[bad][0]:g} s (row {int(np.flatnonzero(bad)[0]) + 1})"
+        )
     dt = np.diff(t)
     if np.any(dt == 0):
         i = int(np.flatnonzero(dt == 0)[0])
         raise ValueError(f"{where}: duplicated time {t[i]:g} s (rows {i + 1} and {i + 2})")
     if np.any(dt < 0):
         i = int(np.flatnonzero(dt < 0)[0])
-        raise ValueError(f"{where}: time not increasing, {t[i]:g} s then {t[i + 1]:g} s "
-                         f"(rows {i + 1} and {i + 2})")
+        raise ValueError(
+            f"{where}: time not increasing, {t[i]:g} s then {t[i + 1]:g} s "
+            f"(rows {i + 1} and {i + 2})"
+        )
     return Channel(name, t, y, source)
 
 
@@ -152,8 +158,10 @@ def read_csv(path: str, channels: Sequence[str] | None = None) -> dict[str, Chan
     for j, cell in enumerate(rows[0]):
         m = _HEADER.match(cell)
         if not m:
-            raise ValueError(f"{path}: column {j + 1} header {cell!r} is not 'NAME [UNIT]' "
-                             "(e.g. 'time [s]', 'output_torque [N m]')")
+            raise ValueError(
+                f"{path}: column {j + 1} header {cell!r} is not 'NAME [UNIT]' "
+                "(e.g. 'time [s]', 'output_torque [N m]')"
+            )
         header.append((m.group(1), m.group(2)))
     names = [n for n, _ in header]
     if "time" not in names:
@@ -161,21 +169,22 @@ def read_csv(path: str, channels: Sequence[str] | None = None) -> dict[str, Chan
     wanted = [n for n in names if n in CHANNELS] if channels is None else list(channels)
     for c in wanted:
         if c not in CHANNELS:
-            raise ValueError(f"{path}, channel {c!r}: unknown channel; known channels: "
-                             f"{', '.join(CHANNELS)}")
+            raise ValueError(
+                f"{path}, channel {c!r}: unknown channel; known channels: {', '.join(CHANNELS)}"
+            )
         if c not in names:
             raise ValueError(f"{path}, channel {c!r}: missing (columns: {', '.join(names)})")
     data = np.full((len(rows) - 1, len(header)), np.nan)
     for i, row in enumerate(rows[1:]):
         if len(row) != len(header):
-            raise ValueError(f"{path}: row {i + 2} has {len(row)} cells, the header "
-                             f"{len(header)}")
+            raise ValueError(f"{path}: row {i + 2} has {len(row)} cells, the header {len(header)}")
         for j, cell in enumerate(row):
             try:
                 data[i, j] = float(cell)
             except ValueError:
-                raise ValueError(f"{path}, channel {names[j]!r}: row {i + 2}: {cell!r} is not "
-                                 "a number") from None
+                raise ValueError(
+                    f"{path}, channel {names[j]!r}: row {i + 2}: {cell!r} is not a number"
+                ) from None
     jt = names.index("time")
     t = data[:, jt] * _unit_factor(header[jt][1], "s", f"{path}, channel 'time'")
     out = {}
@@ -192,24 +201,26 @@ def read_mdf(path: str, channels: Sequence[str]) -> dict[str, Channel]:
     try:
         import asammdf
     except ImportError:
-        raise ValueError(f"{path}: reading MDF needs asammdf (pip install 'dctjax[mdf]')"
-                         ) from None
+        raise ValueError(f"{path}: reading MDF needs asammdf (pip install 'dctjax[mdf]')") from None
     if not os.path.isfile(path):
         raise ValueError(f"{path}: cannot read the file: no such file")
     try:
         mdf = asammdf.MDF(path)
-    except Exception as e:     # asammdf raises many types for a file that is not MDF
+    except Exception as e:  # asammdf raises many types for a file that is not MDF
         raise ValueError(f"{path}: not a readable MDF file: {e}") from None
     try:
         present = set(mdf.channels_db)
         out = {}
         for c in channels:
             if c not in CHANNELS:
-                raise ValueError(f"{path}, channel {c!r}: unknown channel; known channels: "
-                                 f"{', '.join(CHANNELS)}")
+                raise ValueError(
+                    f"{path}, channel {c!r}: unknown channel; known channels: {', '.join(CHANNELS)}"
+                )
             if c not in present:
-                raise ValueError(f"{path}, channel {c!r}: missing (channels: "
-                                 f"{', '.join(sorted(n for n in present if n != 't'))})")
+                raise ValueError(
+                    f"{path}, channel {c!r}: missing (channels: "
+                    f"{', '.join(sorted(n for n in present if n != 't'))})"
+                )
             sig = mdf.get(c)
             factor = _unit_factor(str(sig.unit or ""), CHANNELS[c], f"{path}, channel {c!r}")
             out[c] = _check_channel(path, c, sig.timestamps, np.asarray(sig.samples) * factor)
@@ -280,32 +291,40 @@ class Experiment(eqx.Module):
         return output_grid(self.scenario)[self.index]
 
 
-def read_scenario(path: str, params: Params | None = None) -> tuple[Params, Scenario, tuple,
-                                                                   dict]:
+def read_scenario(path: str, params: Params | None = None) -> tuple[Params, Scenario, tuple, dict]:
     """`(params, scenario, fit_window, overrides)` of a scenario TOML (module docstring)."""
     values, origins = toml_overrides(path)
     base = values.pop("scenario", None)
     origin = origins.pop("scenario", path)
     if not isinstance(base, str) or base not in SCENARIOS:
-        raise ValueError(f"{origin}: scenario = must name one of {sorted(SCENARIOS)}, got "
-                         f"{base!r}")
+        raise ValueError(f"{origin}: scenario = must name one of {sorted(SCENARIOS)}, got {base!r}")
     window = values.pop("fit_window", None)
     w_origin = origins.pop("fit_window", path)
-    params, scenario = with_overrides(Params() if params is None else params,
-                                      SCENARIOS[base](), values, origins)
+    params, scenario = with_overrides(
+        Params() if params is None else params, SCENARIOS[base](), values, origins
+    )
     if window is None:
         window = [0.0, scenario.t_end]
-    if (not isinstance(window, list) or len(window) != 2
-            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in window)
-            or not 0.0 <= window[0] < window[1] <= scenario.t_end):
-        raise ValueError(f"{w_origin}: fit_window must be [t0, t1] s with 0 <= t0 < t1 <= t_end "
-                         f"= {scenario.t_end:g} s, got {window!r}")
+    if (
+        not isinstance(window, list)
+        or len(window) != 2
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in window)
+        or not 0.0 <= window[0] < window[1] <= scenario.t_end
+    ):
+        raise ValueError(
+            f"{w_origin}: fit_window must be [t0, t1] s with 0 <= t0 < t1 <= t_end "
+            f"= {scenario.t_end:g} s, got {window!r}"
+        )
     values["scenario"] = base
     return params, scenario, (float(window[0]), float(window[1])), values
 
 
-def experiment(scenario_path: str, measured_path: str, channels: Sequence[str] | None = None,
-               params: Params | None = None) -> Experiment:
+def experiment(
+    scenario_path: str,
+    measured_path: str,
+    channels: Sequence[str] | None = None,
+    params: Params | None = None,
+) -> Experiment:
     """Read and check one experiment; `channels` (default: every known column of a CSV)."""
     p, sc, (t0, t1), _ = read_scenario(scenario_path, params)
     data = read_measurement(measured_path, channels)
@@ -318,12 +337,22 @@ def experiment(scenario_path: str, measured_path: str, channels: Sequence[str] |
         lo, hi = ch.time[0], ch.time[-1]
         tol = 1e-9 + 1e-6 * sc.output_interval
         if lo > t0 + tol or hi < t1 - tol:
-            raise ValueError(f"{measured_path}, channel {name!r}: covers {lo:g}..{hi:g} s, which "
-                             f"does not hold the fit window {t0:g}..{t1:g} s of "
-                             f"{scenario_path} (horizon 0..{sc.t_end:g} s)")
+            raise ValueError(
+                f"{measured_path}, channel {name!r}: covers {lo:g}..{hi:g} s, which "
+                f"does not hold the fit window {t0:g}..{t1:g} s of "
+                f"{scenario_path} (horizon 0..{sc.t_end:g} s)"
+            )
         rows.append(np.interp(ts[index], ch.time, ch.values))
-    return Experiment(os.path.basename(scenario_path), p, sc, tuple(data), index,
-                      np.array(rows), data, f"{scenario_path}:{measured_path}")
+    return Experiment(
+        os.path.basename(scenario_path),
+        p,
+        sc,
+        tuple(data),
+        index,
+        np.array(rows),
+        data,
+        f"{scenario_path}:{measured_path}",
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -334,7 +363,7 @@ class Transform(eqx.Module):
     """Map between a fitted variable x (unconstrained) and a value; `scale` (> 0) relates a
     standard error of x to one of the value's natural size in the verdicts."""
 
-    kind: str = eqx.field(static=True)         # "log", "bounded" or "linear"
+    kind: str = eqx.field(static=True)  # "log", "bounded" or "linear"
     lower: float = eqx.field(static=True, default=0.0)
     upper: float = eqx.field(static=True, default=1.0)
     scale: float = eqx.field(static=True, default=1.0)
@@ -410,13 +439,19 @@ def parse_fit(text: str) -> tuple[str, Transform]:
 def _resolve(names: _Names, name: str):
     leaf = names.resolve(name, None)
     if leaf.field.metadata.get("shape", None) != ():
-        raise ValueError(f"--fit {name}: {leaf.label} is not a scalar parameter (only scalar "
-                         "parameters declared with a unit can be fitted)")
+        raise ValueError(
+            f"--fit {name}: {leaf.label} is not a scalar parameter (only scalar "
+            "parameters declared with a unit can be fitted)"
+        )
     return leaf
 
 
-def fit_parameters(params: Params, scenario: Scenario, fits: Sequence[str | tuple[str, Transform]],
-                   ties: Sequence[str] = ()) -> tuple[FitParameter, ...]:
+def fit_parameters(
+    params: Params,
+    scenario: Scenario,
+    fits: Sequence[str | tuple[str, Transform]],
+    ties: Sequence[str] = (),
+) -> tuple[FitParameter, ...]:
     """Resolve `fits` (`parse_fit` strings or `(name, Transform)`) and `ties` (`"K11=K9"`)
     against `params` and `scenario`. `ValueError` for unknown or ambiguous names, a tie to a
     parameter not fitted, a parameter fitted or tied twice, or a log transform of a value
@@ -435,8 +470,9 @@ def fit_parameters(params: Params, scenario: Scenario, fits: Sequence[str | tupl
         leaf = _resolve(names, name)
         key = (leaf.where, leaf.path)
         if key in seen:
-            raise ValueError(f"--fit {name}: {'.'.join(leaf.path)} is fitted twice "
-                             f"(also as {seen[key]})")
+            raise ValueError(
+                f"--fit {name}: {'.'.join(leaf.path)} is fitted twice (also as {seen[key]})"
+            )
         seen[key] = name
         resolved[name] = leaf
     by_path = {(leaf.where, leaf.path): n for n, leaf in resolved.items()}
@@ -452,19 +488,25 @@ def fit_parameters(params: Params, scenario: Scenario, fits: Sequence[str | tupl
         leaf = resolved[name]
         start = float(np.asarray(leaf.current))
         if tr.kind == "log" and not start > 0:
-            raise ValueError(f"--fit {name}: a log transform needs a value > 0, "
-                             f"{'.'.join(leaf.path)} = {start:g}; use "
-                             f"{name}:bounded:LO:HI")
+            raise ValueError(
+                f"--fit {name}: a log transform needs a value > 0, "
+                f"{'.'.join(leaf.path)} = {start:g}; use "
+                f"{name}:bounded:LO:HI"
+            )
         if tr.kind == "bounded" and not tr.lower < start < tr.upper:
-            raise ValueError(f"--fit {name}: start {start:g} is not inside the bounds "
-                             f"({tr.lower:g}, {tr.upper:g})")
+            raise ValueError(
+                f"--fit {name}: start {start:g} is not inside the bounds "
+                f"({tr.lower:g}, {tr.upper:g})"
+            )
         tied = []
         for t in tied_to.get(name, []):
             tl = _resolve(names, t)
             key = (tl.where, tl.path)
             if key in seen:
-                raise ValueError(f"--tie {t}={name}: {'.'.join(tl.path)} is already fitted or "
-                                 f"tied (as {seen[key]})")
+                raise ValueError(
+                    f"--tie {t}={name}: {'.'.join(tl.path)} is already fitted or "
+                    f"tied (as {seen[key]})"
+                )
             seen[key] = t
             tied.append((t, tl.where, tl.path))
         out.append(FitParameter(name, leaf.where, leaf.path, start, tr, tuple(tied)))
@@ -477,8 +519,10 @@ def parse_nuisance(text: str) -> tuple[Nuisance, ...]:
         raise ValueError(f"--nuisance {text!r}: expected CHANNEL:delay,gain,offset")
     channel, kinds = (s.strip() for s in text.split(":", 1))
     if channel not in CHANNELS:
-        raise ValueError(f"--nuisance {text!r}: unknown channel {channel!r}; known channels: "
-                         f"{', '.join(CHANNELS)}")
+        raise ValueError(
+            f"--nuisance {text!r}: unknown channel {channel!r}; known channels: "
+            f"{', '.join(CHANNELS)}"
+        )
     out = []
     for k in (s.strip() for s in kinds.split(",")):
         if k == "delay":
@@ -560,8 +604,9 @@ class Problem(eqx.Module):
         return [f.name for f in self.fits] + [n.name for n in self.nuisances]
 
     def x0(self) -> np.ndarray:
-        return np.array([f.transform.start(f.start) for f in self.fits]
-                        + [0.0] * len(self.nuisances))
+        return np.array(
+            [f.transform.start(f.start) for f in self.fits] + [0.0] * len(self.nuisances)
+        )
 
     def values(self, x):
         """Fitted values (model parameters then nuisances) from the variables x (p,)."""
@@ -591,13 +636,15 @@ class Problem(eqx.Module):
         p, s = self.apply(e, values)
         result = simulate(s, p, self.config)
         ts = jnp.asarray(output_grid(e.scenario))
-        sensor = {(n.channel, n.kind): v for n, v in
-                  zip(self.nuisances, values[len(self.fits):], strict=True)}
+        sensor = {
+            (n.channel, n.kind): v
+            for n, v in zip(self.nuisances, values[len(self.fits) :], strict=True)
+        }
         rows = []
         for c in e.channels:
             y = model_channel(result, p, c)
             delay = sensor.get((c, "delay"))
-            if delay is not None:   # y(t - delay), held at the first value before the start
+            if delay is not None:  # y(t - delay), held at the first value before the start
                 y = jnp.interp(ts - delay, ts, y)
             y = y[e.index] * sensor.get((c, "gain"), 1.0) + sensor.get((c, "offset"), 0.0)
             rows.append(y)
@@ -605,19 +652,29 @@ class Problem(eqx.Module):
 
     def residuals(self, x) -> jax.Array:
         """Weighted residuals (model - measured) / sigma of every experiment, concatenated."""
-        return jnp.concatenate([
-            ((self.predict(e, x) - e.measured) / jnp.array([self.sigma[c] for c in e.channels]
-                                                           )[:, None]).ravel()
-            for e in self.experiments])
+        return jnp.concatenate(
+            [
+                (
+                    (self.predict(e, x) - e.measured)
+                    / jnp.array([self.sigma[c] for c in e.channels])[:, None]
+                ).ravel()
+                for e in self.experiments
+            ]
+        )
 
     def row_channels(self) -> list[tuple[int, str]]:
         """(experiment index, channel) of every residual row, in `residuals`' order."""
-        return [(i, c) for i, e in enumerate(self.experiments) for c in e.channels
-                for _ in e.index]
+        return [(i, c) for i, e in enumerate(self.experiments) for c in e.channels for _ in e.index]
 
 
-def problem(experiments: Sequence[Experiment], fits, ties=(), nuisance: Sequence[str] = (),
-            noise: dict | None = None, config: SolverConfig | None = None) -> Problem:
+def problem(
+    experiments: Sequence[Experiment],
+    fits,
+    ties=(),
+    nuisance: Sequence[str] = (),
+    noise: dict | None = None,
+    config: SolverConfig | None = None,
+) -> Problem:
     """Assemble and check a `Problem` (no solve). `noise`: channel -> sigma in its unit
     (default: `estimate_noise` of the raw data, pooled over the experiments)."""
     if not experiments:
@@ -628,7 +685,7 @@ def problem(experiments: Sequence[Experiment], fits, ties=(), nuisance: Sequence
     fitted = fit_parameters(e0.params, e0.scenario, fits, ties)
     nuis: list[Nuisance] = []
     for text in nuisance:
-        for n in (parse_nuisance(text) if isinstance(text, str) else (text,)):
+        for n in parse_nuisance(text) if isinstance(text, str) else (text,):
             if n.name in [m.name for m in nuis]:
                 raise ValueError(f"--nuisance {n.name}: given twice")
             if not any(n.channel in e.channels for e in experiments):
@@ -643,15 +700,21 @@ def problem(experiments: Sequence[Experiment], fits, ties=(), nuisance: Sequence
                 raise ValueError(f"--noise {c}: must be a finite number > 0, got {given!r}")
             sigma[c] = float(given)
         else:
-            sigma[c] = float(np.median([estimate_noise(e.raw[c].values)
-                                        for e in experiments if c in e.channels]))
-    for c in (noise or {}):
+            sigma[c] = float(
+                np.median([estimate_noise(e.raw[c].values) for e in experiments if c in e.channels])
+            )
+    for c in noise or {}:
         if c not in measured:
-            raise ValueError(f"--noise {c}: no experiment measures this channel (measured: "
-                             f"{', '.join(measured)})")
+            raise ValueError(
+                f"--noise {c}: no experiment measures this channel (measured: "
+                f"{', '.join(measured)})"
+            )
     n_phases = max(e.scenario.max_phases for e in experiments)
-    config = SolverConfig(adjoint="forward", fixed_step=FIXED_STEP,
-                          n_phases=n_phases) if config is None else config
+    config = (
+        SolverConfig(adjoint="forward", fixed_step=FIXED_STEP, n_phases=n_phases)
+        if config is None
+        else config
+    )
     return Problem(tuple(experiments), fitted, tuple(nuis), sigma, config)
 
 
@@ -672,7 +735,7 @@ def analyse(prob: Problem, x: np.ndarray, jac: np.ndarray, res: np.ndarray) -> d
     dof = max(m - int(np.sum(~null)), 1)
     s2 = float(res @ res) / dof
     inv = np.where(null, 0.0, 1.0 / np.where(null, 1.0, sv) ** 2)
-    cov_x = s2 * (vt.T * inv) @ vt       # pseudo-inverse of J^T J, scaled
+    cov_x = s2 * (vt.T * inv) @ vt  # pseudo-inverse of J^T J, scaled
     se_x = np.sqrt(np.diag(cov_x))
     null_loading = (vt[null] ** 2).sum(axis=0) if null.any() else np.zeros(p)
     values = [float(v) for v in prob.values(jnp.asarray(x))]
@@ -696,28 +759,39 @@ def analyse(prob: Problem, x: np.ndarray, jac: np.ndarray, res: np.ndarray) -> d
     start = 0
     for i, e in enumerate(prob.experiments):
         for c in e.channels:
-            r = res[start:start + e.index.size]
+            r = res[start : start + e.index.size]
             start += e.index.size
-            residual_structure.append({
-                "experiment": e.source, "channel": c, "samples": int(r.size),
-                "weighted_rms": float(np.sqrt(np.mean(r**2))),
-                "rms": float(np.sqrt(np.mean(r**2)) * prob.sigma[c]),
-                "mean": float(np.mean(r) * prob.sigma[c]),
-                "lag1_autocorrelation": _lag1(r), "unit": CHANNELS[c], "index": i})
+            residual_structure.append(
+                {
+                    "experiment": e.source,
+                    "channel": c,
+                    "samples": int(r.size),
+                    "weighted_rms": float(np.sqrt(np.mean(r**2))),
+                    "rms": float(np.sqrt(np.mean(r**2)) * prob.sigma[c]),
+                    "mean": float(np.mean(r) * prob.sigma[c]),
+                    "lag1_autocorrelation": _lag1(r),
+                    "unit": CHANNELS[c],
+                    "index": i,
+                }
+            )
     names = prob.names
     params = {}
     for j, n in enumerate(names):
         params[n] = {
             "estimate": values[j],
-            "start": (prob.fits[j].start if j < len(prob.fits)
-                      else prob.nuisances[j - len(prob.fits)].start),
+            "start": (
+                prob.fits[j].start
+                if j < len(prob.fits)
+                else prob.nuisances[j - len(prob.fits)].start
+            ),
             "std_error": float(se_v[j]),
             "relative_std_error": float(rse[j]),
             "transform": kinds[j],
             "verdict": verdict(float(rse[j]), float(null_loading[j])),
             "tied": [t for t, _, _ in prob.fits[j].tied] if j < len(prob.fits) else [],
-            "fisher_share_by_channel": {c: float(fisher[c][j] / total[j]) if total[j] > 0
-                                        else 0.0 for c in channels},
+            "fisher_share_by_channel": {
+                c: float(fisher[c][j] / total[j]) if total[j] > 0 else 0.0 for c in channels
+            },
         }
     return {
         "parameters": params,
@@ -727,16 +801,23 @@ def analyse(prob: Problem, x: np.ndarray, jac: np.ndarray, res: np.ndarray) -> d
         "condition_number": float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf"),
         # Without the null directions: how well the parameters the data see are determined.
         "condition_number_without_null": float(sv[0] / sv[~null][-1]),
-        "singular_directions": [{"singular_value": float(sv[k]),
-                                 "direction": dict(zip(names, vt[k].tolist(), strict=True))}
-                                for k in range(p)],
+        "singular_directions": [
+            {
+                "singular_value": float(sv[k]),
+                "direction": dict(zip(names, vt[k].tolist(), strict=True)),
+            }
+            for k in range(p)
+        ],
         "residual_variance": s2,
         "weighted_rms_residual": float(np.sqrt(np.mean(res**2))),
         "residuals": int(m),
         "residual_structure": residual_structure,
         "noise": dict(prob.sigma),
-        "thresholds": {"identifiable_rse": IDENTIFIABLE_RSE, "weakly_rse": WEAKLY_RSE,
-                       "null_singular": NULL_SINGULAR},
+        "thresholds": {
+            "identifiable_rse": IDENTIFIABLE_RSE,
+            "weakly_rse": WEAKLY_RSE,
+            "null_singular": NULL_SINGULAR,
+        },
     }
 
 
@@ -765,16 +846,25 @@ def jacobian_once(f: Callable) -> Callable:
 
 
 def _progress(**kw):
-    jax.debug.print("  LM step {}: cost {} (accepted {})", kw["num_steps"][1],
-                    kw["loss_last_accepted_step"][1], kw["accepted_steps"][1])
+    jax.debug.print(
+        "  LM step {}: cost {} (accepted {})",
+        kw["num_steps"][1],
+        kw["loss_last_accepted_step"][1],
+        kw["accepted_steps"][1],
+    )
 
 
 class CalibrationError(RuntimeError):
     """Levenberg-Marquardt did not converge or a solve failed (the report is not written)."""
 
 
-def solve(prob: Problem, max_steps: int = 100, rtol: float = TOLERANCE, atol: float = TOLERANCE,
-          progress: bool | Callable = True) -> tuple[dict, np.ndarray]:
+def solve(
+    prob: Problem,
+    max_steps: int = 100,
+    rtol: float = TOLERANCE,
+    atol: float = TOLERANCE,
+    progress: bool | Callable = True,
+) -> tuple[dict, np.ndarray]:
     """Fit `prob`; return the report (`analyse`) with the fit's statistics (`converged`: False
     if LM used `max_steps` without meeting its tolerances; the report is then that of the last
     accepted values), and the weighted residuals (m,) there. Raises `CalibrationError` if a
@@ -784,18 +874,24 @@ def solve(prob: Problem, max_steps: int = 100, rtol: float = TOLERANCE, atol: fl
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, verbose=verbose)
     residuals = jacobian_once(prob.residuals)
     sol = optx.least_squares(
-        lambda x, _: jnp.concatenate([residuals(x), PRIOR_WEIGHT * x]), solver,
-        jnp.asarray(prob.x0()), max_steps=max_steps, throw=False)
+        lambda x, _: jnp.concatenate([residuals(x), PRIOR_WEIGHT * x]),
+        solver,
+        jnp.asarray(prob.x0()),
+        max_steps=max_steps,
+        throw=False,
+    )
     x = np.asarray(sol.value)
     # The Jacobian at the last accepted values from LM's own linearisation (its tangent part
     # only: a second jacfwd of the residuals compiled for ~70 s in the six-parameter fit).
     info = sol.state.f_info
-    m = info.residual.size - x.size                   # without the prior rows
+    m = info.residual.size - x.size  # without the prior rows
     jac = np.asarray(eqx.filter_jit(lambda op: op.as_matrix())(info.jac))[:m]
     res = np.asarray(info.residual)[:m]
     if not (np.all(np.isfinite(res)) and np.all(np.isfinite(jac))):
-        raise CalibrationError("non-finite residuals or Jacobian at the optimum: a model solve "
-                               "stopped early (raise the scenario's max_phases) or diverged")
+        raise CalibrationError(
+            "non-finite residuals or Jacobian at the optimum: a model solve "
+            "stopped early (raise the scenario's max_phases) or diverged"
+        )
     report = analyse(prob, x, jac, res)
     report["converged"] = bool(sol.result == optx.RESULTS.successful)
     report["lm_result"] = str(sol.result)
@@ -821,8 +917,10 @@ def calibrated_overrides(prob: Problem, report: dict) -> dict[str, float]:
 
 
 def _toml(prob: Problem, report: dict, overrides: dict[str, float]) -> str:
-    lines = ["# Calibrated parameters (dctjax calibrate); load with",
-             "# dctjax simulate --config calibrated.toml. Standard errors in calibration.json."]
+    lines = [
+        "# Calibrated parameters (dctjax calibrate); load with",
+        "# dctjax simulate --config calibrated.toml. Standard errors in calibration.json.",
+    ]
     notes = {}
     for f in prob.fits:
         r = report["parameters"][f.name]
@@ -836,7 +934,7 @@ def _toml(prob: Problem, report: dict, overrides: dict[str, float]) -> str:
         head, _, last = name.rpartition(".")
         tables.setdefault(head, []).append(f"{last} = {v!r}{notes.get(name, '')}")
     for head, body in tables.items():
-        lines += ([""] + ([f"[{head}]"] if head else []) + body)
+        lines += [""] + ([f"[{head}]"] if head else []) + body
     return "\n".join(lines) + "\n"
 
 
@@ -850,7 +948,7 @@ def plot(prob: Problem, report: dict, residuals: np.ndarray, folder: str) -> lis
     start = 0
     for i, e in enumerate(prob.experiments):
         n = e.index.size * len(e.channels)
-        r = residuals[start:start + n].reshape(len(e.channels), -1)
+        r = residuals[start : start + n].reshape(len(e.channels), -1)
         start += n
         fitted = e.measured + r * np.array([prob.sigma[c] for c in e.channels])[:, None]
         nc = len(e.channels)
@@ -877,11 +975,20 @@ def plot(prob: Problem, report: dict, residuals: np.ndarray, folder: str) -> lis
     return files
 
 
-def calibrate(experiments: Sequence[Experiment | tuple[str, str]], fit: Sequence,
-              tie: Sequence[str] = (), nuisance: Sequence[str] = (), noise: dict | None = None,
-              out: str | None = None, channels: Sequence[str] | None = None,
-              params: Params | None = None, max_steps: int = 100, progress=True,
-              figures: bool = True, config: SolverConfig | None = None) -> dict:
+def calibrate(
+    experiments: Sequence[Experiment | tuple[str, str]],
+    fit: Sequence,
+    tie: Sequence[str] = (),
+    nuisance: Sequence[str] = (),
+    noise: dict | None = None,
+    out: str | None = None,
+    channels: Sequence[str] | None = None,
+    params: Params | None = None,
+    max_steps: int = 100,
+    progress=True,
+    figures: bool = True,
+    config: SolverConfig | None = None,
+) -> dict:
     """Fit parameters to experiments; write the report into `out` (if given).
 
     `experiments`: `Experiment`s or `(scenario.toml, measured.csv|.mf4)` pairs; `fit`: names
@@ -895,10 +1002,12 @@ def calibrate(experiments: Sequence[Experiment | tuple[str, str]], fit: Sequence
     """
     from ._report import OUTPUT_MARKER, OutputFolder, package_version, write_json
 
-    exps = [e if isinstance(e, Experiment) else experiment(e[0], e[1], channels, params)
-            for e in experiments]
+    exps = [
+        e if isinstance(e, Experiment) else experiment(e[0], e[1], channels, params)
+        for e in experiments
+    ]
     prob = problem(exps, fit, tie, nuisance, noise, config)
-    folder = OutputFolder(out) if out is not None else None   # checked before the solve
+    folder = OutputFolder(out) if out is not None else None  # checked before the solve
     try:
         report, residuals = solve(prob, max_steps=max_steps, progress=progress)
     except BaseException:
@@ -910,11 +1019,13 @@ def calibrate(experiments: Sequence[Experiment | tuple[str, str]], fit: Sequence
     report["provenance"] = {
         "dctjax_version": package_version(),
         "experiments": [e.source for e in exps],
-        "fit": [f if isinstance(f, str) else f[0] for f in fit], "tie": list(tie),
+        "fit": [f if isinstance(f, str) else f[0] for f in fit],
+        "tie": list(tie),
         "nuisance": [n if isinstance(n, str) else n.name for n in nuisance],
         "noise_given": dict(noise or {}),
-        "solver_config": {f.name: getattr(prob.config, f.name)
-                          for f in dataclasses.fields(prob.config)},
+        "solver_config": {
+            f.name: getattr(prob.config, f.name) for f in dataclasses.fields(prob.config)
+        },
     }
     if folder is None:
         return report
@@ -924,9 +1035,10 @@ def calibrate(experiments: Sequence[Experiment | tuple[str, str]], fit: Sequence
         with open(os.path.join(folder.path, "calibrated.toml"), "w") as f:
             f.write(_toml(prob, report, overrides))
         write_json(os.path.join(folder.path, "calibration.json"), report)
-        if OUTPUT_MARKER != "calibration.json":   # lets a later run replace this folder
-            write_json(os.path.join(folder.path, OUTPUT_MARKER),
-                       {"calibration": "calibration.json"})
+        if OUTPUT_MARKER != "calibration.json":  # lets a later run replace this folder
+            write_json(
+                os.path.join(folder.path, OUTPUT_MARKER), {"calibration": "calibration.json"}
+            )
     return report
 
 
@@ -934,30 +1046,45 @@ def summary(report: dict) -> str:
     """A table of estimates, standard errors and verdicts for the console."""
     lines = [f"{'parameter':<28} {'estimate':>12} {'std error':>11} {'rel':>7}  verdict"]
     for n, r in report["parameters"].items():
-        lines.append(f"{n:<28} {r['estimate']:>12.6g} {r['std_error']:>11.3g} "
-                     f"{r['relative_std_error']:>7.2g}  {r['verdict']}")
+        lines.append(
+            f"{n:<28} {r['estimate']:>12.6g} {r['std_error']:>11.3g} "
+            f"{r['relative_std_error']:>7.2g}  {r['verdict']}"
+        )
     if not report.get("converged", True):
-        lines.append(f"NOT CONVERGED: {report['lm_result']} after {report['iterations']} "
-                     "steps; the values are the last accepted ones")
-    lines.append(f"condition number {report['condition_number']:.3g}; weighted RMS residual "
-                 f"{report['weighted_rms_residual']:.3f}; {report['iterations']} LM steps; "
-                 f"{report['fit_time_s']:.1f} s")
+        lines.append(
+            f"NOT CONVERGED: {report['lm_result']} after {report['iterations']} "
+            "steps; the values are the last accepted ones"
+        )
+    lines.append(
+        f"condition number {report['condition_number']:.3g}; weighted RMS residual "
+        f"{report['weighted_rms_residual']:.3f}; {report['iterations']} LM steps; "
+        f"{report['fit_time_s']:.1f} s"
+    )
     return "\n".join(lines)
 
 
-def _model_data(scenario: Scenario, params: Params, channels: Sequence[str],
-                config: SolverConfig | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def _model_data(
+    scenario: Scenario, params: Params, channels: Sequence[str], config: SolverConfig | None = None
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Model channels on the output grid (for twin data): `(ts, {name: values})`."""
-    config = SolverConfig(fixed_step=FIXED_STEP, n_phases=scenario.max_phases) \
-        if config is None else config
+    config = (
+        SolverConfig(fixed_step=FIXED_STEP, n_phases=scenario.max_phases)
+        if config is None
+        else config
+    )
     r = simulate(scenario, params, config)
-    return (output_grid(scenario),
-            {c: np.asarray(model_channel(r, params, c)) for c in channels})
+    return (output_grid(scenario), {c: np.asarray(model_channel(r, params, c)) for c in channels})
 
 
-def twin_data(scenario_path: str, channels: Sequence[str], truth: dict[str, Any],
-              noise: dict[str, float], seed: int = 0, delay: dict | None = None,
-              offset: dict | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def twin_data(
+    scenario_path: str,
+    channels: Sequence[str],
+    truth: dict[str, Any],
+    noise: dict[str, float],
+    seed: int = 0,
+    delay: dict | None = None,
+    offset: dict | None = None,
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """A synthetic measurement: the model of a scenario TOML at `truth` (overrides), with a
     sensor `delay` (s) and `offset` per channel and seeded Gaussian noise (sigma per channel)."""
     p, sc, _, _ = read_scenario(scenario_path)

@@ -28,8 +28,11 @@ def _solve_status(metrics: dict, out: str) -> int:
     """0 for a finished solve; otherwise say so on stderr and return 1."""
     if metrics["status"] == "ok":
         return 0
-    return _error(f"the solve did not finish: {metrics['status']}. {out} holds the run up to "
-                  "there (metrics.json \"status\").", 1)
+    return _error(
+        f"the solve did not finish: {metrics['status']}. {out} holds the run up to "
+        'there (metrics.json "status").',
+        1,
+    )
 
 
 def _run(args) -> int:
@@ -56,7 +59,7 @@ def _run(args) -> int:
                 set_name = from_file
         for item in args.set or []:
             name, value = parse_assignment(item)
-            overrides.pop(name, None)   # re-inserted last: a --set wins over the file
+            overrides.pop(name, None)  # re-inserted last: a --set wins over the file
             overrides[name] = value
             origins[name] = f"--set {item}"
         # Every value applied, then validated together (their order does not matter).
@@ -65,7 +68,7 @@ def _run(args) -> int:
 
         scenario = profile_scenario(SCENARIOS[args.scenario](), overrides)
         params, scenario = with_overrides(base, scenario, overrides, origins)
-        OutputFolder(args.out).discard()   # an unwritable --out is found before the solve
+        OutputFolder(args.out).discard()  # an unwritable --out is found before the solve
     except ValueError as e:
         return _error(e)
     try:
@@ -101,11 +104,22 @@ def _modes(args) -> int:
     freq = [float(f) for f in np.asarray(freq)]
     zeta = [None if not np.isfinite(z) else float(z) for z in damping_ratios(params, args.state)]
     if args.json:
-        print(json.dumps({"state": args.state, "parameter_set": args.params or "default",
-                          "dof": len(freq), "frequencies_hz": freq, "damping_ratios": zeta}))
+        print(
+            json.dumps(
+                {
+                    "state": args.state,
+                    "parameter_set": args.params or "default",
+                    "dof": len(freq),
+                    "frequencies_hz": freq,
+                    "damping_ratios": zeta,
+                }
+            )
+        )
     else:
-        print(f"State {args.state} ({args.params or 'default'} parameters): {len(freq)} "
-              "degrees of freedom")
+        print(
+            f"State {args.state} ({args.params or 'default'} parameters): {len(freq)} "
+            "degrees of freedom"
+        )
         print(f"{'mode':>4}  {'frequency (Hz)':>14}  {'damping ratio':>13}")
         for i, (f, z) in enumerate(zip(freq, zeta, strict=True), 1):
             shown = "-" if z is None else f"{z:.4f}"
@@ -122,8 +136,7 @@ def _params(args) -> int:
     for row in parameter_table(params):
         value = row["value"]
         shown = f"{value:g}" if isinstance(value, float) else "table"
-        print(f"{row['name']:<40} {shown:>12} {row['unit']:<10} {row['range']:<12} "
-              f"{row['source']}")
+        print(f"{row['name']:<40} {shown:>12} {row['unit']:<10} {row['range']:<12} {row['source']}")
     return 0
 
 
@@ -166,8 +179,12 @@ def _reproduce(args) -> int:
         return _error(f"writing {args.out} failed: {e}", 1)
     with open(os.path.join(args.out, "comparison.md")) as f:
         print(f.read())
-    failed = [(k, name) for k, (metrics, _) in results.items() for name, m in metrics.items()
-              if m["status"] != "ok"]
+    failed = [
+        (k, name)
+        for k, (metrics, _) in results.items()
+        for name, m in metrics.items()
+        if m["status"] != "ok"
+    ]
     for k, name in failed:
         folder = os.path.join(args.out, PARAMETER_SET_FOLDERS[k], name)
         _solve_status(results[k][0][name], folder)
@@ -182,10 +199,19 @@ def _montecarlo(args) -> int:
     try:
         vary = parse_vary(args.vary or [])
         params = parameter_set(args.params or "default")
-        result = monte_carlo(args.study, args.n, vary=vary, seed=args.seed,
-                             chunk_size=args.chunk, sampler=args.sampler, horizon=args.horizon,
-                             params=params, out=args.out, progress=not args.no_progress,
-                             warm_start=not args.cold_start)
+        result = monte_carlo(
+            args.study,
+            args.n,
+            vary=vary,
+            seed=args.seed,
+            chunk_size=args.chunk,
+            sampler=args.sampler,
+            horizon=args.horizon,
+            params=params,
+            out=args.out,
+            progress=not args.no_progress,
+            warm_start=not args.cold_start,
+        )
     except OutputError as e:
         return _error(e)
     except ValueError as e:
@@ -197,20 +223,32 @@ def _montecarlo(args) -> int:
         return 0
     s = result.summary
     eng = s["metrics"].get("sync_engagement_s", {})
-    print(json.dumps({"n": s["n"], "solver_ok": s["solver_ok"],
-                      "non_finite_metric_values": s["non_finite"]["total"],
-                      "samples_with_non_finite_metrics": s["non_finite"]["samples"],
-                      "sync_engagement_s": eng,
-                      "probabilities": {k: round(v["p"], 6) for k, v in
-                                        s["probabilities"].items()}}, indent=2))
+    print(
+        json.dumps(
+            {
+                "n": s["n"],
+                "solver_ok": s["solver_ok"],
+                "non_finite_metric_values": s["non_finite"]["total"],
+                "samples_with_non_finite_metrics": s["non_finite"]["samples"],
+                "sync_engagement_s": eng,
+                "probabilities": {k: round(v["p"], 6) for k, v in s["probabilities"].items()},
+            },
+            indent=2,
+        )
+    )
     if s["solver_ok"] < s["n"]:
-        return _error(f"{s['n'] - s['solver_ok']} of {s['n']} solves did not finish "
-                      f"(column status in {args.out}/samples.csv)", 1)
+        return _error(
+            f"{s['n'] - s['solver_ok']} of {s['n']} solves did not finish "
+            f"(column status in {args.out}/samples.csv)",
+            1,
+        )
     return 0
 
 
-PARAMS_HELP = ("parameter set: 'default' (Tables 1-3 completed, with structural shaft damping) "
-               "or 'paper-exact' (Table 3 damping alone)")
+PARAMS_HELP = (
+    "parameter set: 'default' (Tables 1-3 completed, with structural shaft damping) "
+    "or 'paper-exact' (Table 3 damping alone)"
+)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -218,35 +256,61 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("simulate", help="simulate a scenario, write metrics.json, CSV and PNGs")
     p.add_argument("--scenario", default="cruise")
-    p.add_argument("--out", help="output folder, replaced atomically if it holds an earlier "
-                   "output (default: out/SCENARIO)")
-    p.add_argument("--set", action="append", metavar="NAME=VALUE",
-                   help="override a parameter or scenario value (repeatable)")
-    p.add_argument("--config", help="TOML file of overrides ([driveline] K9 = 2.5e4 ...; "
-                   "parameter_set = \"paper-exact\" at the top selects the set)")
+    p.add_argument(
+        "--out",
+        help="output folder, replaced atomically if it holds an earlier "
+        "output (default: out/SCENARIO)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="NAME=VALUE",
+        help="override a parameter or scenario value (repeatable)",
+    )
+    p.add_argument(
+        "--config",
+        help="TOML file of overrides ([driveline] K9 = 2.5e4 ...; "
+        'parameter_set = "paper-exact" at the top selects the set)',
+    )
     p.add_argument("--params", help=PARAMS_HELP)
     p.set_defaults(func=_run)
     p = sub.add_parser("reproduce", help="the paper's four studies and a comparison table")
     p.add_argument("--out", default="out")
     p.set_defaults(func=_reproduce)
-    p = sub.add_parser("montecarlo", help="Monte-Carlo of a synchroniser study over the "
-                       "chamfer alignment: per-sample table, summary.json, figures")
+    p = sub.add_parser(
+        "montecarlo",
+        help="Monte-Carlo of a synchroniser study over the "
+        "chamfer alignment: per-sample table, summary.json, figures",
+    )
     p.add_argument("--study", default="baseline", help="one of the paper's studies")
     p.add_argument("--n", type=int, default=1024, help="number of samples")
-    p.add_argument("--out", required=True, help="output folder; a folder with the same run's "
-                   "manifest resumes it")
-    p.add_argument("--vary", action="append", metavar="NAME=DIST",
-                   help="also sample a parameter: normal(mean,std) or uniform(a,b) "
-                   "(repeatable)")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="output folder; a folder with the same run's manifest resumes it",
+    )
+    p.add_argument(
+        "--vary",
+        action="append",
+        metavar="NAME=DIST",
+        help="also sample a parameter: normal(mean,std) or uniform(a,b) (repeatable)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--chunk", type=int, default=256, help="samples per compiled batch")
     p.add_argument("--sampler", default="sobol", help="sobol, kronecker or random")
-    p.add_argument("--horizon", default="engagement", help="engagement (to 0.2 s after the "
-                   "solenoid command) or full (the whole study with the shift)")
+    p.add_argument(
+        "--horizon",
+        default="engagement",
+        help="engagement (to 0.2 s after the "
+        "solenoid command) or full (the whole study with the shift)",
+    )
     p.add_argument("--params", help=PARAMS_HELP)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--cold-start", action="store_true", help="run every sample from t = 0, "
-                   "not from the shared state at the solenoid command")
+    p.add_argument(
+        "--cold-start",
+        action="store_true",
+        help="run every sample from t = 0, not from the shared state at the solenoid command",
+    )
     p.set_defaults(func=_montecarlo)
     p = sub.add_parser("modes", help="natural frequencies of a powertrain state")
     p.add_argument("--state", type=int, required=True)
@@ -260,18 +324,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="out")
     p.set_defaults(func=_demo)
     from ._calibrate_cli import register as register_calibrate
+
     register_calibrate(sub, _error)
     from ._optimise_cli import register as register_optimise
+
     register_optimise(sub, _error)
     try:
         args = parser.parse_args(argv)
-    except SystemExit as e:   # argparse has printed its message; return its status
+    except SystemExit as e:  # argparse has printed its message; return its status
         return e.code if isinstance(e.code, int) else 2
     from ._hybrid import SimulationError
 
     try:
         return args.func(args)
-    except SimulationError as e:   # a run that did not finish: say why, no traceback
+    except SimulationError as e:  # a run that did not finish: say why, no traceback
         print(f"error: {e}", file=sys.stderr)
         return 1
 

@@ -30,24 +30,28 @@ class WetClutch(Parameters):
     n_surfaces: Scalar = parameter(8.0, "-", _P3 + " (typical wet DCT pack; low)")
     r_outer: Scalar = parameter(0.095, "m", _P3 + " (typical; low)")
     r_inner: Scalar = parameter(0.075, "m", _P3 + " (typical; low)")
-    mu_dynamic: Scalar = parameter(0.12, "-", _P3 + " (paper-based lining in ATF; low)",
-                                   FRICTION)
+    mu_dynamic: Scalar = parameter(0.12, "-", _P3 + " (paper-based lining in ATF; low)", FRICTION)
     mu_static: Scalar = parameter(0.14, "-", _P3 + " (mu_S/mu_D ~ 1.17; low)", FRICTION)
     piston_area: Scalar = parameter(6.0e-3, "m^2", _P3 + " (typical annular piston; low)")
     return_spring_force: Scalar = parameter(700.0, "N", _P3 + " (F_RS at X0; low)")
     pressure_lag: Scalar = parameter(0.010, "s", _P3 + " (first-order lag tau ~ 10 ms; low)")
     contact_smoothing: Scalar = parameter(
-        0.02, "bar", "estimate: width of the smoothed kiss-point onset; 2 % of p_kiss, well "
-        "below the pressure steps of the schedule")
+        0.02,
+        "bar",
+        "estimate: width of the smoothed kiss-point onset; 2 % of p_kiss, well "
+        "below the pressure steps of the schedule",
+    )
 
     def __check_init__(self):
         check_declared(self)  # each field's type and range before the checks across fields
         if isinstance(self.r_inner, jax.core.Tracer):
             return
-        check_value("WetClutch.r_inner", self.r_inner, (0.0, float(self.r_outer) * (1 - 1e-9),
-                                                        False), ())
-        check_value("WetClutch.mu_static", self.mu_static,
-                    (float(self.mu_dynamic), float("inf"), True), ())
+        check_value(
+            "WetClutch.r_inner", self.r_inner, (0.0, float(self.r_outer) * (1 - 1e-9), False), ()
+        )
+        check_value(
+            "WetClutch.mu_static", self.mu_static, (float(self.mu_dynamic), float("inf"), True), ()
+        )
 
 
 def mean_radius(c: WetClutch) -> Scalar:

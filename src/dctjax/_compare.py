@@ -51,13 +51,20 @@ def penalised(problem: Problem, u) -> tuple[float, float, float]:
     lanes = problem._lanes_jit(jnp.asarray(u), problem.windows)
     terms, g, _ = problem._evaluate(jnp.asarray(u), lanes)
     f = float(problem.objective(terms))
-    v = sum(float(np.sum(np.maximum(np.asarray(g[k]) / problem.CONSTRAINT_SCALES[k], 0.0)))
-            for k in CONSTRAINTS)
+    v = sum(
+        float(np.sum(np.maximum(np.asarray(g[k]) / problem.CONSTRAINT_SCALES[k], 0.0)))
+        for k in CONSTRAINTS
+    )
     return f + EXACT_PENALTY * v, f, problem.violation(g)
 
 
-def run_cmaes(problem: Problem, simulations: int, seed: int = 0,
-              population: int | None = None, progress: bool = True) -> dict:
+def run_cmaes(
+    problem: Problem,
+    simulations: int,
+    seed: int = 0,
+    population: int | None = None,
+    progress: bool = True,
+) -> dict:
     """CMA-ES from the problem's start within its box, for `simulations` forward runs (each
     candidate costs `alignments` of them); returns the best feasible objective after each
     simulation count."""
@@ -65,8 +72,13 @@ def run_cmaes(problem: Problem, simulations: int, seed: int = 0,
 
     lanes = int(problem.alignments.size)
     bounds = np.stack([problem.lower, problem.upper], axis=1)
-    opt = CMA(mean=np.clip(problem.u0, problem.lower, problem.upper), sigma=CMA_SIGMA,
-              bounds=bounds, seed=seed, population_size=population)
+    opt = CMA(
+        mean=np.clip(problem.u0, problem.lower, problem.upper),
+        sigma=CMA_SIGMA,
+        bounds=bounds,
+        seed=seed,
+        population_size=population,
+    )
     used, best, curve, best_x = 0, np.inf, [], problem.u0.copy()
     bar = None
     if progress:
@@ -94,12 +106,16 @@ def run_cmaes(problem: Problem, simulations: int, seed: int = 0,
         opt.tell(told)
     if bar is not None:
         bar.close()
-    return {"curve": curve, "best_objective": best, "best_x": best_x.tolist(),
-            "simulations": used, "seconds": time.perf_counter() - t0}
+    return {
+        "curve": curve,
+        "best_objective": best,
+        "best_x": best_x.tolist(),
+        "simulations": used,
+        "seconds": time.perf_counter() - t0,
+    }
 
 
-def gradient_curve(record: dict, ratio: float, lanes: int, tol: float
-                   ) -> list[tuple[float, float]]:
+def gradient_curve(record: dict, ratio: float, lanes: int, tol: float) -> list[tuple[float, float]]:
     """(equivalent simulations, best objective so far among points with violation <= `tol`
     and no clash) after each gradient step of an `optimise` record."""
     out, best = [], np.inf
@@ -110,8 +126,13 @@ def gradient_curve(record: dict, ratio: float, lanes: int, tol: float
     return out
 
 
-def compare(problem: Problem, record: dict, budget_factor: float = 10.0, seed: int = 0,
-            progress: bool = True) -> dict:
+def compare(
+    problem: Problem,
+    record: dict,
+    budget_factor: float = 10.0,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
     """CMA-ES with `budget_factor` times the gradient run's equivalent simulations; both
     curves, the simulations each needed to reach CMA-ES's final cost, and the ratio."""
     ratio = gradient_ratio(problem)
@@ -126,11 +147,16 @@ def compare(problem: Problem, record: dict, budget_factor: float = 10.0, seed: i
 
     g_n = first(grad, target)
     c_n = first(cma["curve"], target)
-    return {"gradient_ratio": ratio, "gradient_curve": grad, "cmaes": cma,
-            "cmaes_final_objective": target, "gradient_final_objective": grad[-1][1],
-            "gradient_simulations_to_cmaes_final": g_n,
-            "cmaes_simulations_to_its_final": c_n,
-            "speed_up": (c_n / g_n) if (g_n and c_n) else None}
+    return {
+        "gradient_ratio": ratio,
+        "gradient_curve": grad,
+        "cmaes": cma,
+        "cmaes_final_objective": target,
+        "gradient_final_objective": grad[-1][1],
+        "gradient_simulations_to_cmaes_final": g_n,
+        "cmaes_simulations_to_its_final": c_n,
+        "speed_up": (c_n / g_n) if (g_n and c_n) else None,
+    }
 
 
 def plot_comparison(path: str, comparison: dict) -> None:
@@ -142,11 +168,19 @@ def plot_comparison(path: str, comparison: dict) -> None:
     fig, ax = plt.subplots(figsize=(7, 4.5))
     g = np.asarray(comparison["gradient_curve"], dtype=float)
     c = np.asarray(comparison["cmaes"]["curve"], dtype=float)
-    ax.step(g[:, 0], g[:, 1], where="post",
-            label=f"projected Adam (gradient = 1 + {comparison['gradient_ratio']:.1f} sims)")
+    ax.step(
+        g[:, 0],
+        g[:, 1],
+        where="post",
+        label=f"projected Adam (gradient = 1 + {comparison['gradient_ratio']:.1f} sims)",
+    )
     ax.step(c[:, 0], c[:, 1], where="post", label="CMA-ES")
-    ax.set(xscale="log", xlabel="simulations", ylabel="best feasible objective",
-           title="gradient vs CMA-ES, same objective, constraints and start")
+    ax.set(
+        xscale="log",
+        xlabel="simulations",
+        ylabel="best feasible objective",
+        title="gradient vs CMA-ES, same objective, constraints and start",
+    )
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -32,64 +32,109 @@ class ShiftSchedule(Parameters):
     """
 
     throttle: Scalar = parameter(0.20, "-", _P4 + " (theta_0 = 20 %; low)", (0.0, 1.0, True))
-    inertia_throttle: Scalar = parameter(0.0, "-", "paper: throttle to zero in the inertia phase", (0.0, 1.0, True))
+    inertia_throttle: Scalar = parameter(
+        0.0, "-", "paper: throttle to zero in the inertia phase", (0.0, 1.0, True)
+    )
     throttle_lag: Scalar = parameter(0.020, "s", "parameters.md s.2 (first-order lag ~20 ms; low)")
     max_pressure: Scalar = parameter(10.0, "bar", "parameters.md s.3 (line pressure p_max; low)")
-    t_sync: Scalar = parameter(0.70, "s", _P4 + " (S2 solenoid opens; paper; Fig. 10 case 0.90)", NONNEGATIVE)
+    t_sync: Scalar = parameter(
+        0.70, "s", _P4 + " (S2 solenoid opens; paper; Fig. 10 case 0.90)", NONNEGATIVE
+    )
     t_prep: Scalar = parameter(0.95, "s", _P4 + " (start of shift preparation)", NONNEGATIVE)
     prep_duration: Scalar = parameter(0.05, "s", _P4 + " (CL1 ramp to the slip point)")
     cl1_slip_margin: Scalar = parameter(
-        1.2, "-", "estimate: CL1's static capacity in the shift preparation as a multiple of the "
+        1.2,
+        "-",
+        "estimate: CL1's static capacity in the shift preparation as a multiple of the "
         "engine torque at the start (the torque CL1 transmits in steady drive), the paper's "
         "'reduced to the point of slip'. 1.2 is the lowest round value whose dynamic capacity "
         "(mu_D/mu_S = 0.857 of it, 1.03x) stays above the engine torque, so a CL1 that slips can "
         "re-stick. parameters.md s.4's fixed 2.6 bar gave 1.14x static but 0.98x dynamic",
-        (1.0, 10.0, False))
+        (1.0, 10.0, False),
+    )
     cl1_release_pressure: Scalar = parameter(
-        1.17, "bar", "estimate: CL1 ramps to its kiss point (zero torque) over the torque phase, "
+        1.17,
+        "bar",
+        "estimate: CL1 ramps to its kiss point (zero torque) over the torque phase, "
         "then exhausts. parameters.md s.4 ramps to 0 bar, which with the s.3 clutch values "
         "leaves CL1 without capacity 55 % into the torque phase: it slips after ~14 ms and the "
-        "engine flares", NONNEGATIVE)
+        "engine flares",
+        NONNEGATIVE,
+    )
     t_fill: Scalar = parameter(1.00, "s", _P4 + " (CL2 fill starts)", NONNEGATIVE)
     fill_pulse_pressure: Scalar = parameter(
-        1.17, "bar", "estimate: no fill pulse (= kiss pressure). parameters.md s.4 offers an "
+        1.17,
+        "bar",
+        "estimate: no fill pulse (= kiss pressure). parameters.md s.4 offers an "
         "optional 3 bar, 20 ms pulse to speed piston travel; the lag actuation model has no "
-        "piston travel, so a pulse would only put a ~70 N m torque spike on CL2", NONNEGATIVE)
+        "piston travel, so a pulse would only put a ~70 N m torque spike on CL2",
+        NONNEGATIVE,
+    )
     fill_pulse_duration: Scalar = parameter(0.020, "s", _P4 + " (fill pulse; low)")
-    cl2_kiss_pressure: Scalar = parameter(1.17, "bar", _P4 + " (hold p_kiss; derived s.3)", NONNEGATIVE)
+    cl2_kiss_pressure: Scalar = parameter(
+        1.17, "bar", _P4 + " (hold p_kiss; derived s.3)", NONNEGATIVE
+    )
     t_torque: Scalar = parameter(1.10, "s", _P4 + " (torque phase starts; paper)", NONNEGATIVE)
     torque_duration: Scalar = parameter(0.050, "s", _P4 + " (torque phase ~50 ms; paper)")
     cl2_torque_pressure: Scalar = parameter(
-        3.1, "bar", "estimate: CL2 leads. parameters.md s.4 commands 2.65 bar (T_D ~ T_E); "
+        3.1,
+        "bar",
+        "estimate: CL2 leads. parameters.md s.4 commands 2.65 bar (T_D ~ T_E); "
         "after the 10 ms pressure lag that delivers only ~0.8 T_E when CL1 exhausts, so CL1 "
         "breaks away forwards, re-locks and chatters near grazing (measured: break, lock, "
         "break within 1.7 ms). 3.1 bar delivers ~1.05 T_E at the end of the torque phase, so "
-        "CL1 breaks away once, backwards, as the inertia phase begins", NONNEGATIVE)
-    cl2_inertia_pressure: Scalar = parameter(5.85, "bar", _P4 + " (T_D ~ 230 N m, ~250 ms inertia phase; low)", NONNEGATIVE)
+        "CL1 breaks away once, backwards, as the inertia phase begins",
+        NONNEGATIVE,
+    )
+    cl2_inertia_pressure: Scalar = parameter(
+        5.85, "bar", _P4 + " (T_D ~ 230 N m, ~250 ms inertia phase; low)", NONNEGATIVE
+    )
     inertia_ramp: Scalar = parameter(0.015, "s", _P4 + " (10-20 ms ramp; low)")
     throttle_cut: Scalar = parameter(0.010, "s", _P4 + " (throttle to zero in ~10 ms; low)")
     lockup_ramp: Scalar = parameter(0.020, "s", _P4 + " (CL2 to p_max in ~20 ms; low)")
     throttle_recovery: Scalar = parameter(0.050, "s", _P4 + " (throttle back over ~50 ms; assumed)")
-    edge: Scalar = parameter(0.002, "s", "estimate: rise time that replaces command steps, keeps guards continuous")
-    tip_in_time: Scalar = parameter(1.0e3, "s", "estimate: never (a throttle step for calibration experiments, e.g. a tip-in from cruise)", NONNEGATIVE)
-    tip_in_step: Scalar = parameter(0.0, "-", "estimate: none; throttle added from tip_in_time (the sum is not clipped to [0, 1])", (-1.0, 1.0, True))
-    tip_in_duration: Scalar = parameter(0.020, "s", "estimate: a pedal step in ~20 ms, as throttle_cut")
+    edge: Scalar = parameter(
+        0.002, "s", "estimate: rise time that replaces command steps, keeps guards continuous"
+    )
+    tip_in_time: Scalar = parameter(
+        1.0e3,
+        "s",
+        "estimate: never (a throttle step for calibration experiments, e.g. a tip-in from cruise)",
+        NONNEGATIVE,
+    )
+    tip_in_step: Scalar = parameter(
+        0.0,
+        "-",
+        "estimate: none; throttle added from tip_in_time (the sum is not clipped to [0, 1])",
+        (-1.0, 1.0, True),
+    )
+    tip_in_duration: Scalar = parameter(
+        0.020, "s", "estimate: a pedal step in ~20 ms, as throttle_cut"
+    )
 
     def __check_init__(self):
         check_declared(self)  # each field's type and range before the checks across fields
         if isinstance(self.t_prep, jax.core.Tracer):
             return
         pmax = float(self.max_pressure)
-        for name in ("cl1_release_pressure", "fill_pulse_pressure", "cl2_kiss_pressure",
-                     "cl2_torque_pressure", "cl2_inertia_pressure"):
+        for name in (
+            "cl1_release_pressure",
+            "fill_pulse_pressure",
+            "cl2_kiss_pressure",
+            "cl2_torque_pressure",
+            "cl2_inertia_pressure",
+        ):
             check_value(f"ShiftSchedule.{name}", getattr(self, name), (0.0, pmax, True), ())
-        order = [("t_prep + prep_duration", self.t_prep + self.prep_duration, "t_torque"),
-                 ("t_fill + fill_pulse_duration", self.t_fill + self.fill_pulse_duration,
-                  "t_torque")]
+        order = [
+            ("t_prep + prep_duration", self.t_prep + self.prep_duration, "t_torque"),
+            ("t_fill + fill_pulse_duration", self.t_fill + self.fill_pulse_duration, "t_torque"),
+        ]
         for left, value, right in order:
             if float(value) > float(getattr(self, right)):
-                raise ValueError(f"ShiftSchedule: phases out of order, {left} = {float(value):g} s "
-                                 f"must be <= {right} = {float(getattr(self, right)):g} s")
+                raise ValueError(
+                    f"ShiftSchedule: phases out of order, {left} = {float(value):g} s "
+                    f"must be <= {right} = {float(getattr(self, right)):g} s"
+                )
 
     @property
     def t_inertia(self) -> Scalar:
@@ -115,19 +160,22 @@ def clutch1_command(s: ShiftSchedule, t, slip_pressure) -> Scalar:
     `slip_pressure` (bar) is the preparation level, the pressure at which CL1's static capacity
     is `cl1_slip_margin` times the engine torque (`_powertrain.preparation_pressure`).
     """
-    return (s.max_pressure
-            + (slip_pressure - s.max_pressure) * _ramp(t, s.t_prep, s.prep_duration)
-            + (s.cl1_release_pressure - slip_pressure)
-            * _ramp(t, s.t_torque, s.torque_duration)
-            - s.cl1_release_pressure * _ramp(t, s.t_inertia, s.edge))
+    return (
+        s.max_pressure
+        + (slip_pressure - s.max_pressure) * _ramp(t, s.t_prep, s.prep_duration)
+        + (s.cl1_release_pressure - slip_pressure) * _ramp(t, s.t_torque, s.torque_duration)
+        - s.cl1_release_pressure * _ramp(t, s.t_inertia, s.edge)
+    )
 
 
 def _clutch2_base(s: ShiftSchedule, t) -> Scalar:
-    return (s.fill_pulse_pressure * _ramp(t, s.t_fill, s.edge)
-            + (s.cl2_kiss_pressure - s.fill_pulse_pressure)
-            * _ramp(t, s.t_fill + s.fill_pulse_duration, s.edge)
-            + (s.cl2_torque_pressure - s.cl2_kiss_pressure) * _ramp(t, s.t_torque, s.torque_duration)
-            + (s.cl2_inertia_pressure - s.cl2_torque_pressure) * _ramp(t, s.t_inertia, s.inertia_ramp))
+    return (
+        s.fill_pulse_pressure * _ramp(t, s.t_fill, s.edge)
+        + (s.cl2_kiss_pressure - s.fill_pulse_pressure)
+        * _ramp(t, s.t_fill + s.fill_pulse_duration, s.edge)
+        + (s.cl2_torque_pressure - s.cl2_kiss_pressure) * _ramp(t, s.t_torque, s.torque_duration)
+        + (s.cl2_inertia_pressure - s.cl2_torque_pressure) * _ramp(t, s.t_inertia, s.inertia_ramp)
+    )
 
 
 def clutch2_command(s: ShiftSchedule, t, t_lock) -> Scalar:
@@ -174,8 +222,11 @@ def _knots(unit: str, source: str, bounds=NONNEGATIVE):
     by `ProfileSchedule`)."""
     from ._parameter import _to_float64
 
-    return eqx.field(kw_only=True, converter=_to_float64,
-                     metadata=dict(unit=unit, source=source, bounds=bounds, shape=None, doc=""))
+    return eqx.field(
+        kw_only=True,
+        converter=_to_float64,
+        metadata=dict(unit=unit, source=source, bounds=bounds, shape=None, doc=""),
+    )
 
 
 PROFILES = ("cl1", "cl2", "throttle")
@@ -203,8 +254,9 @@ class ProfileSchedule(ShiftSchedule):
     cl2_times: jax.Array = _knots("s", "design: CL2 profile knot times")
     cl2_knots: jax.Array = _knots("bar", "design: CL2 pressure command at its knots")
     throttle_times: jax.Array = _knots("s", "design: throttle profile knot times")
-    throttle_knots: jax.Array = _knots("-", "design: throttle command at its knots",
-                                       (0.0, 1.0, True))
+    throttle_knots: jax.Array = _knots(
+        "-", "design: throttle command at its knots", (0.0, 1.0, True)
+    )
 
     def __check_init__(self):
         check_declared(self)
@@ -213,17 +265,26 @@ class ProfileSchedule(ShiftSchedule):
         for p in PROFILES:
             times, knots = np.asarray(getattr(self, f"{p}_times")), getattr(self, f"{p}_knots")
             if times.ndim != 1 or times.size < 2:
-                raise ValueError(f"ProfileSchedule.{p}_times: expected a list of at least 2 "
-                                 f"times, got shape {times.shape}")
+                raise ValueError(
+                    f"ProfileSchedule.{p}_times: expected a list of at least 2 "
+                    f"times, got shape {times.shape}"
+                )
             if np.shape(knots) != times.shape:
-                raise ValueError(f"ProfileSchedule.{p}_knots: expected {times.size} values "
-                                 f"(one a knot time), got shape {np.shape(knots)}")
+                raise ValueError(
+                    f"ProfileSchedule.{p}_knots: expected {times.size} values "
+                    f"(one a knot time), got shape {np.shape(knots)}"
+                )
             if not np.all(np.diff(times) > 0):
-                raise ValueError(f"ProfileSchedule.{p}_times: must be strictly increasing, "
-                                 f"got {times.tolist()}")
+                raise ValueError(
+                    f"ProfileSchedule.{p}_times: must be strictly increasing, got {times.tolist()}"
+                )
         for p in ("cl1", "cl2"):
-            check_value(f"ProfileSchedule.{p}_knots", getattr(self, f"{p}_knots"),
-                        (0.0, float(self.max_pressure), True), None)
+            check_value(
+                f"ProfileSchedule.{p}_knots",
+                getattr(self, f"{p}_knots"),
+                (0.0, float(self.max_pressure), True),
+                None,
+            )
 
 
 def knot_profile(times, values, t) -> Scalar:

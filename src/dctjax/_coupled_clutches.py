@@ -77,8 +77,9 @@ def coupled_clutches_network(inertia=(1.0, 1.0, 1.0, 1.0)) -> Network:
     builder = NetworkBuilder(list(zip(names, inertia, strict=True)))
     builder.source("torque", {"J1": 1.0})
     for i in range(3):
-        builder.coupling(f"clutch{i + 1}", {names[i]: 1.0, names[i + 1]: -1.0},
-                         eliminates=names[i + 1])
+        builder.coupling(
+            f"clutch{i + 1}", {names[i]: 1.0, names[i + 1]: -1.0}, eliminates=names[i + 1]
+        )
     return builder.build()
 
 
@@ -121,8 +122,9 @@ class CoupledClutches(AbstractSystem):
 
     def source_torques(self, t, y: State, mode: Mode, memory: Memory):
         """The sine torque on J1 (1,), N m."""
-        return jnp.atleast_1d(self.torque_amplitude
-                              * jnp.sin(2 * jnp.pi * self.torque_frequency * t))
+        return jnp.atleast_1d(
+            self.torque_amplitude * jnp.sin(2 * jnp.pi * self.torque_frequency * t)
+        )
 
     def capacities(self, t, y: State, mode: Mode, memory: Memory):
         """Sliding `mu cgeo max(fn, 0)` and sticking `peak mu cgeo max(fn, 0)` (3,) N m."""
@@ -177,24 +179,42 @@ def _run(system: CoupledClutches, ts, t_end, config: SolverConfig) -> CoupledClu
         # After a failed segment the state is where that one stopped, not at ta: solve nothing
         # (an empty interval) and pass its status on.
         go = status == Status.OK
-        sol = simulate_hybrid(system, y, Mode(mode.locks, mode.directions, stage), ta,
-                              jnp.where(go, tb, ta), ts, config)
+        sol = simulate_hybrid(
+            system,
+            y,
+            Mode(mode.locks, mode.directions, stage),
+            ta,
+            jnp.where(go, tb, ta),
+            ts,
+            config,
+        )
         status = jnp.where(go, sol.status, status)
-        out = (sol.ys.omega, sol.ys.work, sol.event_times, sol.event_kind, sol.event_coupling,
-               status, sol.t_final, sol.num_steps)
+        out = (
+            sol.ys.omega,
+            sol.ys.work,
+            sol.event_times,
+            sol.event_kind,
+            sol.event_coupling,
+            status,
+            sol.t_final,
+            sol.num_steps,
+        )
         y_next = jax.tree.map(lambda a, b: jnp.where(go, a, b), sol.y_final, y)
         mode_next = jax.tree.map(lambda a, b: jnp.where(go, a, b), sol.mode_final, mode)
         return (y_next, mode_next, status), out
 
     xs = (jnp.arange(3), bounds[:-1], bounds[1:])
-    (y_f, _, _), outs = jax.lax.scan(segment, (y0, mode0, jnp.asarray(Status.OK, jnp.int32)),
-                                     xs)
+    (y_f, _, _), outs = jax.lax.scan(segment, (y0, mode0, jnp.asarray(Status.OK, jnp.int32)), xs)
     return CoupledClutchesRun(*outs, y_f, kinetic_energy(system.network, y0.omega))
 
 
-def simulate_coupled_clutches(ts, system: CoupledClutches | None = None,
-                              config: SolverConfig | None = None,
-                              t_end: float = STOP_TIME, check: bool = True) -> dict:
+def simulate_coupled_clutches(
+    ts,
+    system: CoupledClutches | None = None,
+    config: SolverConfig | None = None,
+    t_end: float = STOP_TIME,
+    check: bool = True,
+) -> dict:
     """Simulate the example from 0 to `t_end` (s) and sample it at `ts` (s, in [0, t_end]).
 
     `config.n_phases` is the phase budget of a segment for its events; each segment gets
@@ -225,9 +245,12 @@ def simulate_coupled_clutches(ts, system: CoupledClutches | None = None,
     if check and np.any(status != Status.OK):
         k = int(np.flatnonzero(status != Status.OK)[0])
         t_stop = float(np.asarray(run.t_final)[k])
-        raise SimulationError(f"CoupledClutches segment {k} failed: "
-                              f"{Status.describe(status[k])}; stopped at t = {t_stop:.6f} s",
-                              int(status[k]), t_stop)
+        raise SimulationError(
+            f"CoupledClutches segment {k} failed: "
+            f"{Status.describe(status[k])}; stopped at t = {t_stop:.6f} s",
+            int(status[k]),
+            t_stop,
+        )
     omega = np.asarray(run.omega)
     work = np.asarray(run.work)
     # Each grid time is saved by the segment that contains it; a time on a boundary is saved by
@@ -241,8 +264,7 @@ def simulate_coupled_clutches(ts, system: CoupledClutches | None = None,
     inertia = np.asarray(net.inertia)
     kinetic = 0.5 * np.sum(inertia * w**2, axis=1)
     n_src = len(net.source_names)
-    residual = (kinetic - float(run.kinetic0) - wk[:, :n_src].sum(axis=1)
-                + wk[:, n_src:].sum(axis=1))
+    residual = kinetic - float(run.kinetic0) - wk[:, :n_src].sum(axis=1) + wk[:, n_src:].sum(axis=1)
     et = np.asarray(run.event_times).ravel()
     ek = np.asarray(run.event_kind).ravel()
     ec = np.asarray(run.event_coupling).ravel()
@@ -256,8 +278,9 @@ def simulate_coupled_clutches(ts, system: CoupledClutches | None = None,
         "energy_residual": residual,
         "event_time": et[fired][order],
         "event_kind": np.array([EVENT_KINDS[int(k)] for k in ek[fired][order]], dtype=object),
-        "event_coupling": np.array([names[int(c)] if c >= 0 else "stage"
-                                    for c in ec[fired][order]], dtype=object),
+        "event_coupling": np.array(
+            [names[int(c)] if c >= 0 else "stage" for c in ec[fired][order]], dtype=object
+        ),
         "status": status,
         "t_final": np.asarray(run.t_final),
         "num_steps": np.asarray(run.num_steps),

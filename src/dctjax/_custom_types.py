@@ -9,5 +9,16 @@ Speeds = Float[Array, " n_coord"]
 Torques = Float[Array, " n_input"]
 LockFlags = Float[Array, " n_lock"]
 
-__all__ = ["Array", "ArrayLike", "Bool", "Float", "Int", "Scalar", "ScalarLike", "Angles",
-           "Speeds", "Torques", "LockFlags"]
+__all__ = [
+    "Array",
+    "ArrayLike",
+    "Bool",
+    "Float",
+    "Int",
+    "Scalar",
+    "ScalarLike",
+    "Angles",
+    "Speeds",
+    "Torques",
+    "LockFlags",
+]

@@ -41,8 +41,20 @@ from ._driveline import STRUCTURALLY_DAMPED, Driveline
 from ._network import Network, NetworkBuilder, network_accelerations
 
 COORDINATES: tuple[str, ...] = (
-    "theta1", "theta2", "theta3", "theta4", "theta5A", "theta7", "theta8A", "theta9",
-    "theta10B", "theta11", "theta12", "theta13", "theta14", "theta15",
+    "theta1",
+    "theta2",
+    "theta3",
+    "theta4",
+    "theta5A",
+    "theta7",
+    "theta8A",
+    "theta9",
+    "theta10B",
+    "theta11",
+    "theta12",
+    "theta13",
+    "theta14",
+    "theta15",
 )
 """The 14 retained rotations, in the paper's order (rad, and rad/s for their speeds)."""
 
@@ -58,10 +70,19 @@ def coordinate_index(name: str) -> int:
 
 
 COORDINATE_LABELS: dict[str, str] = {
-    "theta1": "engine", "theta2": "flywheel", "theta3": "clutch drum", "theta4": "CL1 plates",
-    "theta5A": "gear 1 (3rd)", "theta7": "CL2 plates", "theta8A": "gear 2 (4th)",
-    "theta9": "S2 hub", "theta10B": "final drive", "theta11": "differential",
-    "theta12": "wheel hub 1", "theta13": "tyre + half vehicle 1", "theta14": "wheel hub 2",
+    "theta1": "engine",
+    "theta2": "flywheel",
+    "theta3": "clutch drum",
+    "theta4": "CL1 plates",
+    "theta5A": "gear 1 (3rd)",
+    "theta7": "CL2 plates",
+    "theta8A": "gear 2 (4th)",
+    "theta9": "S2 hub",
+    "theta10B": "final drive",
+    "theta11": "differential",
+    "theta12": "wheel hub 1",
+    "theta13": "tyre + half vehicle 1",
+    "theta14": "wheel hub 2",
     "theta15": "tyre + half vehicle 2",
 }
 
@@ -94,52 +115,54 @@ def state_locks(state: int) -> Float[Array, "3"]:
 def dct_network(d: Driveline) -> Network:
     """The paper's powertrain (Figure 1) as a network; values traced from `d`."""
     g1, g2, g3, g4 = d.gamma1, d.gamma2, d.gamma3, d.gamma4
-    b = NetworkBuilder([
-        ("theta1", d.I1),                                  # eq 1
-        ("theta2", d.I2),                                  # eq 2
-        ("theta3", d.I3),                                  # eqs 3, 16
-        ("theta4", d.I4),                                  # eqs 3, 17
-        ("theta5A", d.I5A + (d.I5B + d.I6) / g1**2),       # eq 4
-        ("theta7", d.I7),                                  # eq 5
-        ("theta8A", d.I8A + d.I8B / g2**2),                # eq 6 (eq 14 when S2 locks)
-        ("theta9", d.I9),                                  # eq 7
-        ("theta10B", d.I10B + g3**2 * d.I10A + g4**2 * d.I10C),  # eq 8, as printed
-        ("theta11", d.I11),                                # eq 9
-        ("theta12", d.I12),                                # eq 10
-        ("theta13", d.I13),                                # eq 11
-        ("theta14", d.I14),                                # eq 12
-        ("theta15", d.I15),                                # eq 13
-    ])
-    b.spring("K1", d.K1, {"theta1": 1.0, "theta2": -1.0})             # eqs 1-2
-    b.spring("K2", d.K2, {"theta2": 1.0, "theta3": -1.0})             # eqs 2-3
-    b.spring("K3", d.K3, {"theta4": 1.0, "theta5A": -1.0})            # eqs 3-4, 17 (typo fixed)
-    b.spring("K4", d.K4, {"theta5A": 1.0 / g1, "theta10B": -g3})      # eqs 4, 8
-    b.spring("K5", d.K5, {"theta7": 1.0, "theta8A": -1.0})            # eqs 5-6
-    b.spring("K6", d.K6, {"theta9": 1.0, "theta10B": -g4})            # eqs 7-8
-    b.spring("K7", d.K7, {"theta10B": 1.0, "theta11": -1.0})          # eqs 8-9
-    b.spring("K8", d.K8, {"theta11": 1.0, "theta12": -1.0})           # eqs 9-10
-    b.spring("K9", d.K9, {"theta12": 1.0, "theta13": -1.0})           # eqs 10-11
-    b.spring("K10", d.K10, {"theta11": 1.0, "theta14": -1.0})         # eqs 9, 12
-    b.spring("K11", d.K11, {"theta14": 1.0, "theta15": -1.0})         # eqs 12-13
-    b.damper("C1", d.C1, {"theta2": 1.0, "theta3": -1.0})             # eqs 2-3
-    b.damper("C2", d.C2, {"theta4": 1.0, "theta7": -1.0})             # eqs 3, 5, 17-19, 25
-    b.damper("C3", d.C3, {"theta5A": 1.0})                            # eq 4
-    b.damper("C4", d.C4, {"theta8A": 1.0})                            # eq 6
-    b.damper("C5", g3 * d.C5, {"theta10B": 1.0})                      # eq 8, as printed
-    b.damper("C6", g4 * d.C6, {"theta10B": 1.0})                      # eq 8, as printed
-    b.damper("C7", d.C7, {"theta10B": 1.0, "theta11": -1.0})          # eqs 8-9
-    b.damper("C9", d.C9, {"theta12": 1.0, "theta13": -1.0})           # eqs 10-11
-    b.damper("C10", d.C10, {"theta14": 1.0, "theta15": -1.0})         # eqs 12-13
+    b = NetworkBuilder(
+        [
+            ("theta1", d.I1),  # eq 1
+            ("theta2", d.I2),  # eq 2
+            ("theta3", d.I3),  # eqs 3, 16
+            ("theta4", d.I4),  # eqs 3, 17
+            ("theta5A", d.I5A + (d.I5B + d.I6) / g1**2),  # eq 4
+            ("theta7", d.I7),  # eq 5
+            ("theta8A", d.I8A + d.I8B / g2**2),  # eq 6 (eq 14 when S2 locks)
+            ("theta9", d.I9),  # eq 7
+            ("theta10B", d.I10B + g3**2 * d.I10A + g4**2 * d.I10C),  # eq 8, as printed
+            ("theta11", d.I11),  # eq 9
+            ("theta12", d.I12),  # eq 10
+            ("theta13", d.I13),  # eq 11
+            ("theta14", d.I14),  # eq 12
+            ("theta15", d.I15),  # eq 13
+        ]
+    )
+    b.spring("K1", d.K1, {"theta1": 1.0, "theta2": -1.0})  # eqs 1-2
+    b.spring("K2", d.K2, {"theta2": 1.0, "theta3": -1.0})  # eqs 2-3
+    b.spring("K3", d.K3, {"theta4": 1.0, "theta5A": -1.0})  # eqs 3-4, 17 (typo fixed)
+    b.spring("K4", d.K4, {"theta5A": 1.0 / g1, "theta10B": -g3})  # eqs 4, 8
+    b.spring("K5", d.K5, {"theta7": 1.0, "theta8A": -1.0})  # eqs 5-6
+    b.spring("K6", d.K6, {"theta9": 1.0, "theta10B": -g4})  # eqs 7-8
+    b.spring("K7", d.K7, {"theta10B": 1.0, "theta11": -1.0})  # eqs 8-9
+    b.spring("K8", d.K8, {"theta11": 1.0, "theta12": -1.0})  # eqs 9-10
+    b.spring("K9", d.K9, {"theta12": 1.0, "theta13": -1.0})  # eqs 10-11
+    b.spring("K10", d.K10, {"theta11": 1.0, "theta14": -1.0})  # eqs 9, 12
+    b.spring("K11", d.K11, {"theta14": 1.0, "theta15": -1.0})  # eqs 12-13
+    b.damper("C1", d.C1, {"theta2": 1.0, "theta3": -1.0})  # eqs 2-3
+    b.damper("C2", d.C2, {"theta4": 1.0, "theta7": -1.0})  # eqs 3, 5, 17-19, 25
+    b.damper("C3", d.C3, {"theta5A": 1.0})  # eq 4
+    b.damper("C4", d.C4, {"theta8A": 1.0})  # eq 6
+    b.damper("C5", g3 * d.C5, {"theta10B": 1.0})  # eq 8, as printed
+    b.damper("C6", g4 * d.C6, {"theta10B": 1.0})  # eq 8, as printed
+    b.damper("C7", d.C7, {"theta10B": 1.0, "theta11": -1.0})  # eqs 8-9
+    b.damper("C9", d.C9, {"theta12": 1.0, "theta13": -1.0})  # eqs 10-11
+    b.damper("C10", d.C10, {"theta14": 1.0, "theta15": -1.0})  # eqs 12-13
     # Structural damping across the shafts (`Driveline`, parameters.md s.8): a damper beta K_i
     # with the weights of each spring K1-K7; zero dampers when shaft_damping_ratio = 0.
     beta = d.shaft_damping_beta
     for spring in STRUCTURALLY_DAMPED:
         b.parallel_damper(f"C{spring}", beta * getattr(d, spring), spring)
-    b.source("T_E", {"theta1": 1.0})                                   # eq 1
-    b.source("T_V", {"theta13": -0.5, "theta15": -0.5})                # eqs 11, 13
-    b.source("T_I", {"theta8A": 1.0 / g2, "theta9": -1.0})             # eq 29, chamfer drive on S2
-    b.coupling("CL1", {"theta3": 1.0, "theta4": -1.0}, eliminates="theta4")   # eqs 16-17
-    b.coupling("CL2", {"theta3": 1.0, "theta7": -1.0}, eliminates="theta7")   # eqs 3, 5, 18
+    b.source("T_E", {"theta1": 1.0})  # eq 1
+    b.source("T_V", {"theta13": -0.5, "theta15": -0.5})  # eqs 11, 13
+    b.source("T_I", {"theta8A": 1.0 / g2, "theta9": -1.0})  # eq 29, chamfer drive on S2
+    b.coupling("CL1", {"theta3": 1.0, "theta4": -1.0}, eliminates="theta4")  # eqs 16-17
+    b.coupling("CL2", {"theta3": 1.0, "theta7": -1.0}, eliminates="theta7")  # eqs 3, 5, 18
     b.coupling("S2", {"theta8A": 1.0 / g2, "theta9": -1.0}, eliminates="theta9")  # eqs 6-7, 28
     return b.build()
 
@@ -171,9 +194,14 @@ def powertrain_accelerations(params, theta, omega, torques, locks):
     # The paper's T_S2 is the whole synchroniser torque; the network's chamfer drive T_I is 0.
     source = jnp.stack([torques[0], torques[4], jnp.zeros(())])
     coupling = torques[1:4]
-    return network_accelerations(net, jnp.asarray(theta, jnp.float64),
-                                 jnp.asarray(omega, jnp.float64), source, coupling,
-                                 jnp.asarray(locks, jnp.float64))
+    return network_accelerations(
+        net,
+        jnp.asarray(theta, jnp.float64),
+        jnp.asarray(omega, jnp.float64),
+        source,
+        coupling,
+        jnp.asarray(locks, jnp.float64),
+    )
 
 
 def rigid_speeds(d: Driveline, engine_speed, locks, cone_drag=0.0) -> Float[Array, "14"]:
@@ -189,8 +217,9 @@ def rigid_speeds(d: Driveline, engine_speed, locks, cone_drag=0.0) -> Float[Arra
     locks = tuple(float(x) for x in locks)
     if locks == STATE_LOCKS[1]:
         wheel = engine_speed / (g1 * g3)
-        free = ((d.C2 * engine_speed + cone_drag * g4 * wheel / g2)
-                / (d.C2 + d.C4 + cone_drag / g2**2))
+        free = (d.C2 * engine_speed + cone_drag * g4 * wheel / g2) / (
+            d.C2 + d.C4 + cone_drag / g2**2
+        )
         return jnp.stack([engine_speed] * 5 + [free, free, g4 * wheel, wheel] + [wheel] * 5)
     if locks == STATE_LOCKS[2]:
         wheel = engine_speed / (g1 * g3)
@@ -201,6 +230,9 @@ def rigid_speeds(d: Driveline, engine_speed, locks, cone_drag=0.0) -> Float[Arra
         # the wheels at the 3rd-gear ratio.
         wheel = engine_speed / (g2 * g4)
         line1 = g1 * g3 * wheel
-        return jnp.stack([engine_speed] * 3 + [line1, line1, engine_speed, engine_speed,
-                                               g4 * wheel, wheel] + [wheel] * 5)
+        return jnp.stack(
+            [engine_speed] * 3
+            + [line1, line1, engine_speed, engine_speed, g4 * wheel, wheel]
+            + [wheel] * 5
+        )
     raise ValueError(f"rigid_speeds: locks must be those of State 1, 2 or 4, got {locks}")

@@ -52,8 +52,10 @@ class EngineMap(Parameters):
         for name in ("speeds", "throttles"):
             grid = getattr(self, name)
             if grid.ndim != 1 or grid.shape[0] < 2 or not bool(jnp.all(jnp.diff(grid) > 0)):
-                raise ValueError(f"EngineMap.{name}: must be a 1-D strictly increasing grid of "
-                                 f">= 2 points, got {grid}")
+                raise ValueError(
+                    f"EngineMap.{name}: must be a 1-D strictly increasing grid of "
+                    f">= 2 points, got {grid}"
+                )
         expected = (self.throttles.shape[0], self.speeds.shape[0])
         check_value("EngineMap.torque", self.torque, FINITE, expected)
 
@@ -69,12 +71,13 @@ def _pchip_slopes(x, y):
     safe0 = jnp.where(same_sign, d0, 1.0)
     safe1 = jnp.where(same_sign, d1, 1.0)
     inner = jnp.where(same_sign, (w1 + w2) / (w1 / safe0 + w2 / safe1), 0.0)
+
     # End slopes: one-sided three-point formula, limited as in scipy's PchipInterpolator.
     def end(h0, h1, m0, m1):
         d = ((2 * h0 + h1) * m0 - h0 * m1) / (h0 + h1)
         d = jnp.where(jnp.sign(d) != jnp.sign(m0), 0.0, d)
-        return jnp.where((jnp.sign(m0) != jnp.sign(m1)) & (jnp.abs(d) > 3 * jnp.abs(m0)),
-                         3 * m0, d)
+        return jnp.where((jnp.sign(m0) != jnp.sign(m1)) & (jnp.abs(d) > 3 * jnp.abs(m0)), 3 * m0, d)
+
     first = end(h[0], h[1], delta[..., 0], delta[..., 1])
     last = end(h[-1], h[-2], delta[..., -1], delta[..., -2])
     return jnp.concatenate([first[..., None], inner, last[..., None]], axis=-1)
@@ -91,8 +94,7 @@ def _hermite(x, y, slopes, xq):
     exactly the picked values.
     """
     xq = jnp.clip(xq, x[0], x[-1])
-    i = jnp.clip(jnp.searchsorted(x, xq, side="right", method="compare_all") - 1,
-                 0, x.shape[0] - 2)
+    i = jnp.clip(jnp.searchsorted(x, xq, side="right", method="compare_all") - 1, 0, x.shape[0] - 2)
     one_hot = (jnp.arange(x.shape[0] - 1) == i).astype(x.dtype)
 
     def pick(v):
@@ -105,8 +107,12 @@ def _hermite(x, y, slopes, xq):
     h10 = s * (1 - s) ** 2
     h01 = s**2 * (3 - 2 * s)
     h11 = s**2 * (s - 1)
-    return (h00 * pick(y[..., :-1]) + h10 * h * pick(slopes[..., :-1])
-            + h01 * pick(y[..., 1:]) + h11 * h * pick(slopes[..., 1:]))
+    return (
+        h00 * pick(y[..., :-1])
+        + h10 * h * pick(slopes[..., :-1])
+        + h01 * pick(y[..., 1:])
+        + h11 * h * pick(slopes[..., 1:])
+    )
 
 
 def pchip(x: Float[Array, " m"], y: Float[Array, "... m"], xq: Scalar) -> Float[Array, "..."]:
@@ -127,8 +133,9 @@ class EngineTable(eqx.Module):
 
 def engine_table(engine: EngineMap) -> EngineTable:
     """`engine` with its speed-direction slopes computed (differentiable in the map)."""
-    return EngineTable(engine.speeds, engine.throttles, engine.torque,
-                       _pchip_slopes(engine.speeds, engine.torque))
+    return EngineTable(
+        engine.speeds, engine.throttles, engine.torque, _pchip_slopes(engine.speeds, engine.torque)
+    )
 
 
 def engine_torque(engine: EngineMap | EngineTable, speed, throttle) -> Scalar:

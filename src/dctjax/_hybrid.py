@@ -78,9 +78,13 @@ class EventKind(enum.IntEnum):
         return _EVENT_MESSAGES[self]
 
 
-_EVENT_MESSAGES = {EventKind.NONE: "no event", EventKind.LOCK: "lock",
-                   EventKind.BREAK: "break-away", EventKind.REVERSE: "slip reversal",
-                   EventKind.SYSTEM: "stage"}
+_EVENT_MESSAGES = {
+    EventKind.NONE: "no event",
+    EventKind.LOCK: "lock",
+    EventKind.BREAK: "break-away",
+    EventKind.REVERSE: "slip reversal",
+    EventKind.SYSTEM: "stage",
+}
 
 EVENT_NONE, EVENT_LOCK, EVENT_BREAK, EVENT_REVERSE, EVENT_SYSTEM = EventKind
 EVENT_KINDS = {k: k.message for k in EventKind if k != EventKind.NONE}
@@ -115,20 +119,31 @@ class Status(enum.IntEnum):
 
 _STATUS_MESSAGES = {
     Status.OK: "ok",
-    Status.OUT_OF_PHASES: ("all phases used before the end time (raise SolverConfig.n_phases: "
-                           "events + output points / save_window + 1)"),
+    Status.OUT_OF_PHASES: (
+        "all phases used before the end time (raise SolverConfig.n_phases: "
+        "events + output points / save_window + 1)"
+    ),
     Status.SOLVER_FAILED: "the ODE solver failed (see SolverConfig: tolerances, fixed_step)",
-    Status.NON_FINITE: ("the state or its derivative became non-finite (inf or NaN): check the "
-                        "parameters for values that overflow"),
-    Status.STUCK_GUARD: ("an event guard was at or below zero at the start of a phase: the mode "
-                         "no longer holds and no event could fire (coincident events that "
-                         "SolverConfig.event_sweeps did not resolve, or an inconsistent start)"),
-    Status.NO_PROGRESS: ("a phase took SolverConfig.max_steps steps without advancing time "
-                         "(the step size collapsed)"),
+    Status.NON_FINITE: (
+        "the state or its derivative became non-finite (inf or NaN): check the "
+        "parameters for values that overflow"
+    ),
+    Status.STUCK_GUARD: (
+        "an event guard was at or below zero at the start of a phase: the mode "
+        "no longer holds and no event could fire (coincident events that "
+        "SolverConfig.event_sweeps did not resolve, or an inconsistent start)"
+    ),
+    Status.NO_PROGRESS: (
+        "a phase took SolverConfig.max_steps steps without advancing time (the step size collapsed)"
+    ),
 }
 
-STATUS_OK, STATUS_OUT_OF_PHASES, STATUS_SOLVER_FAILED = (Status.OK, Status.OUT_OF_PHASES,
-                                                         Status.SOLVER_FAILED)
+STATUS_OK, STATUS_OUT_OF_PHASES, STATUS_SOLVER_FAILED = (
+    Status.OK,
+    Status.OUT_OF_PHASES,
+    Status.SOLVER_FAILED,
+)
+
 
 class SimulationError(RuntimeError):
     """A run that did not end with `Status.OK`: `status` (a `Status`), `t` (s, where it
@@ -140,8 +155,15 @@ class SimulationError(RuntimeError):
         self.t = float(t)
 
 
-SOLVER_RESULT_NAMES = ("successful", "max_steps_reached", "event_occurred", "nonfinite",
-                       "dt_min_reached", "max_steps_rejected", "internal_error")
+SOLVER_RESULT_NAMES = (
+    "successful",
+    "max_steps_reached",
+    "event_occurred",
+    "nonfinite",
+    "dt_min_reached",
+    "max_steps_rejected",
+    "internal_error",
+)
 """`HybridSolution.solver_results` holds the index of a phase's `diffrax.RESULTS` member in
 this tuple (-1: any other member, e.g. a promoted nonlinear-solver result)."""
 
@@ -232,8 +254,7 @@ class AbstractSystem(eqx.Module):
         whose sources and capacities share an intermediate (a component's contact force)
         overrides this to compute it once: it is traced into every evaluation of the vector
         field, its guards and its transitions."""
-        return (self.source_torques(t, y, mode, memory),
-                self.capacities(t, y, mode, memory))
+        return (self.source_torques(t, y, mode, memory), self.capacities(t, y, mode, memory))
 
     def stage_guard(self, t, y: State, mode: Mode, memory: Memory) -> jax.Array:
         """Guard of system-specific stage changes (positive until the change). None by default."""
@@ -272,7 +293,7 @@ class EventRootFinder(optx.Bisection):
 
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         del options, tags, result
-        lower, upper = state.lower, state.upper   # bisection keeps lower <= upper in t
+        lower, upper = state.lower, state.upper  # bisection keeps lower <= upper in t
         for _ in range(self.newton_steps):
             g, slope = jax.jvp(lambda t: fn(t, args)[0], (y,), (jnp.ones_like(y),))
             trial = y - g / jnp.where(slope == 0, 1.0, slope)
@@ -295,13 +316,19 @@ class FixedSteps(dfx.ConstantStepSize):
         if dt0 is None:
             raise ValueError("FixedSteps needs dt0")
         # num_steps = -1 is ConstantStepSize's marker for "add dt0 each step".
-        return t0 + dt0, (jnp.asarray(1, jnp.int32), jnp.asarray(-1, jnp.int32), t0,
-                          jnp.asarray(dt0, jnp.result_type(t0, dt0)))
+        return t0 + dt0, (
+            jnp.asarray(1, jnp.int32),
+            jnp.asarray(-1, jnp.int32),
+            t0,
+            jnp.asarray(dt0, jnp.result_type(t0, dt0)),
+        )
 
-    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order,
-                        controller_state):
-        out = super().adapt_step_size(t0, t1, y0, y1_candidate, args, y_error, error_order,
-                                      controller_state)
+    def adapt_step_size(
+        self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+    ):
+        out = super().adapt_step_size(
+            t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+        )
         return _stop_if_nonfinite(out, y1_candidate, y_error)
 
 
@@ -328,10 +355,12 @@ class FinitePIDController(dfx.PIDController):
     """`diffrax.PIDController` that stops the solve on a non-finite step (`_stop_if_nonfinite`);
     on finite steps it is the PID controller unchanged."""
 
-    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order,
-                        controller_state):
-        out = super().adapt_step_size(t0, t1, y0, y1_candidate, args, y_error, error_order,
-                                      controller_state)
+    def adapt_step_size(
+        self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+    ):
+        out = super().adapt_step_size(
+            t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+        )
         return _stop_if_nonfinite(out, y1_candidate, y_error)
 
 
@@ -400,19 +429,25 @@ class SolverConfig(eqx.Module):
     event_sweeps: int = eqx.field(static=True, default=4)
 
     def __check_init__(self):
-        make_solver(self.solver)   # raises a ValueError naming the allowed solvers
+        make_solver(self.solver)  # raises a ValueError naming the allowed solvers
         if self.fixed_step is not None and not 0.0 < self.fixed_step < float("inf"):
-            raise ValueError("SolverConfig.fixed_step: allowed None or a finite step > 0 s, "
-                             f"got {self.fixed_step!r}")
+            raise ValueError(
+                "SolverConfig.fixed_step: allowed None or a finite step > 0 s, "
+                f"got {self.fixed_step!r}"
+            )
         if not (isinstance(self.save_window, int) and self.save_window >= 2):
-            raise ValueError("SolverConfig.save_window: allowed an int >= 2 (output points per "
-                             f"phase), got {self.save_window!r}")
+            raise ValueError(
+                "SolverConfig.save_window: allowed an int >= 2 (output points per "
+                f"phase), got {self.save_window!r}"
+            )
         if not (isinstance(self.event_sweeps, int) and self.event_sweeps >= 1):
-            raise ValueError("SolverConfig.event_sweeps: allowed an int >= 1, got "
-                             f"{self.event_sweeps!r}")
+            raise ValueError(
+                f"SolverConfig.event_sweeps: allowed an int >= 1, got {self.event_sweeps!r}"
+            )
         if self.adjoint not in ("reverse", "forward"):
-            raise ValueError("SolverConfig.adjoint: allowed 'reverse' or 'forward', got "
-                             f"{self.adjoint!r}")
+            raise ValueError(
+                f"SolverConfig.adjoint: allowed 'reverse' or 'forward', got {self.adjoint!r}"
+            )
         for name in ("n_phases", "max_steps"):
             value = getattr(self, name)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
@@ -420,8 +455,7 @@ class SolverConfig(eqx.Module):
         for name in ("rtol", "atol", "dt0"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0.0 < value < float("inf")):
-                raise ValueError(f"SolverConfig.{name}: allowed a finite value > 0, got "
-                                 f"{value!r}")
+                raise ValueError(f"SolverConfig.{name}: allowed a finite value > 0, got {value!r}")
 
 
 class Evaluation(eqx.Module):
@@ -441,14 +475,17 @@ class Evaluation(eqx.Module):
 
 def work_names(net: Network) -> tuple[str, ...]:
     """Names of the work accumulators: source work, damper and coupling dissipation (J)."""
-    return (tuple(f"work_{s}" for s in net.source_names)
-            + tuple(f"dissipated_{d}" for d in net.damper_names)
-            + tuple(f"dissipated_{c}" for c in net.coupling_names)
-            + ("dissipated_lock_impacts",))
+    return (
+        tuple(f"work_{s}" for s in net.source_names)
+        + tuple(f"dissipated_{d}" for d in net.damper_names)
+        + tuple(f"dissipated_{c}" for c in net.coupling_names)
+        + ("dissipated_lock_impacts",)
+    )
 
 
-def evaluate(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
-             slip_offset: float = 1e-7) -> Evaluation:
+def evaluate(
+    system: AbstractSystem, t, y: State, mode: Mode, memory: Memory, slip_offset: float = 1e-7
+) -> Evaluation:
     net = system.network
     src, (dyn, stat) = system.forces(t, y, mode, memory)
     friction = mode.directions * dyn
@@ -460,18 +497,26 @@ def evaluate(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
     power_dampers = net.damping * (net.damper_weights @ y.omega) ** 2
     power_couplings = (1.0 - mode.locks) * friction * slip
     # The last accumulator (lock impacts) changes only at events (see `_transition`).
-    work_rates = jnp.concatenate([power_sources, power_dampers, power_couplings,
-                                  jnp.zeros(1)])
+    work_rates = jnp.concatenate([power_sources, power_dampers, power_couplings, jnp.zeros(1)])
     guards = jnp.where(mode.locks > 0, stat - jnp.abs(lam), mode.directions * slip + slip_offset)
-    return Evaluation(accel, lam, transmitted, slip, src, dyn, stat,
-                      system.actuator_rates(t, y, mode, memory), work_rates, guards)
+    return Evaluation(
+        accel,
+        lam,
+        transmitted,
+        slip,
+        src,
+        dyn,
+        stat,
+        system.actuator_rates(t, y, mode, memory),
+        work_rates,
+        guards,
+    )
 
 
 def _vector_field(t, y: State, args) -> State:
     system, mode, memory, offset = args
     ev = evaluate(system, t, y, mode, memory, offset)
-    return State(y.omega - memory.frame_speed, ev.accelerations, ev.actuator_rates,
-                 ev.work_rates)
+    return State(y.omega - memory.frame_speed, ev.accelerations, ev.actuator_rates, ev.work_rates)
 
 
 def _guard(t, y, args, **kwargs):
@@ -506,10 +551,13 @@ def consistent_mode(system: AbstractSystem, t, y: State, mode: Mode, memory: Mem
         breaks = locked & (jnp.abs(ev.lock_torques[i]) > ev.static_capacity[i])
         trial = Mode(mode.locks.at[i].set(1.0), mode.directions, mode.stage)
         ev_trial = evaluate(system, t, y, trial, memory)
-        holds = (~locked & (slip[i] == 0) & (ev_trial.static_capacity[i] > 0)
-                 & (jnp.abs(ev_trial.lock_torques[i]) <= ev_trial.static_capacity[i]))
-        locks = mode.locks.at[i].set(jnp.where(breaks, 0.0,
-                                               jnp.where(holds, 1.0, mode.locks[i])))
+        holds = (
+            ~locked
+            & (slip[i] == 0)
+            & (ev_trial.static_capacity[i] > 0)
+            & (jnp.abs(ev_trial.lock_torques[i]) <= ev_trial.static_capacity[i])
+        )
+        locks = mode.locks.at[i].set(jnp.where(breaks, 0.0, jnp.where(holds, 1.0, mode.locks[i])))
         break_dir = jnp.where(ev.lock_torques[i] >= 0, 1.0, -1.0)
         dirs = mode.directions.at[i].set(jnp.where(breaks, break_dir, mode.directions[i]))
         return Mode(locks, dirs, mode.stage)
@@ -552,8 +600,16 @@ class HybridSolution(eqx.Module):
     solver_results: jax.Array
 
 
-def _transition(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory, fired,
-                offset, settle: bool = False):
+def _transition(
+    system: AbstractSystem,
+    t,
+    y: State,
+    mode: Mode,
+    memory: Memory,
+    fired,
+    offset,
+    settle: bool = False,
+):
     """Mode change after a phase ended on its guard (`fired`); identity when not fired.
 
     The most negative guard (couplings and stage) is the one transitioned. With `settle`, it
@@ -584,12 +640,16 @@ def _transition(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
     do_break = fired & coupling_first & was_locked
     do_stage = fired & ~coupling_first
     new_dir_break = jnp.where(ev.lock_torques[i] >= 0, 1.0, -1.0)
-    locks = jnp.where(do_lock, trial_locks, jnp.where(do_break, mode.locks * (1 - onehot),
-                                                        mode.locks))
-    directions = jnp.where(do_reverse, mode.directions * (1 - 2 * onehot),
-                           jnp.where(do_break,
-                                     mode.directions * (1 - onehot) + new_dir_break * onehot,
-                                     mode.directions))
+    locks = jnp.where(
+        do_lock, trial_locks, jnp.where(do_break, mode.locks * (1 - onehot), mode.locks)
+    )
+    directions = jnp.where(
+        do_reverse,
+        mode.directions * (1 - 2 * onehot),
+        jnp.where(
+            do_break, mode.directions * (1 - onehot) + new_dir_break * onehot, mode.directions
+        ),
+    )
     omega = jnp.where(do_lock, omega_locked, y.omega)
     loss = jnp.where(do_lock, kinetic_energy(net, y.omega) - kinetic_energy(net, omega), 0.0)
     y_new = State(y.theta, omega, y.actuators, y.work)
@@ -597,45 +657,70 @@ def _transition(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory,
     y_stage, mode_stage = system.stage_transition(t, y, mode, memory)
     y_new = jax.tree.map(lambda a, b: jnp.where(do_stage, a, b), y_stage, y_new)
     mode_new = jax.tree.map(lambda a, b: jnp.where(do_stage, a, b), mode_stage, mode_new)
-    loss = loss + jnp.where(do_stage, kinetic_energy(net, y.omega)
-                            - kinetic_energy(net, y_stage.omega), 0.0)
+    loss = loss + jnp.where(
+        do_stage, kinetic_energy(net, y.omega) - kinetic_energy(net, y_stage.omega), 0.0
+    )
     y_new = State(y_new.theta, y_new.omega, y_new.actuators, y_new.work.at[-1].add(loss))
     memory_new = Memory(
         lock_time=jnp.where(do_lock & (onehot > 0), t, memory.lock_time),
         break_time=jnp.where(do_break & (onehot > 0), t, memory.break_time),
-        stage_time=jnp.where(do_stage, t, memory.stage_time), frame_speed=memory.frame_speed)
-    kind = jnp.where(do_lock, EVENT_LOCK, jnp.where(do_break, EVENT_BREAK, jnp.where(
-        do_reverse, EVENT_REVERSE, jnp.where(do_stage, EVENT_SYSTEM, EVENT_NONE))))
+        stage_time=jnp.where(do_stage, t, memory.stage_time),
+        frame_speed=memory.frame_speed,
+    )
+    kind = jnp.where(
+        do_lock,
+        EVENT_LOCK,
+        jnp.where(
+            do_break,
+            EVENT_BREAK,
+            jnp.where(do_reverse, EVENT_REVERSE, jnp.where(do_stage, EVENT_SYSTEM, EVENT_NONE)),
+        ),
+    )
     coupling = jnp.where(do_stage, -1, i)
     return y_new, mode_new, memory_new, kind, coupling
 
 
-def _settle(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory, active, offset,
-            sweeps: int):
+def _settle(
+    system: AbstractSystem, t, y: State, mode: Mode, memory: Memory, active, offset, sweeps: int
+):
     """Transition, one at a time, the guards at or below zero at `(t, y)` (`sweeps` at most).
 
     Returns the new `(y, mode, memory)` and the record of each sweep, `(time, coupling, kind,
     stage)` arrays of shape (sweeps,) (time `NEVER` and kind `EVENT_NONE` where nothing fired).
     """
+
     def sweep(k, carry):
         y, mode, memory, times, couplings, kinds, stages = carry
-        y, mode, memory, kind, coupling = _transition(system, t, y, mode, memory, active,
-                                                      offset, settle=True)
+        y, mode, memory, kind, coupling = _transition(
+            system, t, y, mode, memory, active, offset, settle=True
+        )
         did = kind != EVENT_NONE
-        return (y, mode, memory, times.at[k].set(jnp.where(did, t, NEVER)),
-                couplings.at[k].set(jnp.where(did, coupling, -1).astype(jnp.int32)),
-                kinds.at[k].set(jnp.where(did, kind, EVENT_NONE).astype(jnp.int32)),
-                stages.at[k].set(mode.stage.astype(stages.dtype)))
+        return (
+            y,
+            mode,
+            memory,
+            times.at[k].set(jnp.where(did, t, NEVER)),
+            couplings.at[k].set(jnp.where(did, coupling, -1).astype(jnp.int32)),
+            kinds.at[k].set(jnp.where(did, kind, EVENT_NONE).astype(jnp.int32)),
+            stages.at[k].set(mode.stage.astype(stages.dtype)),
+        )
 
-    init = (y, mode, memory, jnp.full(sweeps, NEVER, jnp.result_type(t)),
-            jnp.full(sweeps, -1, jnp.int32), jnp.zeros(sweeps, jnp.int32),
-            jnp.broadcast_to(mode.stage, (sweeps,)))
+    init = (
+        y,
+        mode,
+        memory,
+        jnp.full(sweeps, NEVER, jnp.result_type(t)),
+        jnp.full(sweeps, -1, jnp.int32),
+        jnp.zeros(sweeps, jnp.int32),
+        jnp.broadcast_to(mode.stage, (sweeps,)),
+    )
     y, mode, memory, *record = jax.lax.fori_loop(0, sweeps, sweep, init)
     return y, mode, memory, record
 
 
-def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
-                    config: SolverConfig | None = None) -> HybridSolution:
+def simulate_hybrid(
+    system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts, config: SolverConfig | None = None
+) -> HybridSolution:
     """Run `system` from `(t0, y0, mode0)` to `t1`, saving on the grid `ts` (see module doc).
 
     `mode0` is first made consistent with the forces at t0 (`consistent_mode`). Each phase
@@ -653,17 +738,26 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
     # flip=True: the guard falls through zero (direction=False), so it is positive at the lower
     # end. Stating it skips Bisection's bracket check, which under vmap would also run for lanes
     # without an event (diffrax root-finds the whole batch if any lane fired) and raise there.
-    event = dfx.Event(_guard, EventRootFinder(rtol=config.event_rtol, atol=config.event_atol,
-                                              flip=True,
-                                              newton_steps=config.event_newton_steps),
-                      direction=False)
+    event = dfx.Event(
+        _guard,
+        EventRootFinder(
+            rtol=config.event_rtol,
+            atol=config.event_atol,
+            flip=True,
+            newton_steps=config.event_newton_steps,
+        ),
+        direction=False,
+    )
     if config.fixed_step is None:
         controller = FinitePIDController(rtol=config.rtol, atol=config.atol)
         dt0 = config.dt0
     else:
         controller, dt0 = FixedSteps(), config.fixed_step
-    adjoint = (dfx.RecursiveCheckpointAdjoint(checkpoints=config.checkpoints)
-               if config.adjoint == "reverse" else dfx.ForwardMode())
+    adjoint = (
+        dfx.RecursiveCheckpointAdjoint(checkpoints=config.checkpoints)
+        if config.adjoint == "reverse"
+        else dfx.ForwardMode()
+    )
     n_grid = ts.shape[0]
     width = min(config.save_window, n_grid)
     nan_state = jax.tree.map(lambda a: jnp.full((n_grid,) + a.shape, jnp.nan), y0)
@@ -685,10 +779,14 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
         y, mode, memory, settled = _settle(system, t, y, mode, memory, active, offset, sweeps)
         ev = evaluate(system, t, y, mode, memory, offset)
         g_start = jnp.minimum(jnp.min(ev.guards), system.stage_guard(t, y, mode, memory))
-        finite = (_all_finite(y) & _all_finite((ev.accelerations, ev.actuator_rates,
-                                                  ev.work_rates)) & jnp.isfinite(g_start))
-        start_status = jnp.where(~finite, Status.NON_FINITE,
-                                 jnp.where(g_start <= 0, Status.STUCK_GUARD, Status.OK))
+        finite = (
+            _all_finite(y)
+            & _all_finite((ev.accelerations, ev.actuator_rates, ev.work_rates))
+            & jnp.isfinite(g_start)
+        )
+        start_status = jnp.where(
+            ~finite, Status.NON_FINITE, jnp.where(g_start <= 0, Status.STUCK_GUARD, Status.OK)
+        )
         status = jnp.where(active, start_status, status)
         running = active & (start_status == Status.OK)
         # The phase saves into a window of `width` grid points from the first one at or after
@@ -699,74 +797,118 @@ def simulate_hybrid(system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts,
         stop = jnp.where(window[-1] > t, jnp.minimum(t1, window[-1]), t1)  # past the grid
         t_stop_req = jnp.where(running, stop, t)
         sol = dfx.diffeqsolve(
-            dfx.ODETerm(_vector_field), make_solver(config.solver), t, t_stop_req, dt0, y,
+            dfx.ODETerm(_vector_field),
+            make_solver(config.solver),
+            t,
+            t_stop_req,
+            dt0,
+            y,
             args=(system, mode, memory, offset),
-            saveat=dfx.SaveAt(subs=[dfx.SubSaveAt(ts=jnp.clip(window, t, t_stop_req)),
-                                     dfx.SubSaveAt(t1=True)]),
-            stepsize_controller=controller, event=event, max_steps=config.max_steps,
+            saveat=dfx.SaveAt(
+                subs=[dfx.SubSaveAt(ts=jnp.clip(window, t, t_stop_req)), dfx.SubSaveAt(t1=True)]
+            ),
+            stepsize_controller=controller,
+            event=event,
+            max_steps=config.max_steps,
             adjoint=adjoint,
-            throw=False)
+            throw=False,
+        )
         t_end = sol.ts[1][-1]
         y_end = jax.tree.map(lambda a: a[-1], sol.ys[1])
         # max_steps without an event ends the phase like t1 would: the next one continues
         # from there in the same mode (a run then needs n_phases >= events + chunks), unless
         # the phase did not get anywhere.
         max_steps = sol.result == dfx.RESULTS.max_steps_reached
-        stopped = sol.result == dfx.RESULTS.nonfinite   # at the last finite step
+        stopped = sol.result == dfx.RESULTS.nonfinite  # at the last finite step
         finite_end = _all_finite(y_end) & jnp.isfinite(t_end)
         ok = (dfx.is_okay(sol.result) | max_steps) & finite_end
         stalled = max_steps & ~(t_end - t > progress)
         fired = dfx.is_event(sol.result) & running & finite_end
         phase_status = jnp.where(
-            stopped | ~finite_end, Status.NON_FINITE,
-            jnp.where(~ok, Status.SOLVER_FAILED,
-                      jnp.where(stalled, Status.NO_PROGRESS, Status.OK)))
+            stopped | ~finite_end,
+            Status.NON_FINITE,
+            jnp.where(~ok, Status.SOLVER_FAILED, jnp.where(stalled, Status.NO_PROGRESS, Status.OK)),
+        )
         status_new = jnp.where(running, phase_status, status)
         # What was solved up to the last accepted step is kept: on success, and up to the step
         # that went non-finite.
         keep = running & (ok | (stopped & finite_end))
-        in_phase = ((window >= t) & ((window < t_end) | ((t_end >= t1) & (window <= t1)))
-                    & keep)
+        in_phase = (window >= t) & ((window < t_end) | ((t_end >= t1) & (window <= t1))) & keep
 
         def merge(new, old):
             mask = in_phase.reshape((-1,) + (1,) * (new.ndim - 1))
             piece = jax.lax.dynamic_slice_in_dim(old, start, width)
-            return jax.lax.dynamic_update_slice_in_dim(old, jnp.where(mask, new, piece), start,
-                                                       0)
+            return jax.lax.dynamic_update_slice_in_dim(old, jnp.where(mask, new, piece), start, 0)
 
         grid = jax.tree.map(merge, sol.ys[0], grid)
         glocks = merge(jnp.broadcast_to(mode.locks, (width, nc)), glocks)
         gdirs = merge(jnp.broadcast_to(mode.directions, (width, nc)), gdirs)
         gstage = merge(jnp.broadcast_to(mode.stage, (width,)).astype(gstage.dtype), gstage)
         y_new, mode_new, memory_new, kind, coupling = _transition(
-            system, t_end, y_end, mode, memory, fired, offset)
+            system, t_end, y_end, mode, memory, fired, offset
+        )
         t_next = jnp.where(keep, t_end, t)
         y_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), y_new, y)
         mode_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), mode_new, mode)
         memory_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), memory_new, memory)
         s_times, s_coupling, s_kind, s_stage = settled
-        out = (jnp.append(s_times, jnp.where(fired, t_end, NEVER)),
-               jnp.append(s_coupling, jnp.where(fired, coupling, -1).astype(jnp.int32)),
-               jnp.append(s_kind, jnp.where(fired, kind, EVENT_NONE).astype(jnp.int32)),
-               jnp.append(s_stage, mode_new.stage.astype(s_stage.dtype)),
-               sol.stats["num_steps"],
-               jnp.where(running, solver_result_code(sol.result), 0))
-        return (t_next, y_next, mode_next, memory_next, grid, glocks, gdirs, gstage,
-                status_new), out
+        out = (
+            jnp.append(s_times, jnp.where(fired, t_end, NEVER)),
+            jnp.append(s_coupling, jnp.where(fired, coupling, -1).astype(jnp.int32)),
+            jnp.append(s_kind, jnp.where(fired, kind, EVENT_NONE).astype(jnp.int32)),
+            jnp.append(s_stage, mode_new.stage.astype(s_stage.dtype)),
+            sol.stats["num_steps"],
+            jnp.where(running, solver_result_code(sol.result), 0),
+        )
+        return (
+            t_next,
+            y_next,
+            mode_next,
+            memory_next,
+            grid,
+            glocks,
+            gdirs,
+            gstage,
+            status_new,
+        ), out
 
-    init = (t0, y0, mode0, memory0, nan_state, jnp.full((n_grid, nc), jnp.nan),
-            jnp.full((n_grid, nc), jnp.nan), jnp.full(n_grid, jnp.nan),
-            jnp.asarray(Status.OK, jnp.int32))
+    init = (
+        t0,
+        y0,
+        mode0,
+        memory0,
+        nan_state,
+        jnp.full((n_grid, nc), jnp.nan),
+        jnp.full((n_grid, nc), jnp.nan),
+        jnp.full(n_grid, jnp.nan),
+        jnp.asarray(Status.OK, jnp.int32),
+    )
     final, (etimes, ecoupling, ekind, estage, nsteps, results) = jax.lax.scan(
-        phase, init, None, length=config.n_phases)
+        phase, init, None, length=config.n_phases
+    )
     t_f, y_f, mode_f, memory_f, grid, glocks, gdirs, gstage, status = final
     status = jnp.where((status == Status.OK) & (t_f < t1), Status.OUT_OF_PHASES, status)
     grid = State(grid.theta + frame * ts[:, None], grid.omega, grid.actuators, grid.work)
     y_f = State(y_f.theta + frame * t_f, y_f.omega, y_f.actuators, y_f.work)
-    etimes, ecoupling, ekind, estage = (x.reshape(-1) for x in (etimes, ecoupling, ekind,
-                                                                 estage))
-    return HybridSolution(ts, grid, glocks, gdirs, gstage, etimes, ecoupling, ekind, estage,
-                          t_f, y_f, mode_f, memory_f, status, nsteps, results)
+    etimes, ecoupling, ekind, estage = (x.reshape(-1) for x in (etimes, ecoupling, ekind, estage))
+    return HybridSolution(
+        ts,
+        grid,
+        glocks,
+        gdirs,
+        gstage,
+        etimes,
+        ecoupling,
+        ekind,
+        estage,
+        t_f,
+        y_f,
+        mode_f,
+        memory_f,
+        status,
+        nsteps,
+        results,
+    )
 
 
 BATCH_CONFIG = SolverConfig(max_steps=500, save_window=64, solver="UnrolledBosh3")

@@ -42,16 +42,17 @@ def vehicle_jerk(result, params):
         return jnp.gradient(acc, result.ts)
     pad_a = jnp.concatenate([jnp.full(k, acc[0]), acc, jnp.full(k, acc[-1])])
     pad_t = jnp.concatenate([result.ts[0] - jnp.zeros(k), result.ts, result.ts[-1] + jnp.zeros(k)])
-    fwd, bwd = pad_a[2 * k:], pad_a[:-2 * k]
-    span = pad_t[2 * k:] - pad_t[:-2 * k]
+    fwd, bwd = pad_a[2 * k :], pad_a[: -2 * k]
+    span = pad_t[2 * k :] - pad_t[: -2 * k]
     return (fwd - bwd) / span
 
 
 def output_torque(result, params):
     """N m, (N,): transmission output torque at the final drive (K7, C7)."""
     d = params.driveline
-    return (d.K7 * (result.angle("theta10B") - result.angle("theta11"))
-            + d.C7 * (result.speed("theta10B") - result.speed("theta11")))
+    return d.K7 * (result.angle("theta10B") - result.angle("theta11")) + d.C7 * (
+        result.speed("theta10B") - result.speed("theta11")
+    )
 
 
 def event_time(result, coupling: int, kind: int, after=0.0):
@@ -92,8 +93,12 @@ def shift_times(result, schedule):
     t_torque = schedule.t_torque
     t_lock = event_time(result, CL2, EVENT_LOCK, after=t_torque)
     h = result.hybrid
-    hit = ((h.event_coupling == CL1) & (h.event_kind == EVENT_BREAK)
-           & (h.event_times >= schedule.t_prep) & (h.event_times < t_lock))
+    hit = (
+        (h.event_coupling == CL1)
+        & (h.event_kind == EVENT_BREAK)
+        & (h.event_times >= schedule.t_prep)
+        & (h.event_times < t_lock)
+    )
     t_break = jnp.max(jnp.where(hit, h.event_times, -NEVER))
     t_break = jnp.where(jnp.any(hit), t_break, NEVER)
     return t_torque, t_break, t_lock
@@ -152,8 +157,10 @@ def torque_hole_parts(result, params, schedule) -> dict:
     """
     t_torque, _, t_lock = shift_times(result, schedule)
     level = torque_level(result, params, reference_window(schedule))
-    return {"preparation": _hole(result, params, level, schedule.t_prep, t_torque),
-            "shift": _hole(result, params, level, t_torque, t_lock)}
+    return {
+        "preparation": _hole(result, params, level, schedule.t_prep, t_torque),
+        "shift": _hole(result, params, level, t_torque, t_lock),
+    }
 
 
 HOLE_SMOOTHING = 0.1
@@ -220,9 +227,11 @@ def scenario_metrics(result, params, scenario) -> dict:
         "scenario": scenario.name,
         "t_end_s": float(ts[last]),
         "engine_speed_final_radps": float(result.speed("theta1")[last]),
-        "vehicle_speed_final_mps": float(params.vehicle.wheel_radius
-                                         * 0.5 * (result.speed("theta13")[last]
-                                                  + result.speed("theta15")[last])),
+        "vehicle_speed_final_mps": float(
+            params.vehicle.wheel_radius
+            * 0.5
+            * (result.speed("theta13")[last] + result.speed("theta15")[last])
+        ),
         "engine_work_J": engine_work,
         "energy_residual_J": float(result.energy_residual[last]),
         "energy_residual_rel": float(abs(result.energy_residual[last]) / abs(engine_work)),
@@ -233,38 +242,41 @@ def scenario_metrics(result, params, scenario) -> dict:
     s = scenario.schedule
     t_torque, t_break, t_lock = (float(x) for x in shift_times(result, s))
     depth, area = (float(x) for x in torque_hole(result, params, s))
-    parts = {k: tuple(float(x) for x in v)
-             for k, v in torque_hole_parts(result, params, s).items()}
+    parts = {k: tuple(float(x) for x in v) for k, v in torque_hole_parts(result, params, s).items()}
     jerk = np.asarray(vehicle_jerk(result, params))
     acc = np.asarray(vehicle_acceleration(result, params))
     w = (ts >= t_torque) & (ts <= min(t_lock + 0.2, ts[last]))
     dt = float(ts[1] - ts[0])
-    period = 1.0 / shuffle_frequency(params, 4)   # 4th-gear shuffle of this parameter set
-    freq, amp = _shuffle(ts, np.asarray(result.speed("theta1")), t_lock + float(s.lockup_ramp)
-                         + 0.05, ts[last])
+    period = 1.0 / shuffle_frequency(params, 4)  # 4th-gear shuffle of this parameter set
+    freq, amp = _shuffle(
+        ts, np.asarray(result.speed("theta1")), t_lock + float(s.lockup_ramp) + 0.05, ts[last]
+    )
     locked = t_lock < NEVER
-    m.update({
-        "torque_phase_s": t_break - t_torque if t_break < NEVER else float("nan"),
-        "inertia_phase_s": t_lock - t_break if locked and t_break < NEVER else float("nan"),
-        "shift_duration_s": t_lock - float(s.t_prep) if locked else float("nan"),
-        "cl2_lock_s": t_lock if locked else float("nan"),
-        "torque_level_Nm": float(torque_level(result, params, reference_window(s))),
-        "torque_hole_Nm": depth,
-        "torque_hole_area_Nms": area,
-        "preparation_dip_Nm": parts["preparation"][0],
-        "preparation_dip_area_Nms": parts["preparation"][1],
-        "shift_hole_Nm": parts["shift"][0],
-        "shift_hole_area_Nms": parts["shift"][1],
-        "peak_jerk_mps3": float(np.max(np.abs(jerk[w]))) if w.any() else float("nan"),
-        "rms_jerk_mps3": float(np.sqrt(np.mean(jerk[w] ** 2))) if w.any() else float("nan"),
-        "vdv": float((np.sum(acc[w] ** 4) * dt) ** 0.25) if w.any() else float("nan"),
-        "clutch1_energy_J": float(work["dissipated_CL1"]),
-        "clutch2_energy_J": float(work["dissipated_CL2"]),
-        "post_shift_frequency_hz": freq,
-        "post_shift_amplitude_radps": amp,
-        "shift_cost": float(shift_cost(result, params, cost_window(scenario),
-                                       reference_window(s))),
-    })
+    m.update(
+        {
+            "torque_phase_s": t_break - t_torque if t_break < NEVER else float("nan"),
+            "inertia_phase_s": t_lock - t_break if locked and t_break < NEVER else float("nan"),
+            "shift_duration_s": t_lock - float(s.t_prep) if locked else float("nan"),
+            "cl2_lock_s": t_lock if locked else float("nan"),
+            "torque_level_Nm": float(torque_level(result, params, reference_window(s))),
+            "torque_hole_Nm": depth,
+            "torque_hole_area_Nms": area,
+            "preparation_dip_Nm": parts["preparation"][0],
+            "preparation_dip_area_Nms": parts["preparation"][1],
+            "shift_hole_Nm": parts["shift"][0],
+            "shift_hole_area_Nms": parts["shift"][1],
+            "peak_jerk_mps3": float(np.max(np.abs(jerk[w]))) if w.any() else float("nan"),
+            "rms_jerk_mps3": float(np.sqrt(np.mean(jerk[w] ** 2))) if w.any() else float("nan"),
+            "vdv": float((np.sum(acc[w] ** 4) * dt) ** 0.25) if w.any() else float("nan"),
+            "clutch1_energy_J": float(work["dissipated_CL1"]),
+            "clutch2_energy_J": float(work["dissipated_CL2"]),
+            "post_shift_frequency_hz": freq,
+            "post_shift_amplitude_radps": amp,
+            "shift_cost": float(
+                shift_cost(result, params, cost_window(scenario), reference_window(s))
+            ),
+        }
+    )
     t_cl1_early = float(event_time(result, CL1, EVENT_BREAK, after=s.t_prep))
     m["cl1_stick_slip_s"] = t_cl1_early if t_cl1_early < t_break else float("nan")
     if scenario.state == 1:
@@ -273,8 +285,9 @@ def scenario_metrics(result, params, scenario) -> dict:
     if locked:
         sel = (ts >= t_lock + 0.1) & (ts <= t_lock + 0.1 + period)
         eng = float(np.mean(np.asarray(result.speed("theta1"))[sel]))
-        wheel = float(np.mean(np.asarray(result.speed("theta13") + result.speed("theta15"))[sel]
-                              / 2))
+        wheel = float(
+            np.mean(np.asarray(result.speed("theta13") + result.speed("theta15"))[sel] / 2)
+        )
         d = params.driveline
         m["engine_speed_after_lockup_radps"] = eng
         m["engine_speed_4th_ratio_radps"] = wheel * float(d.gamma2 * d.gamma4)
@@ -352,15 +365,19 @@ _OUTCOME_MESSAGES = {
 }
 
 
-def engagement_outcome(locked: bool, unblocked: bool, final_stage: int,
-                       interlock_speed: float) -> EngagementOutcome:
+def engagement_outcome(
+    locked: bool, unblocked: bool, final_stage: int, interlock_speed: float
+) -> EngagementOutcome:
     """Classify an engagement: `locked` (S2 reached stage 5), `unblocked` (it went through ring
     unblocking), the stage at the end and the relative speed (rad/s) at interlock."""
     if locked and not unblocked:
         return EngagementOutcome.CLASH
     if locked:
-        return (EngagementOutcome.PARTIAL_CLASH if abs(interlock_speed) > PARTIAL_CLASH_SPEED
-                else EngagementOutcome.CLEAN)
+        return (
+            EngagementOutcome.PARTIAL_CLASH
+            if abs(interlock_speed) > PARTIAL_CLASH_SPEED
+            else EngagementOutcome.CLEAN
+        )
     if final_stage == sy.SPEED_SYNC:
         return EngagementOutcome.BLOCK_OUT
     return EngagementOutcome.NOT_ENGAGED

@@ -60,8 +60,12 @@ def network_damping_ratios(net: Network, locked: tuple[int, ...]) -> np.ndarray:
     stiff = basis.T @ np.asarray(stiffness_matrix(net)) @ basis
     damp = basis.T @ np.asarray(damping_matrix(net)) @ basis
     n = mass.shape[0]
-    state = np.block([[np.zeros((n, n)), np.eye(n)],
-                      [-np.linalg.solve(mass, stiff), -np.linalg.solve(mass, damp)]])
+    state = np.block(
+        [
+            [np.zeros((n, n)), np.eye(n)],
+            [-np.linalg.solve(mass, stiff), -np.linalg.solve(mass, damp)],
+        ]
+    )
     lam, vec = np.linalg.eig(state)
     osc = lam.imag > 1e-9 * np.max(np.abs(lam))
     lam, shapes = lam[osc], vec[:n, osc]
@@ -69,14 +73,14 @@ def network_damping_ratios(net: Network, locked: tuple[int, ...]) -> np.ndarray:
     chol = np.linalg.cholesky(mass)
     half = np.linalg.solve(chol, np.linalg.solve(chol, stiff).T).T
     _, undamped = np.linalg.eigh(0.5 * (half + half.T))
-    undamped = np.linalg.solve(chol.T, undamped)             # ascending, as network_modes
+    undamped = np.linalg.solve(chol.T, undamped)  # ascending, as network_modes
     cross = np.abs(undamped.T @ mass @ shapes) ** 2
     norm_u = np.einsum("ij,ik,kj->j", undamped, mass, undamped)
     norm_d = np.real(np.einsum("ij,ik,kj->j", shapes.conj(), mass, shapes))
     mac = cross / np.outer(norm_u, norm_d)
     out = np.full(n, np.nan)
     taken: set[int] = set()
-    for i in np.argsort(-mac.max(axis=1)):                    # best-matched modes first
+    for i in np.argsort(-mac.max(axis=1)):  # best-matched modes first
         if rigid[i]:
             continue
         for j in np.argsort(-mac[i]):

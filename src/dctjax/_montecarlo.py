@@ -89,10 +89,23 @@ OUTCOMES = tuple(EngagementOutcome)
 
 FLANKS = {1.0: "positive", -1.0: "negative", 0.0: "none (tooth gap)"}
 
-METRICS = ("first_free_fly_s", "speed_sync_s", "ring_unblock_s", "free_fly_s", "indexing_s",
-           "sync_engagement_s", "sync_lock_s", "sync_lock_impulse_Nms",
-           "sleeve_max_backtravel_mm", "contact_flank", "indexing_relative_speed_radps",
-           "interlock_relative_speed_radps", "outcome", "status", "solver_steps")
+METRICS = (
+    "first_free_fly_s",
+    "speed_sync_s",
+    "ring_unblock_s",
+    "free_fly_s",
+    "indexing_s",
+    "sync_engagement_s",
+    "sync_lock_s",
+    "sync_lock_impulse_Nms",
+    "sleeve_max_backtravel_mm",
+    "contact_flank",
+    "indexing_relative_speed_radps",
+    "interlock_relative_speed_radps",
+    "outcome",
+    "status",
+    "solver_steps",
+)
 """Per-sample columns (`synchroniser_metrics`'s definitions and units); `contact_flank` is +1,
 -1 or 0 (`FLANKS`), `outcome` an index into `OUTCOMES`, `status` the `STATUS_*` code. The table
 adds `sample` (index) and the inputs before them and `warm_start` (1 where the sample started
@@ -145,8 +158,9 @@ class Normal(AbstractDistribution):
 
     def __check_init__(self):
         if not (math.isfinite(self.mean) and math.isfinite(self.std) and self.std > 0):
-            raise ValueError(f"normal(mean, std): needs finite mean and std > 0, got "
-                             f"({self.mean}, {self.std})")
+            raise ValueError(
+                f"normal(mean, std): needs finite mean and std > 0, got ({self.mean}, {self.std})"
+            )
 
     def ppf(self, u):
         inv = np.vectorize(statistics.NormalDist(self.mean, self.std).inv_cdf, otypes=[float])
@@ -165,8 +179,10 @@ def parse_distribution(text: str) -> AbstractDistribution:
     """`"normal(0.12, 0.01)"` or `"uniform(a, b)"` (numbers in the parameter's unit)."""
     m = _CALL.match(text)
     if not m or m.group(1) not in _DISTRIBUTIONS:
-        raise ValueError(f"distribution {text!r}: expected one of "
-                         f"{', '.join(k + '(a, b)' for k in _DISTRIBUTIONS)}")
+        raise ValueError(
+            f"distribution {text!r}: expected one of "
+            f"{', '.join(k + '(a, b)' for k in _DISTRIBUTIONS)}"
+        )
     try:
         args = [float(a) for a in m.group(2).split(",")]
     except ValueError:
@@ -205,7 +221,7 @@ class Input:
     name: str
     unit: str
     bounds: tuple
-    distribution: AbstractDistribution | None   # None: the alignment over one pitch
+    distribution: AbstractDistribution | None  # None: the alignment over one pitch
 
     @property
     def column(self) -> str:
@@ -219,8 +235,16 @@ def resolve_inputs(params, scenario, vary: Mapping[str, Any] | None) -> list[Inp
     from ._overrides import _Names
 
     names = _Names(params, scenario)
-    inputs = [Input("scenario", ("chamfer_alignment",), "chamfer_alignment", "rad",
-                    (-np.pi, np.pi, True), None)]
+    inputs = [
+        Input(
+            "scenario",
+            ("chamfer_alignment",),
+            "chamfer_alignment",
+            "rad",
+            (-np.pi, np.pi, True),
+            None,
+        )
+    ]
     for name, dist in (vary or {}).items():
         if isinstance(dist, str):
             try:
@@ -232,11 +256,14 @@ def resolve_inputs(params, scenario, vary: Mapping[str, Any] | None) -> list[Inp
         leaf = names.resolve(name, None)
         meta = leaf.field.metadata
         if "kind" in meta or "unit" not in meta:
-            raise ValueError(f"--vary {name}: {leaf.label} is a static setting (it sets the "
-                             "shape or horizon of the solve) and cannot be sampled")
+            raise ValueError(
+                f"--vary {name}: {leaf.label} is a static setting (it sets the "
+                "shape or horizon of the solve) and cannot be sampled"
+            )
         if np.ndim(leaf.current) != 0:
-            raise ValueError(f"--vary {name}: {leaf.label} is an array; only scalar "
-                             "parameters can be sampled")
+            raise ValueError(
+                f"--vary {name}: {leaf.label} is an array; only scalar parameters can be sampled"
+            )
         full = ".".join(leaf.path)
         inp = Input(leaf.where, leaf.path, full, meta["unit"], meta["bounds"], dist)
         if leaf.path == ("chamfer_alignment",):
@@ -254,9 +281,11 @@ def _check_bounds(inp: Input, x: np.ndarray) -> None:
     if bad.any():
         v = x[np.flatnonzero(bad)[0]]
         bracket = "[" if inclusive else "("
-        raise ValueError(f"--vary {inp.name}: {int(bad.sum())} of {x.size} samples outside "
-                         f"the allowed range {bracket}{lo:g}, {hi:g}] {inp.unit} (e.g. {float(v)!r}); "
-                         "narrow the distribution")
+        raise ValueError(
+            f"--vary {inp.name}: {int(bad.sum())} of {x.size} samples outside "
+            f"the allowed range {bracket}{lo:g}, {hi:g}] {inp.unit} (e.g. {float(v)!r}); "
+            "narrow the distribution"
+        )
 
 
 def uniforms(n: int, d: int, seed: int, sampler: str = "sobol") -> np.ndarray:
@@ -267,8 +296,9 @@ def uniforms(n: int, d: int, seed: int, sampler: str = "sobol") -> np.ndarray:
         try:
             from scipy.stats import qmc
         except ImportError:
-            raise ValueError("sampler 'sobol' needs scipy; install it or use "
-                             "sampler='kronecker'") from None
+            raise ValueError(
+                "sampler 'sobol' needs scipy; install it or use sampler='kronecker'"
+            ) from None
         with warnings.catch_warnings():
             # n not a power of 2 loses Sobol's balance property, not its low discrepancy.
             warnings.filterwarnings("ignore", message=".*balance properties.*")
@@ -298,14 +328,18 @@ def check_samples(params, scenario, inputs: Sequence[Input], values: np.ndarray)
         if inp.distribution is None:
             continue
         for row in (int(np.argmin(values[:, j])), int(np.argmax(values[:, j]))):
-            given = {("params." if i.where == "params" else "scenario.") + i.name:
-                     float(values[row, k]) for k, i in enumerate(inputs)
-                     if i.distribution is not None}
+            given = {
+                ("params." if i.where == "params" else "scenario.") + i.name: float(values[row, k])
+                for k, i in enumerate(inputs)
+                if i.distribution is not None
+            }
             try:
                 with_overrides(params, scenario, given)
             except ValueError as e:
-                raise ValueError(f"--vary {inp.name}: sample {row} is not a valid model "
-                                 f"({e}); narrow the distribution") from None
+                raise ValueError(
+                    f"--vary {inp.name}: sample {row} is not a valid model "
+                    f"({e}); narrow the distribution"
+                ) from None
 
 
 def draw(inputs: Sequence[Input], n: int, seed: int, sampler: str, pitch: float) -> np.ndarray:
@@ -313,8 +347,7 @@ def draw(inputs: Sequence[Input], n: int, seed: int, sampler: str, pitch: float)
     u = uniforms(n, len(inputs), seed, sampler)
     cols = []
     for j, inp in enumerate(inputs):
-        x = (u[:, j] - 0.5) * pitch if inp.distribution is None else inp.distribution.ppf(
-            u[:, j])
+        x = (u[:, j] - 0.5) * pitch if inp.distribution is None else inp.distribution.ppf(u[:, j])
         _check_bounds(inp, x)
         cols.append(np.asarray(x, np.float64))
     return np.stack(cols, axis=1)
@@ -349,8 +382,7 @@ def engagement_metrics(hybrid, schedule, full: bool = False) -> dict[str, jax.Ar
     h = hybrid
 
     def first(stage):
-        hit = (h.event_kind == EVENT_SYSTEM) & (h.event_stage == stage) & (
-            h.event_times >= t_sync)
+        hit = (h.event_kind == EVENT_SYSTEM) & (h.event_stage == stage) & (h.event_times >= t_sync)
         return jnp.min(jnp.where(hit, h.event_times, NEVER))
 
     t = {k: first(k) for k in range(1, 6)}
@@ -367,20 +399,30 @@ def engagement_metrics(hybrid, schedule, full: bool = False) -> dict[str, jax.Ar
     interlock = jnp.where(locked, acts[INTERLOCK_SLIP], nan)
     code = {o: OUTCOMES.index(o) for o in OUTCOMES}
     outcome = jnp.where(
-        locked & ~unblocked, code[EngagementOutcome.CLASH],
-        jnp.where(locked, jnp.where(jnp.abs(interlock) > PARTIAL_CLASH_SPEED,
-                                    code[EngagementOutcome.PARTIAL_CLASH],
-                                    code[EngagementOutcome.CLEAN]),
-                  jnp.where(final_stage == sy.SPEED_SYNC, code[EngagementOutcome.BLOCK_OUT],
-                            code[EngagementOutcome.NOT_ENGAGED])))
+        locked & ~unblocked,
+        code[EngagementOutcome.CLASH],
+        jnp.where(
+            locked,
+            jnp.where(
+                jnp.abs(interlock) > PARTIAL_CLASH_SPEED,
+                code[EngagementOutcome.PARTIAL_CLASH],
+                code[EngagementOutcome.CLEAN],
+            ),
+            jnp.where(
+                final_stage == sy.SPEED_SYNC,
+                code[EngagementOutcome.BLOCK_OUT],
+                code[EngagementOutcome.NOT_ENGAGED],
+            ),
+        ),
+    )
     m = {
         "first_free_fly_s": span(t_sync, t[sy.SPEED_SYNC]),
         "speed_sync_s": span(t[sy.SPEED_SYNC], t[sy.RING_UNBLOCK]),
         "ring_unblock_s": span(t[sy.RING_UNBLOCK], t[sy.SECOND_FREE_FLY]),
-        "free_fly_s": span(t[sy.SECOND_FREE_FLY],
-                           jnp.where(chamfer, t[sy.INDEXING], t[sy.LOCKED])),
-        "indexing_s": jnp.where(chamfer, span(t[sy.INDEXING], t[sy.LOCKED]),
-                                jnp.where(locked, 0.0, nan)),
+        "free_fly_s": span(t[sy.SECOND_FREE_FLY], jnp.where(chamfer, t[sy.INDEXING], t[sy.LOCKED])),
+        "indexing_s": jnp.where(
+            chamfer, span(t[sy.INDEXING], t[sy.LOCKED]), jnp.where(locked, 0.0, nan)
+        ),
         "sync_engagement_s": span(t_sync, t[sy.LOCKED]),
         "sync_lock_s": jnp.where(locked, t[sy.LOCKED], nan),
         "sync_lock_impulse_Nms": jnp.where(locked, acts[IMPULSE], nan),
@@ -393,8 +435,11 @@ def engagement_metrics(hybrid, schedule, full: bool = False) -> dict[str, jax.Ar
         "solver_steps": jnp.sum(h.num_steps),
     }
     if full:
-        hit = (h.event_coupling == CL2) & (h.event_kind == EVENT_LOCK) & (
-            h.event_times >= schedule.t_torque)
+        hit = (
+            (h.event_coupling == CL2)
+            & (h.event_kind == EVENT_LOCK)
+            & (h.event_times >= schedule.t_torque)
+        )
         t_lock = jnp.min(jnp.where(hit, h.event_times, NEVER))
         m["cl2_lock_s"] = jnp.where(t_lock < NEVER, t_lock, nan)
         m["shift_duration_s"] = jnp.where(t_lock < NEVER, t_lock - schedule.t_prep, nan)
@@ -417,13 +462,19 @@ def _lane(params, scenario, config, start: Start | None, n_points: int):
     from ._hybrid import fresh_memory, simulate_hybrid
     from ._powertrain import initial_state, make_powertrain
 
-    system = make_powertrain(params, scenario.schedule, scenario.chamfer_alignment,
-                             scenario.engine_speed)
+    system = make_powertrain(
+        params, scenario.schedule, scenario.chamfer_alignment, scenario.engine_speed
+    )
     if start is None:
         t0 = jnp.asarray(0.0)
         net = system.network
-        y0, mode0 = initial_state(system, scenario.state, scenario.engine_speed, t0,
-                                  fresh_memory(len(net.coupling_names), net.size))
+        y0, mode0 = initial_state(
+            system,
+            scenario.state,
+            scenario.engine_speed,
+            t0,
+            fresh_memory(len(net.coupling_names), net.size),
+        )
     else:
         t0, y0, mode0 = start.t0, start.y0, start.mode0
     ts = jnp.linspace(t0, scenario.t_end, n_points)
@@ -452,8 +503,9 @@ def prefix_scenario(study):
     """The study to its solenoid command `t_sync` (the part every sample shares)."""
     t_sync = float(study.schedule.t_sync)
     points = max(2, math.ceil(t_sync / 0.04) + 1)
-    return dataclasses.replace(study, t_end=t_sync, output_interval=t_sync / (points - 1),
-                               max_phases=24)
+    return dataclasses.replace(
+        study, t_end=t_sync, output_interval=t_sync / (points - 1), max_phases=24
+    )
 
 
 def prefix_start(params, study, inputs: Sequence[Input] = (), values=None) -> Start | None:
@@ -472,8 +524,9 @@ def prefix_start(params, study, inputs: Sequence[Input] = (), values=None) -> St
     def run(v):
         return _prefix_run(params, sc, keys, v)
 
-    nominal = jnp.asarray([float(_get(params if i.where == "params" else sc, i.path))
-                           for i in inputs])
+    nominal = jnp.asarray(
+        [float(_get(params if i.where == "params" else sc, i.path)) for i in inputs]
+    )
     ref, status, events = run(nominal)
     if int(status) != STATUS_OK or bool(events):
         return None
@@ -499,8 +552,12 @@ def horizon_scenario(study, horizon: str = "engagement"):
     t_end = math.ceil(round((float(study.schedule.t_sync) + ENGAGEMENT_MARGIN) / dt, 6)) * dt
     t_end = min(t_end, study.t_end)
     points = round(t_end / dt) + 1
-    return dataclasses.replace(study, t_end=t_end, output_interval=t_end / (points - 1),
-                               max_phases=EVENT_ALLOWANCE + 1 + math.ceil(points / 8))
+    return dataclasses.replace(
+        study,
+        t_end=t_end,
+        output_interval=t_end / (points - 1),
+        max_phases=EVENT_ALLOWANCE + 1 + math.ceil(points / 8),
+    )
 
 
 def batch_config(scenario, horizon: str = "engagement") -> SolverConfig:
@@ -509,19 +566,25 @@ def batch_config(scenario, horizon: str = "engagement") -> SolverConfig:
     points = round(scenario.t_end / scenario.output_interval) + 1
     window = max(2, min(64, round(0.04 / scenario.output_interval)))
     events = EVENT_ALLOWANCE if horizon == "engagement" else scenario.max_phases
-    return dataclasses.replace(BATCH_CONFIG, save_window=window,
-                               n_phases=events + 1 + math.ceil(points / window))
+    return dataclasses.replace(
+        BATCH_CONFIG, save_window=window, n_phases=events + 1 + math.ceil(points / window)
+    )
 
 
 def _mesh():
     devices = np.asarray(jax.local_devices())
-    return jax.sharding.Mesh(devices, ("batch",),
-                             axis_types=(jax.sharding.AxisType.Auto,))
+    return jax.sharding.Mesh(devices, ("batch",), axis_types=(jax.sharding.AxisType.Auto,))
 
 
-def run_batch(params, scenario, inputs: Sequence[Input], values: np.ndarray,
-              config: SolverConfig, full: bool = False,
-              start: Start | None = None) -> dict[str, np.ndarray]:
+def run_batch(
+    params,
+    scenario,
+    inputs: Sequence[Input],
+    values: np.ndarray,
+    config: SolverConfig,
+    full: bool = False,
+    start: Start | None = None,
+) -> dict[str, np.ndarray]:
     """Metrics (numpy, (B,)) of the samples `values` (B, d), one compiled `vmap`, the batch
     sharded over the local devices (B a multiple of their number); from `start` (a
     `prefix_start`) or, if None, from t = 0."""
@@ -529,8 +592,9 @@ def run_batch(params, scenario, inputs: Sequence[Input], values: np.ndarray,
     mesh = _mesh()
     x = jnp.asarray(values, jnp.float64)
     if mesh.size > 1:
-        x = jax.device_put(x, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(
-            "batch", None)))
+        x = jax.device_put(
+            x, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch", None))
+        )
     t0 = 0.0 if start is None else float(scenario.schedule.t_sync)
     n_points = max(2, round((scenario.t_end - t0) / scenario.output_interval) + 1)
     out = _batch(params, scenario, config, keys, full, start, n_points, x)
@@ -561,8 +625,11 @@ def non_finite_counts(table: Mapping[str, np.ndarray]) -> dict:
     if not cols:
         return {"total": 0, "samples": 0, "by_metric": {}}
     bad = np.stack([~np.isfinite(np.asarray(table[c], float)) for c in cols])
-    return {"total": int(bad.sum()), "samples": int(bad.any(axis=0).sum()),
-            "by_metric": {c: int(b.sum()) for c, b in zip(cols, bad, strict=True)}}
+    return {
+        "total": int(bad.sum()),
+        "samples": int(bad.any(axis=0).sum()),
+        "by_metric": {c: int(b.sum()) for c, b in zip(cols, bad, strict=True)},
+    }
 
 
 def summarise(table: Mapping[str, np.ndarray], limit: float = ENGAGEMENT_LIMIT) -> dict:
@@ -583,9 +650,15 @@ def summarise(table: Mapping[str, np.ndarray], limit: float = ENGAGEMENT_LIMIT) 
         sd = float(np.std(x, ddof=1)) if x.size > 1 else float("nan")
         q = np.quantile(x, [0.05, 0.5, 0.95])
         half = 1.959963984540054 * sd / math.sqrt(x.size)
-        stats[k] = {"count": int(x.size), "mean": float(np.mean(x)), "std": sd,
-                    "mean_ci95": [float(np.mean(x)) - half, float(np.mean(x)) + half],
-                    "q05": float(q[0]), "q50": float(q[1]), "q95": float(q[2])}
+        stats[k] = {
+            "count": int(x.size),
+            "mean": float(np.mean(x)),
+            "std": sd,
+            "mean_ci95": [float(np.mean(x)) - half, float(np.mean(x)) + half],
+            "q05": float(q[0]),
+            "q50": float(q[1]),
+            "q95": float(q[2]),
+        }
 
     def prob(mask):
         k = int(np.sum(mask))
@@ -597,9 +670,14 @@ def summarise(table: Mapping[str, np.ndarray], limit: float = ENGAGEMENT_LIMIT) 
     probs = {o.value: prob(outcome == i) for i, o in enumerate(OUTCOMES)}
     probs["negative flank"] = prob(np.asarray(table["contact_flank"]) < 0)
     probs[f"engagement > {limit:g} s"] = prob(~(eng <= limit))
-    return {"n": n, "engagement_limit_s": limit, "solver_ok": int(np.sum(
-        np.asarray(table["status"]) == 0)), "non_finite": non_finite_counts(table),
-        "metrics": stats, "probabilities": probs}
+    return {
+        "n": n,
+        "engagement_limit_s": limit,
+        "solver_ok": int(np.sum(np.asarray(table["status"]) == 0)),
+        "non_finite": non_finite_counts(table),
+        "metrics": stats,
+        "probabilities": probs,
+    }
 
 
 # --- the run -------------------------------------------------------------------------------
@@ -624,22 +702,31 @@ def _study(study, params):
             raise ValueError(f"study: allowed names {list(STUDIES)}, got {study!r}")
         study = SCENARIOS[study]()
     if study.state != 1:
-        raise ValueError("study: a synchroniser study starts in State 1 (S2 open), got "
-                         f"state {study.state}")
+        raise ValueError(
+            f"study: a synchroniser study starts in State 1 (S2 open), got state {study.state}"
+        )
     return study
 
 
-def _manifest(study, scenario, params, config, inputs, n, seed, sampler, chunk, horizon,
-              limit):
+def _manifest(study, scenario, params, config, inputs, n, seed, sampler, chunk, horizon, limit):
     from ._report import provenance, strict_json
 
-    data = {"kind": "dctjax monte-carlo", "study": study.name, "n": n, "seed": seed,
-            "sampler": sampler, "chunk_size": chunk, "horizon": horizon,
-            "engagement_limit_s": limit,
-            "inputs": {i.name: ("uniform over one pitch" if i.distribution is None
-                                else i.distribution.text()) for i in inputs},
-            "provenance": provenance(scenario, params, config, None)}
-    data["provenance"].pop("dctjax_version")   # a resumed run may follow an upgrade
+    data = {
+        "kind": "dctjax monte-carlo",
+        "study": study.name,
+        "n": n,
+        "seed": seed,
+        "sampler": sampler,
+        "chunk_size": chunk,
+        "horizon": horizon,
+        "engagement_limit_s": limit,
+        "inputs": {
+            i.name: ("uniform over one pitch" if i.distribution is None else i.distribution.text())
+            for i in inputs
+        },
+        "provenance": provenance(scenario, params, config, None),
+    }
+    data["provenance"].pop("dctjax_version")  # a resumed run may follow an upgrade
     return strict_json(data)[0]
 
 
@@ -652,20 +739,32 @@ def _load_chunk(path, index):
         with np.load(path) as z:
             data = {k: z[k] for k in z.files}
     except (OSError, ValueError, EOFError):
-        return None   # unreadable: computed again
+        return None  # unreadable: computed again
     if "sample" not in data or not np.array_equal(data["sample"], index):
         return None
     return data
 
 
-def monte_carlo(study="baseline", n: int = 1024, *, vary: Mapping[str, Any] | None = None,
-                seed: int = 0, chunk_size: int = 256, sampler: str = "sobol",
-                horizon: str = "engagement", params=None, config: SolverConfig | None = None,
-                out: str | None = None, progress: bool = True,
-                engagement_limit: float = ENGAGEMENT_LIMIT,
-                process_index: int | None = None, process_count: int | None = None,
-                on_chunk: Callable[[int, int], None] | None = None,
-                figures: bool = True, warm_start: bool = True) -> MonteCarloResult:
+def monte_carlo(
+    study="baseline",
+    n: int = 1024,
+    *,
+    vary: Mapping[str, Any] | None = None,
+    seed: int = 0,
+    chunk_size: int = 256,
+    sampler: str = "sobol",
+    horizon: str = "engagement",
+    params=None,
+    config: SolverConfig | None = None,
+    out: str | None = None,
+    progress: bool = True,
+    engagement_limit: float = ENGAGEMENT_LIMIT,
+    process_index: int | None = None,
+    process_count: int | None = None,
+    on_chunk: Callable[[int, int], None] | None = None,
+    figures: bool = True,
+    warm_start: bool = True,
+) -> MonteCarloResult:
     """Monte-Carlo of a synchroniser study over the chamfer alignment.
 
     - `study`: a name in `STUDIES` or a State 1 `Scenario`; `params`: `Params` (default set);
@@ -697,8 +796,11 @@ def monte_carlo(study="baseline", n: int = 1024, *, vary: Mapping[str, Any] | No
 
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_SAMPLES:
         raise ValueError(f"n: allowed an integer 1 to {MAX_SAMPLES}, got {n!r}")
-    if (isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer))
-            or chunk_size < 1):
+    if (
+        isinstance(chunk_size, bool)
+        or not isinstance(chunk_size, (int, np.integer))
+        or chunk_size < 1
+    ):
         raise ValueError(f"chunk size: allowed an integer >= 1, got {chunk_size!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed: allowed an integer >= 0, got {seed!r}")
@@ -717,26 +819,40 @@ def monte_carlo(study="baseline", n: int = 1024, *, vary: Mapping[str, Any] | No
     n_chunks = math.ceil(n / chunk)
     index = process_index if process_index is not None else jax.process_index()
     count = process_count if process_count is not None else jax.process_count()
-    if not (isinstance(count, int) and count >= 1 and isinstance(index, int)
-            and 0 <= index < count):
+    if not (
+        isinstance(count, int) and count >= 1 and isinstance(index, int) and 0 <= index < count
+    ):
         raise ValueError(f"process {index!r} of {count!r}: needs 0 <= index < count")
     if count > 1 and out is None:
         raise ValueError("several processes need an output folder to meet in (out=)")
     full = horizon == "full"
     if out is not None:
-        manifest = _manifest(study, scenario, params, config, inputs, int(n), int(seed),
-                             sampler, chunk, horizon, engagement_limit)
+        manifest = _manifest(
+            study,
+            scenario,
+            params,
+            config,
+            inputs,
+            int(n),
+            int(seed),
+            sampler,
+            chunk,
+            horizon,
+            engagement_limit,
+        )
         manifest["warm_start"] = bool(warm_start)
         _prepare(out, manifest)
     mine = [k for k in range(n_chunks) if k % count == index]
     start = None
-    if warm_start and any(not (out is not None and os.path.isfile(_chunk_path(out, k)))
-                          for k in mine):
+    if warm_start and any(
+        not (out is not None and os.path.isfile(_chunk_path(out, k))) for k in mine
+    ):
         start = prefix_start(params, scenario, inputs, values)
     results: dict[int, dict[str, np.ndarray]] = {}
     bar = None
     if progress:
         from tqdm.auto import tqdm
+
         bar = tqdm(total=len(mine), desc=f"monte-carlo {study.name}", unit="chunk")
     for k in range(n_chunks):
         idx = np.arange(k * chunk, min((k + 1) * chunk, n))
@@ -750,11 +866,11 @@ def monte_carlo(study="baseline", n: int = 1024, *, vary: Mapping[str, Any] | No
         if k not in mine:
             continue
         x = values[idx]
-        if x.shape[0] < chunk:   # pad with the last sample: one shape, one compile
+        if x.shape[0] < chunk:  # pad with the last sample: one shape, one compile
             x = np.concatenate([x, np.repeat(x[-1:], chunk - x.shape[0], axis=0)])
         m = run_batch(params, scenario, inputs, x, config, full, start)
         data = {"sample": idx} | {i.column: values[idx, j] for j, i in enumerate(inputs)}
-        data |= {key: v[:idx.size] for key, v in m.items()}
+        data |= {key: v[: idx.size] for key, v in m.items()}
         data["warm_start"] = np.full(idx.size, float(start is not None))
         if out is not None:
             _save_chunk(_chunk_path(out, k), data)
@@ -766,12 +882,19 @@ def monte_carlo(study="baseline", n: int = 1024, *, vary: Mapping[str, Any] | No
     if bar is not None:
         bar.close()
     complete = len(results) == n_chunks
-    columns = (["sample"] + [i.column for i in inputs] + list(METRICS)
-               + (list(SHIFT_METRICS) if full else []) + ["warm_start"])
-    table = {c: np.concatenate([results[k][c] for k in sorted(results)]) if results
-             else np.zeros(0) for c in columns}
+    columns = (
+        ["sample"]
+        + [i.column for i in inputs]
+        + list(METRICS)
+        + (list(SHIFT_METRICS) if full else [])
+        + ["warm_start"]
+    )
+    table = {
+        c: np.concatenate([results[k][c] for k in sorted(results)]) if results else np.zeros(0)
+        for c in columns
+    }
     summary = summarise(table, engagement_limit) if complete else None
-    if complete and out is not None:   # whichever process completes it (atomic writes)
+    if complete and out is not None:  # whichever process completes it (atomic writes)
         write_outputs(out, table, summary, pitch, figures=figures)
     return MonteCarloResult(table, summary, complete, out)
 
@@ -791,22 +914,30 @@ def _prepare(out: str, manifest: dict) -> None:
             except json.JSONDecodeError:
                 old = None
         if old != manifest:
-            diff = sorted(k for k in manifest if not isinstance(old, dict)
-                          or old.get(k) != manifest[k])
-            raise OutputError(f"--out {out}: holds a different Monte-Carlo run (differs in "
-                              f"{', '.join(diff)}); choose a new folder or remove it")
-    elif os.path.isdir(out) and [f for f in os.listdir(out)
-                                 if not f.startswith(f".{MANIFEST}.partial-")]:
+            diff = sorted(
+                k for k in manifest if not isinstance(old, dict) or old.get(k) != manifest[k]
+            )
+            raise OutputError(
+                f"--out {out}: holds a different Monte-Carlo run (differs in "
+                f"{', '.join(diff)}); choose a new folder or remove it"
+            )
+    elif os.path.isdir(out) and [
+        f for f in os.listdir(out) if not f.startswith(f".{MANIFEST}.partial-")
+    ]:
         # (another process of the same run may be writing the manifest right now)
-        raise OutputError(f"--out {out}: exists and is not a Monte-Carlo output (no "
-                          f"{MANIFEST}); choose a new or empty folder")
+        raise OutputError(
+            f"--out {out}: exists and is not a Monte-Carlo output (no "
+            f"{MANIFEST}); choose a new or empty folder"
+        )
     try:
         os.makedirs(out, exist_ok=True)
         if not os.path.isfile(path):
+
             def write(tmp):
                 with open(tmp, "w") as f:
                     json.dump(manifest, f, indent=2, allow_nan=False)
-            replace_file(path, write)   # first: a folder with chunks/ always has its manifest
+
+            replace_file(path, write)  # first: a folder with chunks/ always has its manifest
         os.makedirs(os.path.join(out, "chunks"), exist_ok=True)
     except OSError as e:
         raise OutputError(f"--out {out}: cannot write in it: {e.strerror or e}") from None
@@ -818,11 +949,13 @@ def _save_chunk(path: str, data: dict) -> None:
     def write(tmp):
         with open(tmp, "wb") as f:
             np.savez(f, **data)
+
     replace_file(path, write)
 
 
-def write_outputs(out: str, table: dict, summary: dict, pitch: float,
-                  figures: bool = True) -> list[str]:
+def write_outputs(
+    out: str, table: dict, summary: dict, pitch: float, figures: bool = True
+) -> list[str]:
     """`samples.csv` (and `samples.parquet` if pyarrow is installed), `summary.json` and the
     figures, each written atomically; returns the paths."""
     from ._report import replace_file, strict_json
@@ -830,8 +963,9 @@ def write_outputs(out: str, table: dict, summary: dict, pitch: float,
     written = []
     cols = dict(table)
     cols["outcome"] = np.array([OUTCOMES[int(c)].value for c in table["outcome"]])
-    cols["contact_flank"] = np.array([FLANKS.get(float(c), "none (tooth gap)")
-                                      for c in table["contact_flank"]])
+    cols["contact_flank"] = np.array(
+        [FLANKS.get(float(c), "none (tooth gap)") for c in table["contact_flank"]]
+    )
 
     def write_csv(tmp):
         import csv
@@ -840,9 +974,16 @@ def write_outputs(out: str, table: dict, summary: dict, pitch: float,
             w = csv.writer(f)
             w.writerow(cols.keys())
             for row in zip(*cols.values(), strict=True):
-                w.writerow([f"{v:.12g}" if isinstance(v, (float, np.floating)) else
-                            str(int(v)) if isinstance(v, (int, np.integer)) else str(v)
-                            for v in row])
+                w.writerow(
+                    [
+                        f"{v:.12g}"
+                        if isinstance(v, (float, np.floating))
+                        else str(int(v))
+                        if isinstance(v, (int, np.integer))
+                        else str(v)
+                        for v in row
+                    ]
+                )
 
     path = os.path.join(out, "samples.csv")
     replace_file(path, write_csv)
@@ -854,8 +995,10 @@ def write_outputs(out: str, table: dict, summary: dict, pitch: float,
         pass
     else:
         path = os.path.join(out, "samples.parquet")
-        replace_file(path, lambda tmp: pq.write_table(
-            pa.table({k: np.asarray(v) for k, v in cols.items()}), tmp))
+        replace_file(
+            path,
+            lambda tmp: pq.write_table(pa.table({k: np.asarray(v) for k, v in cols.items()}), tmp),
+        )
         written.append(path)
 
     def write_summary(tmp):
@@ -931,9 +1074,16 @@ def plot_monte_carlo(out: str, table: dict, summary: dict, pitch: float) -> list
 # --- differentiable Monte-Carlo ------------------------------------------------------------
 
 
-def expected_engagement(design: Mapping[str, Any], study, alignments, params=None,
-                        config: SolverConfig | None = None, limit: float = ENGAGEMENT_LIMIT,
-                        scale: float = SURROGATE_SCALE, horizon: str = "engagement"):
+def expected_engagement(
+    design: Mapping[str, Any],
+    study,
+    alignments,
+    params=None,
+    config: SolverConfig | None = None,
+    limit: float = ENGAGEMENT_LIMIT,
+    scale: float = SURROGATE_SCALE,
+    horizon: str = "engagement",
+):
     """(mean engagement time s, smooth P(engagement > limit)) over the fixed `alignments`
     (rad, (B,): common random numbers) at the design values `design` ({name: value}, names as
     `--set`, values traced), a differentiable function of the design:
@@ -952,8 +1102,9 @@ def expected_engagement(design: Mapping[str, Any], study, alignments, params=Non
     scenario = horizon_scenario(study, horizon)
     config = batch_config(scenario, horizon) if config is None else config
     keys, x = _design_keys(design, params, scenario)
-    return _expected(params, scenario, config, keys, x, jnp.asarray(alignments, jnp.float64),
-                     limit, scale)
+    return _expected(
+        params, scenario, config, keys, x, jnp.asarray(alignments, jnp.float64), limit, scale
+    )
 
 
 def _design_keys(design, params, scenario):
@@ -964,8 +1115,11 @@ def _design_keys(design, params, scenario):
     for name in design:
         leaf = names.resolve(name, None)
         keys.append((leaf.where, leaf.path))
-    x = jnp.stack([jnp.asarray(v, jnp.float64) for v in design.values()]) if design else \
-        jnp.zeros(0)
+    x = (
+        jnp.stack([jnp.asarray(v, jnp.float64) for v in design.values()])
+        if design
+        else jnp.zeros(0)
+    )
     return tuple(keys) + (("scenario", ("chamfer_alignment",)),), x
 
 
@@ -987,8 +1141,14 @@ def _expected(params, scenario, config, keys, x, alignments, limit, scale):
     return jnp.mean(t), jnp.mean(jax.nn.sigmoid((t - limit) / scale))
 
 
-def engagement_gradients(design: Mapping[str, Any], study, alignments, params=None,
-                         config: SolverConfig | None = None, horizon: str = "engagement"):
+def engagement_gradients(
+    design: Mapping[str, Any],
+    study,
+    alignments,
+    params=None,
+    config: SolverConfig | None = None,
+    horizon: str = "engagement",
+):
     """Per-sample engagement times T_i (s, (B,)) over the fixed `alignments` (rad, (B,)) and
     their derivatives dT_i/d design (B, len(design)), in s per unit of each design value
     (`design`: {name: value}, names as `--set`), in forward mode (`jax.jacfwd`: one batch

@@ -118,6 +118,7 @@ class NetworkBuilder:
     def build(self) -> Network:
         def stack(rows, width):
             return jnp.stack(rows) if rows else jnp.zeros((0, width))
+
         n = len(self.coordinates)
         eliminated = [c[1] for c in self._couplings]
         if len(set(eliminated)) != len(eliminated):
@@ -132,10 +133,12 @@ class NetworkBuilder:
             inertia=jnp.stack([jnp.asarray(i, jnp.float64) for i in self.inertia]),
             spring_weights=stack([s[2] for s in self._springs], n),
             stiffness=jnp.stack([jnp.asarray(s[1], jnp.float64) for s in self._springs])
-            if self._springs else jnp.zeros(0),
+            if self._springs
+            else jnp.zeros(0),
             damper_weights=stack([d[2] for d in self._dampers], n),
             damping=jnp.stack([jnp.asarray(d[1], jnp.float64) for d in self._dampers])
-            if self._dampers else jnp.zeros(0),
+            if self._dampers
+            else jnp.zeros(0),
             source_weights=stack([s[1] for s in self._sources], n),
             coupling_weights=stack([c[2] for c in self._couplings], n),
         )
@@ -159,8 +162,12 @@ def free_forces(net: Network, theta, omega, source_torques, coupling_torques, lo
     spring = net.spring_weights.T @ (net.stiffness * (net.spring_weights @ theta))
     damper = net.damper_weights.T @ (net.damping * (net.damper_weights @ omega))
     slipping_torque = (1.0 - locks) * coupling_torques
-    return (-spring - damper + net.source_weights.T @ source_torques
-            - net.coupling_weights.T @ slipping_torque)
+    return (
+        -spring
+        - damper
+        + net.source_weights.T @ source_torques
+        - net.coupling_weights.T @ slipping_torque
+    )
 
 
 def constrained_accelerations(net: Network, force, locks):
@@ -254,8 +261,12 @@ def quasi_static_angles(net: Network, locked: tuple[int, ...], force) -> jax.Arr
     rigid = eigval < 1e-10 * jnp.max(eigval)
     null_projector = jnp.eye(dof) - jnp.linalg.pinv(springs) @ springs
     rigid_modes = null_projector @ (eigvec * rigid)
-    system = jnp.block([[stiff, mass @ rigid_modes],
-                        [rigid_modes.T @ mass, jnp.diag(1.0 - rigid.astype(stiff.dtype))]])
+    system = jnp.block(
+        [
+            [stiff, mass @ rigid_modes],
+            [rigid_modes.T @ mass, jnp.diag(1.0 - rigid.astype(stiff.dtype))],
+        ]
+    )
     rhs = jnp.concatenate([basis.T @ force, jnp.zeros(dof)])
     q = jnp.linalg.solve(system, rhs)[:dof]
     return basis @ q

@@ -72,95 +72,161 @@ class DesignSpace(Parameters):
     preparation `t_prep`.
     """
 
-    knots: int = setting(8, "-", "estimate: about 8 a profile, ~60 ms apart (with "
-                         "placement 'schedule' at least the window's ends and the ramp "
-                         "schedule's breakpoints in it)",
-                         (2, 64, True), kind=int)
-    window_start: float = setting(0.0, "s", "0: the study's t_prep (the start of the shift "
-                                  "preparation)", (0.0, 60.0, True))
-    window_length: float = setting(0.5, "s", "estimate: the baseline shift lasts 0.46 s "
-                                   "(preparation to CL2 lock-up)", (0.01, 10.0, True))
+    knots: int = setting(
+        8,
+        "-",
+        "estimate: about 8 a profile, ~60 ms apart (with "
+        "placement 'schedule' at least the window's ends and the ramp "
+        "schedule's breakpoints in it)",
+        (2, 64, True),
+        kind=int,
+    )
+    window_start: float = setting(
+        0.0, "s", "0: the study's t_prep (the start of the shift preparation)", (0.0, 60.0, True)
+    )
+    window_length: float = setting(
+        0.5,
+        "s",
+        "estimate: the baseline shift lasts 0.46 s (preparation to CL2 lock-up)",
+        (0.01, 10.0, True),
+    )
     placement: str = eqx.field(static=True, default="schedule")
     throttle: bool = eqx.field(static=True, default=True)
     t_sync: bool = eqx.field(static=True, default=True)
-    t_sync_min: float = setting(0.0, "s", "0: the end of the start's torque-reference "
-                                "window (its first synchroniser or clutch command), so the "
-                                "reference level holds no synchroniser transient",
-                                (0.0, 60.0, True))
-    t_sync_max: float = setting(1.2, "s", "estimate: no later than the torque phase of the "
-                                "paper's schedule (1.1 s)", (0.0, 60.0, True))
+    t_sync_min: float = setting(
+        0.0,
+        "s",
+        "0: the end of the start's torque-reference "
+        "window (its first synchroniser or clutch command), so the "
+        "reference level holds no synchroniser transient",
+        (0.0, 60.0, True),
+    )
+    t_sync_max: float = setting(
+        1.2,
+        "s",
+        "estimate: no later than the torque phase of the paper's schedule (1.1 s)",
+        (0.0, 60.0, True),
+    )
 
 
 class Objective(Parameters):
     """Weights (-) of the objective's terms, each divided by its start value."""
 
-    rms_jerk: float = setting(1.0, "-", "estimate: the shift-quality target, RMS jerk", (0.0, 1e6, True))
-    vdv: float = setting(0.0, "-", "estimate: off (the jerk term covers comfort)",
-                         (0.0, 1e6, True))
-    torque_hole_area: float = setting(1.0, "-", "estimate: the shift-quality target, torque-hole area",
-                                      (0.0, 1e6, True))
+    rms_jerk: float = setting(
+        1.0, "-", "estimate: the shift-quality target, RMS jerk", (0.0, 1e6, True)
+    )
+    vdv: float = setting(0.0, "-", "estimate: off (the jerk term covers comfort)", (0.0, 1e6, True))
+    torque_hole_area: float = setting(
+        1.0, "-", "estimate: the shift-quality target, torque-hole area", (0.0, 1e6, True)
+    )
     torque_hole_depth: float = setting(0.0, "-", "estimate: off", (0.0, 1e6, True))
-    shuffle: float = setting(0.0, "-", "estimate: off (its window is reported)",
-                             (0.0, 1e6, True))
+    shuffle: float = setting(0.0, "-", "estimate: off (its window is reported)", (0.0, 1e6, True))
 
 
 class Constraints(Parameters):
     """Limits of the design; a non-positive `shift_duration` means the start's duration."""
 
-    shift_duration: float = setting(0.0, "s", "0: no longer than the starting schedule's "
-                                    "(CL2 lock-up after the nominal t_prep)", (0.0, 10.0, True))
-    cl2_energy_allowance: float = setting(0.05, "-", "estimate: thermal load, CL2 friction energy at most +5 % "
-                                          "of the start", (0.0, 10.0, True))
-    pressure_rate_limit: float = setting(500.0, "bar/s", "estimate: slew rate of a wet-clutch "
-                                         "proportional valve, ~10 bar in 20 ms",
-                                         (1.0, 1e6, True))
-    sync_margin: float = setting(0.02, "s", "estimate: S2 locked 20 ms (a few 632 Hz cycles "
-                                 "of its ringing) before CL1 starts to open", (0.0, 1.0, True))
-    cl1_fall: float = setting(0.5, "bar", "estimate: CL1 has started to open when its command "
-                              "is this far below max_pressure", (0.01, 10.0, True))
-    shuffle_delay: float = setting(0.1, "s", "estimate: the shuffle window starts this long "
-                                   "after the latest allowed lock-up", (0.0, 10.0, True))
+    shift_duration: float = setting(
+        0.0,
+        "s",
+        "0: no longer than the starting schedule's (CL2 lock-up after the nominal t_prep)",
+        (0.0, 10.0, True),
+    )
+    cl2_energy_allowance: float = setting(
+        0.05,
+        "-",
+        "estimate: thermal load, CL2 friction energy at most +5 % of the start",
+        (0.0, 10.0, True),
+    )
+    pressure_rate_limit: float = setting(
+        500.0,
+        "bar/s",
+        "estimate: slew rate of a wet-clutch proportional valve, ~10 bar in 20 ms",
+        (1.0, 1e6, True),
+    )
+    sync_margin: float = setting(
+        0.02,
+        "s",
+        "estimate: S2 locked 20 ms (a few 632 Hz cycles of its ringing) before CL1 starts to open",
+        (0.0, 1.0, True),
+    )
+    cl1_fall: float = setting(
+        0.5,
+        "bar",
+        "estimate: CL1 has started to open when its command is this far below max_pressure",
+        (0.01, 10.0, True),
+    )
+    shuffle_delay: float = setting(
+        0.1,
+        "s",
+        "estimate: the shuffle window starts this long after the latest allowed lock-up",
+        (0.0, 10.0, True),
+    )
 
 
 class Optimiser(Parameters):
     """Projected Adam on the augmented Lagrangian, with the stopping rule."""
 
-    learning_rate: float = setting(0.01, "-", "estimate: 1 % of each design scale a step "
-                                   "(0.1 bar, 1 ms of t_sync, 0.01 throttle)", (1e-6, 1.0, True))
-    max_steps: int = setting(60, "-", "estimate: a budget of 60 gradient steps (~4 min on 2 cores)",
-                             (0, 100000, True), kind=int)
-    penalty: float = setting(10.0, "-", "estimate: PHR penalty on the normalised constraints",
-                             (1e-6, 1e6, True))
-    multiplier_interval: int = setting(5, "-", "estimate: steps between multiplier updates",
-                                       (1, 100000, True), kind=int)
-    rtol: float = setting(1e-4, "-", "estimate: stop when the Lagrangian changes less than "
-                          "this (relative) over a step", (0.0, 1.0, True))
-    gtol: float = setting(1e-3, "-", "estimate: ... and the projected gradient's norm is "
-                          "below this", (0.0, 1e6, True))
-    feasibility_tol: float = setting(1e-3, "-", "estimate: ... and every normalised "
-                                     "constraint is below this", (0.0, 1e6, True))
+    learning_rate: float = setting(
+        0.01,
+        "-",
+        "estimate: 1 % of each design scale a step (0.1 bar, 1 ms of t_sync, 0.01 throttle)",
+        (1e-6, 1.0, True),
+    )
+    max_steps: int = setting(
+        60,
+        "-",
+        "estimate: a budget of 60 gradient steps (~4 min on 2 cores)",
+        (0, 100000, True),
+        kind=int,
+    )
+    penalty: float = setting(
+        10.0, "-", "estimate: PHR penalty on the normalised constraints", (1e-6, 1e6, True)
+    )
+    multiplier_interval: int = setting(
+        5, "-", "estimate: steps between multiplier updates", (1, 100000, True), kind=int
+    )
+    rtol: float = setting(
+        1e-4,
+        "-",
+        "estimate: stop when the Lagrangian changes less than this (relative) over a step",
+        (0.0, 1.0, True),
+    )
+    gtol: float = setting(
+        1e-3, "-", "estimate: ... and the projected gradient's norm is below this", (0.0, 1e6, True)
+    )
+    feasibility_tol: float = setting(
+        1e-3, "-", "estimate: ... and every normalised constraint is below this", (0.0, 1e6, True)
+    )
 
 
 class Robust(Parameters):
     """Chamfer alignments (evenly over one tooth pitch from the study's own) and their
     aggregate."""
 
-    alignments: int = setting(1, "-", "1: the study's alignment only", (1, 4096, True),
-                              kind=int)
-    quantile: float = setting(0.9, "-", "estimate: a high quantile of each term",
-                              (0.0, 1.0, True))
+    alignments: int = setting(1, "-", "1: the study's alignment only", (1, 4096, True), kind=int)
+    quantile: float = setting(0.9, "-", "estimate: a high quantile of each term", (0.0, 1.0, True))
     quantile_weight: float = setting(0.0, "-", "0: the mean alone", (0.0, 1e6, True))
 
 
 class Solver(Parameters):
     """The study's horizon and output grid for the optimisation."""
 
-    horizon: float = setting(1.8, "s", "the studies' own horizon: 0.39 s past the baseline "
-                             "lock-up (1.41 s), past the latest lock-up the duration "
-                             "constraint allows", (0.01, 60.0, True))
+    horizon: float = setting(
+        1.8,
+        "s",
+        "the studies' own horizon: 0.39 s past the baseline "
+        "lock-up (1.41 s), past the latest lock-up the duration "
+        "constraint allows",
+        (0.01, 60.0, True),
+    )
     output_interval: float = setting(5e-4, "s", "the studies' grid", (1e-5, 1.0, True))
-    fixed_step: float = setting(0.0, "s", "0: adaptive steps; else constant steps "
-                                "(SolverConfig.fixed_step)", (0.0, 1.4e-4, True))
+    fixed_step: float = setting(
+        0.0,
+        "s",
+        "0: adaptive steps; else constant steps (SolverConfig.fixed_step)",
+        (0.0, 1.4e-4, True),
+    )
 
 
 PLACEMENTS = ("schedule", "even")
@@ -180,8 +246,14 @@ class Study(eqx.Module):
     solver: Solver = Solver()
 
 
-_TABLES = {"design": DesignSpace, "objective": Objective, "constraints": Constraints,
-           "optimiser": Optimiser, "robust": Robust, "solver": Solver}
+_TABLES = {
+    "design": DesignSpace,
+    "objective": Objective,
+    "constraints": Constraints,
+    "optimiser": Optimiser,
+    "robust": Robust,
+    "solver": Solver,
+}
 
 
 def _fields(cls) -> dict[str, dataclasses.Field]:
@@ -205,55 +277,69 @@ def study_from_dict(data: dict, origin: str = "study") -> Study:
     top = {k: v for k, v in data.items() if not isinstance(v, dict)}
     for k in top:
         if k not in ("study", "parameter_set"):
-            raise ValueError(f"{origin}: unknown key {k!r}; allowed top-level keys: study, "
-                             f"parameter_set, and the tables [{'], ['.join(_TABLES)}]")
+            raise ValueError(
+                f"{origin}: unknown key {k!r}; allowed top-level keys: study, "
+                f"parameter_set, and the tables [{'], ['.join(_TABLES)}]"
+            )
     study = top.get("study", "baseline")
     if study not in STUDY_CHOICES:
         raise ValueError(f"{origin}: study: allowed {', '.join(STUDY_CHOICES)}, got {study!r}")
     pset = top.get("parameter_set", "default")
     if pset not in PARAMETER_SETS:
-        raise ValueError(f"{origin}: parameter_set: allowed {', '.join(sorted(PARAMETER_SETS))}"
-                         f", got {pset!r}")
+        raise ValueError(
+            f"{origin}: parameter_set: allowed {', '.join(sorted(PARAMETER_SETS))}, got {pset!r}"
+        )
     built = {}
     for table, values in data.items():
         if not isinstance(values, dict):
             continue
         if table not in _TABLES:
-            raise ValueError(f"{origin}: unknown table [{table}]; allowed: "
-                             f"[{'], ['.join(_TABLES)}]")
+            raise ValueError(
+                f"{origin}: unknown table [{table}]; allowed: [{'], ['.join(_TABLES)}]"
+            )
         cls = _TABLES[table]
         fields = _fields(cls)
         kwargs = {}
         for key, value in values.items():
             if key not in fields:
-                raise ValueError(f"{origin}: [{table}] unknown key {key!r}; allowed: "
-                                 f"{', '.join(fields)}")
+                raise ValueError(
+                    f"{origin}: [{table}] unknown key {key!r}; allowed: {', '.join(fields)}"
+                )
             f = fields[key]
             if key == "placement":
                 if value not in PLACEMENTS:
-                    raise ValueError(f"{origin}: [{table}] {key}: allowed "
-                                     f"{', '.join(map(repr, PLACEMENTS))}, got {value!r}")
+                    raise ValueError(
+                        f"{origin}: [{table}] {key}: allowed "
+                        f"{', '.join(map(repr, PLACEMENTS))}, got {value!r}"
+                    )
             elif "bounds" not in f.metadata:
                 if not isinstance(value, bool):
-                    raise ValueError(f"{origin}: [{table}] {key}: allowed true or false, got "
-                                     f"{value!r}")
-            elif isinstance(value, bool) or not isinstance(value, (int, float)) or (
-                    f.metadata.get("kind") is int and not isinstance(value, int)):
-                raise ValueError(f"{origin}: [{table}] {key}: allowed {_allowed(f)}, got "
-                                 f"{value!r}")
+                    raise ValueError(
+                        f"{origin}: [{table}] {key}: allowed true or false, got {value!r}"
+                    )
+            elif (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or (f.metadata.get("kind") is int and not isinstance(value, int))
+            ):
+                raise ValueError(f"{origin}: [{table}] {key}: allowed {_allowed(f)}, got {value!r}")
             kwargs[key] = value
         try:
             built[table] = cls(**kwargs)
         except ValueError as e:
             key = str(e).split(":")[0].split(".")[-1]
             f = fields.get(key)
-            raise ValueError(f"{origin}: [{table}] {key}: allowed "
-                             f"{_allowed(f) if f else ''}, got {kwargs.get(key)!r}") from None
+            raise ValueError(
+                f"{origin}: [{table}] {key}: allowed "
+                f"{_allowed(f) if f else ''}, got {kwargs.get(key)!r}"
+            ) from None
     s = Study(study=study, parameter_set=pset, **built)
     d = s.design
     if d.t_sync_min > 0 and d.t_sync_min > d.t_sync_max:
-        raise ValueError(f"{origin}: [design] t_sync_min = {d.t_sync_min:g} s must be <= "
-                         f"t_sync_max = {d.t_sync_max:g} s")
+        raise ValueError(
+            f"{origin}: [design] t_sync_min = {d.t_sync_min:g} s must be <= "
+            f"t_sync_max = {d.t_sync_max:g} s"
+        )
     return s
 
 
@@ -297,8 +383,11 @@ def _breakpoints(s: ShiftSchedule) -> dict[str, list[float]]:
     if float(s.fill_pulse_pressure) != float(s.cl2_kiss_pressure):
         cl2 += [s.t_fill + s.fill_pulse_duration, s.t_fill + s.fill_pulse_duration + s.edge]
     throttle = [ti, ti + s.throttle_cut]
-    return {"cl1": [float(t) for t in cl1], "cl2": [float(t) for t in cl2],
-            "throttle": [float(t) for t in throttle]}
+    return {
+        "cl1": [float(t) for t in cl1],
+        "cl2": [float(t) for t in cl2],
+        "throttle": [float(t) for t in throttle],
+    }
 
 
 def knot_grids(study: Study, schedule: ShiftSchedule) -> dict[str, np.ndarray]:
@@ -326,13 +415,22 @@ def knot_grids(study: Study, schedule: ShiftSchedule) -> dict[str, np.ndarray]:
 def _basis(times: np.ndarray, ts: np.ndarray) -> np.ndarray:
     """(len(ts), n): the profile at `ts` is this matrix times the knot values."""
     eye = np.eye(times.size)
-    return np.stack([np.asarray(jax.vmap(lambda t, e=e: knot_profile(jnp.asarray(times),
-                                                                         jnp.asarray(e), t))(
-        jnp.asarray(ts))) for e in eye], axis=1)
+    return np.stack(
+        [
+            np.asarray(
+                jax.vmap(lambda t, e=e: knot_profile(jnp.asarray(times), jnp.asarray(e), t))(
+                    jnp.asarray(ts)
+                )
+            )
+            for e in eye
+        ],
+        axis=1,
+    )
 
 
-def project_schedule(schedule: ShiftSchedule, grids: dict[str, np.ndarray],
-                     slip_pressure: float) -> ProfileSchedule:
+def project_schedule(
+    schedule: ShiftSchedule, grids: dict[str, np.ndarray], slip_pressure: float
+) -> ProfileSchedule:
     """The ramp `schedule`'s CL1, CL2 and throttle commands before lock-up, fitted by least
     squares on each profile's [first knot, last knot] (the first knot exactly: it also holds
     before the window) and clipped to the allowed ranges, as a `ProfileSchedule` with the same
@@ -340,11 +438,16 @@ def project_schedule(schedule: ShiftSchedule, grids: dict[str, np.ndarray],
     (`_powertrain.preparation_pressure`)."""
     from ._control import _clutch2_base, _throttle_base, clutch1_command
 
-    commands = {"cl1": lambda t: clutch1_command(schedule, t, slip_pressure),
-                "cl2": lambda t: _clutch2_base(schedule, t),
-                "throttle": lambda t: _throttle_base(schedule, t)}
-    upper = {"cl1": float(schedule.max_pressure), "cl2": float(schedule.max_pressure),
-             "throttle": 1.0}
+    commands = {
+        "cl1": lambda t: clutch1_command(schedule, t, slip_pressure),
+        "cl2": lambda t: _clutch2_base(schedule, t),
+        "throttle": lambda t: _throttle_base(schedule, t),
+    }
+    upper = {
+        "cl1": float(schedule.max_pressure),
+        "cl2": float(schedule.max_pressure),
+        "throttle": 1.0,
+    }
     fields = {f.name: getattr(schedule, f.name) for f in dataclasses.fields(ShiftSchedule)}
     for p in PROFILES:
         times = grids[p]
@@ -403,7 +506,7 @@ class Design(eqx.Module):
         x = u * jnp.asarray(self.scales())
         leaves, where, k = [], [], 0
         for p, m in self.sizes().items():
-            leaves.append(jnp.asarray(getattr(self.start, f"{p}_knots")).at[1:].set(x[k:k + m]))
+            leaves.append(jnp.asarray(getattr(self.start, f"{p}_knots")).at[1:].set(x[k : k + m]))
             where.append(lambda s, p=p: getattr(s, f"{p}_knots"))
             k += m
         if self.t_sync:
@@ -413,8 +516,11 @@ class Design(eqx.Module):
 
     def bounds(self, study: Study, t_sync_floor: float) -> tuple[np.ndarray, np.ndarray]:
         """Box of the normalised design; `t_sync_floor` (s) is used when `t_sync_min` is 0."""
-        top = {"cl1": float(self.start.max_pressure), "cl2": float(self.start.max_pressure),
-               "throttle": 1.0}
+        top = {
+            "cl1": float(self.start.max_pressure),
+            "cl2": float(self.start.max_pressure),
+            "throttle": 1.0,
+        }
         lo = [0.0 for p, m in self.sizes().items() for _ in range(m)]
         hi = [top[p] for p, m in self.sizes().items() for _ in range(m)]
         if self.t_sync:
@@ -435,8 +541,13 @@ EDGE_SMOOTHING = 2e-3
 command edge), so the area is a smooth function of the lock-up time."""
 
 TERMS = ("rms_jerk", "vdv", "torque_hole_area", "torque_hole_depth", "shuffle")
-TERM_UNITS = {"rms_jerk": "m/s^3", "vdv": "m/s^1.75", "torque_hole_area": "N m s",
-              "torque_hole_depth": "N m", "shuffle": "N m"}
+TERM_UNITS = {
+    "rms_jerk": "m/s^3",
+    "vdv": "m/s^1.75",
+    "torque_hole_area": "N m s",
+    "torque_hole_depth": "N m",
+    "shuffle": "N m",
+}
 CONSTRAINTS = ("shift_duration", "cl2_energy", "pressure_rate", "sync_before_cl1")
 
 
@@ -451,8 +562,9 @@ class Windows(NamedTuple):
     t_prep: Any
 
 
-def run_metrics(result, params: Params, schedule: ProfileSchedule, windows: Windows,
-                cl1_fall: float) -> dict[str, jax.Array]:
+def run_metrics(
+    result, params: Params, schedule: ProfileSchedule, windows: Windows, cl1_fall: float
+) -> dict[str, jax.Array]:
     """The objective's terms and the raw constraint quantities of one run (jnp scalars)."""
     ts = result.ts
     dt = ts[1] - ts[0]
@@ -479,8 +591,8 @@ def run_metrics(result, params: Params, schedule: ProfileSchedule, windows: Wind
         "rms_jerk": jnp.sqrt(jnp.sum(w * jerk**2) / jnp.sum(w)),
         "vdv": (jnp.sum(w * acc**4) * dt) ** 0.25,
         "torque_hole_area": jnp.sum(below) * dt,
-        "torque_hole_depth": DEPTH_SMOOTHING * jax.nn.logsumexp(below / DEPTH_SMOOTHING
-                                                                 + jnp.log(edge + 1e-300)),
+        "torque_hole_depth": DEPTH_SMOOTHING
+        * jax.nn.logsumexp(below / DEPTH_SMOOTHING + jnp.log(edge + 1e-300)),
         "shuffle": jnp.sqrt(jnp.sum(resid**2) / jnp.sum(sw)),
         "t_lock": t_lock,
         "t_s2_lock": t_s2,
@@ -510,9 +622,14 @@ def cl1_fall_time(schedule: ProfileSchedule, fall: float) -> jax.Array:
 def pressure_rates(schedule: ProfileSchedule) -> jax.Array:
     """bar/s, (n_cl1 - 1 + n_cl2 - 1,): the peak command rate between neighbouring knots of
     CL1 and CL2 (a smootherstep's peak slope is 15/8 of its mean)."""
-    return jnp.concatenate([
-        1.875 * jnp.abs(jnp.diff(getattr(schedule, f"{p}_knots")))
-        / jnp.diff(getattr(schedule, f"{p}_times")) for p in ("cl1", "cl2")])
+    return jnp.concatenate(
+        [
+            1.875
+            * jnp.abs(jnp.diff(getattr(schedule, f"{p}_knots")))
+            / jnp.diff(getattr(schedule, f"{p}_times"))
+            for p in ("cl1", "cl2")
+        ]
+    )
 
 
 # --- the problem ---------------------------------------------------------------------------
@@ -521,26 +638,33 @@ def pressure_rates(schedule: ProfileSchedule) -> jax.Array:
 class Problem:
     """Objective and constraints of a study as compiled functions of the design vector u."""
 
-    def __init__(self, study: Study, params: Params | None = None,
-                 config: SolverConfig | None = None, alignments=None):
+    def __init__(
+        self,
+        study: Study,
+        params: Params | None = None,
+        config: SolverConfig | None = None,
+        alignments=None,
+    ):
         from ._params import parameter_set
 
         self.study = study
         self.params = parameter_set(study.parameter_set) if params is None else params
         base = SCENARIOS[study.study]()
         sv = study.solver
-        self.scenario = dataclasses.replace(base, name=study.study, t_end=sv.horizon,
-                                            output_interval=sv.output_interval)
+        self.scenario = dataclasses.replace(
+            base, name=study.study, t_end=sv.horizon, output_interval=sv.output_interval
+        )
         self.ramp = self.scenario.schedule
         engine = self.scenario.engine_speed
-        system = make_powertrain(self.params, self.ramp, self.scenario.chamfer_alignment,
-                                 engine)
+        system = make_powertrain(self.params, self.ramp, self.scenario.chamfer_alignment, engine)
         self.slip_pressure = float(system.cl1_slip_pressure)
         grids = knot_grids(study, self.ramp)
         last = max(float(g[-1]) for g in grids.values())
         if last >= sv.horizon:
-            raise ValueError(f"[design] window_length: the last knot ({last:g} s) must be "
-                             f"before the horizon ([solver] horizon = {sv.horizon:g} s)")
+            raise ValueError(
+                f"[design] window_length: the last knot ({last:g} s) must be "
+                f"before the horizon ([solver] horizon = {sv.horizon:g} s)"
+            )
         self.start = project_schedule(self.ramp, grids, self.slip_pressure)
         self.design = Design(self.start, study.design.throttle, study.design.t_sync)
         self.u0 = self.design.vector(self.start)
@@ -555,16 +679,18 @@ class Problem:
         # The torque level's reference: the REFERENCE_WINDOW before the earliest activity any
         # design may have (the lower bound of t_sync, the preparation, the fill), so that no
         # design puts its synchroniser transient into the level.
-        end = min(float(self.lower[-1] * T_SYNC_SCALE) if study.design.t_sync else np.inf,
-                  reference_window(self.ramp)[1])
-        self._windows_partial = (float(self.ramp.t_prep),
-                                 (max(0.0, end - REFERENCE_WINDOW), end))
+        end = min(
+            float(self.lower[-1] * T_SYNC_SCALE) if study.design.t_sync else np.inf,
+            reference_window(self.ramp)[1],
+        )
+        self._windows_partial = (float(self.ramp.t_prep), (max(0.0, end - REFERENCE_WINDOW), end))
         self._lanes_jit = jax.jit(self._lanes)
         self.reference = self._reference()
         self.windows = self._windows(self.duration_budget)
         # The start's metrics on the final windows (the shuffle window moves with the budget).
-        self.reference = {k: np.asarray(v) for k, v in
-                          self._lanes_jit(jnp.asarray(self.u0), self.windows).items()}
+        self.reference = {
+            k: np.asarray(v) for k, v in self._lanes_jit(jnp.asarray(self.u0), self.windows).items()
+        }
         self._vg = jax.jit(jax.value_and_grad(self._lagrangian, has_aux=True))
 
     def _config(self) -> SolverConfig:
@@ -575,14 +701,17 @@ class Problem:
         steps = self.scenario.t_end / (fixed or STEP_ESTIMATE)
         points = round(self.scenario.t_end / self.scenario.output_interval) + 1
         n = math.ceil(1.3 * steps / 100 + self.scenario.max_phases + points / 256) + 10
-        return SolverConfig(n_phases=n, max_steps=100, checkpoints=100, solver="Bosh3",
-                            fixed_step=fixed)
+        return SolverConfig(
+            n_phases=n, max_steps=100, checkpoints=100, solver="Bosh3", fixed_step=fixed
+        )
 
     def _windows(self, budget: float) -> Windows:
         t_prep, ref = self._windows_partial
         c = self.study.constraints
-        sh0 = min(t_prep + budget + float(self.ramp.lockup_ramp) + c.shuffle_delay,
-                  self.scenario.t_end - 0.05)
+        sh0 = min(
+            t_prep + budget + float(self.ramp.lockup_ramp) + c.shuffle_delay,
+            self.scenario.t_end - 0.05,
+        )
         return Windows((t_prep, self.scenario.t_end), ref, (sh0, self.scenario.t_end), t_prep)
 
     def _reference(self) -> dict:
@@ -594,13 +723,20 @@ class Problem:
         m = {k: np.asarray(v) for k, v in m.items()}
         status = np.asarray(m["status"])
         if np.any(status != Status.OK):
-            raise ValueError(f"the start's run did not finish (status "
-                             f"{Status.describe(int(status[status != Status.OK][0]))})")
+            raise ValueError(
+                f"the start's run did not finish (status "
+                f"{Status.describe(int(status[status != Status.OK][0]))})"
+            )
         if not np.all(m["t_lock"] < NEVER):
-            raise ValueError("the start's CL2 does not lock up before the horizon "
-                             f"([solver] horizon = {self.scenario.t_end:g} s)")
-        self.duration_budget = (c.shift_duration if c.shift_duration > 0
-                                else float(np.max(m["t_lock"])) - float(self.ramp.t_prep))
+            raise ValueError(
+                "the start's CL2 does not lock up before the horizon "
+                f"([solver] horizon = {self.scenario.t_end:g} s)"
+            )
+        self.duration_budget = (
+            c.shift_duration
+            if c.shift_duration > 0
+            else float(np.max(m["t_lock"])) - float(self.ramp.t_prep)
+        )
         return m
 
     def _lanes(self, u, windows: Windows):
@@ -608,8 +744,7 @@ class Problem:
         cl1_fall = self.study.constraints.cl1_fall
 
         def one(a):
-            sc = eqx.tree_at(lambda s: (s.schedule, s.chamfer_alignment), self.scenario,
-                             (sched, a))
+            sc = eqx.tree_at(lambda s: (s.schedule, s.chamfer_alignment), self.scenario, (sched, a))
             r = simulate(sc, self.params, self.config)
             return run_metrics(r, self.params, sched, windows, cl1_fall)
 
@@ -620,8 +755,9 @@ class Problem:
         terms = {}
         for k in TERMS:
             v = lanes[k]
-            terms[k] = jnp.mean(v) + (r.quantile_weight * jnp.quantile(v, r.quantile)
-                                      if r.quantile_weight > 0 else 0.0)
+            terms[k] = jnp.mean(v) + (
+                r.quantile_weight * jnp.quantile(v, r.quantile) if r.quantile_weight > 0 else 0.0
+            )
         return terms
 
     def _evaluate(self, u, lanes=None):
@@ -638,14 +774,20 @@ class Problem:
             "cl2_energy": jnp.max(lanes["cl2_energy"]) / e0 - (1.0 + c.cl2_energy_allowance),
             "pressure_rate": pressure_rates(sched) / c.pressure_rate_limit - 1.0,
             # (a study that starts with S2 engaged, State 2, has nothing to wait for)
-            "sync_before_cl1": (jnp.max(lanes["t_s2_lock"]) + c.sync_margin
-                                - lanes["t_cl1_fall"][0]) if self.scenario.state == 1
+            "sync_before_cl1": (
+                jnp.max(lanes["t_s2_lock"]) + c.sync_margin - lanes["t_cl1_fall"][0]
+            )
+            if self.scenario.state == 1
             else jnp.asarray(-1.0),
         }
         return terms, g, lanes
 
-    CONSTRAINT_SCALES = {"shift_duration": 0.01, "cl2_energy": 0.01, "pressure_rate": 0.1,
-                         "sync_before_cl1": 0.01}
+    CONSTRAINT_SCALES = {
+        "shift_duration": 0.01,
+        "cl2_energy": 0.01,
+        "pressure_rate": 0.1,
+        "sync_before_cl1": 0.01,
+    }
     """Units in which the augmented Lagrangian sees each constraint (s, -, -, s): 10 ms, 1 %
     of the start's energy, 10 % of the rate limit, 10 ms (estimates: a violation of one unit
     matters as much as one unit of the normalised objective)."""
@@ -664,8 +806,9 @@ class Problem:
         for k in CONSTRAINTS:
             gk = g[k] / self.CONSTRAINT_SCALES[k]
             lam = multipliers[k]
-            al = al + jnp.sum((jnp.maximum(0.0, lam + penalty * gk) ** 2 - lam**2)
-                              / (2.0 * penalty))
+            al = al + jnp.sum(
+                (jnp.maximum(0.0, lam + penalty * gk) ** 2 - lam**2) / (2.0 * penalty)
+            )
         return al, (f, terms, g, lanes)
 
     def value_and_grad(self, u, multipliers, penalty):
@@ -688,26 +831,38 @@ class Problem:
 
     def initial_multipliers(self) -> dict[str, np.ndarray]:
         n = int(np.size(pressure_rates(self.start)))
-        return {"shift_duration": np.zeros(()), "cl2_energy": np.zeros(()),
-                "pressure_rate": np.zeros(n), "sync_before_cl1": np.zeros(())}
+        return {
+            "shift_duration": np.zeros(()),
+            "cl2_energy": np.zeros(()),
+            "pressure_rate": np.zeros(n),
+            "sync_before_cl1": np.zeros(()),
+        }
 
     def update_multipliers(self, mult, g, penalty):
-        return {k: np.maximum(0.0, np.asarray(mult[k]) + penalty
-                              * np.asarray(g[k]) / self.CONSTRAINT_SCALES[k])
-                for k in CONSTRAINTS}
+        return {
+            k: np.maximum(
+                0.0, np.asarray(mult[k]) + penalty * np.asarray(g[k]) / self.CONSTRAINT_SCALES[k]
+            )
+            for k in CONSTRAINTS
+        }
 
     def violation(self, g) -> float:
         """Largest normalised constraint violation (0 when feasible)."""
-        return float(max(np.max(np.maximum(np.asarray(g[k]) / self.CONSTRAINT_SCALES[k], 0.0))
-                         for k in CONSTRAINTS))
+        return float(
+            max(
+                np.max(np.maximum(np.asarray(g[k]) / self.CONSTRAINT_SCALES[k], 0.0))
+                for k in CONSTRAINTS
+            )
+        )
 
 
 def clash(lanes) -> bool:
     """Whether any lane's synchroniser locked without ring unblocking (a clash) or failed."""
     status = np.asarray(lanes["status"])
     locked = np.asarray(lanes["t_s2_lock"]) < NEVER
-    return bool(np.any(status != Status.OK) or np.any(locked & ~np.asarray(
-        lanes["ring_unblocked"])))
+    return bool(
+        np.any(status != Status.OK) or np.any(locked & ~np.asarray(lanes["ring_unblocked"]))
+    )
 
 
 # --- the optimisation loop -----------------------------------------------------------------
@@ -733,26 +888,40 @@ def _save_checkpoint(folder: str, state: dict) -> None:
 def _load_checkpoint(folder: str) -> dict:
     path = os.path.join(folder, CHECKPOINT)
     if not os.path.isfile(path):
-        raise ValueError(f"--resume {folder}: no {CHECKPOINT} there (not an optimisation "
-                         "folder, or its run stopped before the first step)")
+        raise ValueError(
+            f"--resume {folder}: no {CHECKPOINT} there (not an optimisation "
+            "folder, or its run stopped before the first step)"
+        )
     with open(path, "rb") as f:
         return pickle.load(f)
 
 
 def _record(k, f, al, terms, g, gnorm, pgnorm, mult, u, problem, seconds, lanes):
-    return {"step": k, "objective": float(f), "lagrangian": float(al),
-            "terms": {t: float(v) for t, v in terms.items()},
-            "constraints": {c: float(np.max(np.asarray(v))) for c, v in g.items()},
-            "multipliers": {c: float(np.max(np.asarray(v))) for c, v in mult.items()},
-            "violation": problem.violation(g), "gradient_norm": gnorm,
-            "projected_gradient_norm": pgnorm, "clash": clash(lanes),
-            "t_lock_s": float(np.max(np.asarray(lanes["t_lock"]))),
-            "x": (np.asarray(u) * problem.design.scales()).tolist(), "seconds": seconds}
+    return {
+        "step": k,
+        "objective": float(f),
+        "lagrangian": float(al),
+        "terms": {t: float(v) for t, v in terms.items()},
+        "constraints": {c: float(np.max(np.asarray(v))) for c, v in g.items()},
+        "multipliers": {c: float(np.max(np.asarray(v))) for c, v in mult.items()},
+        "violation": problem.violation(g),
+        "gradient_norm": gnorm,
+        "projected_gradient_norm": pgnorm,
+        "clash": clash(lanes),
+        "t_lock_s": float(np.max(np.asarray(lanes["t_lock"]))),
+        "x": (np.asarray(u) * problem.design.scales()).tolist(),
+        "seconds": seconds,
+    }
 
 
-def optimise(problem: Problem, steps: int | None = None, folder: str | None = None,
-             resume: bool = False, progress: bool = True, stop_after: int | None = None
-             ) -> dict:
+def optimise(
+    problem: Problem,
+    steps: int | None = None,
+    folder: str | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> dict:
     """Projected Adam on the augmented Lagrangian of `problem`; returns the run's record
     (history, best point, stop reason). With `folder`, a checkpoint (design vector, Adam
     state, multipliers, history) is written there atomically after every step, and `resume`
@@ -764,8 +933,10 @@ def optimise(problem: Problem, steps: int | None = None, folder: str | None = No
     if resume:
         ck = _load_checkpoint(folder)
         if not np.array_equal(ck["u0"], problem.u0) or ck["study"] != study_dict(problem.study):
-            raise ValueError(f"--resume {folder}: the checkpoint is of another study "
-                             "(a different configuration or start)")
+            raise ValueError(
+                f"--resume {folder}: the checkpoint is of another study "
+                "(a different configuration or start)"
+            )
         u, state, mult, history = ck["u"], ck["adam"], ck["multipliers"], ck["history"]
         k0, elapsed = ck["step"], ck["seconds"]
     else:
@@ -786,35 +957,61 @@ def optimise(problem: Problem, steps: int | None = None, folder: str | None = No
         if not (np.isfinite(float(al)) and np.all(np.isfinite(grad))):
             raise FloatingPointError(f"optimise: Lagrangian or gradient not finite at step {k}")
         pg = _projected_gradient(np.asarray(u), grad, problem.lower, problem.upper)
-        rec = _record(k, f, al, terms, g, float(np.linalg.norm(grad)), pg, mult, u, problem,
-                      time.perf_counter() - t_start, lanes)
-        if len(history) > k:        # resumed exactly at a recorded step
+        rec = _record(
+            k,
+            f,
+            al,
+            terms,
+            g,
+            float(np.linalg.norm(grad)),
+            pg,
+            mult,
+            u,
+            problem,
+            time.perf_counter() - t_start,
+            lanes,
+        )
+        if len(history) > k:  # resumed exactly at a recorded step
             history = history[:k]
         history.append(rec)
         if bar is not None:
             bar.set_postfix(cost=f"{rec['objective']:.4f}", violation=f"{rec['violation']:.2e}")
         prev = history[-2]["lagrangian"] if len(history) > 1 else None
-        converged = (prev is not None and abs(prev - rec["lagrangian"])
-                     <= opt.rtol * abs(prev) and pg <= opt.gtol
-                     and rec["violation"] <= opt.feasibility_tol and not rec["clash"])
+        converged = (
+            prev is not None
+            and abs(prev - rec["lagrangian"]) <= opt.rtol * abs(prev)
+            and pg <= opt.gtol
+            and rec["violation"] <= opt.feasibility_tol
+            and not rec["clash"]
+        )
         if converged:
             reason = "converged"
             break
         if k >= steps:
             break
         updates, state = adam.update(jnp.asarray(grad), state, jnp.asarray(u))
-        u = np.clip(np.asarray(optax.apply_updates(jnp.asarray(u), updates)), problem.lower,
-                    problem.upper)
+        u = np.clip(
+            np.asarray(optax.apply_updates(jnp.asarray(u), updates)), problem.lower, problem.upper
+        )
         k += 1
         if k % opt.multiplier_interval == 0:
             mult = problem.update_multipliers(mult, g, opt.penalty)
         if bar is not None:
             bar.update(1)
         if folder is not None:
-            _save_checkpoint(folder, {"u": u, "adam": jax.device_get(state),
-                                      "multipliers": mult, "history": history, "step": k,
-                                      "seconds": time.perf_counter() - t_start,
-                                      "u0": problem.u0, "study": study_dict(problem.study)})
+            _save_checkpoint(
+                folder,
+                {
+                    "u": u,
+                    "adam": jax.device_get(state),
+                    "multipliers": mult,
+                    "history": history,
+                    "step": k,
+                    "seconds": time.perf_counter() - t_start,
+                    "u0": problem.u0,
+                    "study": study_dict(problem.study),
+                },
+            )
         done += 1
         if stop_after is not None and done >= stop_after:
             reason = "interrupted"
@@ -823,10 +1020,15 @@ def optimise(problem: Problem, steps: int | None = None, folder: str | None = No
         bar.close()
     feasible = [h for h in history if h["violation"] <= opt.feasibility_tol and not h["clash"]]
     best = min(feasible or history, key=lambda h: h["objective"])
-    return {"history": history, "best": best, "stop_reason": reason,
-            "feasible_best": bool(feasible), "steps": history[-1]["step"],
-            "seconds": time.perf_counter() - t_start, "multipliers":
-            {c: np.asarray(v).tolist() for c, v in mult.items()}}
+    return {
+        "history": history,
+        "best": best,
+        "stop_reason": reason,
+        "feasible_best": bool(feasible),
+        "steps": history[-1]["step"],
+        "seconds": time.perf_counter() - t_start,
+        "multipliers": {c: np.asarray(v).tolist() for c, v in mult.items()},
+    }
 
 
 # --- re-simulation, outputs and the product ------------------------------------------------
@@ -839,34 +1041,45 @@ def profile_scenario(scenario: Scenario, overrides: dict) -> Scenario:
     (`schedule.cl1_times`, `cl1_knots`, ... `throttle_knots`, flattened names), or
     unchanged if there are none; `ValueError` naming what is missing."""
     keys = tuple(f"{p}_{k}" for p in PROFILES for k in ("times", "knots"))
-    found = {k: v for name, v in overrides.items() for k in keys
-             if name in (k, f"schedule.{k}", f"scenario.schedule.{k}")}
+    found = {
+        k: v
+        for name, v in overrides.items()
+        for k in keys
+        if name in (k, f"schedule.{k}", f"scenario.schedule.{k}")
+    }
     if not found:
         return scenario
     missing = [k for k in keys if k not in found]
     if missing:
-        raise ValueError(f"a knot-profile schedule needs all of {', '.join(keys)}; missing "
-                         f"{', '.join(missing)}")
+        raise ValueError(
+            f"a knot-profile schedule needs all of {', '.join(keys)}; missing {', '.join(missing)}"
+        )
     s = scenario.schedule
     fields = {f.name: getattr(s, f.name) for f in dataclasses.fields(ShiftSchedule)}
     return dataclasses.replace(scenario, schedule=ProfileSchedule(**fields, **found))
 
 
-def schedule_toml(study: Study, scenario: Scenario, schedule: ProfileSchedule,
-                  note: str = "") -> str:
+def schedule_toml(
+    study: Study, scenario: Scenario, schedule: ProfileSchedule, note: str = ""
+) -> str:
     """A TOML file that `dctjax simulate --scenario STUDY --config FILE` runs: the horizon,
     grid and every schedule value (the knot profiles and the scalar fields)."""
+
     def fmt(v):
         a = np.asarray(v)
         if a.ndim:
             return "[" + ", ".join(f"{float(x):.12g}" for x in a) + "]"
         return f"{float(a):.12g}"
 
-    lines = [f"# {note}" if note else "",
-             f"# dctjax simulate --scenario {study.study} --config THIS_FILE",
-             f'parameter_set = "{study.parameter_set}"',
-             f"t_end = {scenario.t_end:.12g}", f"output_interval = {scenario.output_interval:.12g}",
-             "", "[schedule]"]
+    lines = [
+        f"# {note}" if note else "",
+        f"# dctjax simulate --scenario {study.study} --config THIS_FILE",
+        f'parameter_set = "{study.parameter_set}"',
+        f"t_end = {scenario.t_end:.12g}",
+        f"output_interval = {scenario.output_interval:.12g}",
+        "",
+        "[schedule]",
+    ]
     for f in dataclasses.fields(schedule):
         lines.append(f"{f.name} = {fmt(getattr(schedule, f.name))}")
     return "\n".join(x for x in lines if x is not None) + "\n"
@@ -883,8 +1096,12 @@ def study_toml(study: Study) -> str:
     return "\n".join(lines) + "\n"
 
 
-def exact_metrics(problem: Problem, schedule: ShiftSchedule, t_end: float | None = None,
-                  alignment: float | None = None):
+def exact_metrics(
+    problem: Problem,
+    schedule: ShiftSchedule,
+    t_end: float | None = None,
+    alignment: float | None = None,
+):
     """(`scenario_metrics`, Result) of one run of the study with `schedule` at the
     study's solver settings (exact friction law, adaptive steps)."""
     from ._metrics import scenario_metrics
@@ -894,20 +1111,29 @@ def exact_metrics(problem: Problem, schedule: ShiftSchedule, t_end: float | None
         sc = dataclasses.replace(sc, t_end=t_end)
     if alignment is not None:
         sc = eqx.tree_at(lambda s: s.chamfer_alignment, sc, jnp.asarray(alignment))
-    r = simulate(sc, problem.params, SolverConfig(n_phases=problem.config.n_phases + 100),
-                 check=False)
+    r = simulate(
+        sc, problem.params, SolverConfig(n_phases=problem.config.n_phases + 100), check=False
+    )
     m = scenario_metrics(r, problem.params, sc)
     m["status"] = Status.describe(int(r.hybrid.status)) if int(r.hybrid.status) else "ok"
     return m, r
 
 
-VERIFY_KEYS = ("rms_jerk_mps3", "torque_hole_area_Nms", "torque_hole_Nm", "vdv",
-               "shift_duration_s", "clutch2_energy_J", "post_shift_amplitude_radps",
-               "cl1_stick_slip_s")
+VERIFY_KEYS = (
+    "rms_jerk_mps3",
+    "torque_hole_area_Nms",
+    "torque_hole_Nm",
+    "vdv",
+    "shift_duration_s",
+    "clutch2_energy_J",
+    "post_shift_amplitude_radps",
+    "cl1_stick_slip_s",
+)
 
 
-def verify(problem: Problem, schedules: dict[str, ShiftSchedule], n: int = 64,
-           extra_horizon: float = 0.5) -> dict:
+def verify(
+    problem: Problem, schedules: dict[str, ShiftSchedule], n: int = 64, extra_horizon: float = 0.5
+) -> dict:
     """Re-simulate each schedule on the horizon + `extra_horizon` (s) over `n` chamfer
     alignments the optimisation did not use (midway between n even points of a pitch, offset
     from the study's), forward with the exact friction law; mean, max and the fraction of
@@ -923,8 +1149,11 @@ def verify(problem: Problem, schedules: dict[str, ShiftSchedule], n: int = 64,
     for label, schedule in schedules.items():
         rows = []
         for a in alignments:
-            s = eqx.tree_at(lambda x: (x.schedule, x.chamfer_alignment),
-                            dataclasses.replace(sc, schedule=schedule), (schedule, jnp.asarray(a)))
+            s = eqx.tree_at(
+                lambda x: (x.schedule, x.chamfer_alignment),
+                dataclasses.replace(sc, schedule=schedule),
+                (schedule, jnp.asarray(a)),
+            )
             r = simulate(s, problem.params, config, check=False)
             m = scenario_metrics(r, problem.params, s)
             m["ok"] = int(r.hybrid.status) == Status.OK
@@ -933,9 +1162,11 @@ def verify(problem: Problem, schedules: dict[str, ShiftSchedule], n: int = 64,
         for k in VERIFY_KEYS:
             v = np.array([float(r.get(k, np.nan)) for r in rows])
             fin = v[np.isfinite(v)]
-            summary[k] = {"mean": float(np.mean(fin)) if fin.size else None,
-                          "max": float(np.max(fin)) if fin.size else None,
-                          "finite": int(fin.size)}
+            summary[k] = {
+                "mean": float(np.mean(fin)) if fin.size else None,
+                "max": float(np.max(fin)) if fin.size else None,
+                "finite": int(fin.size),
+            }
         outcomes = [r.get("sync_outcome", "n/a") for r in rows]
         summary["outcomes"] = {o: outcomes.count(o) for o in sorted(set(outcomes))}
         summary["solver_ok"] = int(sum(r["ok"] for r in rows))
@@ -943,10 +1174,22 @@ def verify(problem: Problem, schedules: dict[str, ShiftSchedule], n: int = 64,
     return out
 
 
-TABLE_KEYS = ("rms_jerk_mps3", "torque_hole_area_Nms", "torque_hole_Nm", "vdv",
-              "shift_duration_s", "cl2_lock_s", "clutch2_energy_J", "clutch1_energy_J",
-              "post_shift_amplitude_radps", "cl1_stick_slip_s", "sync_lock_s", "sync_outcome",
-              "shift_cost", "solver_steps")
+TABLE_KEYS = (
+    "rms_jerk_mps3",
+    "torque_hole_area_Nms",
+    "torque_hole_Nm",
+    "vdv",
+    "shift_duration_s",
+    "cl2_lock_s",
+    "clutch2_energy_J",
+    "clutch1_energy_J",
+    "post_shift_amplitude_radps",
+    "cl1_stick_slip_s",
+    "sync_lock_s",
+    "sync_outcome",
+    "shift_cost",
+    "solver_steps",
+)
 
 
 def metrics_table(columns: dict[str, dict]) -> str:
@@ -960,6 +1203,7 @@ def metrics_table(columns: dict[str, dict]) -> str:
 
         def f(v):
             return v if isinstance(v, str) else f"{float(v):.5g}"
+
         change = ""
         a, b = vals[0], vals[-1]
         if not isinstance(a, str) and np.isfinite(a) and np.isfinite(b) and a != 0:
@@ -1012,9 +1256,14 @@ def plot_overlay(path: str, params: Params, runs: dict) -> None:
         ax[3].plot(t, np.asarray(r.actuator("sleeve_x")) * 1e3, style, label=label)
         ax[4].plot(t, np.asarray(output_torque(r, params)), style, label=label)
         ax[5].plot(t, np.asarray(vehicle_jerk(r, params)), style, label=label)
-    titles = [("clutch pressures (lagged)", "bar"), ("throttle", "-"),
-              ("engine speed", "rad/s"), ("S2 sleeve", "mm"), ("output torque", "N m"),
-              ("vehicle jerk", "m/s^3")]
+    titles = [
+        ("clutch pressures (lagged)", "bar"),
+        ("throttle", "-"),
+        ("engine speed", "rad/s"),
+        ("S2 sleeve", "mm"),
+        ("output torque", "N m"),
+        ("vehicle jerk", "m/s^3"),
+    ]
     for a, (title, unit) in zip(ax, titles, strict=True):
         a.set(title=title, ylabel=unit, xlabel="t (s)")
         a.legend(fontsize=7)
@@ -1026,23 +1275,33 @@ def plot_overlay(path: str, params: Params, runs: dict) -> None:
 def _prepare_folder(out: str, resume: bool) -> None:
     if resume:
         if not os.path.isfile(os.path.join(out, CHECKPOINT)):
-            _load_checkpoint(out)          # raises the message naming the folder
+            _load_checkpoint(out)  # raises the message naming the folder
         return
     if os.path.lexists(out) and not os.path.isdir(out):
         raise ValueError(f"--out {out}: exists and is not a folder")
     if os.path.isdir(out) and os.listdir(out):
         if os.path.isfile(os.path.join(out, CHECKPOINT)):
-            raise ValueError(f"--out {out}: holds an optimisation; continue it with --resume "
-                             f"{out}, or choose a new folder")
+            raise ValueError(
+                f"--out {out}: holds an optimisation; continue it with --resume "
+                f"{out}, or choose a new folder"
+            )
         raise ValueError(f"--out {out}: exists and is not empty; choose a new or empty folder")
     os.makedirs(out, exist_ok=True)
 
 
-def optimise_shift(study: Study | str | dict = "baseline", out: str | None = None, *,
-                   resume: bool = False, steps: int | None = None, progress: bool = True,
-                   params: Params | None = None, verify_alignments: int = 0,
-                   figures: bool = True, stop_after: int | None = None,
-                   problem: Problem | None = None) -> dict:
+def optimise_shift(
+    study: Study | str | dict = "baseline",
+    out: str | None = None,
+    *,
+    resume: bool = False,
+    steps: int | None = None,
+    progress: bool = True,
+    params: Params | None = None,
+    verify_alignments: int = 0,
+    figures: bool = True,
+    stop_after: int | None = None,
+    problem: Problem | None = None,
+) -> dict:
     """Optimise the shift of `study` (a `Study`, a study TOML path, nested tables, or the
     name of a study, with the defaults) and, with `out`, write `optimise.json`,
     `best_schedule.toml`, `start_schedule.toml`, `metrics.md` and the figures there (a
@@ -1064,13 +1323,16 @@ def optimise_shift(study: Study | str | dict = "baseline", out: str | None = Non
             if os.path.isfile(saved):
                 on_disk = load_study(saved)
                 if study_dict(on_disk) != study_dict(study) and study != Study():
-                    raise ValueError(f"--resume {out}: the study differs from the one the run "
-                                     f"started with ({saved})")
+                    raise ValueError(
+                        f"--resume {out}: the study differs from the one the run "
+                        f"started with ({saved})"
+                    )
                 study = on_disk
         _prepare_folder(out, resume)
         if not resume:
-            replace_file(os.path.join(out, STUDY_FILE),
-                         lambda p: open(p, "w").write(study_toml(study)))
+            replace_file(
+                os.path.join(out, STUDY_FILE), lambda p: open(p, "w").write(study_toml(study))
+            )
     t0 = time.perf_counter()
     problem = Problem(study, params) if problem is None else problem
     setup_s = time.perf_counter() - t0
@@ -1078,39 +1340,49 @@ def optimise_shift(study: Study | str | dict = "baseline", out: str | None = Non
     record["setup_seconds"] = setup_s
     if record["stop_reason"] == "interrupted":
         return record
-    best = problem.design.schedule(jnp.asarray(np.asarray(record["best"]["x"])
-                                               / problem.design.scales()))
+    best = problem.design.schedule(
+        jnp.asarray(np.asarray(record["best"]["x"]) / problem.design.scales())
+    )
     m_ramp, r_ramp = exact_metrics(problem, problem.ramp)
     m_start, r_start = exact_metrics(problem, problem.start)
     m_best, r_best = exact_metrics(problem, best)
-    record.update({
-        "study": study_dict(study), "design_variables": problem.design.names(),
-        "design_scales": problem.design.scales().tolist(),
-        "start_x": (problem.u0 * problem.design.scales()).tolist(),
-        "duration_budget_s": problem.duration_budget,
-        "windows": problem.windows._asdict(),
-        "metrics": {"paper_schedule": m_ramp, "projected_start": m_start, "best": m_best},
-        "simulations": simulation_count(record["history"]),
-        "provenance": provenance(problem.scenario, problem.params, problem.config, None),
-        "wall_seconds": time.perf_counter() - t0,
-    })
+    record.update(
+        {
+            "study": study_dict(study),
+            "design_variables": problem.design.names(),
+            "design_scales": problem.design.scales().tolist(),
+            "start_x": (problem.u0 * problem.design.scales()).tolist(),
+            "duration_budget_s": problem.duration_budget,
+            "windows": problem.windows._asdict(),
+            "metrics": {"paper_schedule": m_ramp, "projected_start": m_start, "best": m_best},
+            "simulations": simulation_count(record["history"]),
+            "provenance": provenance(problem.scenario, problem.params, problem.config, None),
+            "wall_seconds": time.perf_counter() - t0,
+        }
+    )
     if verify_alignments > 0:
-        record["verification"] = verify(problem, {"projected_start": problem.start,
-                                                  "best": best}, verify_alignments)
+        record["verification"] = verify(
+            problem, {"projected_start": problem.start, "best": best}, verify_alignments
+        )
     if out is not None:
         write_json(os.path.join(out, "optimise.json"), record)
-        for name, sched, note in (("best_schedule.toml", best, "best schedule found"),
-                                  ("start_schedule.toml", problem.start,
-                                   "the paper's schedule projected onto the knots")):
+        for name, sched, note in (
+            ("best_schedule.toml", best, "best schedule found"),
+            ("start_schedule.toml", problem.start, "the paper's schedule projected onto the knots"),
+        ):
             text = schedule_toml(study, problem.scenario, sched, note)
             replace_file(os.path.join(out, name), lambda p, t=text: open(p, "w").write(t))
-        table = metrics_table({"paper schedule": m_ramp, "projected start": m_start,
-                               "best": m_best})
+        table = metrics_table(
+            {"paper schedule": m_ramp, "projected start": m_start, "best": m_best}
+        )
         replace_file(os.path.join(out, "metrics.md"), lambda p: open(p, "w").write(table))
         if figures:
             plot_history(os.path.join(out, "history.png"), record)
-            plot_overlay(os.path.join(out, "overlay.png"), problem.params,
-                         {"paper": r_ramp, "start": r_start, "best": r_best})
+            plot_overlay(
+                os.path.join(out, "overlay.png"),
+                problem.params,
+                {"paper": r_ramp, "start": r_start, "best": r_best},
+            )
     return record
 
 
@@ -1118,5 +1390,8 @@ def simulation_count(history, gradient_ratio: float | None = None) -> dict:
     """Simulations an optimisation used: each gradient step is one simulation plus its
     measured cost ratio (gradient time / forward time), if given."""
     n = len(history)
-    return {"gradient_evaluations": n, "gradient_ratio": gradient_ratio,
-            "equivalent_simulations": n * (1.0 + gradient_ratio) if gradient_ratio else None}
+    return {
+        "gradient_evaluations": n,
+        "gradient_ratio": gradient_ratio,
+        "equivalent_simulations": n * (1.0 + gradient_ratio) if gradient_ratio else None,
+    }

@@ -30,8 +30,10 @@ def run(args, error: Callable[..., int]) -> int:
     if out is None:
         return error("give --out DIR (a new run) or --resume DIR (continue one)")
     if args.resume and args.out and args.resume != args.out:
-        return error(f"--resume {args.resume} continues in its own folder; --out {args.out} "
-                     "differs (give one of them)")
+        return error(
+            f"--resume {args.resume} continues in its own folder; --out {args.out} "
+            "differs (give one of them)"
+        )
     if args.steps is not None and args.steps < 0:
         return error(f"--steps: allowed an integer >= 0, got {args.steps}")
     if args.verify < 0:
@@ -45,9 +47,15 @@ def run(args, error: Callable[..., int]) -> int:
             study = load_study(os.path.join(args.resume, "study.toml"))
         else:
             study = study_from_dict({})
-        record = optimise_shift(study, out, resume=bool(args.resume), steps=args.steps,
-                                progress=not args.no_progress, verify_alignments=args.verify,
-                                figures=not args.no_figures)
+        record = optimise_shift(
+            study,
+            out,
+            resume=bool(args.resume),
+            steps=args.steps,
+            progress=not args.no_progress,
+            verify_alignments=args.verify,
+            figures=not args.no_figures,
+        )
     except FloatingPointError as e:
         return error(e, 1)
     except ValueError as e:
@@ -56,9 +64,11 @@ def run(args, error: Callable[..., int]) -> int:
         return error(f"writing {out} failed: {e}", 1)
     best = record["best"]
     start = record["history"][0]
-    print(f"stop: {record['stop_reason']} after {record['steps']} steps, "
-          f"{record['wall_seconds']:.0f} s; objective {start['objective']:.4f} -> "
-          f"{best['objective']:.4f} (step {best['step']}), violation {best['violation']:.2e}")
+    print(
+        f"stop: {record['stop_reason']} after {record['steps']} steps, "
+        f"{record['wall_seconds']:.0f} s; objective {start['objective']:.4f} -> "
+        f"{best['objective']:.4f} (step {best['step']}), violation {best['violation']:.2e}"
+    )
     print(open(f"{out}/metrics.md").read())
     print(f"wrote {out}/optimise.json, best_schedule.toml, metrics.md, figures")
     return 0
@@ -66,14 +76,24 @@ def run(args, error: Callable[..., int]) -> int:
 
 def register(sub, error: Callable[..., int]) -> None:
     """Add the `optimise` subcommand to the subparsers `sub` of `dctjax`."""
-    p = sub.add_parser("optimise", help="optimise shift pressure profiles and t_sync",
-                       description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "optimise",
+        help="optimise shift pressure profiles and t_sync",
+        description=HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--config", help="study TOML (default: the baseline study, defaults)")
     p.add_argument("--out", help="output folder (new or empty)")
     p.add_argument("--resume", metavar="DIR", help="continue the run whose checkpoint is in DIR")
     p.add_argument("--steps", type=int, help="step cap (overrides [optimiser] max_steps)")
-    p.add_argument("--verify", type=int, default=0, metavar="N", help="re-simulate start and "
-                   "best over N unseen alignments on the horizon + 0.5 s (exact friction law)")
+    p.add_argument(
+        "--verify",
+        type=int,
+        default=0,
+        metavar="N",
+        help="re-simulate start and "
+        "best over N unseen alignments on the horizon + 0.5 s (exact friction law)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-figures", action="store_true")
     p.set_defaults(func=lambda args: run(args, error))

@@ -30,9 +30,9 @@ _WHERE = ("params", "scenario")
 
 @dataclasses.dataclass(frozen=True)
 class _Leaf:
-    where: str                 # "params" or "scenario"
-    path: tuple[str, ...]      # field names from the root module to the leaf
-    owner: str                 # class name of the module that holds the field
+    where: str  # "params" or "scenario"
+    path: tuple[str, ...]  # field names from the root module to the leaf
+    owner: str  # class name of the module that holds the field
     field: dataclasses.Field
     current: Any
 
@@ -56,12 +56,15 @@ def _leaves(module: eqx.Module, where: str, prefix: tuple[str, ...] = ()) -> dic
 def _kind(leaf: _Leaf) -> str:
     """The declared type of a leaf: "int", "float", "array" or "str"."""
     meta = leaf.field.metadata
-    if "kind" in meta:                 # `_parameter.setting`
+    if "kind" in meta:  # `_parameter.setting`
         return "int" if meta["kind"] is int else "float"
-    if "unit" in meta:                 # `_parameter.parameter`
+    if "unit" in meta:  # `_parameter.parameter`
         return "float" if meta["shape"] == () else "array"
-    annotation = leaf.field.type if isinstance(leaf.field.type, str) else getattr(
-        leaf.field.type, "__name__", "")
+    annotation = (
+        leaf.field.type
+        if isinstance(leaf.field.type, str)
+        else getattr(leaf.field.type, "__name__", "")
+    )
     if annotation in ("int", "float", "str"):
         return annotation
     current = leaf.current
@@ -70,8 +73,12 @@ def _kind(leaf: _Leaf) -> str:
     return type(current).__name__
 
 
-_EXPECTED = {"int": "an integer", "float": "a number (integer or real)",
-             "array": "a number or a (nested) list of numbers", "str": "a string"}
+_EXPECTED = {
+    "int": "an integer",
+    "float": "a number (integer or real)",
+    "array": "a number or a (nested) list of numbers",
+    "str": "a string",
+}
 
 
 def _describe(value: Any) -> str:
@@ -118,9 +125,8 @@ def _parse(leaf: _Leaf, value: Any) -> Any:
     if kind == "float" and _is_number(value):
         return float(value)
     if kind == "float" and _is_numeric_array(value) and leaf.field.metadata.get("unit"):
-        return value                   # a JAX/NumPy scalar for a traced parameter
-    if kind == "array" and (_is_number(value) or _numeric_list(value)
-                            or _is_numeric_array(value)):
+        return value  # a JAX/NumPy scalar for a traced parameter
+    if kind == "array" and (_is_number(value) or _numeric_list(value) or _is_numeric_array(value)):
         return value
     if kind == "str" and isinstance(value, str):
         return value
@@ -143,8 +149,10 @@ class _Names:
     """Resolves an override's name to a leaf of `params` or `scenario`."""
 
     def __init__(self, params, scenario):
-        self.tables = {"params": _leaves(params, "params"),
-                       "scenario": _leaves(scenario, "scenario")}
+        self.tables = {
+            "params": _leaves(params, "params"),
+            "scenario": _leaves(scenario, "scenario"),
+        }
 
     def hits(self, name: str) -> list[_Leaf]:
         where = _WHERE
@@ -154,31 +162,40 @@ class _Names:
         exact = [leaf for w in where for full, leaf in self.tables[w].items() if full == name]
         if exact or "." in name:
             return exact
-        return [leaf for w in where for full, leaf in self.tables[w].items()
-                if full.split(".")[-1] == name]
+        return [
+            leaf
+            for w in where
+            for full, leaf in self.tables[w].items()
+            if full.split(".")[-1] == name
+        ]
 
     def is_module(self, name: str) -> bool:
         """Whether `name` (a table in TOML) is a module such as `driveline` or `params`."""
         for w in _WHERE:
             name = name.removeprefix(w + ".") if name != w else ""
-        return not name or any(("." + full).find("." + name + ".") >= 0
-                               for table in self.tables.values() for full in table)
+        return not name or any(
+            ("." + full).find("." + name + ".") >= 0
+            for table in self.tables.values()
+            for full in table
+        )
 
     def resolve(self, name: str, value: Any) -> _Leaf:
         hits = self.hits(name)
         if len(hits) == 1:
             return hits[0]
         if len(hits) > 1:
-            raise ValueError(f"ambiguous parameter {name!r}: use one of "
-                             f"{['.'.join(h.path) for h in hits]}")
+            raise ValueError(
+                f"ambiguous parameter {name!r}: use one of {['.'.join(h.path) for h in hits]}"
+            )
         parts = name.split(".")
-        for i in range(len(parts) - 1, 0, -1):   # `t_end = {a = 1}` arrives as `t_end.a`
+        for i in range(len(parts) - 1, 0, -1):  # `t_end = {a = 1}` arrives as `t_end.a`
             head = self.hits(".".join(parts[:i]))
             if len(head) == 1:
                 leaf = head[0]
                 expected = _EXPECTED.get(_kind(leaf), "a value")
-                raise ValueError(f"{leaf.label}: expected {expected}, got a table "
-                                 f"({name} = {value!r})")
+                raise ValueError(
+                    f"{leaf.label}: expected {expected}, got a table ({name} = {value!r})"
+                )
         known = sorted(set(self.tables["params"]) | set(self.tables["scenario"]))
         last = sorted({k.split(".")[-1] for k in known} | set(known))
         close = difflib.get_close_matches(name, last, n=3)
@@ -186,8 +203,12 @@ class _Names:
         raise ValueError(f"unknown parameter {name!r}{hint}; known names: {', '.join(known)}")
 
 
-def _rebuild(module: eqx.Module, where: str, prefix: tuple[str, ...],
-             changes: dict[tuple[str, tuple[str, ...]], dict[str, tuple[Any, str, str]]]):
+def _rebuild(
+    module: eqx.Module,
+    where: str,
+    prefix: tuple[str, ...],
+    changes: dict[tuple[str, tuple[str, ...]], dict[str, tuple[Any, str, str]]],
+):
     """`module` with every change under `prefix` applied; each module is built (and
     validated) once, with all of its new values, children first."""
     subs = {}
@@ -195,7 +216,8 @@ def _rebuild(module: eqx.Module, where: str, prefix: tuple[str, ...],
         child = getattr(module, f.name)
         path = prefix + (f.name,)
         if isinstance(child, eqx.Module) and any(
-                w == where and p[:len(path)] == path for w, p in changes):
+            w == where and p[: len(path)] == path for w, p in changes
+        ):
             subs[f.name] = _rebuild(child, where, path, changes)
     own = changes.get((where, prefix), {})
     if not subs and not own:
@@ -203,13 +225,16 @@ def _rebuild(module: eqx.Module, where: str, prefix: tuple[str, ...],
     try:
         return dataclasses.replace(module, **subs, **{k: v for k, (v, _, _) in own.items()})
     except (ValueError, TypeError) as e:
-        given = "; ".join(f"{name} = {value!r}" + (f" ({origin})" if origin else "")
-                          for value, name, origin in own.values())
+        given = "; ".join(
+            f"{name} = {value!r}" + (f" ({origin})" if origin else "")
+            for value, name, origin in own.values()
+        )
         raise ValueError(f"{e}" + (f" [overrides: {given}]" if given else "")) from None
 
 
-def with_overrides(params, scenario, overrides: Mapping[str, Any],
-                   origins: Mapping[str, str] | None = None):
+def with_overrides(
+    params, scenario, overrides: Mapping[str, Any], origins: Mapping[str, str] | None = None
+):
     """Return `(params, scenario)` with `overrides` applied and validated.
 
     A name is a dotted path (`driveline.K9`, `schedule.t_torque`, `t_end`, optionally after
@@ -229,16 +254,14 @@ def with_overrides(params, scenario, overrides: Mapping[str, Any],
     for name, value in flatten(overrides).items():
         origin = origins.get(name, "")
         if isinstance(value, dict) and not value and names.is_module(name):
-            continue                   # an empty `[driveline]` table changes nothing
+            continue  # an empty `[driveline]` table changes nothing
         try:
             leaf = names.resolve(name, value)
             parsed = _parse(leaf, value)
         except ValueError as e:
             raise ValueError(f"{origin}: {e}" if origin else str(e)) from None
-        changes.setdefault((leaf.where, leaf.path[:-1]), {})[leaf.path[-1]] = (
-            parsed, name, origin)
-    return (_rebuild(params, "params", (), changes),
-            _rebuild(scenario, "scenario", (), changes))
+        changes.setdefault((leaf.where, leaf.path[:-1]), {})[leaf.path[-1]] = (parsed, name, origin)
+    return (_rebuild(params, "params", (), changes), _rebuild(scenario, "scenario", (), changes))
 
 
 _BARE_WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_\-]*")
@@ -262,8 +285,10 @@ def parse_assignment(text: str) -> tuple[str, Any]:
     except tomllib.TOMLDecodeError as e:
         if _BARE_WORD.fullmatch(raw):
             return name, raw
-        raise ValueError(f"--set {name}: cannot read value {raw!r} as a TOML value "
-                         f"(number, \"string\", [list], true/false): {e}") from None
+        raise ValueError(
+            f"--set {name}: cannot read value {raw!r} as a TOML value "
+            f'(number, "string", [list], true/false): {e}'
+        ) from None
     return name, value
 
 
@@ -305,8 +330,9 @@ def toml_overrides(path: str) -> tuple[dict[str, Any], dict[str, str]]:
         text = raw.decode("utf-8")
         data = tomllib.loads(text)
     except UnicodeDecodeError as e:
-        raise ValueError(f"--config {path}: not a UTF-8 text file ({e.reason} at byte "
-                         f"{e.start})") from None
+        raise ValueError(
+            f"--config {path}: not a UTF-8 text file ({e.reason} at byte {e.start})"
+        ) from None
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"--config {path}: TOML syntax error: {e}") from None
     values = flatten(data)
@@ -314,8 +340,14 @@ def toml_overrides(path: str) -> tuple[dict[str, Any], dict[str, str]]:
     origins = {}
     for name in values:
         parts = name.split(".")
-        found = next((lines[".".join(parts[:i])] for i in range(len(parts), 0, -1)
-                      if ".".join(parts[:i]) in lines), None)
+        found = next(
+            (
+                lines[".".join(parts[:i])]
+                for i in range(len(parts), 0, -1)
+                if ".".join(parts[:i]) in lines
+            ),
+            None,
+        )
         origins[name] = f"{path}, line {found}" if found else path
     return values, origins
 

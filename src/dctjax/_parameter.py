@@ -115,31 +115,36 @@ def describe_bounds(bounds: tuple[float, float, bool]) -> str:
     if lo == -math.inf and hi == math.inf:
         return "finite"
     left = "[" if lo_incl else "("
-    return f"{left}{lo:g}, {hi:g}]" if hi != math.inf else (
-        f">= {lo:g}" if lo_incl else f"> {lo:g}")
+    return (
+        f"{left}{lo:g}, {hi:g}]" if hi != math.inf else (f">= {lo:g}" if lo_incl else f"> {lo:g}")
+    )
 
 
-def check_value(name: str, value: Any, bounds: tuple[float, float, bool],
-                shape: tuple[int, ...] | None) -> None:
+def check_value(
+    name: str, value: Any, bounds: tuple[float, float, bool], shape: tuple[int, ...] | None
+) -> None:
     """Raise `ValueError` naming `name` if a concrete `value` is outside `bounds` or `shape`."""
     if isinstance(value, jax.core.Tracer):
         return
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected a number (allowed range {describe_bounds(bounds)}), "
-                         f"got {value!r} ({type(value).__name__})") from None
+        raise ValueError(
+            f"{name}: expected a number (allowed range {describe_bounds(bounds)}), "
+            f"got {value!r} ({type(value).__name__})"
+        ) from None
     if shape is not None and arr.shape != tuple(shape):
         raise ValueError(f"{name}: expected shape {tuple(shape)}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}: must be finite (allowed range {describe_bounds(bounds)}), "
-                         f"got {arr if arr.ndim else value}")
+        raise ValueError(
+            f"{name}: must be finite (allowed range {describe_bounds(bounds)}), "
+            f"got {arr if arr.ndim else value}"
+        )
     lo, hi, lo_incl = bounds
     ok = (arr >= lo) if lo_incl else (arr > lo)
     ok = ok & (arr <= hi)
     if not np.all(ok):
-        bad = arr[~ok] if arr.ndim else (value if isinstance(value, numbers.Number)
-                                         else float(arr))
+        bad = arr[~ok] if arr.ndim else (value if isinstance(value, numbers.Number) else float(arr))
         raise ValueError(f"{name}: allowed range {describe_bounds(bounds)}, got {bad}")
 
 
@@ -161,17 +166,23 @@ def check_declared(module: eqx.Module) -> None:
             continue
         name, value = f"{type(module).__name__}.{f.name}", getattr(module, f.name)
         kind = meta.get("kind")
-        if kind is int and not (isinstance(value, numbers.Integral)
-                                and not isinstance(value, bool)):
-            raise ValueError(f"{name}: expected an integer, got {value!r} "
-                             f"({type(value).__name__})")
+        if kind is int and not (
+            isinstance(value, numbers.Integral) and not isinstance(value, bool)
+        ):
+            raise ValueError(f"{name}: expected an integer, got {value!r} ({type(value).__name__})")
         if kind is float and not isinstance(value, float):
-            raise ValueError(f"{name}: expected a real number, got {value!r} "
-                             f"({type(value).__name__})")
-        if kind is None and not isinstance(value, jax.core.Tracer) and not (
-                isinstance(value, jax.Array) and jnp.issubdtype(value.dtype, jnp.floating)):
-            raise ValueError(f"{name}: expected a real number or an array of them, got "
-                             f"{value!r} ({type(value).__name__})")
+            raise ValueError(
+                f"{name}: expected a real number, got {value!r} ({type(value).__name__})"
+            )
+        if (
+            kind is None
+            and not isinstance(value, jax.core.Tracer)
+            and not (isinstance(value, jax.Array) and jnp.issubdtype(value.dtype, jnp.floating))
+        ):
+            raise ValueError(
+                f"{name}: expected a real number or an array of them, got "
+                f"{value!r} ({type(value).__name__})"
+            )
         check_value(name, value, meta["bounds"], meta["shape"])
 
 
@@ -184,9 +195,15 @@ def parameter_table(module: eqx.Module, prefix: str = "") -> list[dict[str, Any]
         if isinstance(value, eqx.Module):
             rows.extend(parameter_table(value, prefix=name + "."))
         elif "unit" in f.metadata:
-            rows.append(dict(name=name, value=np.asarray(value).tolist(),
-                             unit=f.metadata["unit"], source=f.metadata["source"],
-                             range=describe_bounds(f.metadata["bounds"])))
+            rows.append(
+                dict(
+                    name=name,
+                    value=np.asarray(value).tolist(),
+                    unit=f.metadata["unit"],
+                    source=f.metadata["source"],
+                    range=describe_bounds(f.metadata["bounds"]),
+                )
+            )
     return rows
 
 

@@ -14,8 +14,10 @@ from ._dct import COORDINATE_LABELS
 
 def _pyplot():
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt
 
 
@@ -47,17 +49,22 @@ def plot_common(out: str, cols: dict[str, np.ndarray], params, marks=()) -> list
     files = [_save(fig, out, "speeds.png")]
 
     fig, ax = plt.subplots(figsize=(9, 5))
-    for name, label in (("K2", "K2 flywheel-drum"), ("K3", "K3 input shaft 1"),
-                        ("K5", "K5 input shaft 2"), ("K7", "K7 output (final drive)"),
-                        ("K9", "K9 tyre 1")):
+    for name, label in (
+        ("K2", "K2 flywheel-drum"),
+        ("K3", "K3 input shaft 1"),
+        ("K5", "K5 input shaft 2"),
+        ("K7", "K7 output (final drive)"),
+        ("K9", "K9 tyre 1"),
+    ):
         ax.plot(t, cols[f"shaft_{name}"], label=label)
     ax.set(xlabel="time (s)", ylabel="torque (N m)", title="Shaft torques")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     files.append(_save(fig, out, "shaft_torques.png"))
 
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 7), sharex=True,
-                                 gridspec_kw={"height_ratios": [3, 1]})
+    fig, (a1, a2) = plt.subplots(
+        2, 1, figsize=(9, 7), sharex=True, gridspec_kw={"height_ratios": [3, 1]}
+    )
     a1.plot(t, cols["work_T_E"], label="engine work")
     a1.plot(t, -cols["work_T_V"], label="road load work")
     diss = [k for k in cols if k.startswith("dissipated_")]
@@ -83,22 +90,39 @@ def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[st
     s = scenario.schedule
     t_lock = metrics.get("cl2_lock_s", float("nan"))
     t_lock_j = t_lock if np.isfinite(t_lock) else 1e6
-    phases = [(float(s.t_prep), "1 prep"), (float(s.t_torque), "2 torque"),
-              (float(s.t_torque) + metrics.get("torque_phase_s", 0.0), "3 inertia"),
-              (t_lock, "4 lock-up")]
+    phases = [
+        (float(s.t_prep), "1 prep"),
+        (float(s.t_torque), "2 torque"),
+        (float(s.t_torque) + metrics.get("torque_phase_s", 0.0), "3 inertia"),
+        (t_lock, "4 lock-up"),
+    ]
 
     def mark(ax):
         for tm, label in phases:
             if np.isfinite(tm):
                 ax.axvline(tm, color="grey", lw=0.6, ls="--")
-                ax.text(tm, 1.0, label, transform=ax.get_xaxis_transform(), rotation=90,
-                        va="top", ha="right", fontsize=7)
+                ax.text(
+                    tm,
+                    1.0,
+                    label,
+                    transform=ax.get_xaxis_transform(),
+                    rotation=90,
+                    va="top",
+                    ha="right",
+                    fontsize=7,
+                )
 
     # One vectorised evaluation of the commands instead of an eager call per sample.
     p_slip = preparation_pressure(params, s, scenario.engine_speed)
-    commands = jax.jit(jax.vmap(lambda x: (clutch1_command(s, x, p_slip),
-                                           clutch2_command(s, x, t_lock_j),
-                                           throttle_command(s, x, t_lock_j))))
+    commands = jax.jit(
+        jax.vmap(
+            lambda x: (
+                clutch1_command(s, x, p_slip),
+                clutch2_command(s, x, t_lock_j),
+                throttle_command(s, x, t_lock_j),
+            )
+        )
+    )
     cmd1, cmd2, cmd_th = (np.asarray(c) for c in commands(t))
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     a1.plot(t, cmd1, "C0--", lw=0.8, label="CL1 command")
@@ -149,16 +173,25 @@ _STAGE_LETTERS = "abcdef"
 def _stage_marks(ax, metrics: dict, t_sync: float):
     """Mark the synchroniser stages (a)-(f) as in the paper's Figure 6(b)."""
     starts = metrics.get("sync_stage_starts", {})
-    keys = [(t_sync, "a free fly")] + [(starts.get(k), f"{_STAGE_LETTERS[i + 1]} {k}")
-                                       for i, k in enumerate(("speed synchronisation",
-                                                              "ring unblocking",
-                                                              "second free fly", "indexing",
-                                                              "locked"))]
+    keys = [(t_sync, "a free fly")] + [
+        (starts.get(k), f"{_STAGE_LETTERS[i + 1]} {k}")
+        for i, k in enumerate(
+            ("speed synchronisation", "ring unblocking", "second free fly", "indexing", "locked")
+        )
+    ]
     for tm, label in keys:
         if tm is not None and np.isfinite(tm):
             ax.axvline(tm, color="grey", lw=0.6, ls="--")
-            ax.text(tm, 1.0, label, transform=ax.get_xaxis_transform(), rotation=90,
-                    va="top", ha="right", fontsize=7)
+            ax.text(
+                tm,
+                1.0,
+                label,
+                transform=ax.get_xaxis_transform(),
+                rotation=90,
+                va="top",
+                ha="right",
+                fontsize=7,
+            )
 
 
 def sync_window(metrics: dict, t_sync: float) -> tuple[float, float]:
@@ -197,9 +230,12 @@ def plot_synchroniser(out: str, cols: dict, params, scenario, metrics: dict) -> 
 
     fig, ax = plt.subplots(figsize=(9, 4))
     ax.plot(t[sel], 1e3 * cols["sleeve_x"][sel], "k")
-    ax.set(xlabel="time (s)", ylabel="sleeve displacement (mm)",
-           title=f"Figure 8: sleeve displacement ({scenario.name}, "
-                 f"{metrics.get('contact_flank', '?')} flank)")
+    ax.set(
+        xlabel="time (s)",
+        ylabel="sleeve displacement (mm)",
+        title=f"Figure 8: sleeve displacement ({scenario.name}, "
+        f"{metrics.get('contact_flank', '?')} flank)",
+    )
     _stage_marks(ax, metrics, t_sync)
     ax.grid(alpha=0.3)
     files.append(_save(fig, out, "fig8_sleeve.png"))
@@ -223,10 +259,16 @@ def plot_flanks(out: str, runs: list[tuple[str, dict, dict, float]]) -> str:
         t = cols["time"]
         lo, hi = sync_window(metrics, t_sync)
         sel = (t >= lo) & (t <= hi)
-        ax.plot(t[sel] - t_sync, 1e3 * cols["sleeve_x"][sel],
-                label=f"{name} ({metrics.get('contact_flank', '?')} flank)")
-    ax.set(xlabel="time from synchroniser start (s)", ylabel="sleeve displacement (mm)",
-           title="Figure 8: sleeve displacement for both chamfer flanks")
+        ax.plot(
+            t[sel] - t_sync,
+            1e3 * cols["sleeve_x"][sel],
+            label=f"{name} ({metrics.get('contact_flank', '?')} flank)",
+        )
+    ax.set(
+        xlabel="time from synchroniser start (s)",
+        ylabel="sleeve displacement (mm)",
+        title="Figure 8: sleeve displacement for both chamfer flanks",
+    )
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     return _save(fig, out, "fig8_flanks.png")
@@ -234,12 +276,19 @@ def plot_flanks(out: str, runs: list[tuple[str, dict, dict, float]]) -> str:
 
 def _output_torque(cols: dict, params) -> np.ndarray:
     d = params.driveline
-    return (float(d.K7) * (cols["theta10B"] - cols["theta11"])
-            + float(d.C7) * (cols["theta10B_dot"] - cols["theta11_dot"]))
+    return float(d.K7) * (cols["theta10B"] - cols["theta11"]) + float(d.C7) * (
+        cols["theta10B_dot"] - cols["theta11_dot"]
+    )
 
 
-def plot_study_overlay(out: str, name: str, title: str, runs: list[tuple[str, dict]], params,
-                       window: tuple[float, float] | None = None) -> str:
+def plot_study_overlay(
+    out: str,
+    name: str,
+    title: str,
+    runs: list[tuple[str, dict]],
+    params,
+    window: tuple[float, float] | None = None,
+) -> str:
     """Two or more studies on the same axes, as the paper compares them: engine and gear-2
     speeds, S2 slip, CL1 slip and output torque against time. `runs` is (label, cols)."""
     plt = _pyplot()
@@ -250,8 +299,7 @@ def plot_study_overlay(out: str, name: str, title: str, runs: list[tuple[str, di
         sel = np.ones_like(t, bool) if window is None else (t >= window[0]) & (t <= window[1])
         c = f"C{k}"
         axes[0].plot(t[sel], cols["theta1_dot"][sel], c, label=f"{label}: engine")
-        axes[0].plot(t[sel], cols["theta8A_dot"][sel], c, ls="--", lw=0.8,
-                     label=f"{label}: gear 2")
+        axes[0].plot(t[sel], cols["theta8A_dot"][sel], c, ls="--", lw=0.8, label=f"{label}: gear 2")
         axes[1].plot(t[sel], cols["slip_S2"][sel] * g2, c, label=label)
         axes[2].plot(t[sel], cols["slip_CL1"][sel], c, label=label)
         axes[3].plot(t[sel], _output_torque(cols, params)[sel], c, label=label)
@@ -279,8 +327,11 @@ def plot_engine_map(out: str, params) -> str:
     for k, th in enumerate(np.asarray(e.throttles)):
         ax.plot(fine, np.asarray(curve(fine, th)), f"C{k % 10}", label=f"{100 * th:.0f} %")
         ax.plot(speeds, np.asarray(e.torque)[k], f"C{k % 10}o", ms=3)
-    ax.set(xlabel="engine speed (rad/s)", ylabel="mean engine torque (N m)",
-           title="Figure 2: engine map (PCHIP through the table points)")
+    ax.set(
+        xlabel="engine speed (rad/s)",
+        ylabel="mean engine torque (N m)",
+        title="Figure 2: engine map (PCHIP through the table points)",
+    )
     ax.legend(title="throttle", fontsize=8)
     ax.grid(alpha=0.3)
     return _save(fig, out, "fig2_engine_map.png")

@@ -26,9 +26,21 @@ from ._params import Params
 from ._vehicle import road_load
 
 ACTUATORS: tuple[str, ...] = (
-    "p_CL1", "p_CL2", "throttle", "sleeve_x", "sleeve_v", "valve",
-    "psi_unblock", "flank", "sync_lock_impulse", "sleeve_backtravel", "sync_direction",
-    "contact_flank", "contact_slip", "interlock_slip")
+    "p_CL1",
+    "p_CL2",
+    "throttle",
+    "sleeve_x",
+    "sleeve_v",
+    "valve",
+    "psi_unblock",
+    "flank",
+    "sync_lock_impulse",
+    "sleeve_backtravel",
+    "sync_direction",
+    "contact_flank",
+    "contact_slip",
+    "interlock_slip",
+)
 """Actuator states: clutch pressures (bar) after the actuation lag, throttle (fraction); the S2
 sleeve position (m) and speed (m/s), solenoid opening (-, the fraction of supply pressure it
 delivers; the chamber pressures follow from it and the sleeve speed,
@@ -40,8 +52,22 @@ the first dog-chamfer contact the flank in the paper's sense (+1 when the chamfe
 with the relative speed, -1 against it; 0 before contact) and the relative speed psi' (rad/s);
 at the dog-tooth interlock (the S2 lock) the relative speed psi' (rad/s) just before the
 lock impact. psi' = theta8A'/gamma2 - theta9' is gear 2 minus the hub (the S2 slip)."""
-(P1, P2, THR, X, V, VALVE, PSI0, FLANK, IMPULSE, BACK, SYNC_DIR, CONTACT_FLANK,
- CONTACT_SLIP, INTERLOCK_SLIP) = range(len(ACTUATORS))
+(
+    P1,
+    P2,
+    THR,
+    X,
+    V,
+    VALVE,
+    PSI0,
+    FLANK,
+    IMPULSE,
+    BACK,
+    SYNC_DIR,
+    CONTACT_FLANK,
+    CONTACT_SLIP,
+    INTERLOCK_SLIP,
+) = range(len(ACTUATORS))
 
 DOG_CAPACITY = 1.0e9
 """N m: static capacity of an engaged dog clutch (S2 locked): it does not break away."""
@@ -105,9 +131,9 @@ class DctPowertrain(AbstractSystem):
         s2_dyn, s2_stat, s2_drive = self._s2_parts(t, y, mode, memory)
         omega, a = y.omega, y.actuators
         engine = self.params.engine if self.engine is None else self.engine
-        t_e = engine_torque(engine, omega[ENGINE], a[THR])                       # Figure 2
+        t_e = engine_torque(engine, omega[ENGINE], a[THR])  # Figure 2
         wheel = 0.5 * (omega[WHEEL1] + omega[WHEEL2])
-        t_v = road_load(self.params.vehicle, wheel)                             # eq. 21
+        t_v = road_load(self.params.vehicle, wheel)  # eq. 21
         c1, c2 = self.params.clutch1, self.params.clutch2
         dyn = jnp.stack([dynamic_torque(c1, a[P1]), dynamic_torque(c2, a[P2]), s2_dyn])
         stat = jnp.stack([static_torque(c1, a[P1]), static_torque(c2, a[P2]), s2_stat])
@@ -122,8 +148,9 @@ class DctPowertrain(AbstractSystem):
     def _alignment(self, t, y, memory):
         """Angle (rad) of the sleeve tooth from the nearest dog-roof apex (eq. 29's phi)."""
         s = self.params.synchroniser
-        return sy.wrap_alignment(s, self.chamfer_alignment + self._psi(t, y, memory)
-                                 - y.actuators[PSI0])
+        return sy.wrap_alignment(
+            s, self.chamfer_alignment + self._psi(t, y, memory) - y.actuators[PSI0]
+        )
 
     def _sleeve_speed(self, y, mode):
         """Sleeve speed x' (m/s) of the stage: held on the ring, led by the chamfer."""
@@ -132,9 +159,11 @@ class DctPowertrain(AbstractSystem):
         slip = self.network.coupling_weights[S2] @ y.omega
         lead = sy.chamfer_lead(s)
         stage = mode.stage
-        return jnp.select([stage == sy.SPEED_SYNC, stage == sy.RING_UNBLOCK,
-                           stage == sy.INDEXING],
-                          [0.0, -a[SYNC_DIR] * lead * slip, a[FLANK] * lead * slip], a[V])
+        return jnp.select(
+            [stage == sy.SPEED_SYNC, stage == sy.RING_UNBLOCK, stage == sy.INDEXING],
+            [0.0, -a[SYNC_DIR] * lead * slip, a[FLANK] * lead * slip],
+            a[V],
+        )
 
     def _sleeve(self, y, mode):
         """Sleeve speed x' (m/s) of the stage and the sleeve force F (N) on the ring or chamfer."""
@@ -156,15 +185,19 @@ class DctPowertrain(AbstractSystem):
         stage = mode.stage
         _, force = self._sleeve(y, mode)
         load = jnp.maximum(force, 0.0)
-        drag = sy.cone_drag_coefficient(s) * d * slip                      # eq. 26 line 1
-        cone = sy.cone_torque(s, load)                                      # eq. 26 line 2
-        mean, half = sy.chamfer_torque_parts(s, load)                       # eq. 29
+        drag = sy.cone_drag_coefficient(s) * d * slip  # eq. 26 line 1
+        cone = sy.cone_torque(s, load)  # eq. 26 line 2
+        mean, half = sy.chamfer_torque_parts(s, load)  # eq. 29
         on_chamfer = (stage == sy.RING_UNBLOCK) | (stage == sy.INDEXING)
-        dyn = jnp.select([stage == sy.SPEED_SYNC, on_chamfer, stage == sy.LOCKED],
-                         [cone, half, 0.0], drag)
+        dyn = jnp.select(
+            [stage == sy.SPEED_SYNC, on_chamfer, stage == sy.LOCKED], [cone, half, 0.0], drag
+        )
         stat = jnp.select([on_chamfer, stage == sy.LOCKED], [half, DOG_CAPACITY], 0.0)
-        drive = jnp.select([stage == sy.RING_UNBLOCK, stage == sy.INDEXING],
-                           [-a[SYNC_DIR] * mean, a[FLANK] * mean], 0.0)
+        drive = jnp.select(
+            [stage == sy.RING_UNBLOCK, stage == sy.INDEXING],
+            [-a[SYNC_DIR] * mean, a[FLANK] * mean],
+            0.0,
+        )
         return dyn, stat, drive
 
     def stage_guards(self, t, y: State, mode: Mode, memory: Memory):
@@ -177,21 +210,34 @@ class DctPowertrain(AbstractSystem):
         slip = self.network.coupling_weights[S2] @ y.omega
         d = mode.directions[S2]
         phi = self._alignment(t, y, memory)
-        roof = s.dog_contact + sy.chamfer_lead(s) * jnp.minimum(jnp.abs(phi),
-                                                               sy.roof_half_width(s))
+        roof = s.dog_contact + sy.chamfer_lead(s) * jnp.minimum(jnp.abs(phi), sy.roof_half_width(s))
         stage = mode.stage
         inf = jnp.inf
         # Position guards in mm, so that the event tolerance (SolverConfig.event_atol) reads
         # as 1e-6 mm; the cone guard in rad/s.
         mm = 1.0e3
         end = jnp.select(
-            [stage == sy.FREE_FLY, stage == sy.SPEED_SYNC, stage == sy.RING_UNBLOCK,
-             stage == sy.SECOND_FREE_FLY, stage == sy.INDEXING],
-            [mm * (s.ring_contact - x), d * slip, mm * (s.ring_contact + s.ring_chamfer_depth - x),
-             mm * (roof - x), mm * (s.dog_contact + s.dog_chamfer_depth - x)], inf)
-        back = jnp.select([stage == sy.RING_UNBLOCK, stage == sy.INDEXING],
-                          [mm * (x - s.ring_contact + RESEAT_MARGIN),
-                           mm * (x - s.dog_contact + APEX_MARGIN)], inf)
+            [
+                stage == sy.FREE_FLY,
+                stage == sy.SPEED_SYNC,
+                stage == sy.RING_UNBLOCK,
+                stage == sy.SECOND_FREE_FLY,
+                stage == sy.INDEXING,
+            ],
+            [
+                mm * (s.ring_contact - x),
+                d * slip,
+                mm * (s.ring_contact + s.ring_chamfer_depth - x),
+                mm * (roof - x),
+                mm * (s.dog_contact + s.dog_chamfer_depth - x),
+            ],
+            inf,
+        )
+        back = jnp.select(
+            [stage == sy.RING_UNBLOCK, stage == sy.INDEXING],
+            [mm * (x - s.ring_contact + RESEAT_MARGIN), mm * (x - s.dog_contact + APEX_MARGIN)],
+            inf,
+        )
         return end, back
 
     def stage_guard(self, t, y: State, mode: Mode, memory: Memory):
@@ -216,15 +262,17 @@ class DctPowertrain(AbstractSystem):
         # Speed synchronised: the stuck cone must carry T_SYN (eq. 27) within its static limit.
         trial = Mode(mode.locks.at[S2].set(1.0), mode.directions, mode.stage)
         ev = evaluate(self, t, y, trial, memory)
-        sticks = jnp.abs(ev.lock_torques[S2]) <= sy.cone_static_torque(
-            s, jnp.maximum(force, 0.0))
+        sticks = jnp.abs(ev.lock_torques[S2]) <= sy.cone_static_torque(s, jnp.maximum(force, 0.0))
         # Unblocking starts held on the ring chamfer if its friction band can carry the torque.
         # The cone event leaves a slip of the order of the event tolerance; it is projected to
         # exactly zero (a momentum-conserving correction), so that the new phase's slip guard
         # starts at +slip_offset whichever way the ring then turns.
         omega_synced, _ = lock_velocity_reset(net, y.omega, mode.locks.at[S2].set(1.0))
-        ring_mode = Mode(mode.locks.at[S2].set(1.0), mode.directions,
-                         jnp.asarray(sy.RING_UNBLOCK, mode.stage.dtype))
+        ring_mode = Mode(
+            mode.locks.at[S2].set(1.0),
+            mode.directions,
+            jnp.asarray(sy.RING_UNBLOCK, mode.stage.dtype),
+        )
         y_ring = State(y.theta, omega_synced, a, y.work)
         ev_ring = evaluate(self, t, y_ring, ring_mode, memory)
         ring_holds = jnp.abs(ev_ring.lock_torques[S2]) <= ev_ring.static_capacity[S2]
@@ -235,23 +283,33 @@ class DctPowertrain(AbstractSystem):
 
         def first(value, index=CONTACT_FLANK):
             return jnp.where(a[CONTACT_FLANK] == 0, value, a[index])
+
         # Lock at the end of indexing: a plastic, momentum-conserving impact.
         lock_set = mode.locks.at[S2].set(1.0)
         omega_locked, impulse = lock_velocity_reset(net, y.omega, lock_set)
 
-        def case(new_stage, locks=mode.locks, directions=mode.directions, omega=y.omega,
-                 held=None):
+        def case(new_stage, locks=mode.locks, directions=mode.directions, omega=y.omega, held=None):
             acts = a
             for k, v in (held or {}).items():
                 acts = acts.at[k].set(v)
-            return (State(y.theta, omega, acts, y.work),
-                    Mode(locks, directions, jnp.asarray(new_stage, mode.stage.dtype)))
+            return (
+                State(y.theta, omega, acts, y.work),
+                Mode(locks, directions, jnp.asarray(new_stage, mode.stage.dtype)),
+            )
 
         d2 = mode.directions.at[S2]
         sync_dir = jnp.where(slip >= 0, 1.0, -1.0)
-        locked = case(sy.LOCKED, locks=lock_set, omega=omega_locked,
-                      held={IMPULSE: impulse[S2], V: x_dot, INTERLOCK_SLIP: slip,
-                            CONTACT_SLIP: first(slip, CONTACT_SLIP)})
+        locked = case(
+            sy.LOCKED,
+            locks=lock_set,
+            omega=omega_locked,
+            held={
+                IMPULSE: impulse[S2],
+                V: x_dot,
+                INTERLOCK_SLIP: slip,
+                CONTACT_SLIP: first(slip, CONTACT_SLIP),
+            },
+        )
         cases = [
             # 0 -> 1 (sleeve stops on the ring), or straight to 3 when the ring cannot block.
             (stage == sy.FREE_FLY) & ~premature,
@@ -272,8 +330,14 @@ class DctPowertrain(AbstractSystem):
             (stage == sy.SECOND_FREE_FLY) & in_gap,
             locked,
             (stage == sy.SECOND_FREE_FLY) & ~in_gap,
-            case(sy.INDEXING, held={FLANK: flank, CONTACT_FLANK: first(flank * d),
-                                    CONTACT_SLIP: first(slip, CONTACT_SLIP)}),
+            case(
+                sy.INDEXING,
+                held={
+                    FLANK: flank,
+                    CONTACT_FLANK: first(flank * d),
+                    CONTACT_SLIP: first(slip, CONTACT_SLIP),
+                },
+            ),
             (stage == sy.INDEXING) & forward,
             locked,
             (stage == sy.INDEXING) & ~forward,
@@ -288,12 +352,16 @@ class DctPowertrain(AbstractSystem):
     def commands(self, t, memory: Memory):
         """(p_CL1, p_CL2, throttle, S2 solenoid) commands at time t, given the event memory."""
         t_lock = memory.lock_time[CL2]
-        if isinstance(self.schedule, ProfileSchedule):   # a Python (trace-time) choice
+        if isinstance(self.schedule, ProfileSchedule):  # a Python (trace-time) choice
             return profile_commands(self.schedule, t, t_lock)
-        return jnp.stack([clutch1_command(self.schedule, t, self.cl1_slip_pressure),
-                          clutch2_command(self.schedule, t, t_lock),
-                          throttle_command(self.schedule, t, t_lock),
-                          synchroniser_command(self.schedule, t)])
+        return jnp.stack(
+            [
+                clutch1_command(self.schedule, t, self.cl1_slip_pressure),
+                clutch2_command(self.schedule, t, t_lock),
+                throttle_command(self.schedule, t, t_lock),
+                synchroniser_command(self.schedule, t),
+            ]
+        )
 
     def actuator_rates(self, t, y: State, mode: Mode, memory: Memory):
         cmd = self.commands(t, memory)
@@ -303,17 +371,33 @@ class DctPowertrain(AbstractSystem):
         force = sy.sleeve_force(s, a[V], a[VALVE])
         stop = sy.end_stop_force(s, a[X], a[V])
         free = (mode.stage == sy.FREE_FLY) | (mode.stage == sy.SECOND_FREE_FLY)
-        v_dot = jnp.where(free, force / s.sleeve_mass,
-                          jnp.where(mode.stage == sy.LOCKED, (force + stop) / s.sleeve_mass, 0.0))
+        v_dot = jnp.where(
+            free,
+            force / s.sleeve_mass,
+            jnp.where(mode.stage == sy.LOCKED, (force + stop) / s.sleeve_mass, 0.0),
+        )
         slip = self.network.coupling_weights[S2] @ y.omega
         receding = (mode.stage == sy.INDEXING) & (a[FLANK] * mode.directions[S2] < 0)
         back = jnp.where(receding, sy.chamfer_lead(s) * jnp.abs(slip), 0.0)
         zero = jnp.zeros(())
-        return jnp.stack([pressure_rate(self.params.clutch1, a[P1], cmd[0]),
-                          pressure_rate(self.params.clutch2, a[P2], cmd[1]),
-                          (cmd[2] - a[THR]) / self.schedule.throttle_lag,
-                          x_dot, v_dot, (cmd[3] - a[VALVE]) / s.solenoid_time,
-                          zero, zero, zero, back, zero, zero, zero, zero])
+        return jnp.stack(
+            [
+                pressure_rate(self.params.clutch1, a[P1], cmd[0]),
+                pressure_rate(self.params.clutch2, a[P2], cmd[1]),
+                (cmd[2] - a[THR]) / self.schedule.throttle_lag,
+                x_dot,
+                v_dot,
+                (cmd[3] - a[VALVE]) / s.solenoid_time,
+                zero,
+                zero,
+                zero,
+                back,
+                zero,
+                zero,
+                zero,
+                zero,
+            ]
+        )
 
 
 def preparation_pressure(params: Params, schedule: ShiftSchedule, engine_speed) -> jax.Array:
@@ -324,14 +408,19 @@ def preparation_pressure(params: Params, schedule: ShiftSchedule, engine_speed) 
     return pressure_for_static_torque(params.clutch1, schedule.cl1_slip_margin * torque)
 
 
-def make_powertrain(params: Params, schedule: ShiftSchedule, chamfer_alignment,
-                    engine_speed) -> DctPowertrain:
+def make_powertrain(
+    params: Params, schedule: ShiftSchedule, chamfer_alignment, engine_speed
+) -> DctPowertrain:
     """The powertrain system; `chamfer_alignment` (rad) as `Scenario.chamfer_alignment`,
     `engine_speed` (rad/s) the initial engine speed, which sets CL1's preparation level."""
-    return DctPowertrain(dct_network(params.driveline), params, schedule,
-                         jnp.asarray(chamfer_alignment, jnp.float64),
-                         preparation_pressure(params, schedule, engine_speed),
-                         engine_table(params.engine))
+    return DctPowertrain(
+        dct_network(params.driveline),
+        params,
+        schedule,
+        jnp.asarray(chamfer_alignment, jnp.float64),
+        preparation_pressure(params, schedule, engine_speed),
+        engine_table(params.engine),
+    )
 
 
 def initial_state(system: DctPowertrain, state: int, engine_speed, t0, memory: Memory):
@@ -345,8 +434,12 @@ def initial_state(system: DctPowertrain, state: int, engine_speed, t0, memory: M
     """
     s = system.params.synchroniser
     locks = jnp.asarray(STATE_LOCKS[state], jnp.float64)
-    omega = rigid_speeds(system.params.driveline, engine_speed, STATE_LOCKS[state],
-                         cone_drag=sy.cone_drag_coefficient(s))
+    omega = rigid_speeds(
+        system.params.driveline,
+        engine_speed,
+        STATE_LOCKS[state],
+        cone_drag=sy.cone_drag_coefficient(s),
+    )
     net = system.network
     slip = net.coupling_weights @ omega
     stage = sy.FREE_FLY if state == 1 else sy.LOCKED
@@ -354,9 +447,24 @@ def initial_state(system: DctPowertrain, state: int, engine_speed, t0, memory: M
     cmd = system.commands(t0, memory)
     x0 = 0.0 if state == 1 else s.full_travel
     acts = jnp.zeros(len(ACTUATORS))
-    acts = (acts.at[P1].set(cmd[0]).at[P2].set(cmd[1]).at[THR].set(cmd[2]).at[X].set(x0)
-            .at[VALVE].set(cmd[3])
-            .at[FLANK].set(1.0).at[SYNC_DIR].set(1.0).at[CONTACT_FLANK].set(0.0))
+    acts = (
+        acts.at[P1]
+        .set(cmd[0])
+        .at[P2]
+        .set(cmd[1])
+        .at[THR]
+        .set(cmd[2])
+        .at[X]
+        .set(x0)
+        .at[VALVE]
+        .set(cmd[3])
+        .at[FLANK]
+        .set(1.0)
+        .at[SYNC_DIR]
+        .set(1.0)
+        .at[CONTACT_FLANK]
+        .set(0.0)
+    )
     y = State(jnp.zeros(net.size), omega, acts, jnp.zeros(len(work_names(net))))
     ev = evaluate(system, t0, y, mode, memory)
     friction = mode.directions * ev.dynamic_capacity

@@ -79,13 +79,21 @@ def events(result) -> list[dict]:
     h = result.hybrid
     out = []
     previous = None
-    for t, c, k, st in zip(_np(h.event_times), _np(h.event_coupling), _np(h.event_kind),
-                           _np(h.event_stage), strict=True):
+    for t, c, k, st in zip(
+        _np(h.event_times),
+        _np(h.event_coupling),
+        _np(h.event_kind),
+        _np(h.event_stage),
+        strict=True,
+    ):
         if k == 0:
             continue
         if k == EVENT_SYSTEM:
-            name = ("S2 roof apex crossed (flank change)" if previous == st == sy.INDEXING
-                    else f"S2 {sy.STAGE_NAMES[int(st)]}")
+            name = (
+                "S2 roof apex crossed (flank change)"
+                if previous == st == sy.INDEXING
+                else f"S2 {sy.STAGE_NAMES[int(st)]}"
+            )
         else:
             name = f"{LOCKS[int(c)]} {EVENT_KINDS[int(k)]}"
             if int(c) == 2 and previous is not None and previous < sy.LOCKED:
@@ -139,15 +147,22 @@ class OutputFolder:
             raise OutputError(f"--out {out}: cannot replace the root folder")
         cwd = os.path.realpath(os.getcwd())
         if cwd == self.target or cwd.startswith(self.target + os.sep):
-            raise OutputError(f"--out {out}: is the current folder or holds it; a run replaces "
-                              "its output folder, so choose a folder below it")
+            raise OutputError(
+                f"--out {out}: is the current folder or holds it; a run replaces "
+                "its output folder, so choose a folder below it"
+            )
         if os.path.lexists(self.target) and not os.path.isdir(self.target):
             raise OutputError(f"--out {out}: exists and is not a folder")
-        if os.path.isdir(self.target) and os.listdir(self.target) and not os.path.isfile(
-                os.path.join(self.target, OUTPUT_MARKER)):
-            raise OutputError(f"--out {out}: exists and is not a dctjax output (no "
-                              f"{OUTPUT_MARKER}); a run replaces its output folder, so choose "
-                              "a new or empty folder")
+        if (
+            os.path.isdir(self.target)
+            and os.listdir(self.target)
+            and not os.path.isfile(os.path.join(self.target, OUTPUT_MARKER))
+        ):
+            raise OutputError(
+                f"--out {out}: exists and is not a dctjax output (no "
+                f"{OUTPUT_MARKER}); a run replaces its output folder, so choose "
+                "a new or empty folder"
+            )
         ancestor = parent
         while not os.path.lexists(ancestor):
             ancestor = os.path.dirname(ancestor)
@@ -156,14 +171,14 @@ class OutputFolder:
         try:
             os.makedirs(parent, exist_ok=True)
         except OSError as e:
-            raise OutputError(f"--out {out}: cannot create the folder {parent}: "
-                              f"{e.strerror or e}") from None
+            raise OutputError(
+                f"--out {out}: cannot create the folder {parent}: {e.strerror or e}"
+            ) from None
         try:
             self.path = tempfile.mkdtemp(prefix=f".{base}.partial-", dir=parent)
         except OSError as e:
-            raise OutputError(f"--out {out}: cannot write in {parent}: {e.strerror or e}"
-                              ) from None
-        os.chmod(self.path, 0o777 & ~_umask())   # mkdtemp's 0700 would outlive the rename
+            raise OutputError(f"--out {out}: cannot write in {parent}: {e.strerror or e}") from None
+        os.chmod(self.path, 0o777 & ~_umask())  # mkdtemp's 0700 would outlive the rename
 
     def commit(self) -> None:
         """Rename the temporary folder to `out`, replacing a previous output."""
@@ -201,8 +216,9 @@ def replace_file(path: str, write) -> None:
     """Write a file atomically: `write(tmp_path)` into a temporary file beside `path`, then
     `os.replace` it onto `path`; on failure `path` is untouched and the temporary removed."""
     folder, base = os.path.split(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=f".{base}.partial-", dir=folder,
-                               suffix=os.path.splitext(base)[1])
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{base}.partial-", dir=folder, suffix=os.path.splitext(base)[1]
+    )
     os.close(fd)
     try:
         write(tmp)
@@ -258,6 +274,7 @@ def package_version() -> str:
         return importlib.metadata.version("dctjax")
     except importlib.metadata.PackageNotFoundError:
         from . import __version__
+
         return __version__
 
 
@@ -285,16 +302,24 @@ def provenance(scenario, params, config, overrides: dict | None) -> dict[str, An
     overridden), the overrides given and the solver settings."""
     from ._parameter import as_dict
 
-    return {"dctjax_version": package_version(),
-            "parameters": as_dict(params),
-            "scenario": as_dict(scenario),
-            "overrides": dict(overrides or {}),
-            "solver_config": {f.name: getattr(config, f.name)
-                              for f in dataclasses.fields(config)}}
+    return {
+        "dctjax_version": package_version(),
+        "parameters": as_dict(params),
+        "scenario": as_dict(scenario),
+        "overrides": dict(overrides or {}),
+        "solver_config": {f.name: getattr(config, f.name) for f in dataclasses.fields(config)},
+    }
 
 
-def run_and_write(scenario, params, out: str, keep: dict | None = None, *, config=None,
-                  overrides: dict | None = None) -> dict:
+def run_and_write(
+    scenario,
+    params,
+    out: str,
+    keep: dict | None = None,
+    *,
+    config=None,
+    overrides: dict | None = None,
+) -> dict:
     """Simulate `scenario` and write `out/metrics.json`, `out/signals.csv` and the figures.
 
     The output folder is checked before the solve (`OutputError`, a `ValueError`, if it cannot
@@ -328,8 +353,10 @@ def run_and_write(scenario, params, out: str, keep: dict | None = None, *, confi
             files += plot_shift(tmp, cols, params, scenario, metrics)
         if scenario.state == 1 and "sync_outcome" in metrics:
             metrics["sync_stage_starts"] = {
-                e["name"].removeprefix("S2 "): e["t"] for e in reversed(metrics["events"])
-                if e["name"].removeprefix("S2 ") in sy.STAGE_NAMES}
+                e["name"].removeprefix("S2 "): e["t"]
+                for e in reversed(metrics["events"])
+                if e["name"].removeprefix("S2 ") in sy.STAGE_NAMES
+            }
             files += plot_synchroniser(tmp, cols, params, scenario, metrics)
         metrics["figures"] = [os.path.join(out, os.path.basename(f)) for f in files]
         metrics["provenance"] = provenance(scenario, params, config, overrides)

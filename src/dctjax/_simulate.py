@@ -65,52 +65,77 @@ class Scenario(Parameters):
     """
 
     name: str = eqx.field(static=True, default="custom")
-    state: int = setting(1, "-", "paper: State 1 (S2 open) or State 2 (S2 engaged)",
-                         (1, 2, True), kind=int)
-    t_end: float = setting(1.0, "s", "horizon of the run; at most T_END_MAX (estimate, "
-                           "_simulate)", (0.0, T_END_MAX, False))
-    output_interval: float = setting(1e-3, "s", "spacing of the output grid; at most "
-                                     "MAX_OUTPUT_POINTS points (estimate, _simulate)")
-    max_phases: int = setting(24, "-", "phases of the hybrid solve (SolverConfig.n_phases); "
-                              "at most MAX_PHASES (estimate, _simulate)", (1, MAX_PHASES, True),
-                              kind=int)
+    state: int = setting(
+        1, "-", "paper: State 1 (S2 open) or State 2 (S2 engaged)", (1, 2, True), kind=int
+    )
+    t_end: float = setting(
+        1.0,
+        "s",
+        "horizon of the run; at most T_END_MAX (estimate, _simulate)",
+        (0.0, T_END_MAX, False),
+    )
+    output_interval: float = setting(
+        1e-3,
+        "s",
+        "spacing of the output grid; at most MAX_OUTPUT_POINTS points (estimate, _simulate)",
+    )
+    max_phases: int = setting(
+        24,
+        "-",
+        "phases of the hybrid solve (SolverConfig.n_phases); "
+        "at most MAX_PHASES (estimate, _simulate)",
+        (1, MAX_PHASES, True),
+        kind=int,
+    )
     engine_speed: Scalar = parameter(300.0, "rad/s", "paper, Numerical simulations (Figs 6-8, 10)")
     chamfer_alignment: Scalar = parameter(
-        0.0, "rad", "uncertain input: angle of a sleeve tooth from the dog-roof apex at the end "
-        "of ring unblocking (wrapped to one 9 deg pitch; _synchroniser)", (-np.pi, np.pi, True))
+        0.0,
+        "rad",
+        "uncertain input: angle of a sleeve tooth from the dog-roof apex at the end "
+        "of ring unblocking (wrapped to one 9 deg pitch; _synchroniser)",
+        (-np.pi, np.pi, True),
+    )
     schedule: ShiftSchedule = eqx.field(default_factory=ShiftSchedule)
 
     def __check_init__(self):
-        check_declared(self)   # types and ranges first: the checks below assume them
+        check_declared(self)  # types and ranges first: the checks below assume them
         if not isinstance(self.name, str):
             raise ValueError(f"Scenario.name: expected a string, got {self.name!r}")
         if not isinstance(self.schedule, ShiftSchedule):
-            raise ValueError(f"Scenario.schedule: expected a ShiftSchedule, got "
-                             f"{type(self.schedule).__name__}")
+            raise ValueError(
+                f"Scenario.schedule: expected a ShiftSchedule, got {type(self.schedule).__name__}"
+            )
         if self.output_interval > self.t_end:
-            raise ValueError(f"Scenario.output_interval: allowed range (0, t_end = "
-                             f"{self.t_end:g} s], got {self.output_interval!r}")
+            raise ValueError(
+                f"Scenario.output_interval: allowed range (0, t_end = "
+                f"{self.t_end:g} s], got {self.output_interval!r}"
+            )
         intervals = self.t_end / self.output_interval
         if intervals + 1 > MAX_OUTPUT_POINTS:
-            raise ValueError(f"Scenario: t_end / output_interval + 1 = {intervals + 1:.4g} "
-                             f"output points (t_end = {self.t_end:g} s, output_interval = "
-                             f"{self.output_interval:g} s), more than the limit of "
-                             f"{MAX_OUTPUT_POINTS:.4g} (MAX_OUTPUT_POINTS); raise "
-                             "output_interval or shorten t_end")
+            raise ValueError(
+                f"Scenario: t_end / output_interval + 1 = {intervals + 1:.4g} "
+                f"output points (t_end = {self.t_end:g} s, output_interval = "
+                f"{self.output_interval:g} s), more than the limit of "
+                f"{MAX_OUTPUT_POINTS:.4g} (MAX_OUTPUT_POINTS); raise "
+                "output_interval or shorten t_end"
+            )
         if abs(intervals - round(intervals)) > _GRID_TOLERANCE:
             # output_grid spaces round(t_end / output_interval) intervals evenly over t_end,
             # which would silently use another interval than the one asked for.
-            raise ValueError(f"Scenario.output_interval: t_end = {self.t_end:g} s must be a "
-                             f"whole number of output intervals, got {self.output_interval:g} "
-                             f"s ({intervals:.6g} intervals)")
+            raise ValueError(
+                f"Scenario.output_interval: t_end = {self.t_end:g} s must be a "
+                f"whole number of output intervals, got {self.output_interval:g} "
+                f"s ({intervals:.6g} intervals)"
+            )
 
 
 PITCH = 2.0 * np.pi / 40.0
 """rad: tooth pitch of the default synchroniser (N_C = 40), the unit of the study alignments."""
 
 
-def synchroniser_study(name: str, engine_speed: float = 300.0, t_sync: float = 0.70,
-                       alignment: float = 0.125 * PITCH) -> Scenario:
+def synchroniser_study(
+    name: str, engine_speed: float = 300.0, t_sync: float = 0.70, alignment: float = 0.125 * PITCH
+) -> Scenario:
     """One of the paper's studies: State 1 in 3rd from `engine_speed`, S2 engaged from `t_sync`,
     then the Figure 5 clutch-to-clutch shift from 1.1 s, to 1.8 s (the paper shows 1.6 s; the
     0.2 s more give the post-shift shuffle two more periods to be measured).
@@ -125,9 +150,16 @@ def synchroniser_study(name: str, engine_speed: float = 300.0, t_sync: float = 0
     300 rad/s (`notebooks/01_paper_reproduction.ipynb`): 0.125 pitch meets the positive flank,
     0.3125 pitch the negative one.
     """
-    return Scenario(name=name, state=1, t_end=1.8, output_interval=5e-4, max_phases=192,
-                    engine_speed=engine_speed, chamfer_alignment=alignment,
-                    schedule=ShiftSchedule(t_sync=t_sync))
+    return Scenario(
+        name=name,
+        state=1,
+        t_end=1.8,
+        output_interval=5e-4,
+        max_phases=192,
+        engine_speed=engine_speed,
+        chamfer_alignment=alignment,
+        schedule=ShiftSchedule(t_sync=t_sync),
+    )
 
 
 def baseline_scenario() -> Scenario:
@@ -166,9 +198,14 @@ def clutch_shift_scenario() -> Scenario:
     return Scenario(name="clutch-shift", state=2, t_end=1.0, schedule=schedule)
 
 
-SCENARIOS = {"cruise": cruise_scenario, "clutch-shift": clutch_shift_scenario,
-             "baseline": baseline_scenario, "negative-flank": negative_flank_scenario,
-             "high-speed": high_speed_scenario, "late-sync": late_sync_scenario}
+SCENARIOS = {
+    "cruise": cruise_scenario,
+    "clutch-shift": clutch_shift_scenario,
+    "baseline": baseline_scenario,
+    "negative-flank": negative_flank_scenario,
+    "high-speed": high_speed_scenario,
+    "late-sync": late_sync_scenario,
+}
 STUDIES = ("baseline", "negative-flank", "high-speed", "late-sync")
 """The paper's four studies (Figures 6-10), all with the same compiled structure."""
 
@@ -242,8 +279,14 @@ class Result(eqx.Module):
         return getattr(self, signal)[:, _named(LOCKS, name, "coupling")]
 
 
-_COUPLING_SIGNALS = ("locks", "directions", "lock_torques", "coupling_torques", "slip",
-                     "static_capacity")
+_COUPLING_SIGNALS = (
+    "locks",
+    "directions",
+    "lock_torques",
+    "coupling_torques",
+    "slip",
+    "static_capacity",
+)
 
 
 def _named(names: tuple[str, ...], name: str, what: str) -> int:
@@ -255,8 +298,12 @@ def _named(names: tuple[str, ...], name: str, what: str) -> int:
 def _non_finite_quantities(result) -> list[str]:
     """Names of the non-finite entries of the state where the run stopped (first few)."""
     y = result.hybrid.y_final
-    names = {"theta": COORDINATES, "omega": tuple(f"{c}_dot" for c in COORDINATES),
-             "actuators": ACTUATORS, "work": tuple(result.work_names)}
+    names = {
+        "theta": COORDINATES,
+        "omega": tuple(f"{c}_dot" for c in COORDINATES),
+        "actuators": ACTUATORS,
+        "work": tuple(result.work_names),
+    }
     out = []
     for field, labels in names.items():
         values = np.asarray(getattr(y, field))
@@ -266,7 +313,7 @@ def _non_finite_quantities(result) -> list[str]:
 
 
 def status_text(result) -> str:
-    """"ok", or what stopped the run, when, and what to change (`Status` messages)."""
+    """ "ok", or what stopped the run, when, and what to change (`Status` messages)."""
     h = result.hybrid
     s = int(h.status)
     if s == Status.OK:
@@ -276,8 +323,11 @@ def status_text(result) -> str:
         text += f" after all {len(np.asarray(h.num_steps))} phases"
     elif s == Status.NON_FINITE:
         bad = _non_finite_quantities(result)
-        text += (f" (non-finite: {', '.join(bad[:5])})" if bad else
-                 " (the state there is finite; the next step's state or derivative was not)")
+        text += (
+            f" (non-finite: {', '.join(bad[:5])})"
+            if bad
+            else " (the state there is finite; the next step's state or derivative was not)"
+        )
     elif s == Status.SOLVER_FAILED:
         codes = np.asarray(h.solver_results)
         failed = sorted({solver_result_message(c) for c in codes if c not in (0, 1, 2)})
@@ -296,8 +346,9 @@ def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Resul
     # Values set by eqx.tree_at or traced in were never seen by the constructors' checks: a
     # NaN or out-of-range value stops the run here, naming the field.
     params, scenario = checked((params, scenario), (params, "Params"), (scenario, "Scenario"))
-    system = make_powertrain(params, scenario.schedule, scenario.chamfer_alignment,
-                             scenario.engine_speed)
+    system = make_powertrain(
+        params, scenario.schedule, scenario.chamfer_alignment, scenario.engine_speed
+    )
     net = system.network
     nc = len(net.coupling_names)
     t0 = jnp.asarray(0.0)
@@ -308,8 +359,9 @@ def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Resul
     valid = ts <= sol.t_final
     # Evaluate the model on the grid; past t_final use the final state (then mask), so that no
     # NaN enters a derivative.
-    ys = jax.tree.map(lambda g, f: jnp.where(valid.reshape((-1,) + (1,) * f.ndim), g, f),
-                      sol.ys, sol.y_final)
+    ys = jax.tree.map(
+        lambda g, f: jnp.where(valid.reshape((-1,) + (1,) * f.ndim), g, f), sol.ys, sol.y_final
+    )
     locks = jnp.where(valid[:, None], sol.locks, sol.mode_final.locks)
     dirs = jnp.where(valid[:, None], sol.directions, sol.mode_final.directions)
     stages = jnp.where(valid, sol.stages, sol.mode_final.stage).astype(sol.mode_final.stage.dtype)
@@ -317,10 +369,12 @@ def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Resul
     memory = sol.memory_final
 
     def at(t, y, lk, dr, st):
-        mem = Memory(jnp.where(memory.lock_time <= t, memory.lock_time, NEVER),
-                     jnp.where(memory.break_time <= t, memory.break_time, NEVER),
-                     jnp.where(memory.stage_time <= t, memory.stage_time, NEVER),
-                     jnp.zeros_like(memory.frame_speed))  # grid angles are true angles
+        mem = Memory(
+            jnp.where(memory.lock_time <= t, memory.lock_time, NEVER),
+            jnp.where(memory.break_time <= t, memory.break_time, NEVER),
+            jnp.where(memory.stage_time <= t, memory.stage_time, NEVER),
+            jnp.zeros_like(memory.frame_speed),
+        )  # grid angles are true angles
         return evaluate(system, t, y, Mode(lk, dr, st), mem)
 
     ev = jax.vmap(at)(ts, ys, locks, dirs, stages)
@@ -328,30 +382,57 @@ def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Resul
     ela = jax.vmap(lambda th: elastic_energy(net, th))(ys.theta)
     n_src = len(net.source_names)
     stored0 = kinetic_energy(net, y0.omega) + elastic_energy(net, y0.theta)
-    residual = (kin + ela - stored0 - jnp.sum(ys.work[:, :n_src], axis=1)
-                + jnp.sum(ys.work[:, n_src:], axis=1))
+    residual = (
+        kin
+        + ela
+        - stored0
+        - jnp.sum(ys.work[:, :n_src], axis=1)
+        + jnp.sum(ys.work[:, n_src:], axis=1)
+    )
 
     def mask(x):
         return jnp.where(valid.reshape((-1,) + (1,) * (x.ndim - 1)), x, jnp.nan)
 
-    return Result(ts, mask(ys.theta), mask(ys.omega), mask(ev.accelerations), mask(ys.actuators),
-                  mask(locks), mask(dirs), mask(ev.lock_torques), mask(ev.coupling_torques),
-                  mask(ev.slip), mask(ev.source_torques), mask(ev.static_capacity),
-                  mask(ys.work), mask(kin), mask(ela), mask(residual), sol, work_names(net),
-                  scenario.output_interval)
+    return Result(
+        ts,
+        mask(ys.theta),
+        mask(ys.omega),
+        mask(ev.accelerations),
+        mask(ys.actuators),
+        mask(locks),
+        mask(dirs),
+        mask(ev.lock_torques),
+        mask(ev.coupling_torques),
+        mask(ev.slip),
+        mask(ev.source_torques),
+        mask(ev.static_capacity),
+        mask(ys.work),
+        mask(kin),
+        mask(ela),
+        mask(residual),
+        sol,
+        work_names(net),
+        scenario.output_interval,
+    )
 
 
 def _strongly_typed(tree):
     """`tree` with every inexact array leaf of its own dtype but not weakly typed."""
+
     def strong(x):
         if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.inexact):
             return jnp.asarray(x, dtype=x.dtype)
         return x
+
     return jax.tree.map(strong, tree)
 
 
-def simulate(scenario: Scenario | str = "cruise", params: Params | None = None,
-             config: SolverConfig | None = None, check: bool = True) -> Result:
+def simulate(
+    scenario: Scenario | str = "cruise",
+    params: Params | None = None,
+    config: SolverConfig | None = None,
+    check: bool = True,
+) -> Result:
     """Simulate a scenario (a `Scenario` or the name of one in `SCENARIOS`).
 
     jit-compiled once per scenario structure (initial state, horizon, output grid) and solver
@@ -378,7 +459,9 @@ def simulate(scenario: Scenario | str = "cruise", params: Params | None = None,
     result = _simulate(params, scenario, config)
     status = result.hybrid.status
     if check and not isinstance(status, jax.core.Tracer) and int(status) != Status.OK:
-        raise SimulationError(f"simulation of {scenario.name!r} failed: {status_text(result)}",
-                              int(status), float(result.hybrid.t_final))
+        raise SimulationError(
+            f"simulation of {scenario.name!r} failed: {status_text(result)}",
+            int(status),
+            float(result.hybrid.t_final),
+        )
     return result
-

@@ -30,8 +30,8 @@ import jax
 
 # Bogacki & Shampine (1989) tableau, as diffrax's `_solver/bosh3.py`.
 _C2, _C3 = 1 / 2, 3 / 4
-_B = (2 / 9, 1 / 3, 4 / 9)                                   # third-order solution
-_E = (2 / 9 - 7 / 24, 1 / 3 - 1 / 4, 4 / 9 - 1 / 3, -1 / 8)   # minus the embedded 2nd order
+_B = (2 / 9, 1 / 3, 4 / 9)  # third-order solution
+_E = (2 / 9 - 7 / 24, 1 / 3 - 1 / 4, 4 / 9 - 1 / 3, -1 / 8)  # minus the embedded 2nd order
 
 
 class UnrolledBosh3(dfx.AbstractAdaptiveSolver):
@@ -57,25 +57,29 @@ class UnrolledBosh3(dfx.AbstractAdaptiveSolver):
         return terms.vf(t0, y0, args)
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        if made_jump is False:   # static: no jump times (the hybrid solve never declares any)
+        if made_jump is False:  # static: no jump times (the hybrid solve never declares any)
             f0 = solver_state
-        else:                    # after a jump the stored FSAL stage belongs to the old field
+        else:  # after a jump the stored FSAL stage belongs to the old field
             f0 = jax.lax.cond(made_jump, lambda: terms.vf(t0, y0, args), lambda: solver_state)
         h = t1 - t0
 
         def stage(coefficients, fs):
             return jax.tree.map(
                 lambda y, *f: y + h * sum(c * fi for c, fi in zip(coefficients, f, strict=True)),
-                y0, *fs)
+                y0,
+                *fs,
+            )
 
         f1 = terms.vf(t0 + _C2 * h, stage((_C2,), (f0,)), args)
         f2 = terms.vf(t0 + _C3 * h, stage((_C3,), (f1,)), args)
         y1 = stage(_B, (f0, f1, f2))
         f3 = terms.vf(t1, y1, args)
-        y_error = jax.tree.map(lambda *f: h * sum(e * fi for e, fi in zip(_E, f, strict=True)),
-                               f0, f1, f2, f3)
-        dense_info = dict(y0=y0, y1=y1, k0=jax.tree.map(lambda f: h * f, f0),
-                          k1=jax.tree.map(lambda f: h * f, f3))
+        y_error = jax.tree.map(
+            lambda *f: h * sum(e * fi for e, fi in zip(_E, f, strict=True)), f0, f1, f2, f3
+        )
+        dense_info = dict(
+            y0=y0, y1=y1, k0=jax.tree.map(lambda f: h * f, f0), k1=jax.tree.map(lambda f: h * f, f3)
+        )
         return y1, y_error, dense_info, f3, dfx.RESULTS.successful
 
 
@@ -89,6 +93,8 @@ def make_solver(name: str):
         return SOLVERS[name]()
     cls = getattr(dfx, name, None)
     if not (isinstance(cls, type) and issubclass(cls, dfx.AbstractSolver)):
-        raise ValueError(f"SolverConfig.solver: allowed {sorted(SOLVERS)} or a diffrax solver "
-                         f"class name such as 'Bosh3' or 'Tsit5', got {name!r}")
+        raise ValueError(
+            f"SolverConfig.solver: allowed {sorted(SOLVERS)} or a diffrax solver "
+            f"class name such as 'Bosh3' or 'Tsit5', got {name!r}"
+        )
     return cls()

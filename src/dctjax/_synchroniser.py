@@ -72,8 +72,14 @@ _P5 = "parameters.md s.5"
 BAR = 1.0e5  # Pa
 
 FREE_FLY, SPEED_SYNC, RING_UNBLOCK, SECOND_FREE_FLY, INDEXING, LOCKED = range(6)
-STAGE_NAMES: tuple[str, ...] = ("first free fly", "speed synchronisation", "ring unblocking",
-                                "second free fly", "indexing", "locked")
+STAGE_NAMES: tuple[str, ...] = (
+    "first free fly",
+    "speed synchronisation",
+    "ring unblocking",
+    "second free fly",
+    "indexing",
+    "locked",
+)
 
 
 class Synchroniser(Parameters):
@@ -84,12 +90,16 @@ class Synchroniser(Parameters):
     """
 
     cone_friction: Scalar = parameter(0.12, "-", _T1 + " (f_C)", FRICTION)
-    cone_static_friction: Scalar = parameter(0.14, "-", _P5 + " (f_C,S; brass/oil ratio ~1.17; low)", FRICTION)
+    cone_static_friction: Scalar = parameter(
+        0.14, "-", _P5 + " (f_C,S; brass/oil ratio ~1.17; low)", FRICTION
+    )
     cone_radius: Scalar = parameter(0.0475, "m", _T1 + " (R_C)")
     cone_angle: Scalar = parameter(7.0, "deg", _T1 + " (alpha)", (0.0, 90.0, False))
     chamfer_friction: Scalar = parameter(0.04, "-", _T1 + " (mu_I)", FRICTION_NONNEGATIVE)
     chamfer_radius: Scalar = parameter(0.060, "m", _T1 + " (R_I)")
-    chamfer_angle: Scalar = parameter(65.0, "deg", _T1 + " (beta; ring and dog chamfers)", (0.0, 90.0, False))
+    chamfer_angle: Scalar = parameter(
+        65.0, "deg", _T1 + " (beta; ring and dog chamfers)", (0.0, 90.0, False)
+    )
     viscosity: Scalar = parameter(0.010, "Pa s", _P5 + " (ATF near 80 C; low)")
     cone_gap: Scalar = parameter(1.0e-4, "m", _P5 + " (cone separation h; low)")
     cone_half_width: Scalar = parameter(4.0e-3, "m", _P5 + " (half cone generatrix b; low)")
@@ -102,34 +112,50 @@ class Synchroniser(Parameters):
     dog_chamfer_depth: Scalar = parameter(1.1e-3, "m", _P5 + " (dX_I; low)")
     full_travel: Scalar = parameter(9.0e-3, "m", _P5 + " (X_S,max end stop; low)")
     stop_stiffness: Scalar = parameter(1.0e7, "N/m", _P5 + " (end-stop contact k_c; low)")
-    stop_damping: Scalar = parameter(1.0e3, "N s/m", _P5 + " (end-stop contact c_c; low)", NONNEGATIVE)
+    stop_damping: Scalar = parameter(
+        1.0e3, "N s/m", _P5 + " (end-stop contact c_c; low)", NONNEGATIVE
+    )
     supply_pressure: Scalar = parameter(20.0, "bar", _P5 + " (p_s; low)")
     tank_pressure: Scalar = parameter(0.0, "bar", _P5 + " (p_T, gauge)", NONNEGATIVE)
-    piston_area: Scalar = parameter(2.25e-4, "m^2", _P5 + " (A_S; calibrated there to 60 ms speed sync)")
+    piston_area: Scalar = parameter(
+        2.25e-4, "m^2", _P5 + " (A_S; calibrated there to 60 ms speed sync)"
+    )
     solenoid_time: Scalar = parameter(2.0e-3, "s", _P5 + " (tau_sol; low)")
     orifice_diameter: Scalar = parameter(1.5e-3, "m", _P5 + " (d_o; low)")
     discharge_coefficient: Scalar = parameter(0.65, "-", _P5 + " (C_d, sharp edged)", COEFFICIENT)
     fluid_density: Scalar = parameter(850.0, "kg/m^3", _P5 + " (ATF)")
-    stop_smoothing: Scalar = parameter(1.0e-5, "m", "estimate: softplus width of the end-stop contact (1 % of the travel left)")
+    stop_smoothing: Scalar = parameter(
+        1.0e-5, "m", "estimate: softplus width of the end-stop contact (1 % of the travel left)"
+    )
 
     def __check_init__(self):
         check_declared(self)  # each field's type and range before the checks across fields
         if isinstance(self.n_chamfers, jax.core.Tracer):
             return
-        order = [("ring_contact", self.ring_contact),
-                 ("ring_contact + ring_chamfer_depth", self.ring_contact + self.ring_chamfer_depth),
-                 ("dog_contact", self.dog_contact),
-                 ("dog_contact + dog_chamfer_depth", self.dog_contact + self.dog_chamfer_depth),
-                 ("full_travel", self.full_travel)]
+        order = [
+            ("ring_contact", self.ring_contact),
+            ("ring_contact + ring_chamfer_depth", self.ring_contact + self.ring_chamfer_depth),
+            ("dog_contact", self.dog_contact),
+            ("dog_contact + dog_chamfer_depth", self.dog_contact + self.dog_chamfer_depth),
+            ("full_travel", self.full_travel),
+        ]
         for (a, va), (b, vb) in zip(order[:-1], order[1:], strict=True):
             if not float(va) < float(vb):
-                raise ValueError(f"Synchroniser: sleeve travel out of order, {a} = {float(va):g} m "
-                                 f"must be < {b} = {float(vb):g} m")
-        check_value("Synchroniser.cone_static_friction", self.cone_static_friction,
-                    (float(self.cone_friction), math.inf, True), ())
+                raise ValueError(
+                    f"Synchroniser: sleeve travel out of order, {a} = {float(va):g} m "
+                    f"must be < {b} = {float(vb):g} m"
+                )
+        check_value(
+            "Synchroniser.cone_static_friction",
+            self.cone_static_friction,
+            (float(self.cone_friction), math.inf, True),
+            (),
+        )
         if float(self.chamfer_friction) * math.tan(math.radians(float(self.chamfer_angle))) >= 1:
-            raise ValueError("Synchroniser.chamfer_friction: mu_I tan(beta) must be < 1 (the "
-                             "chamfer self-locks otherwise)")
+            raise ValueError(
+                "Synchroniser.chamfer_friction: mu_I tan(beta) must be < 1 (the "
+                "chamfer self-locks otherwise)"
+            )
 
 
 def _rad(deg):
@@ -171,7 +197,7 @@ def indexing_torque(s: Synchroniser, force, flank, sleeve_direction) -> Scalar:
     Friction on the chamfer opposes the sliding: it reduces the torque while the sleeve
     advances and increases it while the sleeve is pushed back.
     """
-    advancing, receding = _chamfer_factors(s)    # eq. 29 lines 1, 3 and 2, 4
+    advancing, receding = _chamfer_factors(s)  # eq. 29 lines 1, 3 and 2, 4
     factor = jnp.where(sleeve_direction >= 0, advancing, receding)
     return flank * force * s.chamfer_radius * factor
 

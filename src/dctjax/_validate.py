@@ -64,7 +64,8 @@ def checked(tree, *modules_and_prefixes):
         messages.extend(
             f"{name}: must be finite and in the allowed range {describe_bounds(bounds)} (a "
             "value set without its constructor, e.g. by eqx.tree_at, bypasses that check)"
-            for name, bounds, _ in _declared(module, prefix))
+            for name, bounds, _ in _declared(module, prefix)
+        )
     if not bad:
         return tree
     bad = jnp.stack(bad)
