@@ -368,15 +368,11 @@ class SolverConfig(eqx.Module):
     """Solver settings: an explicit Runge-Kutta method (`solver`: a name in `_solvers.SOLVERS`
     or a diffrax class name) with a PID step-size controller.
 
-    The default is diffrax's Bosh3. `solver="UnrolledBosh3"` (`_solvers`) is the same method
-    with its stages unrolled: 1.05-1.15x faster forward and faster under vmap, but its
-    gradients are slower (`_solvers` docstring), so it is the Monte-Carlo choice, not the
-    default. On this model the step is limited by the stability of the ~2 kHz shaft modes,
-    not by accuracy (the step count is the same at rtol 1e-6 and 1e-10), and near that limit
-    Tsit5 and Dopri5 are anti-dissipative on the imaginary axis: the nearly undamped
-    free-wheel mode (K5, zeta ~ 3e-4) grew to 4.1 N m (Tsit5) and 1.7 N m (Dopri5) at rtol 1e-8,
-    against 0.08 N m with Bosh3, which also took fewer, cheaper steps (10.4 k vs 15.4 k Tsit5
-    and 14.5 k Dopri5 for the 1 s cruise; measured 2026-12-14).
+    The default is diffrax's Bosh3: on this model the step is limited by the stability of the
+    ~2 kHz shaft modes, where Bosh3 damps and Tsit5/Dopri5 amplify the nearly undamped modes.
+    `solver="UnrolledBosh3"` is the same method with its stages unrolled: faster forward and
+    under vmap, slower gradients, so the Monte-Carlo choice. (Measurements: benchmarks/README.md,
+    "Solver choice".)
 
     `rtol`, `atol`: local error tolerances; `dt0`: first step (s).
     Phases: a phase ends at an event, after `max_steps` steps, or at the last of the
@@ -384,18 +380,16 @@ class SolverConfig(eqx.Module):
     from there (in the new mode after an event, in the same one otherwise). `n_phases` is the
     fixed number of phases a run may use: at least the events + the output grid's points /
     `save_window` + 1, or the run stops early with `Status.OUT_OF_PHASES` (kept up to there).
-    Shorter phases cost a little per phase (~0.1 ms) but keep `vmap` lanes in step;
+    Shorter phases cost a little per phase but keep `vmap` lanes in step.
     `slip_offset`: rad/s, how far past zero a slip guard fires (keeps the guard positive at the
     start of a phase whose slip starts at zero); `event_rtol`, `event_atol`: the bisection
     stops when the bracket is below `event_atol + event_rtol * t` (s); `event_newton_steps`
-    Newton steps on the guard then take the event time to round-off (`EventRootFinder`;
-    measured on the clutch shift: two and four steps agree to 4e-13 s, from brackets of 1e-9
-    and 1e-6 s).
+    Newton steps on the guard then take the event time to round-off (`EventRootFinder`).
     `checkpoints`: reverse-mode checkpoints per phase (`diffrax.RecursiveCheckpointAdjoint`;
     None: diffrax's default, O(log max_steps) memory with recomputation). For `jax.grad`, short
     phases with a checkpoint at every step (`max_steps=100, checkpoints=100`, and `n_phases`
-    >= steps / 100 + events) recompute nothing: 4.5-5.4x one forward solve on the clutch
-    shift, against ~11x at the defaults (benchmarks/run.py, `GRADIENT_CONFIG`).
+    >= steps / 100 + events) recompute nothing and are the fastest (benchmarks/run.py,
+    `GRADIENT_CONFIG`).
     `event_sweeps`: how many guards at or below zero a phase start may transition before its
     solve (coincident events; module docstring), in a `lax.fori_loop`; a guard still at or
     below zero after them stops the run with `Status.STUCK_GUARD`.
