@@ -4,19 +4,9 @@
 output) with its stages written out in the step instead of run by diffrax's stage loop (an
 `equinox.internal.while_loop` of three iterations inside every step). On this model the step
 is cheap (14 inertias) and the loop's per-iteration overhead is a large share of it.
-Measured 2026-12-14 on the 2-core CPU (`benchmarks/run.py` at b6dba58, where it was the
-default, and interleaved one-variant-per-process runs):
-
-- forward: baseline study 1.25 s against 1.44 s with `diffrax.Bosh3` at ded9041 (1.53 s
-  against 2.36 s in a slower stretch at b6dba58; same steps to 0.01 %, engine speeds within
-  5e-6 rad/s); clutch shift 225-232 ms against 271-293 ms;
-- vmap over 256 chamfer alignments: 4.0x and 4.9x the rate of a loop of single runs (3.3x
-  and 2.6x with diffrax's Bosh3 in earlier runs);
-- compile of the baseline forward: 23.7 s against 21.4 s at ded9041 (46 s at b6dba58, on the
-  slow stretch);
-- gradients: `jax.grad` at the default checkpoints 19.7 forward solves (9.5-9.8 with diffrax's
-  Bosh3), with `GRADIENT_CONFIG` 1.78-1.91 s against 1.61 s, also with `jax.checkpoint` on
-  each stage (2.04 s); `jax.jacfwd` 9.4 forward solves (5.9-6.5); all at b6dba58.
+It is faster forward and under vmap and compiles a little slower; its gradients are slower
+(the figures, with the commits they were measured at, are in benchmarks/README.md,
+"UnrolledBosh3").
 
 So diffrax's Bosh3 stays the default, and this is the Monte-Carlo solver (`MC_CONFIG`).
 """
