@@ -98,19 +98,7 @@ def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[st
     ]
 
     def mark(ax):
-        for tm, label in phases:
-            if np.isfinite(tm):
-                ax.axvline(tm, color="grey", lw=0.6, ls="--")
-                ax.text(
-                    tm,
-                    1.0,
-                    label,
-                    transform=ax.get_xaxis_transform(),
-                    rotation=90,
-                    va="top",
-                    ha="right",
-                    fontsize=7,
-                )
+        _time_marks(ax, phases)
 
     # One vectorised evaluation of the commands instead of an eager call per sample.
     p_slip = preparation_pressure(params, s, scenario.engine_speed)
@@ -179,7 +167,12 @@ def _stage_marks(ax, metrics: dict, t_sync: float):
             ("speed synchronisation", "ring unblocking", "second free fly", "indexing", "locked")
         )
     ]
-    for tm, label in keys:
+    _time_marks(ax, keys)
+
+
+def _time_marks(ax, marks):
+    """A dashed vertical line with a rotated label at each finite time of `marks` [(t s, label)]."""
+    for tm, label in marks:
         if tm is not None and np.isfinite(tm):
             ax.axvline(tm, color="grey", lw=0.6, ls="--")
             ax.text(
