@@ -2,7 +2,7 @@
 
     python -m benchmarks.montecarlo [--quick] [--out benchmarks/montecarlo.json]
 
-On the baseline study's engagement horizon (`dctjax._montecarlo.horizon_scenario`: to 0.2 s
+On the baseline study's engagement horizon (`dctjax.jobs._montecarlo.horizon_scenario`: to 0.2 s
 after the solenoid command), with `monte_carlo`'s defaults (`batch_config`, chunks of 256):
 
 1. compile time of one chunk (the first `monte_carlo` call, less the run time measured after);
@@ -13,7 +13,7 @@ after the solenoid command), with `monte_carlo`'s defaults (`batch_config`, chun
 3. peak resident memory (`ru_maxrss`, the whole process) after N = 4096 in chunks of 256
    (target < 4 GiB);
 4. the count of non-finite values in the samples' metrics of the N = 1024 (and 4096) run
-   (`dctjax._montecarlo.non_finite_counts`, in `summary["non_finite"]`; target 0: every
+   (`dctjax.jobs._montecarlo.non_finite_counts`, in `summary["non_finite"]`; target 0: every
    sample engages, so every metric is defined);
 5. the 1024 Monte-Carlo engagement times against a dense deterministic sweep of 2048
    alignments (mid-points of 2048 equal cells of one pitch, the exact distribution to
@@ -39,9 +39,9 @@ import jax
 import numpy as np
 
 import dctjax  # noqa: F401  (float64)
-from dctjax import _montecarlo as mc
-from dctjax._params import Params
 from dctjax._simulate import SCENARIOS, simulate
+from dctjax.dct._params import Params
+from dctjax.jobs import _montecarlo as mc
 
 GRADIENT_DESIGN = (
     "synchroniser.chamfer_angle",

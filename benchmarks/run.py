@@ -45,22 +45,22 @@ from jax.flatten_util import ravel_pytree
 from scipy.integrate import solve_ivp
 
 import dctjax  # noqa: F401  (float64)
-from dctjax._hybrid import (
-    SolverConfig,
-    _guard,
-    _transition,
-    _vector_field,
-    fresh_memory,
-)
-from dctjax._metrics import cost_window, shift_cost
-from dctjax._params import Params
-from dctjax._powertrain import initial_state, make_powertrain
 from dctjax._simulate import (
     SCENARIOS,
     clutch_shift_scenario,
     output_grid,
     simulate,
     synchroniser_study,
+)
+from dctjax.analysis._metrics import cost_window, shift_cost
+from dctjax.dct._params import Params
+from dctjax.dct._powertrain import initial_state, make_powertrain
+from dctjax.hybrid._solve import (
+    SolverConfig,
+    _guard,
+    _transition,
+    _vector_field,
+    fresh_memory,
 )
 
 # Monte-Carlo batches: phases of at most 64 output points (32 ms) or 500 steps, so lanes stay

@@ -21,7 +21,7 @@ import argparse
 from pathlib import Path
 
 from calibration import make_example_data as data
-from dctjax import _calibrate as cal
+from dctjax.jobs import _calibrate as cal
 
 FIT = (
     "driveline.K7",

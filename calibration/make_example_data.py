@@ -4,7 +4,7 @@
 
 The model of each example scenario at `TRUTH` (overrides on the default parameters), sampled
 every `SAMPLE_INTERVAL` s, plus seeded Gaussian noise of `NOISE` per channel, written in the
-CSV convention of `dctjax._calibrate.read_csv` (`time [s]`, `output_torque [N m]`, ...).
+CSV convention of `dctjax.jobs._calibrate.read_csv` (`time [s]`, `output_torque [N m]`, ...).
 `--mismatch` writes the structurally mismatched variant: a 5 ms delay and a 15 N m offset on
 the torque sensor and a gearbox damping (`driveline.shaft_damping_ratio`) of 0.04 instead of
 the model's 0.02.
@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dctjax import _calibrate as cal
+from dctjax.jobs import _calibrate as cal
 
 HERE = Path(__file__).parent / "examples"
 EXPERIMENTS = {"clutch_shift": HERE / "clutch_shift.toml", "tip_in": HERE / "tip_in.toml"}

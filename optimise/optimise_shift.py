@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.cmaes < 0:
         p.error(f"--cmaes: allowed >= 0, got {a.cmaes}")
-    from dctjax._optimise import Problem
+    from dctjax.jobs._optimise import Problem
 
     study = dctjax.load_study(a.config)
     problem = Problem(study)
@@ -48,7 +48,7 @@ def main(argv=None) -> int:
         f"{record['stop_reason']}, {record['wall_seconds']:.0f} s)"
     )
     if a.cmaes > 0:
-        from dctjax._compare import compare, plot_comparison
+        from dctjax.jobs._compare import compare, plot_comparison
 
         c = compare(problem, record, budget_factor=a.cmaes)
         with open(os.path.join(a.out, "comparison.json"), "w") as f:

@@ -3,10 +3,10 @@
 import pytest
 
 import dctjax  # noqa: F401  (enables float64)
-from dctjax._control import cruise_schedule
-from dctjax._metrics import scenario_metrics
-from dctjax._reproduce import study_extras
 from dctjax._simulate import SCENARIOS, STUDIES, Scenario, cruise_scenario, simulate
+from dctjax.analysis._metrics import scenario_metrics
+from dctjax.analysis._reproduce import study_extras
+from dctjax.components._control import cruise_schedule
 
 
 @pytest.fixture(scope="session")

@@ -1,5 +1,6 @@
-"""The dependency rule of the package docstring, checked on the source: the import graph of
-`dctjax` has no cycle, and the generic hybrid engine imports nothing of the DCT model."""
+"""The layout and dependency rule of the package docstring, checked on the source: the import
+graph of `dctjax` has no cycle, each layer imports only from the layers above it, and the
+generic hybrid engine imports nothing of the DCT model."""
 
 import ast
 import pathlib
@@ -7,23 +8,65 @@ import pathlib
 import dctjax
 
 SRC = pathlib.Path(dctjax.__file__).parent
-ENGINE = {"_custom_types", "_network", "_solvers", "_hybrid"}
-"""The generic engine: lumped networks, solvers, the phase-scan hybrid solve."""
+LAYERS = [
+    {"_custom_types", "_parameter", "_validate", "_overrides"},
+    {"hybrid"},
+    {"components"},
+    {"dct", "rigs"},
+    {"_simulate"},
+    {"analysis"},
+    {"jobs"},
+    {"_cli"},
+]
+"""The layers of the package docstring, in order: a module may import from its own layer and
+the layers before it."""
+
+
+def _module_name(path: pathlib.Path) -> str:
+    parts = list(path.relative_to(SRC).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
 def _graph() -> dict[str, set[str]]:
-    """Module -> the package modules it imports (at module level or inside functions)."""
+    """Module (dotted, relative to dctjax) -> the package modules it imports (at module level
+    or inside functions)."""
     graph = {}
-    for path in SRC.glob("*.py"):
+    for path in SRC.rglob("*.py"):
+        name = _module_name(path)
+        package = name.split(".")[:-1] if path.name != "__init__.py" else name.split(".")
+        package = [p for p in package if p]
         deps = set()
         for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.ImportFrom) and node.level == 1:
-                if node.module:
-                    deps.add(node.module.split(".")[0])
-                else:
-                    deps.update(a.name for a in node.names)
-        graph[path.stem] = {d for d in deps if (SRC / f"{d}.py").exists()}
+            if isinstance(node, ast.ImportFrom) and node.level >= 1:
+                base = package[: len(package) - (node.level - 1)]
+                mod = base + (node.module.split(".") if node.module else [])
+                deps.add(".".join(mod))
+                # `from .pkg import _module` imports a module; `from .mod import name` does not
+                # (names that are not modules are dropped below).
+                deps.update(".".join(mod + [a.name]) for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("dctjax."):
+                mod = node.module.removeprefix("dctjax.")
+                deps.add(mod)
+                deps.update(f"{mod}.{a.name}" for a in node.names)
+        known = {_module_name(p) for p in SRC.rglob("*.py")}
+        # The package root is the API facade that imports every layer; a lazy `from .. import
+        # __version__` inside a function is not a dependency of the layering.
+        graph[name] = {d for d in deps if d in known and d not in (name, "")}
     return graph
+
+
+def _layer(module: str) -> int:
+    top = module.split(".")[0]
+    for i, layer in enumerate(LAYERS):
+        if top in layer:
+            return i
+    raise AssertionError(f"{module}: in no layer of the package docstring")
+
+
+def test_every_module_is_in_a_layer():
+    for module in _graph():
+        if module:  # the package's own __init__ re-exports the API and is outside the layers
+            _layer(module)
 
 
 def test_import_graph_has_no_cycle():
@@ -46,11 +89,33 @@ def test_import_graph_has_no_cycle():
     assert not cycles, cycles
 
 
+def test_each_layer_imports_only_from_layers_above_it():
+    bad = [
+        (module, dep)
+        for module, deps in _graph().items()
+        if module
+        for dep in deps
+        if dep and _layer(dep) > _layer(module)
+    ]
+    assert not bad, bad
+
+
 def test_engine_imports_nothing_of_the_model():
+    for module, deps in _graph().items():
+        if module.startswith("hybrid"):
+            assert all(_layer(d) <= _layer("hybrid") for d in deps), (module, deps)
+
+
+def test_the_graph_sees_the_imports():
+    """The parser is not vacuous: known edges of each kind are found."""
     graph = _graph()
-    for module in ENGINE:
-        assert graph[module] <= ENGINE, (module, graph[module] - ENGINE)
+    assert "hybrid._network" in graph["hybrid._solve"]  # from ._network import ...
+    assert "components._synchroniser" in graph["dct._powertrain"]  # from ..components import _x
+    assert "dct._powertrain" in graph["analysis._metrics"]
 
 
 def test_package_docstring_states_the_rule():
     assert "the engine knows no component" in dctjax.__doc__
+    for layer in LAYERS:
+        for name in layer:
+            assert f"`{name}" in dctjax.__doc__, name

@@ -14,11 +14,9 @@ import numpy as np
 import pytest
 
 import dctjax
-import dctjax._report as report
 import dctjax._simulate as simulate_module
+import dctjax.analysis._report as report
 from dctjax._cli import main
-from dctjax._clutch import WetClutch
-from dctjax._control import ShiftSchedule
 from dctjax._overrides import parse_assignment, toml_overrides, with_overrides
 from dctjax._simulate import (
     MAX_OUTPUT_POINTS,
@@ -26,6 +24,8 @@ from dctjax._simulate import (
     clutch_shift_scenario,
     cruise_scenario,
 )
+from dctjax.components._clutch import WetClutch
+from dctjax.components._control import ShiftSchedule
 
 # The 0.05 s cruise that test_cli and test_events compile too: one worker, one compile.
 pytestmark = pytest.mark.xdist_group("short-cruise")

@@ -5,8 +5,8 @@ import os
 import numpy as np
 import pytest
 
-from dctjax import _calibrate as cal
 from dctjax._cli import main
+from dctjax.jobs import _calibrate as cal
 
 SHIFT = """scenario = "clutch-shift"
 t_end = 0.8
@@ -216,8 +216,8 @@ def test_report_verdicts_and_calibrated_toml_without_a_solve(tmp_path, toml):
     import tomllib
 
     from dctjax._overrides import with_overrides
-    from dctjax._params import Params
     from dctjax._simulate import clutch_shift_scenario
+    from dctjax.dct._params import Params
 
     e = cal.experiment(toml, _good_csv(tmp_path / "m.csv"), channels=["output_torque"])
     p = cal.problem([e], ["K9", "C9", "C8"], ["K11=K9"], noise={"output_torque": 2.0})

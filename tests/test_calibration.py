@@ -11,8 +11,8 @@ from calibration import calibrate_driveline as ex
 from calibration import make_example_data as data
 from dctjax._cli import main
 from dctjax._overrides import with_overrides
-from dctjax._params import Params
 from dctjax._simulate import clutch_shift_scenario
+from dctjax.dct._params import Params
 
 TWIN_COVERAGE = 0.9545
 """Probability content of +-2 standard errors of one normal estimate (2 Phi(2) - 1). The
@@ -128,7 +128,7 @@ def test_six_parameter_two_experiment_twin_fit(tmp_path):
     report = ex.run(str(tmp_path / "cal"))
     elapsed = time.perf_counter() - t0
     print(f"fit time {elapsed:.1f} s")
-    from dctjax._calibrate import summary
+    from dctjax.jobs._calibrate import summary
 
     print(summary(report))
     names, z, d2 = _joint_z(report)
@@ -157,7 +157,7 @@ def test_structural_mismatch_with_sensor_nuisances(tmp_path):
     damping; with delay and offset fitted, the stiffnesses come back within 5 % and the
     report shows the residual structure per channel."""
     report = ex.run(str(tmp_path / "cal"), nuisance=("output_torque:delay,offset",), mismatch=True)
-    from dctjax._calibrate import summary
+    from dctjax.jobs._calibrate import summary
 
     print(summary(report))
     for s in report["residual_structure"]:

@@ -1,7 +1,7 @@
 """The MSL CoupledClutches example on the generic hybrid engine, against Dymola 2016.
 
 Model: Modelica Standard Library `Modelica.Mechanics.Rotational.Examples.CoupledClutches`
-(`dctjax._coupled_clutches`). Reference: the Dymola 2016 FMI 1.0 co-simulation results in
+(`dctjax.rigs._coupled_clutches`). Reference: the Dymola 2016 FMI 1.0 co-simulation results in
 `modelica/fmi-cross-check`, commit b34eb2e7dae04502886d70765c70c802252ebaac, folder
 `fmus/1.0/cs/c-code/Dymola/2016/CoupledClutches/` (`CoupledClutches_ref.csv`, copied unchanged to
 `tests/data/coupled_clutches/dymola2016_ref.csv`; see the README there).
@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 import dctjax  # noqa: F401  (enables float64)
-from dctjax._coupled_clutches import simulate_coupled_clutches
+from dctjax.rigs._coupled_clutches import simulate_coupled_clutches
 
 DATA = Path(__file__).parent / "data" / "coupled_clutches"
 SHA256 = {

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import dctjax
-from dctjax._engine import _SPEEDS, _THROTTLES, _TORQUE
+from dctjax.components._engine import _SPEEDS, _THROTTLES, _TORQUE
 
 
 def test_map_reproduces_the_table(params):

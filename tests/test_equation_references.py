@@ -7,7 +7,7 @@ SRC = pathlib.Path(__file__).resolve().parents[1] / "src" / "dctjax"
 
 
 def _cited_equations() -> set[int]:
-    text = "\n".join(p.read_text() for p in SRC.glob("*.py"))
+    text = "\n".join(p.read_text() for p in SRC.rglob("*.py"))
     cited: set[int] = set()
     for match in re.finditer(r"\beqs?\.?\s+((?:\d+(?:\s*-\s*\d+)?(?:,\s*|\s+and\s+)?)+)", text):
         for part in re.split(r",\s*|\s+and\s+", match.group(1)):

@@ -26,15 +26,15 @@ import numpy as np
 import pytest
 
 import dctjax
-from dctjax import _synchroniser as sy
-from dctjax._hybrid import (
+from dctjax._simulate import PITCH, cruise_scenario, simulate, synchroniser_study
+from dctjax.analysis._metrics import stage_time
+from dctjax.analysis._report import status_text
+from dctjax.components import _synchroniser as sy
+from dctjax.hybrid._solve import (
     SimulationError,
     SolverConfig,
     Status,
 )
-from dctjax._metrics import stage_time
-from dctjax._report import status_text
-from dctjax._simulate import PITCH, cruise_scenario, simulate, synchroniser_study
 
 BATCH = SolverConfig(max_steps=500, save_window=64, n_phases=64, solver="UnrolledBosh3")
 """The Monte-Carlo settings (benchmarks MC_CONFIG) with phases for a 0.25 s engagement."""
@@ -97,7 +97,7 @@ def test_stuck_guard_is_an_error_not_a_silent_run(params, monkeypatch):
     """A guard at or below zero at a phase start that no transition can clear (here a stage
     guard forced to -1, so no sign change is ever seen): the run stops there with
     `Status.STUCK_GUARD` and `simulate` raises, instead of running on with its events blind."""
-    from dctjax._powertrain import DctPowertrain
+    from dctjax.dct._powertrain import DctPowertrain
 
     monkeypatch.setattr(
         DctPowertrain, "stage_guard", lambda self, t, y, mode, memory: jnp.asarray(-1.0)
@@ -246,7 +246,7 @@ def test_random_alignments_single_equals_batched(exact, config):
 def test_coupled_clutches_dense_grid_equals_the_1ms_grid():
     """On a 0.1 ms grid (15001 points, 59 save windows) the phases are sized from the grid:
     the run ends ok and matches the 1 ms grid where they share points."""
-    from dctjax._coupled_clutches import simulate_coupled_clutches
+    from dctjax.rigs._coupled_clutches import simulate_coupled_clutches
 
     coarse_ts = np.linspace(0.0, 1.5, 1501)
     fine_ts = np.linspace(0.0, 1.5, 15001)
@@ -262,7 +262,7 @@ def test_coupled_clutches_dense_grid_equals_the_1ms_grid():
 def test_coupled_clutches_never_restart_from_a_cut_off_segment():
     """Too few phases: the first segment runs out; the run is an error (raised, or with
     check=False NaN from there on), never a later segment restarted from where it stopped."""
-    from dctjax._coupled_clutches import simulate_coupled_clutches
+    from dctjax.rigs._coupled_clutches import simulate_coupled_clutches
 
     ts = np.linspace(0.0, 1.5, 1501)
     config = SolverConfig(rtol=1e-10, atol=1e-10, n_phases=1, max_steps=10)

@@ -5,18 +5,18 @@ import numpy as np
 import pytest
 
 import dctjax
-from dctjax import _synchroniser as sy
-from dctjax._clutch import dynamic_torque, static_torque
-from dctjax._metrics import (
+from dctjax._simulate import SCENARIOS, STUDIES, clutch_shift_scenario
+from dctjax.analysis._metrics import (
     PARTIAL_CLASH_SPEED,
     EngagementOutcome,
     engagement_outcome,
     reference_window,
 )
-from dctjax._modes import damping_ratios
-from dctjax._powertrain import preparation_pressure
-from dctjax._reproduce import STATEMENTS, Verdict, comparison_markdown, reproduce, verdicts
-from dctjax._simulate import SCENARIOS, STUDIES, clutch_shift_scenario
+from dctjax.analysis._modes import damping_ratios
+from dctjax.analysis._reproduce import STATEMENTS, Verdict, comparison_markdown, reproduce, verdicts
+from dctjax.components import _synchroniser as sy
+from dctjax.components._clutch import dynamic_torque, static_torque
+from dctjax.dct._powertrain import preparation_pressure
 
 BASELINE_STEPS_TABLE3 = 67079
 """Solver steps of the baseline study with Table 3's damping alone (`make bench`, the figure the

@@ -1,4 +1,4 @@
-"""The hybrid engine's event root finder (`_hybrid.EventRootFinder`)."""
+"""The hybrid engine's event root finder (`hybrid._solve.EventRootFinder`)."""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +7,7 @@ import optimistix as optx
 import pytest
 
 import dctjax  # noqa: F401  (enables float64)
-from dctjax._hybrid import EventRootFinder
+from dctjax.hybrid._solve import EventRootFinder
 
 
 def _root(level, atol, newton_steps):
@@ -65,7 +65,7 @@ def test_fixed_steps_keep_their_size_when_the_interval_changes():
     interval over ceil(length / dt0) equal steps)."""
     import diffrax as dfx
 
-    from dctjax._hybrid import FixedSteps
+    from dctjax.hybrid._solve import FixedSteps
 
     def grid(t1):
         sol = dfx.diffeqsolve(
@@ -112,7 +112,7 @@ def test_unrolled_bosh3_is_diffrax_bosh3():
     over ~1400 steps (measured 6e-15), and the same reverse-mode derivative with respect to mu."""
     import diffrax as dfx
 
-    from dctjax._solvers import UnrolledBosh3
+    from dctjax.hybrid._solvers import UnrolledBosh3
 
     saveat = dfx.SaveAt(ts=jnp.linspace(0.0, 6.0, 61))
     ours = _van_der_pol(UnrolledBosh3(), jnp.asarray(3.0), saveat)

@@ -17,10 +17,10 @@ import textwrap
 import numpy as np
 import pytest
 
-from dctjax import _montecarlo as mc
 from dctjax._cli import main
-from dctjax._report import OutputError
 from dctjax._simulate import synchroniser_study
+from dctjax.analysis._report import OutputError
+from dctjax.jobs import _montecarlo as mc
 
 N, CHUNK = 16, 8
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -82,7 +82,7 @@ def test_wilson_interval():
 
 
 def test_alignment_default_covers_one_pitch():
-    from dctjax._params import Params
+    from dctjax.dct._params import Params
 
     inputs = mc.resolve_inputs(Params(), _study(), {"cone_friction": "uniform(0.11, 0.13)"})
     assert [i.name for i in inputs] == ["chamfer_alignment", "synchroniser.cone_friction"]
@@ -296,7 +296,7 @@ def test_split_by_process_index_and_merge(run16, tmp_path):
 
 @pytest.mark.slow  # a prefix with another input set: another ~40 s compile
 def test_warm_start_only_where_the_inputs_do_not_reach_before_t_sync():
-    from dctjax._params import Params
+    from dctjax.dct._params import Params
 
     params, scenario = Params(), mc.horizon_scenario(_study())
     for vary, warm in (
@@ -438,9 +438,9 @@ def test_vectorised_metrics_match_synchroniser_metrics(run16):
     """The batch extractor against the per-run `synchroniser_metrics` on two samples."""
     import equinox as eqx
 
-    from dctjax._metrics import synchroniser_metrics
-    from dctjax._params import Params
     from dctjax._simulate import simulate
+    from dctjax.analysis._metrics import synchroniser_metrics
+    from dctjax.dct._params import Params
 
     scenario = mc.horizon_scenario(_study())
     config = mc.batch_config(scenario)

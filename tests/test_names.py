@@ -8,11 +8,14 @@ import numpy as np
 import pytest
 
 import dctjax
-from dctjax._dct import LOCKS, SOURCES
-from dctjax._powertrain import ACTUATORS
+from dctjax.dct._powertrain import ACTUATORS
+from dctjax.dct._topology import LOCKS, SOURCES
 
 SRC = pathlib.Path(dctjax.__file__).parent
-ANALYSIS = ("_metrics.py", "_report.py", "_plots.py", "_reproduce.py", "_modes.py", "_cli.py")
+ANALYSIS = tuple(
+    str(p.relative_to(SRC)) for p in sorted([*SRC.glob("analysis/_*.py"), *SRC.glob("jobs/_*.py")])
+) + ("_cli.py", "_simulate.py")
+"""The modules that read results: they must read signals by name."""
 SIGNALS = (
     "theta",
     "omega",
@@ -28,7 +31,7 @@ SIGNALS = (
     "shapes",
 )
 # A signal array indexed by a literal number in some axis: `omega[:, 11]`, `omega[last, 0]`.
-RAW = re.compile(r"\b(?:" + "|".join(SIGNALS) + r")\[[^\]\n]*?\b\d+\s*\]")
+RAW = re.compile(r"\b(?:" + "|".join(SIGNALS) + r")\[[^\]\n]*?(?<!-)\b\d+\s*\]")
 
 
 def test_name_tables_match_the_network(params):
@@ -36,6 +39,16 @@ def test_name_tables_match_the_network(params):
     assert net.coordinates == dctjax.COORDINATES
     assert net.source_names == SOURCES
     assert net.coupling_names == LOCKS
+
+
+def test_raw_index_pattern_is_not_vacuous():
+    for raw in ("omega[:, 11]", "r.actuators[last, 0]", "slip[2]"):
+        assert RAW.search(raw), raw
+    for named in (
+        "omega[:, COORDINATE_INDEX['theta13']]",
+        "omega[:, COORDINATES.index(name[:-4])]",
+    ):
+        assert not RAW.search(named), named
 
 
 @pytest.mark.parametrize("module", ANALYSIS)

@@ -15,9 +15,15 @@ import pytest
 import dctjax
 from dctjax import ProfileSchedule, ShiftSchedule
 from dctjax._cli import main
-from dctjax._control import _clutch2_base, _throttle_base, clutch1_command, profile_commands
-from dctjax._hybrid import NEVER
-from dctjax._optimise import (
+from dctjax._overrides import toml_overrides, with_overrides
+from dctjax.components._control import (
+    _clutch2_base,
+    _throttle_base,
+    clutch1_command,
+    profile_commands,
+)
+from dctjax.hybrid._solve import NEVER
+from dctjax.jobs._optimise import (
     Problem,
     knot_grids,
     load_study,
@@ -28,7 +34,6 @@ from dctjax._optimise import (
     study_from_dict,
     study_toml,
 )
-from dctjax._overrides import toml_overrides, with_overrides
 
 # --- study validation (no solve) -----------------------------------------------------------
 
@@ -302,7 +307,7 @@ def test_cmaes_runs_on_the_same_objective(small):
     (each term over its start value), with the start's violation; its best-so-far curve counts
     one simulation a candidate and never rises."""
     pytest.importorskip("cmaes", reason="the CMA-ES comparison needs the cmaes extra")
-    from dctjax._compare import penalised, run_cmaes
+    from dctjax.jobs._compare import penalised, run_cmaes
 
     cost, f, v = penalised(small, small.u0)
     assert f == pytest.approx(2.0, rel=1e-12)

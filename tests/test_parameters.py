@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import pytest
 
 import dctjax
-from dctjax._clutch import WetClutch, kiss_pressure, mean_radius
-from dctjax._control import ShiftSchedule
 from dctjax._overrides import parse_assignment, with_overrides
 from dctjax._simulate import Scenario, cruise_scenario
+from dctjax.components._clutch import WetClutch, kiss_pressure, mean_radius
+from dctjax.components._control import ShiftSchedule
 
 
 def test_float64_enabled_on_import():

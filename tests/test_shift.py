@@ -12,11 +12,17 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 import dctjax
-from dctjax._clutch import clamp_force
-from dctjax._hybrid import EVENT_BREAK, EVENT_LOCK, SolverConfig, fresh_memory, simulate_hybrid
-from dctjax._metrics import cost_window, scenario_metrics, shift_cost, shift_times
-from dctjax._powertrain import CL1, CL2, DctPowertrain, initial_state, make_powertrain
 from dctjax._simulate import clutch_shift_scenario, simulate
+from dctjax.analysis._metrics import cost_window, scenario_metrics, shift_cost, shift_times
+from dctjax.components._clutch import clamp_force
+from dctjax.dct._powertrain import CL1, CL2, DctPowertrain, initial_state, make_powertrain
+from dctjax.hybrid._solve import (
+    EVENT_BREAK,
+    EVENT_LOCK,
+    SolverConfig,
+    fresh_memory,
+    simulate_hybrid,
+)
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +83,7 @@ class _PressureDip(DctPowertrain):
 
 
 def test_stick_slip_breakaway_and_relock_exact(params):
-    base = make_powertrain(params, dctjax._control.cruise_schedule(0.2), 0.0, 300.0)
+    base = make_powertrain(params, dctjax.components._control.cruise_schedule(0.2), 0.0, 300.0)
     system = _PressureDip(base.network, base.params, base.schedule)
     memory = fresh_memory(3, 14)
     y0, mode0 = initial_state(system, 1, 300.0, 0.0, memory)
@@ -148,7 +154,7 @@ def test_smoothing_scale_converges_phase_split(smoothing_runs, key):
 def test_smoothed_onset_tends_to_the_sharp_one(params):
     """eq. 22: clamp force A_p (p - p_kiss) above the kiss point, 0 below, as the width -> 0."""
     c = params.clutch2
-    sharp = float(c.piston_area) * 1e5 * (2.0 - float(dctjax._clutch.kiss_pressure(c)))
+    sharp = float(c.piston_area) * 1e5 * (2.0 - float(dctjax.components._clutch.kiss_pressure(c)))
     errors = []
     for s in (0.02, 0.01, 0.005):
         cs = eqx.tree_at(lambda c: c.contact_smoothing, c, jnp.asarray(s))
@@ -172,7 +178,7 @@ def test_vmap_over_inertia_phase_pressure_equals_loop(params):
     def run(p2):
         sc = eqx.tree_at(lambda s: s.schedule.cl2_inertia_pressure, scenario, p2)
         r = simulate(sc, params)
-        t_lock = dctjax._metrics.event_time(r, CL2, EVENT_LOCK)
+        t_lock = dctjax.analysis._metrics.event_time(r, CL2, EVENT_LOCK)
         return jnp.stack([t_lock, r.omega[-1, 0], shift_cost(r, params, window)])
 
     batched = jax.jit(jax.vmap(run))(pressures)
@@ -425,8 +431,8 @@ def test_forward_and_reverse_mode_gradients_agree_with_constant_steps(params):
 def test_run_out_of_phases_keeps_what_it_did(shift, params):
     """Too few phases stop the run early: `simulate` raises; with check=False the status says
     where, and the result holds the run up to there (equal to the full run) and NaN after."""
-    from dctjax._hybrid import STATUS_OUT_OF_PHASES, SimulationError
-    from dctjax._report import status_text
+    from dctjax.analysis._report import status_text
+    from dctjax.hybrid._solve import STATUS_OUT_OF_PHASES, SimulationError
 
     scenario, full, _ = shift
     with pytest.raises(SimulationError, match="n_phases"):

@@ -8,8 +8,8 @@ import pytest
 from scipy.integrate import solve_ivp
 
 import dctjax
-from dctjax._hybrid import SolverConfig
 from dctjax._simulate import simulate
+from dctjax.hybrid._solve import SolverConfig
 
 
 def test_cruise_runs_and_energy_balances(cruise):
@@ -78,7 +78,7 @@ def test_no_startup_ringing(cruise, params):
     """
     scenario, _ = cruise
     r = simulate(scenario, params, SolverConfig(rtol=1e-10, atol=1e-10))
-    from dctjax._report import spring_torques
+    from dctjax.analysis._report import spring_torques
 
     net = dctjax.dct_network(params.driveline)
     # Start-up ringing shows in the first 0.2 s; over the whole second the free-wheel line's

@@ -10,10 +10,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dctjax import _synchroniser as sy
-from dctjax._hybrid import SolverConfig
-from dctjax._metrics import engagement_time, scenario_metrics, stage_time, sync_lock_impulse
 from dctjax._simulate import SCENARIOS, simulate, synchroniser_study
+from dctjax.analysis._metrics import (
+    engagement_time,
+    scenario_metrics,
+    stage_time,
+    sync_lock_impulse,
+)
+from dctjax.components import _synchroniser as sy
+from dctjax.hybrid._solve import SolverConfig
 
 SYN = sy.Synchroniser()
 

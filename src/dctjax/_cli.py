@@ -12,7 +12,7 @@ import numpy as np
 
 
 def _print_summary(metrics: dict) -> None:
-    from ._report import strict_json
+    from .analysis._report import strict_json
 
     clean, _ = strict_json({k: v for k, v in metrics.items() if not isinstance(v, (list, dict))})
     print(json.dumps(clean, indent=2))
@@ -37,9 +37,9 @@ def _solve_status(metrics: dict, out: str) -> int:
 
 def _run(args) -> int:
     from ._overrides import parse_assignment, toml_overrides, with_overrides
-    from ._params import parameter_set
-    from ._report import OutputError, OutputFolder, run_and_write
     from ._simulate import SCENARIOS
+    from .analysis._report import OutputError, OutputFolder, run_and_write
+    from .dct._params import parameter_set
 
     if args.scenario not in SCENARIOS:
         return _error(f"--scenario: allowed names {sorted(SCENARIOS)}, got {args.scenario!r}")
@@ -64,7 +64,7 @@ def _run(args) -> int:
             origins[name] = f"--set {item}"
         # Every value applied, then validated together (their order does not matter).
         base = parameter_set(set_name or "default")
-        from ._optimise import profile_scenario  # knot profiles in the file: ProfileSchedule
+        from .jobs._optimise import profile_scenario  # knot profiles in the file: ProfileSchedule
 
         scenario = profile_scenario(SCENARIOS[args.scenario](), overrides)
         params, scenario = with_overrides(base, scenario, overrides, origins)
@@ -82,7 +82,7 @@ def _run(args) -> int:
 
 
 def _parameter_set(args):
-    from ._params import parameter_set
+    from .dct._params import parameter_set
 
     try:
         return parameter_set(args.params or "default")
@@ -92,7 +92,7 @@ def _parameter_set(args):
 
 
 def _modes(args) -> int:
-    from ._modes import damping_ratios, natural_frequencies
+    from .analysis._modes import damping_ratios, natural_frequencies
 
     if args.state not in (1, 2, 3, 4):
         print(f"error: --state: allowed values 1, 2, 3, 4, got {args.state}", file=sys.stderr)
@@ -141,9 +141,9 @@ def _params(args) -> int:
 
 
 def _demo(args) -> int:
-    from ._params import Params
-    from ._report import OutputError, OutputFolder, check_writable_folder, run_and_write
     from ._simulate import SCENARIOS
+    from .analysis._report import OutputError, OutputFolder, check_writable_folder, run_and_write
+    from .dct._params import Params
 
     names = ("cruise", "clutch-shift")
     try:
@@ -168,8 +168,8 @@ def _demo(args) -> int:
 
 
 def _reproduce(args) -> int:
-    from ._report import OutputError
-    from ._reproduce import PARAMETER_SET_FOLDERS, reproduce
+    from .analysis._report import OutputError
+    from .analysis._reproduce import PARAMETER_SET_FOLDERS, reproduce
 
     try:
         results = reproduce(args.out)
@@ -192,9 +192,9 @@ def _reproduce(args) -> int:
 
 
 def _montecarlo(args) -> int:
-    from ._montecarlo import monte_carlo, parse_vary
-    from ._params import parameter_set
-    from ._report import OutputError
+    from .analysis._report import OutputError
+    from .dct._params import parameter_set
+    from .jobs._montecarlo import monte_carlo, parse_vary
 
     try:
         vary = parse_vary(args.vary or [])
@@ -323,17 +323,17 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("demo", help="the main job: run the scenarios, write figures and metrics")
     p.add_argument("--out", default="out")
     p.set_defaults(func=_demo)
-    from ._calibrate_cli import register as register_calibrate
+    from .jobs._calibrate_cli import register as register_calibrate
 
     register_calibrate(sub, _error)
-    from ._optimise_cli import register as register_optimise
+    from .jobs._optimise_cli import register as register_optimise
 
     register_optimise(sub, _error)
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse has printed its message; return its status
         return e.code if isinstance(e.code, int) else 2
-    from ._hybrid import SimulationError
+    from .hybrid._solve import SimulationError
 
     try:
         return args.func(args)

@@ -9,10 +9,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._control import ShiftSchedule, cruise_schedule
 from ._custom_types import Scalar
-from ._dct import COORDINATES, LOCKS, SOURCES, coordinate_index
-from ._hybrid import (
+from ._parameter import Parameters, check_declared, parameter, setting
+from ._validate import checked
+from .components._control import ShiftSchedule, cruise_schedule
+from .dct._params import Params
+from .dct._powertrain import ACTUATORS, actuator_index, initial_state, make_powertrain
+from .dct._topology import COORDINATES, LOCKS, SOURCES, coordinate_index
+from .hybrid._network import elastic_energy, kinetic_energy
+from .hybrid._solve import (
     NEVER,
     HybridSolution,
     Memory,
@@ -26,11 +31,6 @@ from ._hybrid import (
     solver_result_message,
     work_names,
 )
-from ._network import elastic_energy, kinetic_energy
-from ._parameter import Parameters, check_declared, parameter, setting
-from ._params import Params
-from ._powertrain import ACTUATORS, actuator_index, initial_state, make_powertrain
-from ._validate import checked
 
 T_END_MAX = 60.0
 """s: the longest horizon a `Scenario` accepts. An estimate: the studies last at most 1.8 s,

@@ -43,7 +43,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._hybrid import (
+from ..hybrid._network import Network, NetworkBuilder, kinetic_energy
+from ..hybrid._solve import (
     EVENT_KINDS,
     EVENT_NONE,
     AbstractSystem,
@@ -56,7 +57,6 @@ from ._hybrid import (
     simulate_hybrid,
     work_names,
 )
-from ._network import Network, NetworkBuilder, kinetic_energy
 
 STOP_TIME = 1.5
 """s: the example's experiment StopTime."""

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import equinox as eqx
 
-from ._clutch import WetClutch
-from ._driveline import Driveline
-from ._engine import EngineMap
-from ._synchroniser import Synchroniser
-from ._vehicle import Vehicle
+from ..components._clutch import WetClutch
+from ..components._engine import EngineMap
+from ..components._synchroniser import Synchroniser
+from ..components._vehicle import Vehicle
+from ..dct._driveline import Driveline
 
 
 class Params(eqx.Module):

@@ -6,8 +6,8 @@ import math
 
 import jax.numpy as jnp
 
-from ._custom_types import Scalar
-from ._parameter import NONNEGATIVE, Parameters, parameter
+from .._custom_types import Scalar
+from .._parameter import NONNEGATIVE, Parameters, parameter
 
 _P1 = "parameters.md s.1"
 

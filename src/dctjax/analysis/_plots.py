@@ -9,7 +9,7 @@ import os
 import jax
 import numpy as np
 
-from ._dct import COORDINATE_LABELS
+from ..dct._topology import COORDINATE_LABELS
 
 
 def _pyplot():
@@ -83,8 +83,8 @@ def plot_common(out: str, cols: dict[str, np.ndarray], params, marks=()) -> list
 
 def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[str]:
     plt = _pyplot()
-    from ._control import clutch1_command, clutch2_command, throttle_command
-    from ._powertrain import preparation_pressure
+    from ..components._control import clutch1_command, clutch2_command, throttle_command
+    from ..dct._powertrain import preparation_pressure
 
     t = cols["time"]
     s = scenario.schedule
@@ -309,7 +309,7 @@ def plot_study_overlay(
 def plot_engine_map(out: str, params) -> str:
     """Figure 2: the engine's mean torque against speed at each throttle of the map, with the
     table points."""
-    from ._engine import engine_torque
+    from ..components._engine import engine_torque
 
     plt = _pyplot()
     e = params.engine

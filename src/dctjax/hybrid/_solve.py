@@ -51,14 +51,14 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from ._network import (
+from ..hybrid._network import (
     Network,
     constrained_accelerations,
     free_forces,
     kinetic_energy,
     lock_velocity_reset,
 )
-from ._solvers import make_solver
+from ..hybrid._solvers import make_solver
 
 NEVER = 1.0e6
 """Time stamp (s) of an event that has not happened (finite, so gradients stay finite)."""

@@ -41,10 +41,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _synchroniser as sy
-from ._hybrid import BATCH_CONFIG, EVENT_LOCK, EVENT_SYSTEM, NEVER, SolverConfig
-from ._metrics import PARTIAL_CLASH_SPEED, EngagementOutcome, stage_time
-from ._powertrain import (
+from ..analysis._metrics import PARTIAL_CLASH_SPEED, EngagementOutcome, stage_time
+from ..components import _synchroniser as sy
+from ..dct._powertrain import (
     BACK,
     CL2,
     CONTACT_FLANK,
@@ -52,6 +51,7 @@ from ._powertrain import (
     IMPULSE,
     INTERLOCK_SLIP,
 )
+from ..hybrid._solve import BATCH_CONFIG, EVENT_LOCK, EVENT_SYSTEM, NEVER, SolverConfig
 
 ENGAGEMENT_MARGIN = 0.2
 """s: the "engagement" horizon ends this long after the solenoid command `t_sync`. An estimate:
@@ -232,7 +232,7 @@ def resolve_inputs(params, scenario, vary: Mapping[str, Any] | None) -> list[Inp
     """The chamfer alignment (uniform over one pitch unless `vary` names it) then each input
     of `vary` ({name: distribution or its text}), resolved like `--set` names; settings
     (static) and non-scalar parameters are refused."""
-    from ._overrides import _Names
+    from .._overrides import _Names
 
     names = _Names(params, scenario)
     inputs = [
@@ -322,7 +322,7 @@ def check_samples(params, scenario, inputs: Sequence[Input], values: np.ndarray)
     modules' checks across fields, e.g. static >= dynamic cone friction): a `ValueError`
     naming the input. Not every sample is rebuilt (a few ms each), so a check that fails only
     inside the range is not seen."""
-    from ._overrides import with_overrides
+    from .._overrides import with_overrides
 
     for j, inp in enumerate(inputs):
         if inp.distribution is None:
@@ -459,8 +459,8 @@ class Start(eqx.Module):
 def _lane(params, scenario, config, start: Start | None, n_points: int):
     """The hybrid solve of one sample, without the output-grid evaluation of `simulate` (the
     metrics need the events and the final state only)."""
-    from ._hybrid import fresh_memory, simulate_hybrid
-    from ._powertrain import initial_state, make_powertrain
+    from ..dct._powertrain import initial_state, make_powertrain
+    from ..hybrid._solve import fresh_memory, simulate_hybrid
 
     system = make_powertrain(
         params, scenario.schedule, scenario.chamfer_alignment, scenario.engine_speed
@@ -492,7 +492,7 @@ def _batch(params, scenario, config, keys, full, start, n_points, values):
 
 @eqx.filter_jit
 def _prefix_run(params, scenario, keys, v):
-    from ._simulate import simulate
+    from .._simulate import simulate
 
     p, s = apply_inputs(params, scenario, keys, v)
     h = simulate(s, p).hybrid
@@ -514,7 +514,7 @@ def prefix_start(params, study, inputs: Sequence[Input] = (), values=None) -> St
     run did not finish, or a sampled input changes that state (checked by running the
     prefix again at the smallest and largest sample of each input: the state must be the
     same to the bit)."""
-    from ._hybrid import STATUS_OK
+    from ..hybrid._solve import STATUS_OK
 
     if float(study.schedule.t_sync) <= 0.0:
         return None
@@ -695,7 +695,7 @@ class MonteCarloResult:
 
 
 def _study(study, params):
-    from ._simulate import SCENARIOS, STUDIES
+    from .._simulate import SCENARIOS, STUDIES
 
     if isinstance(study, str):
         if study not in STUDIES:
@@ -709,7 +709,7 @@ def _study(study, params):
 
 
 def _manifest(study, scenario, params, config, inputs, n, seed, sampler, chunk, horizon, limit):
-    from ._report import provenance, strict_json
+    from ..analysis._report import provenance, strict_json
 
     data = {
         "kind": "dctjax monte-carlo",
@@ -792,7 +792,7 @@ def monte_carlo(
 
     Returns a `MonteCarloResult`; `table` holds the chunks this process can see.
     """
-    from ._params import Params
+    from ..dct._params import Params
 
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_SAMPLES:
         raise ValueError(f"n: allowed an integer 1 to {MAX_SAMPLES}, got {n!r}")
@@ -902,7 +902,7 @@ def monte_carlo(
 def _prepare(out: str, manifest: dict) -> None:
     """Create `out` (with `chunks/`) and its manifest, or check that an existing one matches.
     A folder that is not empty and holds no manifest is refused, as is a different run's."""
-    from ._report import OutputError, replace_file
+    from ..analysis._report import OutputError, replace_file
 
     path = os.path.join(out, MANIFEST)
     if os.path.lexists(out) and not os.path.isdir(out):
@@ -944,7 +944,7 @@ def _prepare(out: str, manifest: dict) -> None:
 
 
 def _save_chunk(path: str, data: dict) -> None:
-    from ._report import replace_file
+    from ..analysis._report import replace_file
 
     def write(tmp):
         with open(tmp, "wb") as f:
@@ -958,7 +958,7 @@ def write_outputs(
 ) -> list[str]:
     """`samples.csv` (and `samples.parquet` if pyarrow is installed), `summary.json` and the
     figures, each written atomically; returns the paths."""
-    from ._report import replace_file, strict_json
+    from ..analysis._report import replace_file, strict_json
 
     written = []
     cols = dict(table)
@@ -1021,7 +1021,7 @@ def plot_monte_carlo(out: str, table: dict, summary: dict, pitch: float) -> list
     and `outcome_vs_alignment.png`."""
     from matplotlib.figure import Figure
 
-    from ._report import replace_file
+    from ..analysis._report import replace_file
 
     eng = np.asarray(table["sync_engagement_s"], float) * 1e3
     idx = np.asarray(table["indexing_s"], float) * 1e3
@@ -1095,7 +1095,7 @@ def expected_engagement(
     mean outside). For derivatives to compare with finite differences use constant steps
     (`SolverConfig(fixed_step=...)`: the adaptive solution is smooth only to ~rtol).
     """
-    from ._params import Params
+    from ..dct._params import Params
 
     params = Params() if params is None else params
     study = _study(study, params)
@@ -1108,7 +1108,7 @@ def expected_engagement(
 
 
 def _design_keys(design, params, scenario):
-    from ._overrides import _Names
+    from .._overrides import _Names
 
     names = _Names(params, scenario)
     keys = []
@@ -1125,7 +1125,7 @@ def _design_keys(design, params, scenario):
 
 def _times(params, scenario, config, keys, x, alignments):
     """Engagement times (s, (B,)) of the alignments, censored at the horizon."""
-    from ._simulate import simulate
+    from .._simulate import simulate
 
     def one(a):
         p, sc = apply_inputs(params, scenario, keys, jnp.concatenate([x, a[None]]))
@@ -1155,7 +1155,7 @@ def engagement_gradients(
     carrying a tangent per design value; `config` gets `adjoint="forward"`). The samples'
     gradients whose mean `expected_engagement`'s `jax.grad` gives; T_i censored as there.
     """
-    from ._params import Params
+    from ..dct._params import Params
 
     params = Params() if params is None else params
     study = _study(study, params)

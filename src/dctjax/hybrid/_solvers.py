@@ -8,7 +8,7 @@ It is faster forward and under vmap and compiles a little slower; its gradients 
 (the figures, with the commits they were measured at, are in benchmarks/README.md,
 "UnrolledBosh3").
 
-So diffrax's Bosh3 stays the default, and this is the Monte-Carlo solver (`_hybrid.BATCH_CONFIG`).
+So diffrax's Bosh3 stays the default, and this is the Monte-Carlo solver (`_solve.BATCH_CONFIG`).
 """
 
 from __future__ import annotations

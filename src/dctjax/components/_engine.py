@@ -14,8 +14,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._custom_types import Array, Float, Scalar
-from ._parameter import FINITE, NONNEGATIVE, Parameters, check_declared, check_value, parameter
+from .._custom_types import Array, Float, Scalar
+from .._parameter import FINITE, NONNEGATIVE, Parameters, check_declared, check_value, parameter
 
 _SPEEDS = [80, 100, 150, 200, 250, 300, 350, 400, 450, 500, 550, 600, 650, 700]
 _THROTTLES = [0.0, 0.10, 0.20, 0.30, 0.40, 0.60, 0.80, 1.00]

@@ -25,11 +25,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ._hybrid import EVENT_KINDS
-from ._metrics import PARTIAL_CLASH_SPEED
-from ._plots import plot_engine_map, plot_flanks, plot_study_overlay
-from ._report import OutputFolder, check_writable_folder, replace_file, run_and_write
-from ._simulate import SCENARIOS, STUDIES, simulate
+from .._simulate import SCENARIOS, STUDIES, simulate
+from ..analysis._metrics import PARTIAL_CLASH_SPEED
+from ..analysis._plots import plot_engine_map, plot_flanks, plot_study_overlay
+from ..analysis._report import OutputFolder, check_writable_folder, replace_file, run_and_write
+from ..hybrid._solve import EVENT_KINDS
 
 PARAMETER_SET_FOLDERS = {"default": "", "paper-exact": "paper-exact"}
 """Where each parameter set's study folders go, relative to the output folder."""
@@ -540,9 +540,9 @@ def study_extras(result, metrics: dict, schedule) -> dict:
     """Metrics the statements need beyond `scenario_metrics` of a synchroniser study: CL1
     break-aways by window and gear-2 speeds (rad/s) at the start of indexing and at interlock;
     `t_sync` (s) for the figures."""
-    from . import _synchroniser as sy
-    from ._metrics import stage_time
-    from ._report import events
+    from ..analysis._metrics import stage_time
+    from ..analysis._report import events
+    from ..components import _synchroniser as sy
 
     t_prep, t_torque, t_sync = (
         float(schedule.t_prep),
@@ -676,7 +676,7 @@ def comparison_markdown(results: dict[str, tuple[dict, dict]]) -> str:
 def reproduce(out: str, sets: tuple[str, ...] = ("default", "paper-exact")) -> dict:
     """Run the four studies for each parameter set in `sets`, write their outputs, the overlay
     figures and comparison.md. Returns `{set: (metrics by study, solver stats by study)}`."""
-    from ._params import parameter_set
+    from ..dct._params import parameter_set
 
     check_writable_folder(out)
     for k in sets:  # fail now, not after the first study's solve

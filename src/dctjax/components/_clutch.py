@@ -13,8 +13,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._custom_types import Scalar
-from ._parameter import FRICTION, Parameters, check_declared, check_value, parameter
+from .._custom_types import Scalar
+from .._parameter import FRICTION, Parameters, check_declared, check_value, parameter
 
 _P3 = "parameters.md s.3"
 BAR = 1.0e5  # Pa

@@ -45,8 +45,8 @@ def _noise(items) -> dict[str, float]:
 
 
 def run(args, error: Callable[..., int]) -> int:
-    from ._calibrate import CalibrationError, calibrate, summary
-    from ._params import parameter_set
+    from ..dct._params import parameter_set
+    from ..jobs._calibrate import CalibrationError, calibrate, summary
 
     try:
         experiments = [split_experiment(e) for e in args.experiment]

@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._custom_types import Scalar
-from ._parameter import NONNEGATIVE, Parameters, check_declared, check_value, parameter
+from .._custom_types import Scalar
+from .._parameter import NONNEGATIVE, Parameters, check_declared, check_value, parameter
 
 _P4 = "parameters.md s.4"
 
@@ -220,7 +220,7 @@ def cruise_schedule(throttle: float = 0.2) -> ShiftSchedule:
 def _knots(unit: str, source: str, bounds=NONNEGATIVE):
     """A required, keyword-only array `parameter` (one value a knot; shapes checked together
     by `ProfileSchedule`)."""
-    from ._parameter import _to_float64
+    from .._parameter import _to_float64
 
     return eqx.field(
         kw_only=True,

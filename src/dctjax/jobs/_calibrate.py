@@ -40,12 +40,12 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._dct import COORDINATES, LOCKS, dct_network
-from ._hybrid import SolverConfig
-from ._metrics import output_torque
-from ._overrides import _Names, toml_overrides, with_overrides
-from ._params import Params
-from ._simulate import SCENARIOS, Scenario, output_grid, simulate
+from .._overrides import _Names, toml_overrides, with_overrides
+from .._simulate import SCENARIOS, Scenario, output_grid, simulate
+from ..analysis._metrics import output_torque
+from ..dct._params import Params
+from ..dct._topology import COORDINATES, LOCKS, dct_network
+from ..hybrid._solve import SolverConfig
 
 # --------------------------------------------------------------------------------------------
 # Channels
@@ -941,7 +941,7 @@ def _toml(prob: Problem, report: dict, overrides: dict[str, float]) -> str:
 def plot(prob: Problem, report: dict, residuals: np.ndarray, folder: str) -> list[str]:
     """Figures: measured vs fitted and residuals per experiment and channel (the fitted
     channels from the weighted `residuals` at the optimum, so no solve); correlations."""
-    from ._plots import _pyplot, _save
+    from ..analysis._plots import _pyplot, _save
 
     plt = _pyplot()
     files = []
@@ -1000,7 +1000,7 @@ def calibrate(
     fails. Returns the report. `ValueError` for a bad input, `CalibrationError` for a fit that
     fails, `OutputError` for an output folder that cannot be written.
     """
-    from ._report import OUTPUT_MARKER, OutputFolder, package_version, write_json
+    from ..analysis._report import OUTPUT_MARKER, OutputFolder, package_version, write_json
 
     exps = [
         e if isinstance(e, Experiment) else experiment(e[0], e[1], channels, params)

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import math
 
-from ._custom_types import Scalar
-from ._parameter import NONNEGATIVE, Parameters, parameter
+from .._custom_types import Scalar
+from .._parameter import NONNEGATIVE, Parameters, parameter
 
 
 class Driveline(Parameters):

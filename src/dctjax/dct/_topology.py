@@ -36,9 +36,9 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._custom_types import Array, Float
-from ._driveline import STRUCTURALLY_DAMPED, Driveline
-from ._network import Network, NetworkBuilder, network_accelerations
+from .._custom_types import Array, Float
+from ..dct._driveline import STRUCTURALLY_DAMPED, Driveline
+from ..hybrid._network import Network, NetworkBuilder, network_accelerations
 
 COORDINATES: tuple[str, ...] = (
     "theta1",

@@ -7,9 +7,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _synchroniser as sy
-from ._clutch import dynamic_torque, pressure_for_static_torque, pressure_rate, static_torque
-from ._control import (
+from ..components import _synchroniser as sy
+from ..components._clutch import (
+    dynamic_torque,
+    pressure_for_static_torque,
+    pressure_rate,
+    static_torque,
+)
+from ..components._control import (
     ProfileSchedule,
     ShiftSchedule,
     clutch1_command,
@@ -18,12 +23,12 @@ from ._control import (
     synchroniser_command,
     throttle_command,
 )
-from ._dct import COORDINATE_INDEX, STATE_LOCKS, dct_network, rigid_speeds
-from ._engine import EngineTable, engine_table, engine_torque
-from ._hybrid import AbstractSystem, Memory, Mode, State, angles, evaluate, work_names
-from ._network import Network, free_forces, lock_velocity_reset, quasi_static_angles
-from ._params import Params
-from ._vehicle import road_load
+from ..components._engine import EngineTable, engine_table, engine_torque
+from ..components._vehicle import road_load
+from ..dct._params import Params
+from ..dct._topology import COORDINATE_INDEX, STATE_LOCKS, dct_network, rigid_speeds
+from ..hybrid._network import Network, free_forces, lock_velocity_reset, quasi_static_angles
+from ..hybrid._solve import AbstractSystem, Memory, Mode, State, angles, evaluate, work_names
 
 ACTUATORS: tuple[str, ...] = (
     "p_CL1",

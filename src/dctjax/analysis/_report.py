@@ -21,13 +21,13 @@ from typing import Any
 
 import numpy as np
 
-from . import _synchroniser as sy
-from ._dct import COORDINATES, LOCKS, SOURCES, dct_network
-from ._hybrid import EVENT_KINDS, EVENT_SYSTEM
-from ._network import Network
-from ._plots import plot_common, plot_shift, plot_synchroniser
-from ._powertrain import ACTUATORS
-from ._simulate import status_text  # noqa: F401  (re-exported: the status line of a run)
+from .._simulate import status_text  # noqa: F401  (re-exported: the status line of a run)
+from ..analysis._plots import plot_common, plot_shift, plot_synchroniser
+from ..components import _synchroniser as sy
+from ..dct._powertrain import ACTUATORS
+from ..dct._topology import COORDINATES, LOCKS, SOURCES, dct_network
+from ..hybrid._network import Network
+from ..hybrid._solve import EVENT_KINDS, EVENT_SYSTEM
 
 
 def _np(x):
@@ -273,7 +273,7 @@ def package_version() -> str:
     try:
         return importlib.metadata.version("dctjax")
     except importlib.metadata.PackageNotFoundError:
-        from . import __version__
+        from .. import __version__
 
         return __version__
 
@@ -300,7 +300,7 @@ def write_json(path: str, data: dict) -> list[str]:
 def provenance(scenario, params, config, overrides: dict | None) -> dict[str, Any]:
     """What produced a run: package version, every value of `params` and `scenario` (as
     overridden), the overrides given and the solver settings."""
-    from ._parameter import as_dict
+    from .._parameter import as_dict
 
     return {
         "dctjax_version": package_version(),
@@ -331,9 +331,9 @@ def run_and_write(
     Returns the metrics (non-finite values as floats; in the file they are null and listed
     under "non_finite_keys"). A solve that stops early is still written, with its status.
     """
-    from ._hybrid import SolverConfig
-    from ._metrics import scenario_metrics
-    from ._simulate import simulate
+    from .._simulate import simulate
+    from ..analysis._metrics import scenario_metrics
+    from ..hybrid._solve import SolverConfig
 
     config = SolverConfig(n_phases=scenario.max_phases) if config is None else config
     with OutputFolder(out) as folder:

@@ -55,8 +55,8 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ._custom_types import Scalar
-from ._parameter import (
+from .._custom_types import Scalar
+from .._parameter import (
     COEFFICIENT,
     FRICTION,
     FRICTION_NONNEGATIVE,

@@ -41,10 +41,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import _synchroniser as sy
-from ._control import PROFILES, ProfileSchedule, ShiftSchedule, knot_profile, profile_commands
-from ._hybrid import NEVER, SolverConfig, Status
-from ._metrics import (
+from .._parameter import Parameters, setting
+from .._simulate import SCENARIOS, Scenario, simulate
+from ..analysis._metrics import (
     REFERENCE_WINDOW,
     output_torque,
     reference_window,
@@ -54,10 +53,17 @@ from ._metrics import (
     vehicle_acceleration,
     vehicle_jerk,
 )
-from ._parameter import Parameters, setting
-from ._params import Params
-from ._powertrain import make_powertrain
-from ._simulate import SCENARIOS, Scenario, simulate
+from ..components import _synchroniser as sy
+from ..components._control import (
+    PROFILES,
+    ProfileSchedule,
+    ShiftSchedule,
+    knot_profile,
+    profile_commands,
+)
+from ..dct._params import Params
+from ..dct._powertrain import make_powertrain
+from ..hybrid._solve import NEVER, SolverConfig, Status
 
 # --- settings ------------------------------------------------------------------------------
 
@@ -261,7 +267,7 @@ def _fields(cls) -> dict[str, dataclasses.Field]:
 
 
 def _allowed(f: dataclasses.Field) -> str:
-    from ._parameter import describe_bounds
+    from .._parameter import describe_bounds
 
     if "bounds" in f.metadata:
         kind = "an integer" if f.metadata.get("kind") is int else "a number"
@@ -272,7 +278,7 @@ def _allowed(f: dataclasses.Field) -> str:
 def study_from_dict(data: dict, origin: str = "study") -> Study:
     """A `Study` from nested tables (TOML); `ValueError` naming the key, the value and what
     is allowed for an unknown key or a bad value."""
-    from ._params import PARAMETER_SETS
+    from ..dct._params import PARAMETER_SETS
 
     top = {k: v for k, v in data.items() if not isinstance(v, dict)}
     for k in top:
@@ -436,7 +442,7 @@ def project_schedule(
     before the window) and clipped to the allowed ranges, as a `ProfileSchedule` with the same
     other fields. `slip_pressure` (bar) is CL1's preparation level
     (`_powertrain.preparation_pressure`)."""
-    from ._control import _clutch2_base, _throttle_base, clutch1_command
+    from ..components._control import _clutch2_base, _throttle_base, clutch1_command
 
     commands = {
         "cl1": lambda t: clutch1_command(schedule, t, slip_pressure),
@@ -645,7 +651,7 @@ class Problem:
         config: SolverConfig | None = None,
         alignments=None,
     ):
-        from ._params import parameter_set
+        from ..dct._params import parameter_set
 
         self.study = study
         self.params = parameter_set(study.parameter_set) if params is None else params
@@ -876,7 +882,7 @@ def _projected_gradient(u, g, lo, hi) -> float:
 
 
 def _save_checkpoint(folder: str, state: dict) -> None:
-    from ._report import replace_file
+    from ..analysis._report import replace_file
 
     def write(path):
         with open(path, "wb") as f:
@@ -1104,7 +1110,7 @@ def exact_metrics(
 ):
     """(`scenario_metrics`, Result) of one run of the study with `schedule` at the
     study's solver settings (exact friction law, adaptive steps)."""
-    from ._metrics import scenario_metrics
+    from ..analysis._metrics import scenario_metrics
 
     sc = dataclasses.replace(problem.scenario, schedule=schedule)
     if t_end is not None:
@@ -1138,7 +1144,7 @@ def verify(
     alignments the optimisation did not use (midway between n even points of a pitch, offset
     from the study's), forward with the exact friction law; mean, max and the fraction of
     clean / partial-clash outcomes of each metric in `VERIFY_KEYS`."""
-    from ._metrics import scenario_metrics
+    from ..analysis._metrics import scenario_metrics
 
     pitch = float(sy.pitch(problem.params.synchroniser))
     a0 = float(problem.scenario.chamfer_alignment)
@@ -1309,7 +1315,7 @@ def optimise_shift(
     the study's step cap; `verify_alignments` > 0 re-simulates start and best over that many
     unseen alignments on the horizon + 0.5 s; `problem`, the study's compiled `Problem` if one
     is at hand. Returns the record written to optimise.json."""
-    from ._report import provenance, replace_file, write_json
+    from ..analysis._report import provenance, replace_file, write_json
 
     if isinstance(study, str) and study.endswith(".toml"):
         study = load_study(study)
