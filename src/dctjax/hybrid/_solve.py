@@ -195,7 +195,9 @@ class State(eqx.Module):
 
 
 class Mode(eqx.Module):
-    """Discrete state: lock flags (nc,) 1.0/0.0, slip directions (nc,) +-1, system stage."""
+    """Discrete state: lock flags (nc,) 1.0/0.0, slip directions (nc,) +-1, and the stage of
+    the system's staged components: shape () for a system with one, (ns,) for ns of them (one
+    entry each, the shape the system's `stage_guard` returns)."""
 
     locks: jax.Array
     directions: jax.Array
@@ -214,13 +216,15 @@ class Memory(eqx.Module):
 
     lock_time: jax.Array
     break_time: jax.Array
-    stage_time: jax.Array
+    stage_time: jax.Array  # s, last stage event of each staged component (`Mode.stage`'s shape)
     frame_speed: jax.Array
 
 
-def fresh_memory(nc: int, n: int) -> Memory:
+def fresh_memory(nc: int, n: int, stage_shape: tuple[int, ...] = ()) -> Memory:
     """Memory before any event: no lock, break-away or stage yet, a frame at rest."""
-    return Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER), jnp.zeros(n))
+    return Memory(
+        jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.full(stage_shape, NEVER), jnp.zeros(n)
+    )
 
 
 def angles(t, y: "State", memory: Memory) -> jax.Array:
@@ -257,11 +261,13 @@ class AbstractSystem(eqx.Module):
         return (self.source_torques(t, y, mode, memory), self.capacities(t, y, mode, memory))
 
     def stage_guard(self, t, y: State, mode: Mode, memory: Memory) -> jax.Array:
-        """Guard of system-specific stage changes (positive until the change). None by default."""
+        """Guards of the staged components' stage changes, positive until a change, in the
+        shape of `mode.stage` (one per staged component). None (inf) by default."""
         return jnp.asarray(jnp.inf)
 
     def stage_transition(self, t, y: State, mode: Mode, memory: Memory):
-        """New `(y, mode)` when `stage_guard` fired. Identity by default."""
+        """New `(y, mode)` when the smallest of `stage_guard` fired (the system transitions that
+        component). Identity by default."""
         return y, mode
 
 
@@ -516,7 +522,7 @@ def _vector_field(t, y: State, args) -> State:
 def _guard(t, y, args, **kwargs):
     system, mode, memory, offset = args
     ev = evaluate(system, t, y, mode, memory, offset)
-    return jnp.minimum(jnp.min(ev.guards), system.stage_guard(t, y, mode, memory))
+    return jnp.minimum(jnp.min(ev.guards), jnp.min(system.stage_guard(t, y, mode, memory)))
 
 
 def consistent_mode(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory) -> Mode:
@@ -563,12 +569,14 @@ class HybridSolution(eqx.Module):
     """A hybrid run on a time grid.
 
     - `ts` (N,) s; `ys` a `State` with a leading N axis; `locks`, `directions` (N, nc);
-      `stages` (N,); NaN where the run did not reach.
+      `stages` (N,) + `Mode.stage`'s shape; NaN where the run did not reach.
     - `event_times`, `event_coupling`, `event_kind`, `event_stage` (n_phases * (1 +
       event_sweeps),): per phase, first the transitions that settled its start (at most
       `SolverConfig.event_sweeps`, at the phase's start time), then its end event; in time
-      order (`EventKind` codes; coupling -1 for a system stage event, kind 0 and time `NEVER`
-      for an empty entry; `event_stage` the system stage after the event).
+      order (`EventKind` codes; kind 0 and time `NEVER` for an empty entry). `event_coupling`
+      is the coupling of a coupling event, and -1 - j for a stage event of staged component j
+      (-1 for a system with one); `event_stage` (with `Mode.stage`'s shape after the first
+      axis) the stages after the event.
     - `t_final`, `y_final`, `mode_final`, `memory_final` (lock-impact losses are the last
       work accumulator, `y_final.work[-1]`): where the run stopped (`t1` when `status` is ok).
     - `status`: a `Status` code (int); `num_steps` (n_phases,) solver steps per phase;
@@ -612,7 +620,10 @@ def _transition(
     """
     net = system.network
     ev = evaluate(system, t, y, mode, memory, offset)
-    stage_g = system.stage_guard(t, y, mode, memory)
+    stage_guards = system.stage_guard(t, y, mode, memory)
+    stage_g = jnp.min(stage_guards)
+    j = jnp.argmin(jnp.ravel(stage_guards))
+    stage_fired = jax.nn.one_hot(j, stage_guards.size).reshape(stage_guards.shape) > 0
     if settle:
         fired = fired & (jnp.minimum(jnp.min(ev.guards), stage_g) <= 0)
     coupling_first = jnp.min(ev.guards) <= stage_g
@@ -658,7 +669,7 @@ def _transition(
     memory_new = Memory(
         lock_time=jnp.where(do_lock & (onehot > 0), t, memory.lock_time),
         break_time=jnp.where(do_break & (onehot > 0), t, memory.break_time),
-        stage_time=jnp.where(do_stage, t, memory.stage_time),
+        stage_time=jnp.where(do_stage & stage_fired, t, memory.stage_time),
         frame_speed=memory.frame_speed,
     )
     kind = jnp.where(
@@ -670,7 +681,7 @@ def _transition(
             jnp.where(do_reverse, EVENT_REVERSE, jnp.where(do_stage, EVENT_SYSTEM, EVENT_NONE)),
         ),
     )
-    coupling = jnp.where(do_stage, -1, i)
+    coupling = jnp.where(do_stage, -1 - j, i)
     return y_new, mode_new, memory_new, kind, coupling
 
 
@@ -706,7 +717,7 @@ def _settle(
         jnp.full(sweeps, NEVER, jnp.result_type(t)),
         jnp.full(sweeps, -1, jnp.int32),
         jnp.zeros(sweeps, jnp.int32),
-        jnp.broadcast_to(mode.stage, (sweeps,)),
+        jnp.broadcast_to(mode.stage, (sweeps,) + mode.stage.shape),
     )
     y, mode, memory, *record = jax.lax.fori_loop(0, sweeps, sweep, init)
     return y, mode, memory, record
@@ -756,10 +767,11 @@ def simulate_hybrid(
     width = min(config.save_window, n_grid)
     nan_state = jax.tree.map(lambda a: jnp.full((n_grid,) + a.shape, jnp.nan), y0)
     frame = jax.lax.stop_gradient(y0.omega)
-    memory0 = Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.asarray(NEVER), frame)
+    stage_shape = jnp.shape(mode0.stage)
+    memory0 = Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.full(stage_shape, NEVER), frame)
     # A lock that no longer holds (or a slip direction that does not match) at t0 would never
     # fire an event; start from the mode the forces at t0 imply.
-    mode0 = consistent_mode(system, t0, y0, mode0, fresh_memory(nc, y0.omega.shape[0]))
+    mode0 = consistent_mode(system, t0, y0, mode0, fresh_memory(nc, y0.omega.shape[0], stage_shape))
     y0 = State(y0.theta - frame * t0, y0.omega, y0.actuators, y0.work)
     # A phase that takes max_steps steps and advances less than this has stalled.
     progress = 1e-9 * jnp.abs(t1 - t0)
@@ -772,7 +784,7 @@ def simulate_hybrid(
         # never fire (diffrax detects a falling guard only from a positive value).
         y, mode, memory, settled = _settle(system, t, y, mode, memory, active, offset, sweeps)
         ev = evaluate(system, t, y, mode, memory, offset)
-        g_start = jnp.minimum(jnp.min(ev.guards), system.stage_guard(t, y, mode, memory))
+        g_start = jnp.minimum(jnp.min(ev.guards), jnp.min(system.stage_guard(t, y, mode, memory)))
         finite = (
             _all_finite(y)
             & _all_finite((ev.accelerations, ev.actuator_rates, ev.work_rates))
@@ -837,7 +849,9 @@ def simulate_hybrid(
         grid = jax.tree.map(merge, sol.ys[0], grid)
         glocks = merge(jnp.broadcast_to(mode.locks, (width, nc)), glocks)
         gdirs = merge(jnp.broadcast_to(mode.directions, (width, nc)), gdirs)
-        gstage = merge(jnp.broadcast_to(mode.stage, (width,)).astype(gstage.dtype), gstage)
+        gstage = merge(
+            jnp.broadcast_to(mode.stage, (width,) + stage_shape).astype(gstage.dtype), gstage
+        )
         y_new, mode_new, memory_new, kind, coupling = _transition(
             system, t_end, y_end, mode, memory, fired, offset
         )
@@ -850,7 +864,7 @@ def simulate_hybrid(
             jnp.append(s_times, jnp.where(fired, t_end, NEVER)),
             jnp.append(s_coupling, jnp.where(fired, coupling, -1).astype(jnp.int32)),
             jnp.append(s_kind, jnp.where(fired, kind, EVENT_NONE).astype(jnp.int32)),
-            jnp.append(s_stage, mode_new.stage.astype(s_stage.dtype)),
+            jnp.concatenate([s_stage, mode_new.stage.astype(s_stage.dtype)[None]]),
             sol.stats["num_steps"],
             jnp.where(running, solver_result_code(sol.result), 0),
         )
@@ -874,7 +888,7 @@ def simulate_hybrid(
         nan_state,
         jnp.full((n_grid, nc), jnp.nan),
         jnp.full((n_grid, nc), jnp.nan),
-        jnp.full(n_grid, jnp.nan),
+        jnp.full((n_grid,) + stage_shape, jnp.nan),
         jnp.asarray(Status.OK, jnp.int32),
     )
     final, (etimes, ecoupling, ekind, estage, nsteps, results) = jax.lax.scan(
@@ -884,7 +898,9 @@ def simulate_hybrid(
     status = jnp.where((status == Status.OK) & (t_f < t1), Status.OUT_OF_PHASES, status)
     grid = State(grid.theta + frame * ts[:, None], grid.omega, grid.actuators, grid.work)
     y_f = State(y_f.theta + frame * t_f, y_f.omega, y_f.actuators, y_f.work)
-    etimes, ecoupling, ekind, estage = (x.reshape(-1) for x in (etimes, ecoupling, ekind, estage))
+    etimes, ecoupling, ekind, estage = (
+        x.reshape((-1,) + x.shape[2:]) for x in (etimes, ecoupling, ekind, estage)
+    )
     return HybridSolution(
         ts,
         grid,
