@@ -119,3 +119,38 @@ def test_package_docstring_states_the_rule():
     for layer in LAYERS:
         for name in layer:
             assert f"`{name}" in dctjax.__doc__, name
+
+
+EXTENDED_CONCRETE = {"Parameters", "ShiftSchedule"}
+"""Concrete classes that others extend: `Parameters`, the base of every parameter module (it
+only validates declared fields), and `ShiftSchedule`, whose ramp fields `ProfileSchedule`
+inherits (the metrics and constraints read them by name)."""
+
+
+def test_components_follow_the_abstract_final_pattern():
+    """An equinox Module of the package is abstract (named Abstract*) or final (not subclassed
+    in the package), apart from `EXTENDED_CONCRETE`."""
+    import importlib
+    import inspect
+
+    import equinox as eqx
+
+    classes = {}
+    for path in SRC.rglob("_*.py"):
+        if path.name == "__init__.py":
+            continue
+        module = importlib.import_module("dctjax." + _module_name(path))
+        for cls in vars(module).values():
+            if (
+                inspect.isclass(cls)
+                and issubclass(cls, eqx.Module)
+                and cls.__module__ == module.__name__
+            ):
+                classes[cls.__qualname__] = cls
+    assert {"AbstractClutch", "AbstractController", "AbstractSynchroniser"} <= set(classes)
+    for name, cls in classes.items():
+        for base in cls.__mro__[1:]:
+            if base.__module__.startswith("dctjax.") and base.__name__ in classes:
+                assert base.__name__.startswith("Abstract") or base.__name__ in EXTENDED_CONCRETE, (
+                    f"{name} subclasses the concrete {base.__name__}"
+                )

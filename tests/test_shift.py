@@ -15,6 +15,7 @@ import dctjax
 from dctjax._simulate import clutch_shift_scenario, simulate
 from dctjax.analysis._metrics import cost_window, scenario_metrics, shift_cost, shift_times
 from dctjax.components._clutch import clamp_force
+from dctjax.components._control import AbstractController
 from dctjax.dct._powertrain import CL1, CL2, DctPowertrain, initial_state, make_powertrain
 from dctjax.hybrid._solve import (
     EVENT_BREAK,
@@ -69,22 +70,31 @@ def test_shift_energy_account_includes_clutches(shift):
     assert m["energy_residual_rel"] < 1e-4
 
 
-class _PressureDip(DctPowertrain):
-    """Test rig: CL1's pressure command dips from 10 bar to `dip` bar and comes back."""
+class _PressureDip(AbstractController):
+    """Test rig's controller: CL1's pressure command dips from 10 bar to `dip` bar and comes
+    back; CL2 open, S2 in neutral, the cruise throttle. Given to the powertrain in place of a
+    schedule (a controller value, not a subclass of the powertrain)."""
 
+    throttle: jax.Array = eqx.field(default=0.2)
+    throttle_lag: jax.Array = eqx.field(default=0.02)
     dip: jax.Array = eqx.field(default=1.8)
 
-    def commands(self, t, memory):
+    def commands(self, t, t_lock, cl1_slip_pressure):
         def ramp(a, d):
             return jnp.clip((t - a) / d, 0.0, 1.0)
 
         p1 = 10.0 + (self.dip - 10.0) * ramp(0.05, 0.03) + (10.0 - self.dip) * ramp(0.12, 0.03)
-        return jnp.stack([p1, jnp.zeros(()), jnp.asarray(self.schedule.throttle), jnp.zeros(())])
+        return jnp.stack([p1, jnp.zeros(()), jnp.asarray(self.throttle), jnp.zeros(())])
 
 
 def test_stick_slip_breakaway_and_relock_exact(params):
     base = make_powertrain(params, dctjax.components._control.cruise_schedule(0.2), 0.0, 300.0)
-    system = _PressureDip(base.network, base.params, base.schedule)
+    cruise = base.schedule
+    system = DctPowertrain(
+        base.network,
+        base.params,
+        _PressureDip(throttle=cruise.throttle, throttle_lag=cruise.throttle_lag),
+    )
     memory = fresh_memory(3, 14)
     y0, mode0 = initial_state(system, 1, 300.0, 0.0, memory)
     ts = jnp.linspace(0.0, 0.4, 401)

@@ -10,6 +10,8 @@ exceeds the kiss-point pressure `p_kiss = F_RS(X0) / A_p` (the piston has travel
 
 from __future__ import annotations
 
+import abc
+
 import jax
 import jax.numpy as jnp
 
@@ -20,8 +22,25 @@ _P3 = "parameters.md s.3"
 BAR = 1.0e5  # Pa
 
 
-class WetClutch(Parameters):
-    """One wet clutch pack (CL1 or CL2; the paper uses one formula for both).
+class AbstractClutch(Parameters):
+    """What a powertrain asks of a friction clutch: its sliding torque and static capacity at a
+    clutch pressure, and how that pressure follows its command."""
+
+    @abc.abstractmethod
+    def dynamic_torque(self, pressure) -> Scalar:
+        """Sliding torque (N m, >= 0) at `pressure` (bar)."""
+
+    @abc.abstractmethod
+    def static_torque(self, pressure) -> Scalar:
+        """Static capacity (N m, >= the sliding torque) at `pressure` (bar)."""
+
+    @abc.abstractmethod
+    def pressure_rate(self, pressure, command) -> Scalar:
+        """d(pressure)/dt (bar/s) at `pressure` under `command` (bar)."""
+
+
+class WetClutch(AbstractClutch):
+    """One wet clutch pack (CL1 or CL2; the paper uses one formula for both), eq. 22.
 
     Friction coefficients are in (0, 1] (`_parameter.FRICTION`, an estimate) with
     `mu_static >= mu_dynamic`.
@@ -52,6 +71,15 @@ class WetClutch(Parameters):
         check_value(
             "WetClutch.mu_static", self.mu_static, (float(self.mu_dynamic), float("inf"), True), ()
         )
+
+    def dynamic_torque(self, pressure) -> Scalar:
+        return dynamic_torque(self, pressure)
+
+    def static_torque(self, pressure) -> Scalar:
+        return static_torque(self, pressure)
+
+    def pressure_rate(self, pressure, command) -> Scalar:
+        return pressure_rate(self, pressure, command)
 
 
 def mean_radius(c: WetClutch) -> Scalar:

@@ -14,6 +14,8 @@ from the section 3 clutch values).
 
 from __future__ import annotations
 
+import abc
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -25,7 +27,21 @@ from .._parameter import NONNEGATIVE, Parameters, check_declared, check_value, p
 _P4 = "parameters.md s.4"
 
 
-class ShiftSchedule(Parameters):
+class AbstractController(Parameters):
+    """What a powertrain asks of its controller: the commands at time t, and the lag with which
+    the engine follows the throttle command. A test rig with other commands is a controller
+    value of its own (a final class), given to the powertrain in place of a schedule."""
+
+    throttle_lag: eqx.AbstractVar[Scalar]
+
+    @abc.abstractmethod
+    def commands(self, t, t_lock, cl1_slip_pressure) -> jax.Array:
+        """(p_CL1 bar, p_CL2 bar, throttle -, S2 solenoid -) commands (4,) at time `t` (s),
+        given the CL2 lock-up time `t_lock` (s; a large value before it happens) and CL1's
+        shift-preparation pressure `cl1_slip_pressure` (bar)."""
+
+
+class ShiftSchedule(AbstractController):
     """Pressure (bar) and throttle (fraction) commands of a 3rd-to-4th clutch-to-clutch upshift.
 
     Times are absolute (s). Phase 4 is timed from the CL2 lock-up event.
@@ -141,6 +157,18 @@ class ShiftSchedule(Parameters):
         """Start of the inertia phase (s): end of the torque-phase ramps."""
         return self.t_torque + self.torque_duration
 
+    def commands(self, t, t_lock, cl1_slip_pressure) -> jax.Array:
+        """The Figure 5 ramps (`clutch1_command`, `clutch2_command`, `throttle_command`,
+        `synchroniser_command`)."""
+        return jnp.stack(
+            [
+                clutch1_command(self, t, cl1_slip_pressure),
+                clutch2_command(self, t, t_lock),
+                throttle_command(self, t, t_lock),
+                synchroniser_command(self, t),
+            ]
+        )
+
 
 def _ramp(t, start, duration):
     """0 before `start`, 1 after `start + duration`, a C2 smootherstep between.
@@ -236,6 +264,10 @@ PROFILES = ("cl1", "cl2", "throttle")
 class ProfileSchedule(ShiftSchedule):
     """A `ShiftSchedule` whose CL1, CL2 and throttle commands are knot profiles.
 
+    It extends the ramp schedule (the one controller that is not final): it inherits the ramp
+    fields, which the metrics and the optimiser's constraints read by name, and overrides only
+    `commands`.
+
     Each profile `P` in `PROFILES` has its knot times `P_times` (s, (n_P,), increasing, at
     least 2) and values `P_knots` (bar for the clutches, fraction for the throttle, (n_P,)).
     At a knot the command takes its value; between two knots it moves by a C2 smootherstep
@@ -285,6 +317,11 @@ class ProfileSchedule(ShiftSchedule):
                 (0.0, float(self.max_pressure), True),
                 None,
             )
+
+    def commands(self, t, t_lock, cl1_slip_pressure) -> jax.Array:
+        """The knot profiles (`profile_commands`); the ramp schedule's fields keep their
+        meaning for the metrics only."""
+        return profile_commands(self, t, t_lock)
 
 
 def knot_profile(times, values, t) -> Scalar:

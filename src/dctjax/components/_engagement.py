@@ -11,6 +11,8 @@ transition (`transition`) and the rates of its actuator states (`rates`).
 
 from __future__ import annotations
 
+import abc
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -73,8 +75,30 @@ start of unblocking, moving the sleeve back and forth by ~1e-9 m; without the ma
 would be two stage events. 1 um is 4e-5 rad of ring rotation."""
 
 
-class SynchroniserEngagement(eqx.Module):
-    """One synchroniser wired into a system (see the module docstring).
+class AbstractSynchroniser(eqx.Module):
+    """What a system asks of a synchroniser wired into it: the friction capacities of its
+    coupling and its chamfer drive (`parts`), the rates of its actuator states (`rates`), its
+    stage guard (`guard`) and stage transition (`transition`)."""
+
+    @abc.abstractmethod
+    def parts(self, network, t, y: State, mode: Mode, memory: Memory):
+        """(dynamic capacity N m, static capacity N m, chamfer drive N m) of the stage."""
+
+    @abc.abstractmethod
+    def rates(self, network, y: State, mode: Mode, valve_command) -> jax.Array:
+        """Time derivatives of its actuator states."""
+
+    @abc.abstractmethod
+    def guard(self, network, t, y: State, mode: Mode, memory: Memory) -> jax.Array:
+        """Its stage guard, positive until a stage event."""
+
+    @abc.abstractmethod
+    def transition(self, system: AbstractSystem, t, y: State, mode: Mode, memory: Memory):
+        """New `(y, mode)` of `system` when its guard fired."""
+
+
+class SynchroniserEngagement(AbstractSynchroniser):
+    """One cone synchroniser (eqs 26-29) wired into a system (see the module docstring).
 
     - `params`: its `Synchroniser` values (Table 1, parameters.md section 5).
     - `chamfer_alignment`: rad, the angle of a sleeve tooth from the dog-roof apex at the end of

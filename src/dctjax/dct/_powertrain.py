@@ -9,20 +9,9 @@ import numpy as np
 
 from ..components import _synchroniser as sy
 from ..components._clutch import (
-    dynamic_torque,
     pressure_for_static_torque,
-    pressure_rate,
-    static_torque,
 )
-from ..components._control import (
-    ProfileSchedule,
-    ShiftSchedule,
-    clutch1_command,
-    clutch2_command,
-    profile_commands,
-    synchroniser_command,
-    throttle_command,
-)
+from ..components._control import AbstractController, ShiftSchedule
 from ..components._engagement import ENGAGEMENT_STATES, SynchroniserEngagement
 from ..components._engine import EngineTable, engine_table, engine_torque
 from ..components._vehicle import road_load
@@ -86,7 +75,7 @@ class DctPowertrain(AbstractSystem):
 
     network: Network
     params: Params
-    schedule: ShiftSchedule
+    schedule: AbstractController  # a ShiftSchedule, or a test rig's controller
     chamfer_alignment: jax.Array = 0.0  # rad, see `_synchroniser` (Alignment)
     # bar: CL1's shift-preparation level, set by `make_powertrain` (`preparation_pressure`).
     cl1_slip_pressure: jax.Array = jnp.nan
@@ -110,8 +99,8 @@ class DctPowertrain(AbstractSystem):
         wheel = 0.5 * (omega[WHEEL1] + omega[WHEEL2])
         t_v = road_load(self.params.vehicle, wheel)  # eq. 21
         c1, c2 = self.params.clutch1, self.params.clutch2
-        dyn = jnp.stack([dynamic_torque(c1, a[P1]), dynamic_torque(c2, a[P2]), s2_dyn])
-        stat = jnp.stack([static_torque(c1, a[P1]), static_torque(c2, a[P2]), s2_stat])
+        dyn = jnp.stack([c1.dynamic_torque(a[P1]), c2.dynamic_torque(a[P2]), s2_dyn])
+        stat = jnp.stack([c1.static_torque(a[P1]), c2.static_torque(a[P2]), s2_stat])
         return jnp.stack([t_e, t_v, s2_drive]), (dyn, stat)
 
     # -- synchroniser -------------------------------------------------------------------------
@@ -136,25 +125,15 @@ class DctPowertrain(AbstractSystem):
 
     def commands(self, t, memory: Memory):
         """(p_CL1, p_CL2, throttle, S2 solenoid) commands at time t, given the event memory."""
-        t_lock = memory.lock_time[CL2]
-        if isinstance(self.schedule, ProfileSchedule):  # a Python (trace-time) choice
-            return profile_commands(self.schedule, t, t_lock)
-        return jnp.stack(
-            [
-                clutch1_command(self.schedule, t, self.cl1_slip_pressure),
-                clutch2_command(self.schedule, t, t_lock),
-                throttle_command(self.schedule, t, t_lock),
-                synchroniser_command(self.schedule, t),
-            ]
-        )
+        return self.schedule.commands(t, memory.lock_time[CL2], self.cl1_slip_pressure)
 
     def actuator_rates(self, t, y: State, mode: Mode, memory: Memory):
         cmd = self.commands(t, memory)
         a = y.actuators
         clutches_and_throttle = jnp.stack(
             [
-                pressure_rate(self.params.clutch1, a[P1], cmd[0]),
-                pressure_rate(self.params.clutch2, a[P2], cmd[1]),
+                self.params.clutch1.pressure_rate(a[P1], cmd[0]),
+                self.params.clutch2.pressure_rate(a[P2], cmd[1]),
                 (cmd[2] - a[THR]) / self.schedule.throttle_lag,
             ]
         )
