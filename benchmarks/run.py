@@ -194,8 +194,8 @@ def main(argv=None):
     res: dict = {
         "study": study.name,
         "t_end_s": study.t_end,
-        "rtol": config.rtol,
-        "atol": config.atol,
+        "rtol": float(config.rtol),
+        "atol": float(config.atol),
         "solver": config.solver,
         "device": str(jax.devices()[0]),
     }
@@ -371,7 +371,7 @@ def main(argv=None):
     res["work_precision"] = wp
 
     print(
-        f"study {res['study']} ({res['t_end_s']} s), {res['solver']} rtol=atol={config.rtol}, "
+        f"study {res['study']} ({res['t_end_s']} s), {res['solver']} rtol=atol={float(config.rtol)}, "
         f"{res['device']}; gradient and work-precision on {res['gradient_study']}, "
         "Monte-Carlo over chamfer alignment (engagement, 0.86 s)"
     )

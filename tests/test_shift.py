@@ -98,9 +98,7 @@ def test_stick_slip_breakaway_and_relock_exact(params):
     memory = fresh_memory(3, 14)
     y0, mode0 = initial_state(system, 1, 300.0, 0.0, memory)
     ts = jnp.linspace(0.0, 0.4, 401)
-    sol = jax.jit(simulate_hybrid, static_argnums=(6,))(
-        system, y0, mode0, 0.0, 0.4, ts, SolverConfig()
-    )
+    sol = eqx.filter_jit(simulate_hybrid)(system, y0, mode0, 0.0, 0.4, ts, SolverConfig())
     events = [
         (float(t), int(c), int(k))
         for t, c, k in zip(sol.event_times, sol.event_coupling, sol.event_kind, strict=True)

@@ -149,3 +149,33 @@ def test_vmap_over_throttle_equals_loop(params, short_cruise):
     looped = jnp.stack([one(th) for th in throttles])
     np.testing.assert_allclose(batched, looped, rtol=1e-10)
     assert bool(jnp.all(jnp.diff(batched) > 0))
+
+
+def _compiles(caplog, fn):
+    """Names of the functions XLA compiled while `fn()` ran (`jax.log_compiles`)."""
+    import logging
+
+    caplog.clear()
+    with caplog.at_level(logging.DEBUG), jax.log_compiles(True):
+        fn()
+    return [r.getMessage() for r in caplog.records if "ompil" in r.getMessage()]
+
+
+def test_a_tolerance_change_reuses_the_compiled_solve(cruise, params, caplog):
+    """rtol, atol, dt0 and the event tolerances are traced: the cruise at other tolerances
+    runs in the program the `cruise` fixture compiled. The log capture is checked on a probe
+    whose Python-float argument is static, which does recompile."""
+
+    @eqx.filter_jit
+    def _probe(x, scale):
+        return x * scale
+
+    _probe(jnp.ones(2), 2.0)
+    assert any("_probe" in m for m in _compiles(caplog, lambda: _probe(jnp.ones(2), 3.0)))
+    scenario, r_default = cruise
+    config = SolverConfig(rtol=1e-7, atol=1e-7, dt0=2e-4, event_rtol=1e-11, event_atol=1e-6)
+    msgs = _compiles(caplog, lambda: simulate(scenario, params, config))
+    assert not any("_simulate" in m for m in msgs), msgs
+    # and the tolerance did reach the solver: fewer steps at the looser tolerance
+    r_loose = simulate(scenario, params, config)
+    assert int(np.sum(r_loose.hybrid.num_steps)) < int(np.sum(r_default.hybrid.num_steps))

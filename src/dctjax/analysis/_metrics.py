@@ -13,10 +13,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..analysis._modes import shuffle_frequency
 from ..components import _synchroniser as sy
 from ..dct._powertrain import BACK, CL1, CL2, CONTACT_FLANK, CONTACT_SLIP, IMPULSE, INTERLOCK_SLIP
 from ..hybrid._solve import EVENT_BREAK, EVENT_LOCK, EVENT_SYSTEM, NEVER
+from ._modes import shuffle_frequency
 
 
 def vehicle_acceleration(result, params):

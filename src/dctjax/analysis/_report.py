@@ -22,12 +22,12 @@ from typing import Any
 import numpy as np
 
 from .._simulate import status_text  # noqa: F401  (re-exported: the status line of a run)
-from ..analysis._plots import plot_common, plot_shift, plot_synchroniser
 from ..components import _synchroniser as sy
 from ..dct._powertrain import ACTUATORS
 from ..dct._topology import COORDINATES, LOCKS, SOURCES, dct_network
 from ..hybrid._network import Network
 from ..hybrid._solve import EVENT_KINDS, EVENT_SYSTEM
+from ._plots import plot_common, plot_shift, plot_synchroniser
 
 
 def _np(x):
@@ -307,7 +307,11 @@ def provenance(scenario, params, config, overrides: dict | None) -> dict[str, An
         "parameters": as_dict(params),
         "scenario": as_dict(scenario),
         "overrides": dict(overrides or {}),
-        "solver_config": {f.name: getattr(config, f.name) for f in dataclasses.fields(config)},
+        "solver_config": {
+            f.name: np.asarray(v).item() if isinstance(v, np.ndarray) else v
+            for f in dataclasses.fields(config)
+            for v in [getattr(config, f.name)]
+        },
     }
 
 
@@ -332,8 +336,8 @@ def run_and_write(
     under "non_finite_keys"). A solve that stops early is still written, with its status.
     """
     from .._simulate import simulate
-    from ..analysis._metrics import scenario_metrics
     from ..hybrid._solve import SolverConfig
+    from ._metrics import scenario_metrics
 
     config = SolverConfig(n_phases=scenario.max_phases) if config is None else config
     with OutputFolder(out) as folder:

@@ -26,10 +26,10 @@ from collections.abc import Callable
 import numpy as np
 
 from .._simulate import SCENARIOS, STUDIES, simulate
-from ..analysis._metrics import PARTIAL_CLASH_SPEED
-from ..analysis._plots import plot_engine_map, plot_flanks, plot_study_overlay
-from ..analysis._report import OutputFolder, check_writable_folder, replace_file, run_and_write
 from ..hybrid._solve import EVENT_KINDS
+from ._metrics import PARTIAL_CLASH_SPEED
+from ._plots import plot_engine_map, plot_flanks, plot_study_overlay
+from ._report import OutputFolder, check_writable_folder, replace_file, run_and_write
 
 PARAMETER_SET_FOLDERS = {"default": "", "paper-exact": "paper-exact"}
 """Where each parameter set's study folders go, relative to the output folder."""
@@ -540,9 +540,9 @@ def study_extras(result, metrics: dict, schedule) -> dict:
     """Metrics the statements need beyond `scenario_metrics` of a synchroniser study: CL1
     break-aways by window and gear-2 speeds (rad/s) at the start of indexing and at interlock;
     `t_sync` (s) for the figures."""
-    from ..analysis._metrics import stage_time
-    from ..analysis._report import events
     from ..components import _synchroniser as sy
+    from ._metrics import stage_time
+    from ._report import events
 
     t_prep, t_torque, t_sync = (
         float(schedule.t_prep),

@@ -8,7 +8,7 @@ from ..components._clutch import WetClutch
 from ..components._engine import EngineMap
 from ..components._synchroniser import Synchroniser
 from ..components._vehicle import Vehicle
-from ..dct._driveline import Driveline
+from ._driveline import Driveline
 
 
 class Params(eqx.Module):

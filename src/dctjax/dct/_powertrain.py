@@ -15,8 +15,10 @@ from ..components._control import AbstractController, ShiftSchedule
 from ..components._engagement import ENGAGEMENT_STATES, SynchroniserEngagement
 from ..components._engine import EngineTable, engine_table, engine_torque
 from ..components._vehicle import road_load
-from ..dct._params import Params
-from ..dct._topology import (
+from ..hybrid._network import Network, free_forces, quasi_static_angles
+from ..hybrid._solve import AbstractSystem, Memory, Mode, State, evaluate, work_names
+from ._params import Params
+from ._topology import (
     COORDINATE_INDEX,
     LOCKS,
     SOURCES,
@@ -24,8 +26,6 @@ from ..dct._topology import (
     dct_network,
     rigid_speeds,
 )
-from ..hybrid._network import Network, free_forces, quasi_static_angles
-from ..hybrid._solve import AbstractSystem, Memory, Mode, State, evaluate, work_names
 
 ACTUATORS: tuple[str, ...] = ("p_CL1", "p_CL2", "throttle") + ENGAGEMENT_STATES
 """Actuator states: clutch pressures (bar) after the actuation lag, throttle (fraction), then the

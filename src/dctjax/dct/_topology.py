@@ -37,8 +37,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .._custom_types import Array, Float
-from ..dct._driveline import STRUCTURALLY_DAMPED, Driveline
 from ..hybrid._network import Network, NetworkBuilder, network_accelerations
+from ._driveline import STRUCTURALLY_DAMPED, Driveline
 
 COORDINATES: tuple[str, ...] = (
     "theta1",

@@ -49,16 +49,17 @@ import diffrax as dfx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 
-from ..hybrid._network import (
+from ._network import (
     Network,
     constrained_accelerations,
     free_forces,
     kinetic_energy,
     lock_velocity_reset,
 )
-from ..hybrid._solvers import make_solver
+from ._solvers import make_solver
 
 NEVER = 1.0e6
 """Time stamp (s) of an event that has not happened (finite, so gradients stay finite)."""
@@ -370,6 +371,16 @@ class FinitePIDController(dfx.PIDController):
         return _stop_if_nonfinite(out, y1_candidate, y_error)
 
 
+def _traced_setting(value):
+    """A solver tolerance as a 0-d float64 array (traced under `jit`); a bool, string or
+    non-number is kept as given, for `SolverConfig`'s check to name."""
+    if isinstance(value, (bool, str)) or value is None:
+        return value
+    if isinstance(value, (int, float, np.number)):
+        return np.asarray(value, np.float64)
+    return value
+
+
 class SolverConfig(eqx.Module):
     """Solver settings: an explicit Runge-Kutta method (`solver`: a name in `_solvers.SOLVERS`
     or a diffrax class name) with a PID step-size controller.
@@ -412,15 +423,17 @@ class SolverConfig(eqx.Module):
     for dt * omega_max < sqrt(3), i.e. dt < 1.4e-4 s with the ~1.96 kHz shaft mode.
     """
 
-    rtol: float = eqx.field(static=True, default=1e-8)
-    atol: float = eqx.field(static=True, default=1e-8)
-    dt0: float = eqx.field(static=True, default=1e-4)
+    # Tolerances and the first step are traced values (0-d float64 arrays), so a run with
+    # other tolerances reuses the compiled solve; the rest set the program's structure.
+    rtol: float = eqx.field(default=1e-8, converter=_traced_setting)
+    atol: float = eqx.field(default=1e-8, converter=_traced_setting)
+    dt0: float = eqx.field(default=1e-4, converter=_traced_setting)
     max_steps: int = eqx.field(static=True, default=60000)
     n_phases: int = eqx.field(static=True, default=24)
-    slip_offset: float = eqx.field(static=True, default=1e-7)
+    slip_offset: float = eqx.field(default=1e-7, converter=_traced_setting)
     solver: str = eqx.field(static=True, default="Bosh3")
-    event_rtol: float = eqx.field(static=True, default=1e-12)
-    event_atol: float = eqx.field(static=True, default=1e-7)
+    event_rtol: float = eqx.field(default=1e-12, converter=_traced_setting)
+    event_atol: float = eqx.field(default=1e-7, converter=_traced_setting)
     event_newton_steps: int = eqx.field(static=True, default=2)
     checkpoints: int | None = eqx.field(static=True, default=None)
     fixed_step: float | None = eqx.field(static=True, default=None)
@@ -452,10 +465,17 @@ class SolverConfig(eqx.Module):
             value = getattr(self, name)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise ValueError(f"SolverConfig.{name}: allowed an int >= 1, got {value!r}")
-        for name in ("rtol", "atol", "dt0"):
+        for name in ("rtol", "atol", "dt0", "slip_offset", "event_rtol", "event_atol"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and 0.0 < value < float("inf")):
-                raise ValueError(f"SolverConfig.{name}: allowed a finite value > 0, got {value!r}")
+            if isinstance(value, jax.core.Tracer):
+                continue
+            number = isinstance(value, (np.ndarray, jax.Array)) and jnp.issubdtype(
+                value.dtype, jnp.floating
+            )
+            if not (number and np.shape(value) == () and 0.0 < float(value) < float("inf")):
+                raise ValueError(
+                    f"SolverConfig.{name}: allowed a finite value > 0, got {np.asarray(value).tolist()!r}"
+                )
 
 
 class Evaluation(eqx.Module):

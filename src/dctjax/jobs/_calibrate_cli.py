@@ -46,7 +46,7 @@ def _noise(items) -> dict[str, float]:
 
 def run(args, error: Callable[..., int]) -> int:
     from ..dct._params import parameter_set
-    from ..jobs._calibrate import CalibrationError, calibrate, summary
+    from ._calibrate import CalibrationError, calibrate, summary
 
     try:
         experiments = [split_experiment(e) for e in args.experiment]

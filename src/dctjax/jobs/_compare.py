@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..jobs._optimise import CONSTRAINTS, Problem
+from ._optimise import CONSTRAINTS, Problem
 
 EXACT_PENALTY = 100.0
 """Weight of the normalised constraint violations in CMA-ES's cost (estimate: large against

@@ -24,7 +24,7 @@ A study TOML holds `study = "baseline"` (or another study, or "clutch-shift"),
 
 
 def run(args, error: Callable[..., int]) -> int:
-    from ..jobs._optimise import load_study, optimise_shift, study_from_dict
+    from ._optimise import load_study, optimise_shift, study_from_dict
 
     out = args.out or args.resume
     if out is None:
