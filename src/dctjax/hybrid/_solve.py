@@ -705,42 +705,63 @@ def _transition(
     return y_new, mode_new, memory_new, kind, coupling
 
 
+class EventRecord(eqx.Module):
+    """Events in order (k,): time (s; `NEVER` where none), coupling (-1 - j for a stage event of
+    staged component j), kind (`EventKind`; `EVENT_NONE` where none) and the stages after it
+    ((k,) + `Mode.stage`'s shape)."""
+
+    times: jax.Array
+    couplings: jax.Array
+    kinds: jax.Array
+    stages: jax.Array
+
+
 def _settle(
     system: AbstractSystem, t, y: State, mode: Mode, memory: Memory, active, offset, sweeps: int
 ):
     """Transition, one at a time, the guards at or below zero at `(t, y)` (`sweeps` at most).
 
-    Returns the new `(y, mode, memory)` and the record of each sweep, `(time, coupling, kind,
-    stage)` arrays of shape (sweeps,) (time `NEVER` and kind `EVENT_NONE` where nothing fired).
+    Returns the new `(y, mode, memory)` and the `EventRecord` of the sweeps, (sweeps,) (time
+    `NEVER` and kind `EVENT_NONE` where nothing fired).
     """
 
     def sweep(k, carry):
-        y, mode, memory, times, couplings, kinds, stages = carry
+        y, mode, memory, rec = carry
         y, mode, memory, kind, coupling = _transition(
             system, t, y, mode, memory, active, offset, settle=True
         )
         did = kind != EVENT_NONE
-        return (
-            y,
-            mode,
-            memory,
-            times.at[k].set(jnp.where(did, t, NEVER)),
-            couplings.at[k].set(jnp.where(did, coupling, -1).astype(jnp.int32)),
-            kinds.at[k].set(jnp.where(did, kind, EVENT_NONE).astype(jnp.int32)),
-            stages.at[k].set(mode.stage.astype(stages.dtype)),
+        rec = EventRecord(
+            rec.times.at[k].set(jnp.where(did, t, NEVER)),
+            rec.couplings.at[k].set(jnp.where(did, coupling, -1).astype(jnp.int32)),
+            rec.kinds.at[k].set(jnp.where(did, kind, EVENT_NONE).astype(jnp.int32)),
+            rec.stages.at[k].set(mode.stage.astype(rec.stages.dtype)),
         )
+        return y, mode, memory, rec
 
-    init = (
-        y,
-        mode,
-        memory,
+    record = EventRecord(
         jnp.full(sweeps, NEVER, jnp.result_type(t)),
         jnp.full(sweeps, -1, jnp.int32),
         jnp.zeros(sweeps, jnp.int32),
         jnp.broadcast_to(mode.stage, (sweeps,) + mode.stage.shape),
     )
-    y, mode, memory, *record = jax.lax.fori_loop(0, sweeps, sweep, init)
-    return y, mode, memory, record
+    return jax.lax.fori_loop(0, sweeps, sweep, (y, mode, memory, record))
+
+
+class _PhaseCarry(eqx.Module):
+    """What one phase of `simulate_hybrid` hands the next: the time, state, mode and memory
+    where it stopped, the output grid filled so far (the state, lock flags, slip directions
+    and stages at each grid time; NaN where not reached) and the run's `Status`."""
+
+    t: jax.Array
+    y: State
+    mode: Mode
+    memory: Memory
+    grid: State
+    grid_locks: jax.Array
+    grid_directions: jax.Array
+    grid_stages: jax.Array
+    status: jax.Array
 
 
 def simulate_hybrid(
@@ -796,8 +817,8 @@ def simulate_hybrid(
     # A phase that takes max_steps steps and advances less than this has stalled.
     progress = 1e-9 * jnp.abs(t1 - t0)
 
-    def phase(carry, _):
-        t, y, mode, memory, grid, glocks, gdirs, gstage, status = carry
+    def phase(carry: _PhaseCarry, _):
+        t, y, mode, memory, status = carry.t, carry.y, carry.mode, carry.memory, carry.status
         active = (t < t1) & (status == Status.OK)
         # Settle the start: guards that reached zero together with the event that ended the
         # previous phase (or at t0) are transitioned now; a guard left at or below zero could
@@ -866,11 +887,12 @@ def simulate_hybrid(
             piece = jax.lax.dynamic_slice_in_dim(old, start, width)
             return jax.lax.dynamic_update_slice_in_dim(old, jnp.where(mask, new, piece), start, 0)
 
-        grid = jax.tree.map(merge, sol.ys[0], grid)
-        glocks = merge(jnp.broadcast_to(mode.locks, (width, nc)), glocks)
-        gdirs = merge(jnp.broadcast_to(mode.directions, (width, nc)), gdirs)
+        grid = jax.tree.map(merge, sol.ys[0], carry.grid)
+        glocks = merge(jnp.broadcast_to(mode.locks, (width, nc)), carry.grid_locks)
+        gdirs = merge(jnp.broadcast_to(mode.directions, (width, nc)), carry.grid_directions)
         gstage = merge(
-            jnp.broadcast_to(mode.stage, (width,) + stage_shape).astype(gstage.dtype), gstage
+            jnp.broadcast_to(mode.stage, (width,) + stage_shape).astype(carry.grid_stages.dtype),
+            carry.grid_stages,
         )
         y_new, mode_new, memory_new, kind, coupling = _transition(
             system, t_end, y_end, mode, memory, fired, offset
@@ -879,28 +901,23 @@ def simulate_hybrid(
         y_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), y_new, y)
         mode_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), mode_new, mode)
         memory_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), memory_new, memory)
-        s_times, s_coupling, s_kind, s_stage = settled
+        events = EventRecord(
+            jnp.append(settled.times, jnp.where(fired, t_end, NEVER)),
+            jnp.append(settled.couplings, jnp.where(fired, coupling, -1).astype(jnp.int32)),
+            jnp.append(settled.kinds, jnp.where(fired, kind, EVENT_NONE).astype(jnp.int32)),
+            jnp.concatenate([settled.stages, mode_new.stage.astype(settled.stages.dtype)[None]]),
+        )
         out = (
-            jnp.append(s_times, jnp.where(fired, t_end, NEVER)),
-            jnp.append(s_coupling, jnp.where(fired, coupling, -1).astype(jnp.int32)),
-            jnp.append(s_kind, jnp.where(fired, kind, EVENT_NONE).astype(jnp.int32)),
-            jnp.concatenate([s_stage, mode_new.stage.astype(s_stage.dtype)[None]]),
+            events,
             sol.stats["num_steps"],
             jnp.where(running, solver_result_code(sol.result), 0),
         )
-        return (
-            t_next,
-            y_next,
-            mode_next,
-            memory_next,
-            grid,
-            glocks,
-            gdirs,
-            gstage,
-            status_new,
-        ), out
+        carry = _PhaseCarry(
+            t_next, y_next, mode_next, memory_next, grid, glocks, gdirs, gstage, status_new
+        )
+        return carry, out
 
-    init = (
+    init = _PhaseCarry(
         t0,
         y0,
         mode0,
@@ -911,10 +928,15 @@ def simulate_hybrid(
         jnp.full((n_grid,) + stage_shape, jnp.nan),
         jnp.asarray(Status.OK, jnp.int32),
     )
-    final, (etimes, ecoupling, ekind, estage, nsteps, results) = jax.lax.scan(
-        phase, init, None, length=config.n_phases
+    final, (events, nsteps, results) = jax.lax.scan(phase, init, None, length=config.n_phases)
+    t_f, y_f, mode_f, memory_f, status = final.t, final.y, final.mode, final.memory, final.status
+    grid, glocks, gdirs, gstage = (
+        final.grid,
+        final.grid_locks,
+        final.grid_directions,
+        final.grid_stages,
     )
-    t_f, y_f, mode_f, memory_f, grid, glocks, gdirs, gstage, status = final
+    etimes, ecoupling, ekind, estage = events.times, events.couplings, events.kinds, events.stages
     status = jnp.where((status == Status.OK) & (t_f < t1), Status.OUT_OF_PHASES, status)
     grid = State(grid.theta + frame * ts[:, None], grid.omega, grid.actuators, grid.work)
     y_f = State(y_f.theta + frame * t_f, y_f.omega, y_f.actuators, y_f.work)
