@@ -7,8 +7,8 @@ import pathlib
 import dctjax
 
 SRC = pathlib.Path(dctjax.__file__).parent
-ENGINE = {"_custom_types", "_network", "_solvers", "_hybrid"}
-"""The generic engine: lumped networks, solvers, the phase-scan hybrid solve."""
+ENGINE = {"_custom_types", "_network", "_solvers", "_friction", "_hybrid"}
+"""The generic engine: lumped networks, solvers, friction laws, the phase-scan hybrid solve."""
 
 
 def _graph() -> dict[str, set[str]]:

@@ -5,7 +5,8 @@ A JAX (diffrax, equinox, optax) reimplementation and extension of P.D. Walker an
 equipped powertrains", Proc IMechE Part C (2013). float64 is enabled on import.
 
 Dependency rule (`tests/test_architecture.py`): the engine knows no component. The generic
-engine (`_network`: lumped torsional networks with exact locks; `_solvers`; `_hybrid`: the
+engine (`_network`: lumped torsional networks with exact locks; `_solvers`; `_friction`: the
+friction laws, exact or smoothed; `_hybrid`: the
 phase-scan hybrid solve, events, status) imports nothing of the DCT; the components (`_clutch`,
 `_synchroniser`, `_engine`, `_vehicle`, `_control`) know only parameter and engine types; the
 DCT (`_driveline`, `_dct`, `_powertrain`, `_params`) wires them; `_simulate`, the analysis
@@ -31,9 +32,14 @@ from ._dct import dct_network as dct_network
 from ._dct import powertrain_accelerations as powertrain_accelerations
 from ._dct import rigid_speeds as rigid_speeds
 from ._dct import state_locks as state_locks
+from ._dct_friction import FrictionLaws as FrictionLaws  # noqa: E402
+from ._dct_friction import friction_laws as friction_laws
 from ._driveline import Driveline as Driveline  # noqa: E402
 from ._engine import EngineMap as EngineMap  # noqa: E402
 from ._engine import engine_torque as engine_torque
+from ._friction import AbstractFrictionLaw as AbstractFrictionLaw  # noqa: E402
+from ._friction import Exact as Exact
+from ._friction import Smoothed as Smoothed
 from ._hybrid import BATCH_CONFIG as BATCH_CONFIG  # noqa: E402
 from ._hybrid import SimulationError as SimulationError
 from ._hybrid import SolverConfig as SolverConfig

@@ -12,6 +12,12 @@ inside a phase and there is no stiff tanh creep; a locked coupling is an exact c
 (`Network` lock rows) whose multiplier is the torque it carries. The remaining switches (contact
 onset, schedules) are smoothed by the systems that use this engine.
 
+**Smoothed friction.** A system may instead give a coupling a smoothed friction law
+(`AbstractSystem.smoothing`, `_friction`): its torque is then a smooth function of its slip,
+it never locks and has no stick, slip-reversal or break-away event; its guard is instead the
+optional detection of synchronisation (`EventKind.SYNC`, `EventKind.SLIP`), which only records
+a time in `Memory` for the controllers and changes neither state nor mode.
+
 **Events.** One scalar guard per phase, the minimum over couplings of
 - slipping: `direction * slip + slip_offset`, which crosses zero when the slip reaches zero;
 - locked: `T_static - |T_lock|`, which crosses zero at break-away.
@@ -51,6 +57,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
+from ._friction import Smoothing, regularised_torque
 from ._network import (
     Network,
     constrained_accelerations,
@@ -72,6 +79,8 @@ class EventKind(enum.IntEnum):
     BREAK = 2
     REVERSE = 3
     SYSTEM = 4
+    SYNC = 5
+    SLIP = 6
 
     @property
     def message(self) -> str:
@@ -84,9 +93,11 @@ _EVENT_MESSAGES = {
     EventKind.BREAK: "break-away",
     EventKind.REVERSE: "slip reversal",
     EventKind.SYSTEM: "stage",
+    EventKind.SYNC: "synchronised (smoothed)",
+    EventKind.SLIP: "slipping (smoothed)",
 }
 
-EVENT_NONE, EVENT_LOCK, EVENT_BREAK, EVENT_REVERSE, EVENT_SYSTEM = EventKind
+EVENT_NONE, EVENT_LOCK, EVENT_BREAK, EVENT_REVERSE, EVENT_SYSTEM, EVENT_SYNC, EVENT_SLIP = EventKind
 EVENT_KINDS = {k: k.message for k in EventKind if k != EventKind.NONE}
 
 
@@ -255,6 +266,12 @@ class AbstractSystem(eqx.Module):
         overrides this to compute it once: it is traced into every evaluation of the vector
         field, its guards and its transitions."""
         return (self.source_torques(t, y, mode, memory), self.capacities(t, y, mode, memory))
+
+    def smoothing(self, mode: Mode) -> Smoothing | None:
+        """The couplings' smoothed friction laws in `mode` (`_friction.Smoothing`, scale 0 where
+        a coupling's law is exact), or None (default) when every law is exact. None is a Python
+        (trace-time) answer: the exact laws then compile to the program without smoothing."""
+        return None
 
     def stage_guard(self, t, y: State, mode: Mode, memory: Memory) -> jax.Array:
         """Guard of system-specific stage changes (positive until the change). None by default."""
@@ -483,16 +500,32 @@ def evaluate(
     net = system.network
     src, (dyn, stat) = system.forces(t, y, mode, memory)
     friction = mode.directions * dyn
-    force = free_forces(net, angles(t, y, memory), y.omega, src, friction, mode.locks)
-    accel, lam = constrained_accelerations(net, force, mode.locks)
+    locks = mode.locks
+    smooth = system.smoothing(mode)
+    if smooth is not None:
+        # A smoothed coupling is never a constraint; its torque follows its slip.
+        smoothed = smooth.scale > 0
+        locks = jnp.where(smoothed, 0.0, locks)
+        law = regularised_torque(
+            dyn,
+            stat,
+            net.coupling_weights @ y.omega,
+            jnp.where(smoothed, smooth.scale, 1.0),
+            smooth.width,
+        )
+        friction = jnp.where(smoothed, law, friction)
+    force = free_forces(net, angles(t, y, memory), y.omega, src, friction, locks)
+    accel, lam = constrained_accelerations(net, force, locks)
     slip = net.coupling_weights @ y.omega
-    transmitted = jnp.where(mode.locks > 0, lam, friction)
+    transmitted = jnp.where(locks > 0, lam, friction)
     power_sources = src * (net.source_weights @ y.omega)
     power_dampers = net.damping * (net.damper_weights @ y.omega) ** 2
-    power_couplings = (1.0 - mode.locks) * friction * slip
+    power_couplings = (1.0 - locks) * friction * slip
     # The last accumulator (lock impacts) changes only at events (see `_transition`).
     work_rates = jnp.concatenate([power_sources, power_dampers, power_couplings, jnp.zeros(1)])
     guards = jnp.where(mode.locks > 0, stat - jnp.abs(lam), mode.directions * slip + slip_offset)
+    if smooth is not None:
+        guards = jnp.where(smoothed, _detection_guards(smooth, slip, memory), guards)
     return Evaluation(
         accel,
         lam,
@@ -505,6 +538,26 @@ def evaluate(
         work_rates,
         guards,
     )
+
+
+def synchronised(memory: Memory) -> jax.Array:
+    """(nc,) bool: whether each smoothed coupling was last detected synchronised (its last
+    `EventKind.SYNC`, stored as its lock time, is later than its last `EventKind.SLIP`)."""
+    return (memory.lock_time < NEVER) & (
+        (memory.break_time >= NEVER) | (memory.break_time < memory.lock_time)
+    )
+
+
+def _detection_guards(smooth: Smoothing, slip, memory: Memory) -> jax.Array:
+    """Guards (nc,) of smoothed couplings: |slip| falling to the detection speed, or, once
+    synchronised, rising past twice that (a hysteresis, so that a detection leaves the other
+    guard well positive instead of firing it again at once); `NEVER` (no event) where the
+    detection speed is 0."""
+    speed = jnp.abs(slip)
+    guard = jnp.where(
+        synchronised(memory), 2.0 * smooth.detection - speed, speed - smooth.detection
+    )
+    return jnp.where(smooth.detection > 0, guard, NEVER)
 
 
 def _vector_field(t, y: State, args) -> State:
@@ -537,6 +590,9 @@ def consistent_mode(system: AbstractSystem, t, y: State, mode: Mode, memory: Mem
     slip = net.coupling_weights @ y.omega
     directions = jnp.where(slip > 0, 1.0, jnp.where(slip < 0, -1.0, mode.directions))
     mode = Mode(mode.locks, directions, mode.stage)
+    smooth = system.smoothing(mode)
+    exact = jnp.ones(nc, bool) if smooth is None else smooth.scale <= 0
+    mode = Mode(jnp.where(exact, mode.locks, 0.0), directions, mode.stage)  # never locked
 
     def visit(k, mode):
         i = k % nc
@@ -547,6 +603,7 @@ def consistent_mode(system: AbstractSystem, t, y: State, mode: Mode, memory: Mem
         ev_trial = evaluate(system, t, y, trial, memory)
         holds = (
             ~locked
+            & exact[i]
             & (slip[i] == 0)
             & (ev_trial.static_capacity[i] > 0)
             & (jnp.abs(ev_trial.lock_torques[i]) <= ev_trial.static_capacity[i])
@@ -629,10 +686,15 @@ def _transition(
     ev_trial = evaluate(system, t, y_trial, trial_mode, memory, offset)
     holds = jnp.abs(ev_trial.lock_torques[i]) <= ev_trial.static_capacity[i]
     holds = holds & (ev_trial.static_capacity[i] > 0)
-    do_lock = fired & coupling_first & ~was_locked & holds
-    do_reverse = fired & coupling_first & ~was_locked & ~holds
-    do_break = fired & coupling_first & was_locked
+    smooth = system.smoothing(mode)
+    exact = jnp.asarray(True) if smooth is None else smooth.scale[i] <= 0
+    do_lock = fired & coupling_first & ~was_locked & holds & exact
+    do_reverse = fired & coupling_first & ~was_locked & ~holds & exact
+    do_break = fired & coupling_first & was_locked & exact
     do_stage = fired & ~coupling_first
+    # A smoothed coupling's guard is its detection: it records a time, nothing else changes.
+    do_sync = fired & coupling_first & ~exact & ~synchronised(memory)[i]
+    do_slip = fired & coupling_first & ~exact & synchronised(memory)[i]
     new_dir_break = jnp.where(ev.lock_torques[i] >= 0, 1.0, -1.0)
     locks = jnp.where(
         do_lock, trial_locks, jnp.where(do_break, mode.locks * (1 - onehot), mode.locks)
@@ -656,8 +718,8 @@ def _transition(
     )
     y_new = State(y_new.theta, y_new.omega, y_new.actuators, y_new.work.at[-1].add(loss))
     memory_new = Memory(
-        lock_time=jnp.where(do_lock & (onehot > 0), t, memory.lock_time),
-        break_time=jnp.where(do_break & (onehot > 0), t, memory.break_time),
+        lock_time=jnp.where((do_lock | do_sync) & (onehot > 0), t, memory.lock_time),
+        break_time=jnp.where((do_break | do_slip) & (onehot > 0), t, memory.break_time),
         stage_time=jnp.where(do_stage, t, memory.stage_time),
         frame_speed=memory.frame_speed,
     )
@@ -667,7 +729,15 @@ def _transition(
         jnp.where(
             do_break,
             EVENT_BREAK,
-            jnp.where(do_reverse, EVENT_REVERSE, jnp.where(do_stage, EVENT_SYSTEM, EVENT_NONE)),
+            jnp.where(
+                do_reverse,
+                EVENT_REVERSE,
+                jnp.where(
+                    do_stage,
+                    EVENT_SYSTEM,
+                    jnp.where(do_sync, EVENT_SYNC, jnp.where(do_slip, EVENT_SLIP, EVENT_NONE)),
+                ),
+            ),
         ),
     )
     coupling = jnp.where(do_stage, -1, i)

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _synchroniser as sy
-from ._hybrid import EVENT_BREAK, EVENT_LOCK, EVENT_SYSTEM, NEVER
+from ._hybrid import EVENT_BREAK, EVENT_LOCK, EVENT_SLIP, EVENT_SYNC, EVENT_SYSTEM, NEVER
 from ._modes import shuffle_frequency
 from ._powertrain import BACK, CL1, CL2, CONTACT_FLANK, CONTACT_SLIP, IMPULSE, INTERLOCK_SLIP
 
@@ -89,13 +89,18 @@ def shift_times(result, schedule):
     The inertia phase starts at the last CL1 break-away before CL2 lock-up (after it CL1 slips
     for good); earlier ones are stick-slip: micro-slips of CL1 near its slip point, or the
     synchroniser's lock impulse meeting the reduced CL1 capacity (the paper's Figure 10).
+    Under a smoothed friction law (`_friction`) the lock-up and break-away are the detections
+    of synchronisation (`EVENT_SYNC`) and slipping (`EVENT_SLIP`).
     """
     t_torque = schedule.t_torque
-    t_lock = event_time(result, CL2, EVENT_LOCK, after=t_torque)
+    t_lock = jnp.minimum(
+        event_time(result, CL2, EVENT_LOCK, after=t_torque),
+        event_time(result, CL2, EVENT_SYNC, after=t_torque),
+    )
     h = result.hybrid
     hit = (
         (h.event_coupling == CL1)
-        & (h.event_kind == EVENT_BREAK)
+        & ((h.event_kind == EVENT_BREAK) | (h.event_kind == EVENT_SLIP))
         & (h.event_times >= schedule.t_prep)
         & (h.event_times < t_lock)
     )
@@ -277,7 +282,9 @@ def scenario_metrics(result, params, scenario) -> dict:
             ),
         }
     )
-    t_cl1_early = float(event_time(result, CL1, EVENT_BREAK, after=s.t_prep))
+    t_cl1_early = min(
+        float(event_time(result, CL1, kind, after=s.t_prep)) for kind in (EVENT_BREAK, EVENT_SLIP)
+    )
     m["cl1_stick_slip_s"] = t_cl1_early if t_cl1_early < t_break else float("nan")
     if scenario.state == 1:
         m.update(synchroniser_metrics(result, scenario))

@@ -19,7 +19,9 @@ from ._control import (
     throttle_command,
 )
 from ._dct import COORDINATE_INDEX, STATE_LOCKS, dct_network, rigid_speeds
+from ._dct_friction import FrictionLaws
 from ._engine import EngineTable, engine_table, engine_torque
+from ._friction import Smoothing, law_arrays
 from ._hybrid import AbstractSystem, Memory, Mode, State, angles, evaluate, work_names
 from ._network import Network, free_forces, lock_velocity_reset, quasi_static_angles
 from ._params import Params
@@ -118,6 +120,27 @@ class DctPowertrain(AbstractSystem):
     # `params.engine` prepared once (`engine_table`), set by `make_powertrain`; None: the map
     # itself, prepared at each evaluation (same values, a larger compiled program).
     engine: EngineTable | None = None
+    # The law of each friction contact (`_dct_friction`); None: all exact.
+    friction: FrictionLaws | None = None
+
+    def smoothing(self, mode: Mode) -> Smoothing | None:
+        if self.friction is None or self.friction.is_exact:
+            return None
+        arrays = law_arrays(self.friction.laws)
+        # The cone's law holds in speed synchronisation only; its stage guard, not a detection
+        # event, ends that stage (`stage_guards`).
+        cone = mode.stage == sy.SPEED_SYNC
+        return Smoothing(
+            arrays.scale.at[S2].set(jnp.where(cone, arrays.scale[S2], 0.0)),
+            arrays.width.at[S2].set(jnp.where(cone, arrays.width[S2], 0.0)),
+            arrays.detection.at[S2].set(0.0),
+        )
+
+    def _cone_detection(self):
+        """rad/s: the slip at which a smoothed cone counts as synchronised (0 when exact)."""
+        if self.friction is None or not self.friction.cone.is_smoothed:
+            return 0.0
+        return self.friction.cone.detection * self.friction.cone.speed_scale
 
     def source_torques(self, t, y: State, mode: Mode, memory: Memory):
         return self.forces(t, y, mode, memory)[0]
@@ -226,7 +249,8 @@ class DctPowertrain(AbstractSystem):
             ],
             [
                 mm * (s.ring_contact - x),
-                d * slip,
+                # A smoothed cone only creeps towards zero slip: synchronised at its detection.
+                d * slip - self._cone_detection(),
                 mm * (s.ring_contact + s.ring_chamfer_depth - x),
                 mm * (roof - x),
                 mm * (s.dog_contact + s.dog_chamfer_depth - x),
@@ -409,10 +433,15 @@ def preparation_pressure(params: Params, schedule: ShiftSchedule, engine_speed) 
 
 
 def make_powertrain(
-    params: Params, schedule: ShiftSchedule, chamfer_alignment, engine_speed
+    params: Params,
+    schedule: ShiftSchedule,
+    chamfer_alignment,
+    engine_speed,
+    friction: FrictionLaws | None = None,
 ) -> DctPowertrain:
     """The powertrain system; `chamfer_alignment` (rad) as `Scenario.chamfer_alignment`,
-    `engine_speed` (rad/s) the initial engine speed, which sets CL1's preparation level."""
+    `engine_speed` (rad/s) the initial engine speed, which sets CL1's preparation level;
+    `friction` the contacts' laws (None: all exact)."""
     return DctPowertrain(
         dct_network(params.driveline),
         params,
@@ -420,6 +449,7 @@ def make_powertrain(
         jnp.asarray(chamfer_alignment, jnp.float64),
         preparation_pressure(params, schedule, engine_speed),
         engine_table(params.engine),
+        friction,
     )
 
 

@@ -12,6 +12,7 @@ import numpy as np
 from ._control import ShiftSchedule, cruise_schedule
 from ._custom_types import Scalar
 from ._dct import COORDINATES, LOCKS, SOURCES, coordinate_index
+from ._dct_friction import FrictionLaws, friction_laws
 from ._hybrid import (
     NEVER,
     HybridSolution,
@@ -342,12 +343,14 @@ def output_grid(scenario: Scenario) -> np.ndarray:
 
 
 @eqx.filter_jit
-def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Result:
+def _simulate(
+    params: Params, scenario: Scenario, config: SolverConfig, friction: FrictionLaws | None = None
+) -> Result:
     # Values set by eqx.tree_at or traced in were never seen by the constructors' checks: a
     # NaN or out-of-range value stops the run here, naming the field.
     params, scenario = checked((params, scenario), (params, "Params"), (scenario, "Scenario"))
     system = make_powertrain(
-        params, scenario.schedule, scenario.chamfer_alignment, scenario.engine_speed
+        params, scenario.schedule, scenario.chamfer_alignment, scenario.engine_speed, friction
     )
     net = system.network
     nc = len(net.coupling_names)
@@ -432,6 +435,7 @@ def simulate(
     params: Params | None = None,
     config: SolverConfig | None = None,
     check: bool = True,
+    friction=None,
 ) -> Result:
     """Simulate a scenario (a `Scenario` or the name of one in `SCENARIOS`).
 
@@ -445,6 +449,11 @@ def simulate(
     `check=False` returns it with its status, e.g. for batch jobs that sort failures out
     themselves. Under `jit`, `vmap` or `grad` the status is traced and not checked here: read
     `result.hybrid.status` there.
+
+    `friction`: the friction law of CL1, CL2 and the S2 cone (`_dct_friction.friction_laws`:
+    None or "exact" for the exact reference, a law such as `Smoothed(0.1)` or "smoothed:0.1"
+    for every contact, or a `FrictionLaws`). A smoothed law's speed scale is traced: runs at
+    different scales share one compile.
     """
     if isinstance(scenario, str):
         if scenario not in SCENARIOS:
@@ -456,7 +465,8 @@ def simulate(
     # the same structure share one compiled function. A weakly typed leaf (`jnp.asarray(0.01)`
     # set by `eqx.tree_at`) would be another compile of the same function: make it strong.
     params, scenario = _strongly_typed((params, dataclasses.replace(scenario, name="")))
-    result = _simulate(params, scenario, config)
+    laws = friction_laws(friction)
+    result = _simulate(params, scenario, config, None if laws.is_exact else laws)
     status = result.hybrid.status
     if check and not isinstance(status, jax.core.Tracer) and int(status) != Status.OK:
         raise SimulationError(
