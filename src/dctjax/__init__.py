@@ -20,6 +20,8 @@ _jax.config.update("jax_enable_x64", True)
 
 from ._calibrate import calibrate as calibrate  # noqa: E402
 from ._clutch import WetClutch as WetClutch  # noqa: E402
+from ._compare_friction import friction_bias as friction_bias  # noqa: E402
+from ._compare_friction import write_friction_bias as write_friction_bias
 from ._control import ProfileSchedule as ProfileSchedule  # noqa: E402
 from ._control import ShiftSchedule as ShiftSchedule
 from ._control import cruise_schedule as cruise_schedule
@@ -41,9 +43,11 @@ from ._friction import AbstractFrictionLaw as AbstractFrictionLaw  # noqa: E402
 from ._friction import Exact as Exact
 from ._friction import Smoothed as Smoothed
 from ._hybrid import BATCH_CONFIG as BATCH_CONFIG  # noqa: E402
+from ._hybrid import SOLVER_PRESETS as SOLVER_PRESETS
 from ._hybrid import SimulationError as SimulationError
 from ._hybrid import SolverConfig as SolverConfig
 from ._hybrid import Status as Status
+from ._hybrid import solver_preset as solver_preset
 from ._metrics import engagement_time as engagement_time  # noqa: E402
 from ._metrics import output_torque as output_torque
 from ._metrics import scenario_metrics as scenario_metrics

@@ -36,6 +36,7 @@ def _solve_status(metrics: dict, out: str) -> int:
 
 
 def _run(args) -> int:
+    from ._dct_friction import friction_laws
     from ._overrides import parse_assignment, toml_overrides, with_overrides
     from ._params import parameter_set
     from ._report import OutputError, OutputFolder, run_and_write
@@ -68,11 +69,12 @@ def _run(args) -> int:
 
         scenario = profile_scenario(SCENARIOS[args.scenario](), overrides)
         params, scenario = with_overrides(base, scenario, overrides, origins)
+        friction = friction_laws(args.friction)
         OutputFolder(args.out).discard()  # an unwritable --out is found before the solve
     except ValueError as e:
         return _error(e)
     try:
-        metrics = run_and_write(scenario, params, args.out, overrides=overrides)
+        metrics = run_and_write(scenario, params, args.out, overrides=overrides, friction=friction)
     except OutputError as e:
         return _error(e)
     except OSError as e:
@@ -251,6 +253,13 @@ PARAMS_HELP = (
 )
 
 
+FRICTION_HELP = (
+    "friction law of CL1, CL2 and the S2 cone: 'exact' (default, stick-slip events), "
+    "'smoothed:V' (regularised Coulomb, speed scale V rad/s; 'smoothed:V:W' with the static "
+    "capacity over W speed scales) or per contact 'cl1=LAW,cl2=LAW,cone=LAW'"
+)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="dctjax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -273,6 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         'parameter_set = "paper-exact" at the top selects the set)',
     )
     p.add_argument("--params", help=PARAMS_HELP)
+    p.add_argument("--friction", default="exact", help=FRICTION_HELP)
     p.set_defaults(func=_run)
     p = sub.add_parser("reproduce", help="the paper's four studies and a comparison table")
     p.add_argument("--out", default="out")
@@ -329,6 +339,9 @@ def main(argv: list[str] | None = None) -> int:
     from ._optimise_cli import register as register_optimise
 
     register_optimise(sub, _error)
+    from ._compare_friction_cli import register as register_compare_friction
+
+    register_compare_friction(sub, _error)
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse has printed its message; return its status

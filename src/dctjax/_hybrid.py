@@ -356,15 +356,19 @@ def _all_finite(tree) -> jax.Array:
 
 def _stop_if_nonfinite(out, y1_candidate, y_error):
     """A step controller's output with the solve stopped (`RESULTS.nonfinite`) on a step whose
-    candidate state or error estimate is not finite.
+    candidate state is not finite.
 
     diffrax's PID controller would reject such a step and retry smaller, without end: a
     non-finite vector field (a parameter that overflows) then costs `max_steps` steps in every
     phase. In this model no step size makes a non-finite derivative finite again, so the solve
     stops at the last accepted step instead, and the run reports `Status.NON_FINITE` there.
+    An infinite error estimate with a finite candidate is left to the controller to reject:
+    it is how diffrax marks an implicit step whose Newton iteration did not converge, which a
+    smaller step cures.
     """
+    del y_error
     *rest, result = out
-    finite = _all_finite(y1_candidate) & _all_finite(y_error)
+    finite = _all_finite(y1_candidate)
     return (*rest, dfx.RESULTS.where(finite, result, dfx.RESULTS.nonfinite))
 
 
@@ -983,3 +987,22 @@ unrolled Bosh3 (`_solvers`: faster forward, the same method). Set `n_phases` (an
 `save_window` for the output grid) per run with `dataclasses.replace`; the values are those of
 the vmap throughput benchmark (`benchmarks/run.py`, estimate: 64 points of 0.5 ms are 32 ms,
 ~300 steps of the ~1e-4 s stability-limited step)."""
+
+
+SOLVER_PRESETS: dict[str, SolverConfig] = {
+    "exact": SolverConfig(),
+    "smoothed": SolverConfig(solver="Kvaerno3"),
+}
+"""Named solver settings by friction law (`solver_preset`): "exact", the default explicit
+Bosh3, whose step the ~2 kHz shaft modes limit; "smoothed", diffrax's implicit Kvaerno3 (ESDIRK
+3(2), L-stable) for a smoothed friction law, whose stuck state is stiff (slope T_static / v
+across the contact). On the clutch shift at v = 0.01 rad/s Kvaerno3 takes ~12 k steps where
+Bosh3 takes ~1.4 M (benchmarks/README.md, "Friction law: solver choice"). Set `n_phases` per
+run with `dataclasses.replace`."""
+
+
+def solver_preset(name: str) -> SolverConfig:
+    """The `SOLVER_PRESETS` entry `name`; ValueError naming the presets otherwise."""
+    if name not in SOLVER_PRESETS:
+        raise ValueError(f"solver preset: allowed {sorted(SOLVER_PRESETS)}, got {name!r}")
+    return SOLVER_PRESETS[name]

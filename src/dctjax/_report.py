@@ -23,6 +23,7 @@ import numpy as np
 
 from . import _synchroniser as sy
 from ._dct import COORDINATES, LOCKS, SOURCES, dct_network
+from ._dct_friction import friction_laws
 from ._hybrid import EVENT_KINDS, EVENT_SYSTEM
 from ._network import Network
 from ._plots import plot_common, plot_shift, plot_synchroniser
@@ -319,6 +320,7 @@ def run_and_write(
     *,
     config=None,
     overrides: dict | None = None,
+    friction=None,
 ) -> dict:
     """Simulate `scenario` and write `out/metrics.json`, `out/signals.csv` and the figures.
 
@@ -326,7 +328,8 @@ def run_and_write(
     be written) and written atomically (`OutputFolder`). `config` is the `SolverConfig`
     (default: `SolverConfig(n_phases=scenario.max_phases)`, as `simulate`); `overrides` (the
     overrides given, for the record) goes into `metrics["provenance"]`. If `keep` is a dict,
-    the signal columns are left in it under "cols" (for combined figures).
+    the signal columns are left in it under "cols" (for combined figures). `friction`: the
+    contacts' friction laws, as `simulate` takes them (recorded as `metrics["friction"]`).
 
     Returns the metrics (non-finite values as floats; in the file they are null and listed
     under "non_finite_keys"). A solve that stops early is still written, with its status.
@@ -340,7 +343,7 @@ def run_and_write(
         tmp = folder.path
         # check=False: a run that stops early is written with its status (what it did, and
         # where and why it stopped), not lost; the CLI then exits 1.
-        result = simulate(scenario, params, config, check=False)
+        result = simulate(scenario, params, config, check=False, friction=friction)
         cols = signals(result, params, scenario)
         metrics = scenario_metrics(result, params, scenario)
         metrics["status"] = status_text(result)
@@ -360,6 +363,7 @@ def run_and_write(
             files += plot_synchroniser(tmp, cols, params, scenario, metrics)
         metrics["figures"] = [os.path.join(out, os.path.basename(f)) for f in files]
         metrics["provenance"] = provenance(scenario, params, config, overrides)
+        metrics["friction"] = friction_laws(friction).describe()
         bad = write_json(os.path.join(tmp, OUTPUT_MARKER), metrics)
         metrics["non_finite_keys"] = bad
     if keep is not None:

@@ -78,7 +78,9 @@ SOLVERS = {"UnrolledBosh3": UnrolledBosh3}
 
 
 def make_solver(name: str):
-    """The solver called `name`: one of `SOLVERS` or a diffrax explicit solver class name."""
+    """The solver called `name`: one of `SOLVERS` or a diffrax solver class name (explicit, or
+    an implicit one such as `Kvaerno3`, whose Newton iteration takes the step controller's
+    tolerances)."""
     if name in SOLVERS:
         return SOLVERS[name]()
     cls = getattr(dfx, name, None)

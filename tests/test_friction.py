@@ -1,0 +1,156 @@
+"""The friction law as a choice: the smoothed law's shape, its parsing, and what a clutch shift
+under it does (no clutch events, the friction dissipation closing the energy account)."""
+
+import numpy as np
+import pytest
+
+from dctjax._cli import main
+from dctjax._dct_friction import FrictionLaws, friction_laws
+from dctjax._friction import Exact, Smoothed, parse_friction_law, regularised_torque
+from dctjax._hybrid import (
+    EVENT_BREAK,
+    EVENT_LOCK,
+    EVENT_REVERSE,
+    EVENT_SLIP,
+    EVENT_SYNC,
+    Mode,
+)
+from dctjax._metrics import scenario_metrics
+from dctjax._powertrain import CL1, CL2
+from dctjax._simulate import clutch_shift_scenario, simulate
+
+DYN, STAT = 100.0, 120.0  # N m: capacities with the default clutches' mu_S / mu_D = 1.17
+
+
+@pytest.mark.parametrize("width", [0.0, 20.0])
+def test_regularised_torque_is_odd_dissipative_bounded_and_tends_to_dynamic(width):
+    v = 0.1
+    s = np.linspace(-50.0, 50.0, 20001)  # rad/s
+    torque = np.asarray(regularised_torque(DYN, STAT, s, v, width))
+    np.testing.assert_allclose(torque, -torque[::-1], atol=1e-12)  # odd
+    assert np.all(torque * s >= 0.0)  # opposes the slip: dissipates
+    assert np.all(np.abs(torque) <= STAT * (1 + 1e-12))
+    far = np.abs(s) >= 20.0  # 200 speed scales, 10 static widths: 1 - tanh(10) = 4e-9
+    np.testing.assert_allclose(np.abs(torque[far]), DYN, rtol=1e-6)
+
+
+def test_static_width_holds_nearly_the_static_capacity_near_zero_slip():
+    v, w = 0.1, 20.0
+    s = np.linspace(0.0, 2.0, 200001)
+    torque = np.asarray(regularised_torque(DYN, STAT, s, v, w))
+    peak = int(np.argmax(torque))
+    # Peak T_st (1 - O(1/w)) within a few speed scales; without the width T_dyn is the limit.
+    assert torque[peak] >= 0.97 * STAT
+    assert s[peak] <= 5 * v
+    assert float(np.max(regularised_torque(DYN, STAT, s, v, 0.0))) <= DYN
+
+
+def test_smoothed_torque_converges_to_coulomb_as_the_scale_shrinks():
+    errors = [
+        abs(float(regularised_torque(DYN, STAT, 0.5, v, 20.0)) - DYN) for v in (0.1, 0.01, 0.001)
+    ]
+    assert errors[0] > errors[1] > errors[2]
+    assert errors[2] < 1e-3 * DYN
+
+
+def test_parse_and_describe():
+    law = parse_friction_law("smoothed:0.1")
+    assert isinstance(law, Smoothed) and float(law.speed_scale) == 0.1
+    assert law.static_width is None
+    assert parse_friction_law("Smoothed:0.05:20").describe() == "smoothed:0.05:20"
+    assert isinstance(parse_friction_law("exact"), Exact)
+    laws = friction_laws("cl2=smoothed:0.1,cone=smoothed:0.2")
+    assert isinstance(laws.cl1, Exact) and float(laws.cone.speed_scale) == 0.2
+    assert laws.describe() == "cl1=exact,cl2=smoothed:0.1,cone=smoothed:0.2"
+    assert friction_laws(None).is_exact and friction_laws("exact").is_exact
+    assert friction_laws(Smoothed(0.1)) == FrictionLaws.every(Smoothed(0.1))
+
+
+@pytest.mark.parametrize(
+    "text, names",
+    [
+        ("smoothed:-1", "speed_scale"),
+        ("smoothed:0", "speed_scale"),
+        ("smoothed:nan", "speed_scale"),
+        ("smoothed:0.1:0.5", "static_width"),
+        ("smoothed:x", "allowed 'exact'"),
+        ("tanh", "allowed 'exact'"),
+        ("cl3=exact", "allowed contacts"),
+    ],
+)
+def test_bad_friction_is_a_clear_error(text, names):
+    with pytest.raises(ValueError, match="friction") as e:
+        friction_laws(text)
+    assert names in str(e.value)
+
+
+def test_cli_bad_friction_exits_2_without_traceback(capsys):
+    status = main(["simulate", "--scenario", "cruise", "--friction", "smoothed:-1"])
+    out, err = capsys.readouterr()
+    assert status == 2
+    assert "Traceback" not in out + err
+    assert "friction" in err and "speed_scale" in err
+
+
+SCALE = 0.1  # rad/s: cheap with the explicit solver (stiffness ~ 1/scale), and enough here
+
+
+@pytest.fixture(scope="module")
+def smoothed_shift(params):
+    """The clutch-to-clutch shift with CL1 and CL2 smoothed (the cone is not engaged here)."""
+    scenario = clutch_shift_scenario()
+    law = Smoothed(SCALE, 20.0)
+    return scenario, simulate(scenario, params, friction=law)
+
+
+def test_smoothed_shift_has_no_clutch_events_and_no_lock(smoothed_shift):
+    _, r = smoothed_shift
+    h = r.hybrid
+    kinds = np.asarray(h.event_kind)
+    couplings = np.asarray(h.event_coupling)
+    clutch = (couplings == CL1) | (couplings == CL2)
+    for kind in (EVENT_LOCK, EVENT_BREAK, EVENT_REVERSE):
+        assert not np.any(clutch & (kinds == kind)), kind
+    valid = np.asarray(r.valid)
+    assert np.all(np.asarray(r.locks)[valid][:, [CL1, CL2]] == 0.0)
+    # What the controller and the metrics need is detected: CL1 slipping, CL2 synchronised.
+    assert np.any((couplings == CL1) & (kinds == EVENT_SLIP))
+    assert np.any((couplings == CL2) & (kinds == EVENT_SYNC))
+
+
+def test_smoothed_shift_closes_the_energy_account(smoothed_shift, params):
+    scenario, r = smoothed_shift
+    work = dict(zip(r.work_names, np.asarray(r.work)[-1], strict=True))
+    engine = abs(work["work_T_E"])
+    residual = float(np.nanmax(np.abs(np.asarray(r.energy_residual))))
+    assert residual < 1e-6 * engine, (residual, engine)
+    # The accumulated clutch dissipation is the friction power T(s) s: checked against the
+    # output grid's own torque and slip (trapezoid on 1 ms; the creep of the stuck CL1 and the
+    # CL2 slip of the inertia phase).
+    ts = np.asarray(r.ts)
+    for name, i in (("CL1", CL1), ("CL2", CL2)):
+        power = np.asarray(r.coupling_torques)[:, i] * np.asarray(r.slip)[:, i]
+        assert np.all(power >= -1e-9)
+        grid = float(np.trapezoid(power, ts))
+        np.testing.assert_allclose(work[f"dissipated_{name}"], grid, rtol=2e-3)
+    m = scenario_metrics(r, params, scenario)
+    assert m["clutch2_energy_J"] > 1e3 and m["clutch1_energy_J"] > 0.0
+
+
+def test_exact_is_the_default_and_compiles_without_smoothing(params):
+    """The exact law is the reference: `friction=None`, "exact" and `Exact()` all hand the
+    powertrain no smoothing, so the reference program is the one without smoothed friction."""
+    from dctjax._powertrain import make_powertrain
+
+    sc = clutch_shift_scenario()
+    for spec in (None, "exact", Exact(), FrictionLaws()):
+        laws = friction_laws(spec)
+        assert laws.is_exact
+        system = make_powertrain(
+            params, sc.schedule, 0.0, sc.engine_speed, None if laws.is_exact else laws
+        )
+        assert system.smoothing(None) is None
+    smoothed = make_powertrain(
+        params, sc.schedule, 0.0, sc.engine_speed, friction_laws("smoothed:0.1")
+    )
+    assert smoothed.smoothing(Mode(np.zeros(3), np.ones(3), np.asarray(5))) is not None
