@@ -354,27 +354,31 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
 
 
-def _stop_if_nonfinite(out, y1_candidate, y_error):
+def _stop_if_nonfinite(out, y1_candidate, y_error, check_error: bool = True):
     """A step controller's output with the solve stopped (`RESULTS.nonfinite`) on a step whose
-    candidate state is not finite.
+    candidate state or, with `check_error`, error estimate is not finite.
 
     diffrax's PID controller would reject such a step and retry smaller, without end: a
     non-finite vector field (a parameter that overflows) then costs `max_steps` steps in every
     phase. In this model no step size makes a non-finite derivative finite again, so the solve
     stops at the last accepted step instead, and the run reports `Status.NON_FINITE` there.
-    An infinite error estimate with a finite candidate is left to the controller to reject:
-    it is how diffrax marks an implicit step whose Newton iteration did not converge, which a
-    smaller step cures.
+    For an implicit solver (`check_error=False`) an infinite error estimate with a finite
+    candidate is left to the controller to reject: it is how diffrax marks a step whose Newton
+    iteration did not converge, which a smaller step cures.
     """
-    del y_error
     *rest, result = out
     finite = _all_finite(y1_candidate)
+    if check_error:
+        finite = finite & _all_finite(y_error)
     return (*rest, dfx.RESULTS.where(finite, result, dfx.RESULTS.nonfinite))
 
 
 class FinitePIDController(dfx.PIDController):
     """`diffrax.PIDController` that stops the solve on a non-finite step (`_stop_if_nonfinite`);
-    on finite steps it is the PID controller unchanged."""
+    on finite steps it is the PID controller unchanged. `check_error=False` for an implicit
+    solver, whose failed Newton iterations show as an infinite error estimate."""
+
+    check_error: bool = eqx.field(static=True, default=True)
 
     def adapt_step_size(
         self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
@@ -382,7 +386,7 @@ class FinitePIDController(dfx.PIDController):
         out = super().adapt_step_size(
             t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
         )
-        return _stop_if_nonfinite(out, y1_candidate, y_error)
+        return _stop_if_nonfinite(out, y1_candidate, y_error, self.check_error)
 
 
 class SolverConfig(eqx.Module):
@@ -817,7 +821,10 @@ def simulate_hybrid(
         direction=False,
     )
     if config.fixed_step is None:
-        controller = FinitePIDController(rtol=config.rtol, atol=config.atol)
+        implicit = isinstance(make_solver(config.solver), dfx.AbstractImplicitSolver)
+        controller = FinitePIDController(
+            rtol=config.rtol, atol=config.atol, check_error=not implicit
+        )
         dt0 = config.dt0
     else:
         controller, dt0 = FixedSteps(), config.fixed_step
