@@ -10,8 +10,9 @@ cycle:
 
 1. generic types and checks: `_custom_types`, `_parameter` (values with units, sources and
    ranges), `_validate`, `_overrides`;
-2. `hybrid/`: the generic engine (lumped networks with exact locks, solvers, the phase-scan
-   hybrid solve, events, status); it imports nothing of the model;
+2. `hybrid/`: the generic engine (lumped networks with exact locks, solvers, the friction
+   laws, exact or smoothed, the phase-scan hybrid solve, events, status); it imports nothing
+   of the model;
 3. `components/`: clutch, synchroniser, engine, vehicle, controller; they know only engine
    types;
 4. `dct/`: the paper's DCT as wiring of the components; `rigs/`: test rigs built from the same
@@ -64,6 +65,8 @@ from .components._vehicle import Vehicle as Vehicle  # noqa: E402,E501
 from .components._vehicle import road_load as road_load
 from .components._vehicle import vehicle_speed as vehicle_speed
 from .dct._driveline import Driveline as Driveline  # noqa: E402
+from .dct._friction import FrictionLaws as FrictionLaws  # noqa: E402
+from .dct._friction import friction_laws as friction_laws
 from .dct._params import PARAMETER_SETS as PARAMETER_SETS
 from .dct._params import Params as Params  # noqa: E402
 from .dct._params import paper_exact_parameters as paper_exact_parameters
@@ -78,16 +81,23 @@ from .dct._topology import dct_network as dct_network
 from .dct._topology import powertrain_accelerations as powertrain_accelerations
 from .dct._topology import rigid_speeds as rigid_speeds
 from .dct._topology import state_locks as state_locks
+from .hybrid._friction import AbstractFrictionLaw as AbstractFrictionLaw  # noqa: E402
+from .hybrid._friction import Exact as Exact
+from .hybrid._friction import Smoothed as Smoothed
 from .hybrid._network import Network as Network  # noqa: E402
 from .hybrid._network import NetworkBuilder as NetworkBuilder
 from .hybrid._network import constrained_accelerations as constrained_accelerations
 from .hybrid._network import lock_velocity_reset as lock_velocity_reset
 from .hybrid._network import network_accelerations as network_accelerations
 from .hybrid._solve import BATCH_CONFIG as BATCH_CONFIG  # noqa: E402
+from .hybrid._solve import SOLVER_PRESETS as SOLVER_PRESETS  # noqa: E402
 from .hybrid._solve import SimulationError as SimulationError
 from .hybrid._solve import SolverConfig as SolverConfig
 from .hybrid._solve import Status as Status
+from .hybrid._solve import solver_preset as solver_preset
 from .jobs._calibrate import calibrate as calibrate  # noqa: E402
+from .jobs._compare_friction import friction_bias as friction_bias  # noqa: E402
+from .jobs._compare_friction import write_friction_bias as write_friction_bias
 from .jobs._montecarlo import Normal as Normal  # noqa: E402
 from .jobs._montecarlo import Uniform as Uniform
 from .jobs._montecarlo import engagement_gradients as engagement_gradients

@@ -108,6 +108,7 @@ class SynchroniserEngagement(AbstractSynchroniser):
     - `first_actuator`: index of its first actuator state; `ENGAGEMENT_STATES` follow in order.
     - `stage_slot`: its entry of `Mode.stage`; None when the system's stage is this
       synchroniser's alone (a scalar).
+    - `cone_detection`: rad/s, see the field.
     """
 
     params: sy.Synchroniser
@@ -116,6 +117,9 @@ class SynchroniserEngagement(AbstractSynchroniser):
     drive: int = eqx.field(static=True)
     first_actuator: int = eqx.field(static=True)
     stage_slot: int | None = eqx.field(static=True, default=None)
+    # rad/s: the slip at which a cone with a smoothed friction law counts as synchronised (it
+    # only creeps towards zero slip); 0.0 for the exact law.
+    cone_detection: float | jax.Array = 0.0
 
     # -- where its values live ----------------------------------------------------------------
 
@@ -265,7 +269,7 @@ class SynchroniserEngagement(AbstractSynchroniser):
             ],
             [
                 mm * (s.ring_contact - x),
-                d * slip,
+                d * slip - self.cone_detection,
                 mm * (s.ring_contact + s.ring_chamfer_depth - x),
                 mm * (roof - x),
                 mm * (s.dog_contact + s.dog_chamfer_depth - x),

@@ -12,6 +12,12 @@ inside a phase and there is no stiff tanh creep; a locked coupling is an exact c
 (`Network` lock rows) whose multiplier is the torque it carries. The remaining switches (contact
 onset, schedules) are smoothed by the systems that use this engine.
 
+**Smoothed friction.** A system may instead give a coupling a smoothed friction law
+(`AbstractSystem.smoothing`, `_friction`): its torque is then a smooth function of its slip,
+it never locks and has no stick, slip-reversal or break-away event; its guard is instead the
+optional detection of synchronisation (`EventKind.SYNC`, `EventKind.SLIP`), which only records
+a time in `Memory` for the controllers and changes neither state nor mode.
+
 **Events.** One scalar guard per phase, the minimum over couplings of
 - slipping: `direction * slip + slip_offset`, which crosses zero when the slip reaches zero;
 - locked: `T_static - |T_lock|`, which crosses zero at break-away.
@@ -52,6 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ._friction import Smoothing, regularised_torque
 from ._network import (
     Network,
     constrained_accelerations,
@@ -73,6 +80,8 @@ class EventKind(enum.IntEnum):
     BREAK = 2
     REVERSE = 3
     SYSTEM = 4
+    SYNC = 5
+    SLIP = 6
 
     @property
     def message(self) -> str:
@@ -85,9 +94,11 @@ _EVENT_MESSAGES = {
     EventKind.BREAK: "break-away",
     EventKind.REVERSE: "slip reversal",
     EventKind.SYSTEM: "stage",
+    EventKind.SYNC: "synchronised (smoothed)",
+    EventKind.SLIP: "slipping (smoothed)",
 }
 
-EVENT_NONE, EVENT_LOCK, EVENT_BREAK, EVENT_REVERSE, EVENT_SYSTEM = EventKind
+EVENT_NONE, EVENT_LOCK, EVENT_BREAK, EVENT_REVERSE, EVENT_SYSTEM, EVENT_SYNC, EVENT_SLIP = EventKind
 EVENT_KINDS = {k: k.message for k in EventKind if k != EventKind.NONE}
 
 
@@ -261,6 +272,12 @@ class AbstractSystem(eqx.Module):
         field, its guards and its transitions."""
         return (self.source_torques(t, y, mode, memory), self.capacities(t, y, mode, memory))
 
+    def smoothing(self, mode: Mode) -> Smoothing | None:
+        """The couplings' smoothed friction laws in `mode` (`_friction.Smoothing`, scale 0 where
+        a coupling's law is exact), or None (default) when every law is exact. None is a Python
+        (trace-time) answer: the exact laws then compile to the program without smoothing."""
+        return None
+
     def stage_guard(self, t, y: State, mode: Mode, memory: Memory) -> jax.Array:
         """Guards of the staged components' stage changes, positive until a change, in the
         shape of `mode.stage` (one per staged component). None (inf) by default."""
@@ -344,23 +361,31 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
 
 
-def _stop_if_nonfinite(out, y1_candidate, y_error):
+def _stop_if_nonfinite(out, y1_candidate, y_error, check_error: bool = True):
     """A step controller's output with the solve stopped (`RESULTS.nonfinite`) on a step whose
-    candidate state or error estimate is not finite.
+    candidate state or, with `check_error`, error estimate is not finite.
 
     diffrax's PID controller would reject such a step and retry smaller, without end: a
     non-finite vector field (a parameter that overflows) then costs `max_steps` steps in every
     phase. In this model no step size makes a non-finite derivative finite again, so the solve
     stops at the last accepted step instead, and the run reports `Status.NON_FINITE` there.
+    For an implicit solver (`check_error=False`) an infinite error estimate with a finite
+    candidate is left to the controller to reject: it is how diffrax marks a step whose Newton
+    iteration did not converge, which a smaller step cures.
     """
     *rest, result = out
-    finite = _all_finite(y1_candidate) & _all_finite(y_error)
+    finite = _all_finite(y1_candidate)
+    if check_error:
+        finite = finite & _all_finite(y_error)
     return (*rest, dfx.RESULTS.where(finite, result, dfx.RESULTS.nonfinite))
 
 
 class FinitePIDController(dfx.PIDController):
     """`diffrax.PIDController` that stops the solve on a non-finite step (`_stop_if_nonfinite`);
-    on finite steps it is the PID controller unchanged."""
+    on finite steps it is the PID controller unchanged. `check_error=False` for an implicit
+    solver, whose failed Newton iterations show as an infinite error estimate."""
+
+    check_error: bool = eqx.field(static=True, default=True)
 
     def adapt_step_size(
         self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
@@ -368,7 +393,7 @@ class FinitePIDController(dfx.PIDController):
         out = super().adapt_step_size(
             t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
         )
-        return _stop_if_nonfinite(out, y1_candidate, y_error)
+        return _stop_if_nonfinite(out, y1_candidate, y_error, self.check_error)
 
 
 def _traced_setting(value):
@@ -509,16 +534,32 @@ def evaluate(
     net = system.network
     src, (dyn, stat) = system.forces(t, y, mode, memory)
     friction = mode.directions * dyn
-    force = free_forces(net, angles(t, y, memory), y.omega, src, friction, mode.locks)
-    accel, lam = constrained_accelerations(net, force, mode.locks)
+    locks = mode.locks
+    smooth = system.smoothing(mode)
+    if smooth is not None:
+        # A smoothed coupling is never a constraint; its torque follows its slip.
+        smoothed = smooth.scale > 0
+        locks = jnp.where(smoothed, 0.0, locks)
+        law = regularised_torque(
+            dyn,
+            stat,
+            net.coupling_weights @ y.omega,
+            jnp.where(smoothed, smooth.scale, 1.0),
+            smooth.width,
+        )
+        friction = jnp.where(smoothed, law, friction)
+    force = free_forces(net, angles(t, y, memory), y.omega, src, friction, locks)
+    accel, lam = constrained_accelerations(net, force, locks)
     slip = net.coupling_weights @ y.omega
-    transmitted = jnp.where(mode.locks > 0, lam, friction)
+    transmitted = jnp.where(locks > 0, lam, friction)
     power_sources = src * (net.source_weights @ y.omega)
     power_dampers = net.damping * (net.damper_weights @ y.omega) ** 2
-    power_couplings = (1.0 - mode.locks) * friction * slip
+    power_couplings = (1.0 - locks) * friction * slip
     # The last accumulator (lock impacts) changes only at events (see `_transition`).
     work_rates = jnp.concatenate([power_sources, power_dampers, power_couplings, jnp.zeros(1)])
     guards = jnp.where(mode.locks > 0, stat - jnp.abs(lam), mode.directions * slip + slip_offset)
+    if smooth is not None:
+        guards = jnp.where(smoothed, _detection_guards(smooth, slip, memory), guards)
     return Evaluation(
         accel,
         lam,
@@ -531,6 +572,26 @@ def evaluate(
         work_rates,
         guards,
     )
+
+
+def synchronised(memory: Memory) -> jax.Array:
+    """(nc,) bool: whether each smoothed coupling was last detected synchronised (its last
+    `EventKind.SYNC`, stored as its lock time, is later than its last `EventKind.SLIP`)."""
+    return (memory.lock_time < NEVER) & (
+        (memory.break_time >= NEVER) | (memory.break_time < memory.lock_time)
+    )
+
+
+def _detection_guards(smooth: Smoothing, slip, memory: Memory) -> jax.Array:
+    """Guards (nc,) of smoothed couplings: |slip| falling to the detection speed, or, once
+    synchronised, rising past twice that (a hysteresis, so that a detection leaves the other
+    guard well positive instead of firing it again at once); `NEVER` (no event) where the
+    detection speed is 0."""
+    speed = jnp.abs(slip)
+    guard = jnp.where(
+        synchronised(memory), 2.0 * smooth.detection - speed, speed - smooth.detection
+    )
+    return jnp.where(smooth.detection > 0, guard, NEVER)
 
 
 def _vector_field(t, y: State, args) -> State:
@@ -563,6 +624,9 @@ def consistent_mode(system: AbstractSystem, t, y: State, mode: Mode, memory: Mem
     slip = net.coupling_weights @ y.omega
     directions = jnp.where(slip > 0, 1.0, jnp.where(slip < 0, -1.0, mode.directions))
     mode = Mode(mode.locks, directions, mode.stage)
+    smooth = system.smoothing(mode)
+    exact = jnp.ones(nc, bool) if smooth is None else smooth.scale <= 0
+    mode = Mode(jnp.where(exact, mode.locks, 0.0), directions, mode.stage)  # never locked
 
     def visit(k, mode):
         i = k % nc
@@ -573,6 +637,7 @@ def consistent_mode(system: AbstractSystem, t, y: State, mode: Mode, memory: Mem
         ev_trial = evaluate(system, t, y, trial, memory)
         holds = (
             ~locked
+            & exact[i]
             & (slip[i] == 0)
             & (ev_trial.static_capacity[i] > 0)
             & (jnp.abs(ev_trial.lock_torques[i]) <= ev_trial.static_capacity[i])
@@ -660,10 +725,15 @@ def _transition(
     ev_trial = evaluate(system, t, y_trial, trial_mode, memory, offset)
     holds = jnp.abs(ev_trial.lock_torques[i]) <= ev_trial.static_capacity[i]
     holds = holds & (ev_trial.static_capacity[i] > 0)
-    do_lock = fired & coupling_first & ~was_locked & holds
-    do_reverse = fired & coupling_first & ~was_locked & ~holds
-    do_break = fired & coupling_first & was_locked
+    smooth = system.smoothing(mode)
+    exact = jnp.asarray(True) if smooth is None else smooth.scale[i] <= 0
+    do_lock = fired & coupling_first & ~was_locked & holds & exact
+    do_reverse = fired & coupling_first & ~was_locked & ~holds & exact
+    do_break = fired & coupling_first & was_locked & exact
     do_stage = fired & ~coupling_first
+    # A smoothed coupling's guard is its detection: it records a time, nothing else changes.
+    do_sync = fired & coupling_first & ~exact & ~synchronised(memory)[i]
+    do_slip = fired & coupling_first & ~exact & synchronised(memory)[i]
     new_dir_break = jnp.where(ev.lock_torques[i] >= 0, 1.0, -1.0)
     locks = jnp.where(
         do_lock, trial_locks, jnp.where(do_break, mode.locks * (1 - onehot), mode.locks)
@@ -687,8 +757,8 @@ def _transition(
     )
     y_new = State(y_new.theta, y_new.omega, y_new.actuators, y_new.work.at[-1].add(loss))
     memory_new = Memory(
-        lock_time=jnp.where(do_lock & (onehot > 0), t, memory.lock_time),
-        break_time=jnp.where(do_break & (onehot > 0), t, memory.break_time),
+        lock_time=jnp.where((do_lock | do_sync) & (onehot > 0), t, memory.lock_time),
+        break_time=jnp.where((do_break | do_slip) & (onehot > 0), t, memory.break_time),
         stage_time=jnp.where(do_stage & stage_fired, t, memory.stage_time),
         frame_speed=memory.frame_speed,
     )
@@ -698,7 +768,15 @@ def _transition(
         jnp.where(
             do_break,
             EVENT_BREAK,
-            jnp.where(do_reverse, EVENT_REVERSE, jnp.where(do_stage, EVENT_SYSTEM, EVENT_NONE)),
+            jnp.where(
+                do_reverse,
+                EVENT_REVERSE,
+                jnp.where(
+                    do_stage,
+                    EVENT_SYSTEM,
+                    jnp.where(do_sync, EVENT_SYNC, jnp.where(do_slip, EVENT_SLIP, EVENT_NONE)),
+                ),
+            ),
         ),
     )
     coupling = jnp.where(do_stage, -1 - j, i)
@@ -795,7 +873,10 @@ def simulate_hybrid(
         direction=False,
     )
     if config.fixed_step is None:
-        controller = FinitePIDController(rtol=config.rtol, atol=config.atol)
+        implicit = isinstance(make_solver(config.solver), dfx.AbstractImplicitSolver)
+        controller = FinitePIDController(
+            rtol=config.rtol, atol=config.atol, check_error=not implicit
+        )
         dt0 = config.dt0
     else:
         controller, dt0 = FixedSteps(), config.fixed_step
@@ -971,3 +1052,22 @@ unrolled Bosh3 (`_solvers`: faster forward, the same method). Set `n_phases` (an
 `save_window` for the output grid) per run with `dataclasses.replace`; the values are those of
 the vmap throughput benchmark (`benchmarks/run.py`, estimate: 64 points of 0.5 ms are 32 ms,
 ~300 steps of the ~1e-4 s stability-limited step)."""
+
+
+SOLVER_PRESETS: dict[str, SolverConfig] = {
+    "exact": SolverConfig(),
+    "smoothed": SolverConfig(solver="Kvaerno3"),
+}
+"""Named solver settings by friction law (`solver_preset`): "exact", the default explicit
+Bosh3, whose step the ~2 kHz shaft modes limit; "smoothed", diffrax's implicit Kvaerno3 (ESDIRK
+3(2), L-stable) for a smoothed friction law, whose stuck state is stiff (slope T_static / v
+across the contact). On the clutch shift at v = 0.01 rad/s Kvaerno3 takes ~12 k steps where
+Bosh3 takes ~1.4 M (benchmarks/README.md, "Friction law: solver choice"). Set `n_phases` per
+run with `dataclasses.replace`."""
+
+
+def solver_preset(name: str) -> SolverConfig:
+    """The `SOLVER_PRESETS` entry `name`; ValueError naming the presets otherwise."""
+    if name not in SOLVER_PRESETS:
+        raise ValueError(f"solver preset: allowed {sorted(SOLVER_PRESETS)}, got {name!r}")
+    return SOLVER_PRESETS[name]
