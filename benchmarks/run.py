@@ -8,7 +8,9 @@
    event functions for the same guards, restarted in the new mode by the same transition
    function; the right-hand side is dctjax's own vector field, jit-compiled and called from
    numpy), at the same rtol/atol, and with the paper's max step 1e-5 s. Steps, right-hand-side
-   evaluations and the largest deviation of the engine speed between the trajectories.
+   evaluations and the largest deviation of the engine speed between the trajectories. The
+   forward solve's step profile (`Result.step_profile`): per phase its span, steps accepted and
+   rejected and the event that ended it.
 2. Compile time of the forward solve and of its gradient.
 3. Gradient of the shift cost with respect to all schedule parameters, on the `clutch-shift`
    scenario (the cost and its FD check are defined there): time against one forward solve and
@@ -208,6 +210,10 @@ def main(argv=None):
     res["forward_s"] = t_fwd
     res["forward_compile_s"] = first - t_fwd
     res["forward_steps"] = int(np.sum(np.asarray(r.hybrid.num_steps)))
+    # Per phase: span, steps accepted and rejected, the ending event (`Result.step_profile`;
+    # its wall times split the measured forward time by steps, an estimate).
+    profile = r.step_profile(t_fwd)
+    res["forward_step_profile"] = profile.to_dict()
     # The size of the program XLA compiles: a machine-independent companion of the compile
     # time, which drifts with the machine's load.
     res["forward_stablehlo_lines"] = fwd.lower(params, scenario).as_text().count("\n")
@@ -380,6 +386,7 @@ def main(argv=None):
         f"compile {res['forward_compile_s']:.1f} s  "
         f"({res['forward_stablehlo_lines']} StableHLO lines)"
     )
+    print(profile.table())
     s = res["forward_unrolled_bosh3"]
     print(
         f"forward, UnrolledBosh3 {s['time_s'] * 1e3:.1f} ms  steps {s['steps']}  "

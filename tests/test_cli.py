@@ -54,6 +54,21 @@ def test_simulate_cruise_writes_metrics_csv_and_figures(tmp_path, _cli):
         assert (out / png).stat().st_size > 10_000
 
 
+def test_simulate_profile_prints_the_step_profile(tmp_path, _cli):
+    r = _cli(
+        "simulate",
+        "--scenario",
+        "cruise",
+        "--out",
+        str(tmp_path / "c"),
+        "--set",
+        "t_end=0.05",
+        "--profile",
+    )
+    assert r.returncode == 0, r.stderr
+    assert "accepted" in r.stdout and "end of run" in r.stdout and "estimate" in r.stdout
+
+
 def test_bad_override_is_a_clear_error(tmp_path, _cli):
     r = _cli("simulate", "--scenario", "cruise", "--out", str(tmp_path), "--set", "I3=-1")
     assert r.returncode == 2 and "Driveline.I3" in r.stderr and "> 0" in r.stderr

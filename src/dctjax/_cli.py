@@ -71,14 +71,30 @@ def _run(args) -> int:
         OutputFolder(args.out).discard()  # an unwritable --out is found before the solve
     except ValueError as e:
         return _error(e)
+    keep: dict | None = {} if args.profile else None
     try:
-        metrics = run_and_write(scenario, params, args.out, overrides=overrides)
+        metrics = run_and_write(scenario, params, args.out, keep, overrides=overrides)
     except OutputError as e:
         return _error(e)
     except OSError as e:
         return _error(f"writing {args.out} failed: {e}", 1)
     _print_summary(metrics)
+    if keep is not None:
+        _print_profile(keep["result"], scenario, params)
     return _solve_status(metrics, args.out)
+
+
+def _print_profile(result, scenario, params) -> None:
+    """The run's step profile, with the time of a second (compiled) forward solve."""
+    import time
+
+    import jax
+
+    from ._simulate import simulate
+
+    start = time.perf_counter()
+    jax.block_until_ready(simulate(scenario, params, check=False))
+    print(result.step_profile(time.perf_counter() - start).table())
 
 
 def _parameter_set(args):
@@ -273,6 +289,12 @@ def main(argv: list[str] | None = None) -> int:
         'parameter_set = "paper-exact" at the top selects the set)',
     )
     p.add_argument("--params", help=PARAMS_HELP)
+    p.add_argument(
+        "--profile",
+        action="store_true",
+        help="also print the step profile: steps accepted and rejected, span and ending "
+        "event of each solver phase, with a second forward solve timed",
+    )
     p.set_defaults(func=_run)
     p = sub.add_parser("reproduce", help="the paper's four studies and a comparison table")
     p.add_argument("--out", default="out")

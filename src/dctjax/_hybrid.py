@@ -571,9 +571,12 @@ class HybridSolution(eqx.Module):
       for an empty entry; `event_stage` the system stage after the event).
     - `t_final`, `y_final`, `mode_final`, `memory_final` (lock-impact losses are the last
       work accumulator, `y_final.work[-1]`): where the run stopped (`t1` when `status` is ok).
-    - `status`: a `Status` code (int); `num_steps` (n_phases,) solver steps per phase;
-      `solver_results` (n_phases,) each phase's `diffrax.RESULTS` as an index into
+    - `status`: a `Status` code (int); `num_steps` (n_phases,) solver steps per phase (accepted
+      and rejected); `solver_results` (n_phases,) each phase's `diffrax.RESULTS` as an index into
       `SOLVER_RESULT_NAMES` (`solver_result_message`).
+    - `num_rejected_steps` (n_phases,) the rejected ones among `num_steps`; `phase_start`,
+      `phase_end` (n_phases,) s, the simulated time span of each phase (equal for a phase that
+      did not run).
     """
 
     ts: jax.Array
@@ -592,6 +595,9 @@ class HybridSolution(eqx.Module):
     status: jax.Array
     num_steps: jax.Array
     solver_results: jax.Array
+    num_rejected_steps: jax.Array
+    phase_start: jax.Array
+    phase_end: jax.Array
 
 
 def _transition(
@@ -853,6 +859,9 @@ def simulate_hybrid(
             jnp.append(s_stage, mode_new.stage.astype(s_stage.dtype)),
             sol.stats["num_steps"],
             jnp.where(running, solver_result_code(sol.result), 0),
+            sol.stats["num_rejected_steps"],
+            t,
+            t_next,
         )
         return (
             t_next,
@@ -877,8 +886,8 @@ def simulate_hybrid(
         jnp.full(n_grid, jnp.nan),
         jnp.asarray(Status.OK, jnp.int32),
     )
-    final, (etimes, ecoupling, ekind, estage, nsteps, results) = jax.lax.scan(
-        phase, init, None, length=config.n_phases
+    final, (etimes, ecoupling, ekind, estage, nsteps, results, rejected, p_start, p_end) = (
+        jax.lax.scan(phase, init, None, length=config.n_phases)
     )
     t_f, y_f, mode_f, memory_f, grid, glocks, gdirs, gstage, status = final
     status = jnp.where((status == Status.OK) & (t_f < t1), Status.OUT_OF_PHASES, status)
@@ -902,6 +911,9 @@ def simulate_hybrid(
         status,
         nsteps,
         results,
+        rejected,
+        p_start,
+        p_end,
     )
 
 

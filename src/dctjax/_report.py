@@ -23,10 +23,10 @@ import numpy as np
 
 from . import _synchroniser as sy
 from ._dct import COORDINATES, LOCKS, SOURCES, dct_network
-from ._hybrid import EVENT_KINDS, EVENT_SYSTEM
 from ._network import Network
 from ._plots import plot_common, plot_shift, plot_synchroniser
 from ._powertrain import ACTUATORS
+from ._profile import event_name
 from ._simulate import status_text  # noqa: F401  (re-exported: the status line of a run)
 
 
@@ -88,16 +88,7 @@ def events(result) -> list[dict]:
     ):
         if k == 0:
             continue
-        if k == EVENT_SYSTEM:
-            name = (
-                "S2 roof apex crossed (flank change)"
-                if previous == st == sy.INDEXING
-                else f"S2 {sy.STAGE_NAMES[int(st)]}"
-            )
-        else:
-            name = f"{LOCKS[int(c)]} {EVENT_KINDS[int(k)]}"
-            if int(c) == 2 and previous is not None and previous < sy.LOCKED:
-                name = f"S2 ({sy.STAGE_NAMES[int(st)]}) {EVENT_KINDS[int(k)]}"
+        name = event_name(int(c), int(k), int(st), previous)
         previous = int(st)
         out.append({"t": float(t), "name": name})
     return out
@@ -326,7 +317,8 @@ def run_and_write(
     be written) and written atomically (`OutputFolder`). `config` is the `SolverConfig`
     (default: `SolverConfig(n_phases=scenario.max_phases)`, as `simulate`); `overrides` (the
     overrides given, for the record) goes into `metrics["provenance"]`. If `keep` is a dict,
-    the signal columns are left in it under "cols" (for combined figures).
+    the signal columns are left in it under "cols" (for combined figures) and the `Result` under
+    "result".
 
     Returns the metrics (non-finite values as floats; in the file they are null and listed
     under "non_finite_keys"). A solve that stops early is still written, with its status.
@@ -364,4 +356,5 @@ def run_and_write(
         metrics["non_finite_keys"] = bad
     if keep is not None:
         keep["cols"] = cols
+        keep["result"] = result
     return metrics

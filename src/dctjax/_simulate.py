@@ -30,6 +30,7 @@ from ._network import elastic_energy, kinetic_energy
 from ._parameter import Parameters, check_declared, parameter, setting
 from ._params import Params
 from ._powertrain import ACTUATORS, actuator_index, initial_state, make_powertrain
+from ._profile import StepProfile, step_profile
 from ._validate import checked
 
 T_END_MAX = 60.0
@@ -248,6 +249,12 @@ class Result(eqx.Module):
     @property
     def valid(self) -> jax.Array:
         return self.ts <= self.hybrid.t_final
+
+    def step_profile(self, forward_s: float | None = None) -> StepProfile:
+        """Steps accepted and rejected, span and ending event of each phase of the solve
+        (`_profile.StepProfile`; `.table()` prints it). `forward_s`: the measured time (s) of
+        this forward solve, split over the phases in proportion to their steps (an estimate)."""
+        return step_profile(self, forward_s)
 
     # Signals by name (`COORDINATES`, `ACTUATORS`, `LOCKS`, `SOURCES`), so that analysis code
     # never indexes by number.
