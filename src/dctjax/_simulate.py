@@ -16,6 +16,7 @@ from .components._control import ShiftSchedule, cruise_schedule
 from .dct._friction import FrictionLaws, friction_laws
 from .dct._params import Params
 from .dct._powertrain import ACTUATORS, actuator_index, initial_state, make_powertrain
+from .dct._profile import StepProfile, step_profile
 from .dct._topology import COORDINATES, LOCKS, SOURCES, coordinate_index
 from .hybrid._network import elastic_energy, kinetic_energy
 from .hybrid._solve import (
@@ -249,6 +250,13 @@ class Result(eqx.Module):
     @property
     def valid(self) -> jax.Array:
         return self.ts <= self.hybrid.t_final
+
+    def step_profile(self, forward_s: float | None = None) -> StepProfile:
+        """Steps accepted and rejected, span and ending event of each phase of the solve
+        (`dct._profile.StepProfile`; `.table()` prints it). `forward_s`: the measured time (s)
+        of this forward solve, split over the phases in proportion to their steps (an
+        estimate)."""
+        return step_profile(self, forward_s)
 
     # Signals by name (`COORDINATES`, `ACTUATORS`, `LOCKS`, `SOURCES`), so that analysis code
     # never indexes by number.

@@ -664,9 +664,12 @@ class HybridSolution(eqx.Module):
       axis) the stages after the event.
     - `t_final`, `y_final`, `mode_final`, `memory_final` (lock-impact losses are the last
       work accumulator, `y_final.work[-1]`): where the run stopped (`t1` when `status` is ok).
-    - `status`: a `Status` code (int); `num_steps` (n_phases,) solver steps per phase;
-      `solver_results` (n_phases,) each phase's `diffrax.RESULTS` as an index into
+    - `status`: a `Status` code (int); `num_steps` (n_phases,) solver steps per phase (accepted
+      and rejected); `solver_results` (n_phases,) each phase's `diffrax.RESULTS` as an index into
       `SOLVER_RESULT_NAMES` (`solver_result_message`).
+    - `num_rejected_steps` (n_phases,) the rejected ones among `num_steps`; `phase_start`,
+      `phase_end` (n_phases,) s, the simulated time span of each phase (equal for a phase that
+      did not run).
     """
 
     ts: jax.Array
@@ -685,6 +688,9 @@ class HybridSolution(eqx.Module):
     status: jax.Array
     num_steps: jax.Array
     solver_results: jax.Array
+    num_rejected_steps: jax.Array
+    phase_start: jax.Array
+    phase_end: jax.Array
 
 
 def _transition(
@@ -992,6 +998,9 @@ def simulate_hybrid(
             events,
             sol.stats["num_steps"],
             jnp.where(running, solver_result_code(sol.result), 0),
+            sol.stats["num_rejected_steps"],
+            t,
+            t_next,
         )
         carry = _PhaseCarry(
             t_next, y_next, mode_next, memory_next, grid, glocks, gdirs, gstage, status_new
@@ -1009,7 +1018,9 @@ def simulate_hybrid(
         jnp.full((n_grid,) + stage_shape, jnp.nan),
         jnp.asarray(Status.OK, jnp.int32),
     )
-    final, (events, nsteps, results) = jax.lax.scan(phase, init, None, length=config.n_phases)
+    final, (events, nsteps, results, rejected, p_start, p_end) = jax.lax.scan(
+        phase, init, None, length=config.n_phases
+    )
     t_f, y_f, mode_f, memory_f, status = final.t, final.y, final.mode, final.memory, final.status
     grid, glocks, gdirs, gstage = (
         final.grid,
@@ -1041,6 +1052,9 @@ def simulate_hybrid(
         status,
         nsteps,
         results,
+        rejected,
+        p_start,
+        p_end,
     )
 
 
