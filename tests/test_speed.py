@@ -5,8 +5,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dctjax.analysis._report import events
 from dctjax._simulate import clutch_shift_scenario, simulate
+from dctjax.analysis._report import events
 
 pytestmark = pytest.mark.xdist_group("speed")
 
