@@ -26,7 +26,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .._simulate import SCENARIOS, STUDIES, simulate
-from ..hybrid._solve import EVENT_KINDS
+from ..hybrid._solve import EVENT_KINDS, EventKind
 from ._metrics import PARTIAL_CLASH_SPEED
 from ._plots import plot_engine_map, plot_flanks, plot_study_overlay
 from ._report import OutputFolder, check_writable_folder, replace_file, run_and_write
@@ -654,20 +654,25 @@ def comparison_markdown(results: dict[str, tuple[dict, dict]]) -> str:
             f"| {label} | " + " | ".join(str(f(metrics[n])) for n in names) + " |"
             for label, f in METRIC_ROWS
         ]
+    # The exact law's event kinds always; a smoothed law's detections where a run had any.
+    runs = [s for k in sets for s in results[k][1].values()]
+    kinds = [
+        label
+        for kind, label in EVENT_KINDS.items()
+        if kind <= EventKind.SYSTEM or any(s.get(label, 0) for s in runs)
+    ]
     lines += [
         "",
         "## Solver steps, events and forward time (second call, compiled)",
         "",
-        "| parameter set | study | steps | "
-        + " | ".join(EVENT_KINDS.values())
-        + " | forward (s) |",
-        "|---|---|---|" + "---|" * len(EVENT_KINDS) + "---|",
+        "| parameter set | study | steps | " + " | ".join(kinds) + " | forward (s) |",
+        "|---|---|---|" + "---|" * len(kinds) + "---|",
     ]
     for k in sets:
         for name, s in results[k][1].items():
             lines.append(
                 f"| {k} | {name} | {s['steps']} | "
-                + " | ".join(str(s[v]) for v in EVENT_KINDS.values())
+                + " | ".join(str(s.get(v, 0)) for v in kinds)
                 + f" | {s['forward_s']:.2f} |"
             )
     return "\n".join(lines) + "\n"
