@@ -69,6 +69,39 @@ def test_simulate_profile_prints_the_step_profile(tmp_path, _cli):
     assert "accepted" in r.stdout and "end of run" in r.stdout and "estimate" in r.stdout
 
 
+def test_simulate_reduced_model_records_its_rigid_shafts(tmp_path, _cli):
+    out = tmp_path / "c"
+    r = _cli(
+        "simulate",
+        "--scenario",
+        "cruise",
+        "--out",
+        str(out),
+        "--set",
+        "t_end=0.05",
+        "--reduce-above-hz",
+        "1500",
+    )
+    assert r.returncode == 0, r.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["rigid_shafts"] == ["K5", "K6"]
+    assert metrics["energy_residual_rel"] < 1e-6
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (("--reduce-above-hz", "50"), "--rigid/--reduce-above-hz: reduce_above_hz: allowed"),
+        (("--reduce-above-hz", "nan"), "reduce_above_hz: allowed a finite frequency"),
+        (("--rigid", "K5,K99"), "rigid: allowed spring names"),
+        (("--model", "fast"), "--model: reduction: allowed names"),
+    ],
+)
+def test_bad_reduction_option_is_exit_2(tmp_path, _cli, args, match):
+    r = _cli("simulate", "--scenario", "cruise", "--out", str(tmp_path / "c"), *args)
+    assert r.returncode == 2 and match in r.stderr and "Traceback" not in r.stderr
+
+
 def test_bad_override_is_a_clear_error(tmp_path, _cli):
     r = _cli("simulate", "--scenario", "cruise", "--out", str(tmp_path), "--set", "I3=-1")
     assert r.returncode == 2 and "Driveline.I3" in r.stderr and "> 0" in r.stderr

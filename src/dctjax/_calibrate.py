@@ -89,7 +89,9 @@ def model_channel(result, params: Params, name: str) -> jax.Array:
     if name.startswith("shaft_"):
         net = dct_network(params.driveline)
         i = net.spring_names.index(name[6:])
-        return (result.theta @ net.spring_weights[i]) * net.stiffness[i]
+        return (result.theta @ net.spring_weights[i]) * net.stiffness[i] + result.rigid_torque(
+            name[6:]
+        )
     raise ValueError(f"unknown channel {name!r}; known channels: {', '.join(CHANNELS)}")
 
 

@@ -68,23 +68,44 @@ def _run(args) -> int:
 
         scenario = profile_scenario(SCENARIOS[args.scenario](), overrides)
         params, scenario = with_overrides(base, scenario, overrides, origins)
+        model = _model_reduction(args, params)
         OutputFolder(args.out).discard()  # an unwritable --out is found before the solve
     except ValueError as e:
         return _error(e)
     keep: dict | None = {} if args.profile else None
     try:
-        metrics = run_and_write(scenario, params, args.out, keep, overrides=overrides)
+        metrics = run_and_write(
+            scenario, params, args.out, keep, overrides=overrides, reduction=model
+        )
     except OutputError as e:
         return _error(e)
     except OSError as e:
         return _error(f"writing {args.out} failed: {e}", 1)
     _print_summary(metrics)
     if keep is not None:
-        _print_profile(keep["result"], scenario, params)
+        _print_profile(keep["result"], scenario, params, model)
     return _solve_status(metrics, args.out)
 
 
-def _print_profile(result, scenario, params) -> None:
+def _model_reduction(args, params):
+    """The `ModelReduction` of --model, --rigid and --reduce-above-hz (None: the full model);
+    ValueError naming the option."""
+    from ._reduction import ModelReduction, reduction
+
+    try:
+        base = reduction(args.model) if args.model else ModelReduction()
+    except ValueError as e:
+        raise ValueError(f"--model: {e}") from None
+    rigid = tuple(r.strip() for r in (args.rigid or "").split(",") if r.strip())
+    cut = args.reduce_above_hz if args.reduce_above_hz is not None else base.reduce_above_hz
+    try:
+        model = ModelReduction(rigid=tuple(dict.fromkeys(base.rigid + rigid)), reduce_above_hz=cut)
+    except ValueError as e:
+        raise ValueError(f"--rigid/--reduce-above-hz: {e}") from None
+    return ModelReduction(rigid=model.shafts(params)) if model.rigid or cut else None
+
+
+def _print_profile(result, scenario, params, model) -> None:
     """The run's step profile, with the time of a second (compiled) forward solve."""
     import time
 
@@ -93,7 +114,7 @@ def _print_profile(result, scenario, params) -> None:
     from ._simulate import simulate
 
     start = time.perf_counter()
-    jax.block_until_ready(simulate(scenario, params, check=False))
+    jax.block_until_ready(simulate(scenario, params, check=False, reduction=model))
     print(result.step_profile(time.perf_counter() - start).table())
 
 
@@ -289,6 +310,21 @@ def main(argv: list[str] | None = None) -> int:
         'parameter_set = "paper-exact" at the top selects the set)',
     )
     p.add_argument("--params", help=PARAMS_HELP)
+    p.add_argument(
+        "--model",
+        help="a named model reduction (full, batch: shafts held rigid for batch work)",
+    )
+    p.add_argument(
+        "--rigid",
+        metavar="K5,K6",
+        help="hold these shafts (springs K1-K11) rigid: an exact lock across each",
+    )
+    p.add_argument(
+        "--reduce-above-hz",
+        type=float,
+        metavar="HZ",
+        help="hold rigid the shafts whose modes lie above HZ (>= 100 Hz)",
+    )
     p.add_argument(
         "--profile",
         action="store_true",

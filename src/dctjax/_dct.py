@@ -112,8 +112,11 @@ def state_locks(state: int) -> Float[Array, "3"]:
     return jnp.asarray(STATE_LOCKS[state], jnp.float64)
 
 
-def dct_network(d: Driveline) -> Network:
-    """The paper's powertrain (Figure 1) as a network; values traced from `d`."""
+def dct_network(d: Driveline, rigid: tuple[str, ...] = ()) -> Network:
+    """The paper's powertrain (Figure 1) as a network; values traced from `d`.
+
+    `rigid`: names of springs (K1-K11) held rigid, an exact constraint on each (a reduced
+    model, `_reduction`); the full elastic model by default."""
     g1, g2, g3, g4 = d.gamma1, d.gamma2, d.gamma3, d.gamma4
     b = NetworkBuilder(
         [
@@ -164,6 +167,8 @@ def dct_network(d: Driveline) -> Network:
     b.coupling("CL1", {"theta3": 1.0, "theta4": -1.0}, eliminates="theta4")  # eqs 16-17
     b.coupling("CL2", {"theta3": 1.0, "theta7": -1.0}, eliminates="theta7")  # eqs 3, 5, 18
     b.coupling("S2", {"theta8A": 1.0 / g2, "theta9": -1.0}, eliminates="theta9")  # eqs 6-7, 28
+    for spring in rigid:
+        b.rigid(spring)
     return b.build()
 
 

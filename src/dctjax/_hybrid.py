@@ -53,7 +53,7 @@ import optimistix as optx
 
 from ._network import (
     Network,
-    constrained_accelerations,
+    constrained_solution,
     free_forces,
     kinetic_energy,
     lock_velocity_reset,
@@ -465,6 +465,7 @@ class Evaluation(eqx.Module):
     actuator_rates: jax.Array
     work_rates: jax.Array
     guards: jax.Array
+    constraint_torques: jax.Array  # (nk,) N m, of the network's rigid constraints
 
 
 def work_names(net: Network) -> tuple[str, ...]:
@@ -484,7 +485,7 @@ def evaluate(
     src, (dyn, stat) = system.forces(t, y, mode, memory)
     friction = mode.directions * dyn
     force = free_forces(net, angles(t, y, memory), y.omega, src, friction, mode.locks)
-    accel, lam = constrained_accelerations(net, force, mode.locks)
+    accel, lam, mu = constrained_solution(net, force, mode.locks)
     slip = net.coupling_weights @ y.omega
     transmitted = jnp.where(mode.locks > 0, lam, friction)
     power_sources = src * (net.source_weights @ y.omega)
@@ -504,6 +505,7 @@ def evaluate(
         system.actuator_rates(t, y, mode, memory),
         work_rates,
         guards,
+        mu,
     )
 
 
@@ -766,6 +768,11 @@ def simulate_hybrid(
     # A lock that no longer holds (or a slip direction that does not match) at t0 would never
     # fire an event; start from the mode the forces at t0 imply.
     mode0 = consistent_mode(system, t0, y0, mode0, fresh_memory(nc, y0.omega.shape[0]))
+    if system.network.constraint_weights is not None:
+        # Rigid constraints hold w . omega = 0 as an invariant of the solve (the solver keeps
+        # linear invariants): a start off it would drift the frozen twists. Project onto it.
+        omega0, _ = lock_velocity_reset(system.network, y0.omega, mode0.locks)
+        y0 = State(y0.theta, omega0, y0.actuators, y0.work)
     y0 = State(y0.theta - frame * t0, y0.omega, y0.actuators, y0.work)
     # A phase that takes max_steps steps and advances less than this has stalled.
     progress = 1e-9 * jnp.abs(t1 - t0)

@@ -48,10 +48,13 @@ def vehicle_jerk(result, params):
 
 
 def output_torque(result, params):
-    """N m, (N,): transmission output torque at the final drive (K7, C7)."""
+    """N m, (N,): transmission output torque at the final drive (K7, C7; with K7's constraint
+    torque where K7 is held rigid, `Result.rigid_torque`)."""
     d = params.driveline
-    return d.K7 * (result.angle("theta10B") - result.angle("theta11")) + d.C7 * (
-        result.speed("theta10B") - result.speed("theta11")
+    return (
+        d.K7 * (result.angle("theta10B") - result.angle("theta11"))
+        + d.C7 * (result.speed("theta10B") - result.speed("theta11"))
+        + result.rigid_torque("K7")
     )
 
 

@@ -9,6 +9,9 @@ inertias, and elements that act on *ratio-weighted combinations* of coordinates,
 - a coupling (wet clutch, cone clutch, dog clutch) has slip speed `w . omega`, transmits a friction
   torque `T` as the generalised force `-w T` while it slips, and when locked holds `w . omega = 0`
   exactly, through a Lagrange multiplier: the torque it carries.
+- a rigid constraint holds `w . omega = 0` always (a lock that never opens and fires no event):
+  a shaft taken as rigid, with the spring's weights, whose multiplier is the torque the shaft
+  carries beyond its frozen twist's `K (w . theta)`.
 
 Topology (names, which coordinate a lock eliminates) is static Python structure; every number is
 a traced JAX array, so stiffness, damping, inertia and ratios can be differentiated and batched.
@@ -39,6 +42,10 @@ class Network(eqx.Module):
     - `coupling_weights` (nc, n): slip speed of each coupling is `coupling_weights @ omega`.
     - `coupling_eliminates`: for each coupling, the index of the coordinate that locking it
       removes (static; used to build the constrained coordinates of a lock set).
+    - `constraint_names` (static), `rigid` (`RigidConstraints`) or None: rigid constraints
+      `w . omega = 0`, held in every mode with the locked couplings (None: none, the solve is
+      that of the couplings alone). Their derived matrices are computed by `build` from the
+      inertias: a network whose inertia is changed afterwards needs `rigid_constraints` again.
     """
 
     coordinates: tuple[str, ...] = eqx.field(static=True)
@@ -54,10 +61,58 @@ class Network(eqx.Module):
     damping: Float[Array, " nd"]
     source_weights: Float[Array, "nq n"]
     coupling_weights: Float[Array, "nc n"]
+    constraint_names: tuple[str, ...] = eqx.field(static=True, default=())
+    rigid: RigidConstraints | None = None
 
     @property
     def size(self) -> int:
         return len(self.coordinates)
+
+    @property
+    def constraint_weights(self) -> Float[Array, "nk n"] | None:
+        return None if self.rigid is None else self.rigid.weights
+
+
+class RigidConstraints(eqx.Module):
+    """Rigid constraints `W_k omega = 0` and what the lock solve needs of them, which depends on
+    the inertias and weights alone and is therefore computed once (`rigid_constraints`), not in
+    every evaluation of the vector field. With `S = W_k M^-1 W_k^T`, the projector
+    `P = I - M^-1 W_k^T S^-1 W_k` (the momentum-conserving, M-orthogonal projection of speeds
+    onto the constraints), the constrained system's inverse mass `G = P M^-1` (its accelerations
+    under a generalised force f are `G f`), the constraint torques `R f`, `R = S^-1 W_k M^-1`,
+    and the coupling weights W_c:
+
+    - `weights` W_k (nk, n); `projector` P (n, n);
+    - `force_map` `[G; W_c G; R]` (n + nc + nk, n): one product with a force gives the free
+      accelerations, the couplings' right-hand side and the free constraint torques;
+    - `lock_map` `[G W_c^T; R W_c^T]` (n + nk, nc): what the coupling lock torques take off them;
+    - `coupling_schur` `W_c G W_c^T` (nc, nc): the couplings' lock matrix.
+    """
+
+    weights: Float[Array, "nk n"]
+    projector: Float[Array, "n n"]
+    force_map: Float[Array, "m n"]
+    lock_map: Float[Array, "k nc"]
+    coupling_schur: Float[Array, "nc nc"]
+
+
+def rigid_constraints(inertia, weights, coupling_weights) -> RigidConstraints:
+    """`RigidConstraints` of `weights` (nk, n) on a network with `inertia` (n,) kg m^2 and
+    couplings `coupling_weights` (nc, n)."""
+    minv = 1.0 / inertia
+    schur = (weights * minv) @ weights.T
+    s_inv_w = jnp.linalg.solve(schur, weights)  # S^-1 W_k
+    projector = jnp.eye(inertia.shape[0]) - (minv[:, None] * weights.T) @ s_inv_w
+    inverse_mass = projector * minv
+    torque_map = s_inv_w * minv
+    wc = coupling_weights
+    return RigidConstraints(
+        weights,
+        projector,
+        jnp.concatenate([inverse_mass, wc @ inverse_mass, torque_map]),
+        jnp.concatenate([inverse_mass @ wc.T, torque_map @ wc.T]),
+        wc @ inverse_mass @ wc.T,
+    )
 
 
 class NetworkBuilder:
@@ -75,6 +130,7 @@ class NetworkBuilder:
         self._dampers: list = []
         self._sources: list = []
         self._couplings: list = []
+        self._constraints: list = []
 
     def _row(self, weights: dict[str, object]) -> jax.Array:
         row = jnp.zeros(len(self.coordinates))
@@ -115,11 +171,22 @@ class NetworkBuilder:
         self._couplings.append((name, self.coordinates.index(eliminates), self._row(weights)))
         return self
 
+    def rigid(self, spring: str) -> NetworkBuilder:
+        """Hold the spring named `spring` rigid: a constraint on its weights, named after it."""
+        rows = {s[0]: s[2] for s in self._springs}
+        if spring not in rows:
+            raise ValueError(f"rigid: unknown spring {spring!r}; have {sorted(rows)}")
+        if spring in (c[0] for c in self._constraints):
+            raise ValueError(f"rigid: spring {spring!r} given twice")
+        self._constraints.append((spring, rows[spring]))
+        return self
+
     def build(self) -> Network:
         def stack(rows, width):
             return jnp.stack(rows) if rows else jnp.zeros((0, width))
 
         n = len(self.coordinates)
+        inertia = jnp.stack([jnp.asarray(i, jnp.float64) for i in self.inertia])
         eliminated = [c[1] for c in self._couplings]
         if len(set(eliminated)) != len(eliminated):
             raise ValueError("each coupling must eliminate a different coordinate")
@@ -130,7 +197,7 @@ class NetworkBuilder:
             source_names=tuple(s[0] for s in self._sources),
             coupling_names=tuple(c[0] for c in self._couplings),
             coupling_eliminates=tuple(eliminated),
-            inertia=jnp.stack([jnp.asarray(i, jnp.float64) for i in self.inertia]),
+            inertia=inertia,
             spring_weights=stack([s[2] for s in self._springs], n),
             stiffness=jnp.stack([jnp.asarray(s[1], jnp.float64) for s in self._springs])
             if self._springs
@@ -141,6 +208,14 @@ class NetworkBuilder:
             else jnp.zeros(0),
             source_weights=stack([s[1] for s in self._sources], n),
             coupling_weights=stack([c[2] for c in self._couplings], n),
+            constraint_names=tuple(c[0] for c in self._constraints),
+            rigid=rigid_constraints(
+                inertia,
+                stack([c[1] for c in self._constraints], n),
+                stack([c[2] for c in self._couplings], n),
+            )
+            if self._constraints
+            else None,
         )
 
 
@@ -179,9 +254,34 @@ def constrained_accelerations(net: Network, force, locks):
     coupling's friction torque (the paper's T_avg, eqs 23-25: with an exact constraint both of
     its estimates coincide).
     """
+    accel, lam, _ = constrained_solution(net, force, locks)
+    return accel, lam
+
+
+def constrained_solution(net: Network, force, locks):
+    """`constrained_accelerations` with the rigid constraints' torques: `(accelerations (n,),
+    lock torques (nc,), constraint torques (nk,))`, N m, each in the sense of its weights (a
+    rigid shaft's torque is its spring's `K (w . theta)` plus this)."""
     minv = 1.0 / net.inertia
-    lam = _masked_lock_solve(net, locks, net.coupling_weights @ (minv * force))
-    return minv * (force - net.coupling_weights.T @ lam), lam
+    if net.rigid is None:
+        lam = _masked_lock_solve(net, locks, net.coupling_weights @ (minv * force))
+        return minv * (force - net.coupling_weights.T @ lam), lam, jnp.zeros(0)
+    # The constrained system's matrices are prepared once (`RigidConstraints`): two products
+    # and the nc x nc lock solve, as many operations as without constraints.
+    n, nc = net.size, net.coupling_weights.shape[0]
+    free = net.rigid.force_map @ force
+    lam = _rigid_lock_solve(net, locks, free[n : n + nc])
+    locked = net.rigid.lock_map @ lam
+    return free[:n] - locked[:n], lam, free[n + nc :] - locked[n:]
+
+
+def _rigid_lock_solve(net: Network, locks, rhs):
+    """Solve `(W_c G W_c^T) x = rhs` on the locked couplings, x = 0 on the others, with G the
+    inverse mass of the rigidly constrained system (`RigidConstraints`)."""
+    locks = jnp.asarray(locks, jnp.float64)
+    schur = net.rigid.coupling_schur
+    masked = locks[:, None] * schur * locks[None, :] + jnp.diag(1.0 - locks)
+    return jnp.linalg.solve(masked, locks * rhs)
 
 
 def _masked_lock_solve(net: Network, locks, rhs):
@@ -203,8 +303,15 @@ def lock_velocity_reset(net: Network, omega, locks):
     """Momentum-conserving projection of speeds onto the lock set (a plastic impact).
 
     Returns speeds with `W_c omega = 0` on locked rows and the angular impulse (N m s) each lock
-    absorbed. Rows already at zero slip are left unchanged.
+    absorbed. Rows already at zero slip are left unchanged. Rigid constraints are held too
+    (their impulses are not returned).
     """
+    if net.rigid is not None:
+        # Onto the rigid constraints first, then, within them, onto the locks: M-orthogonal
+        # projections onto nested subspaces compose.
+        omega = net.rigid.projector @ omega
+        impulse = _rigid_lock_solve(net, locks, net.coupling_weights @ omega)
+        return omega - net.rigid.lock_map[: net.size] @ impulse, impulse
     impulse = _masked_lock_solve(net, locks, net.coupling_weights @ omega)
     return omega - (net.coupling_weights.T @ impulse) / net.inertia, impulse
 

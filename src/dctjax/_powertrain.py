@@ -409,12 +409,17 @@ def preparation_pressure(params: Params, schedule: ShiftSchedule, engine_speed) 
 
 
 def make_powertrain(
-    params: Params, schedule: ShiftSchedule, chamfer_alignment, engine_speed
+    params: Params,
+    schedule: ShiftSchedule,
+    chamfer_alignment,
+    engine_speed,
+    rigid: tuple[str, ...] = (),
 ) -> DctPowertrain:
     """The powertrain system; `chamfer_alignment` (rad) as `Scenario.chamfer_alignment`,
-    `engine_speed` (rad/s) the initial engine speed, which sets CL1's preparation level."""
+    `engine_speed` (rad/s) the initial engine speed, which sets CL1's preparation level;
+    `rigid` the shafts held rigid (`dct_network`)."""
     return DctPowertrain(
-        dct_network(params.driveline),
+        dct_network(params.driveline, rigid),
         params,
         schedule,
         jnp.asarray(chamfer_alignment, jnp.float64),

@@ -65,7 +65,7 @@ def signals(result, params, scenario) -> dict[str, np.ndarray]:
     cols["p_A"], cols["p_B"] = _np(p_a), _np(p_b)
     cols["sync_stage"] = _np(result.hybrid.stages)
     for name, tq in zip(net.spring_names, spring_torques(net, result.theta).T, strict=True):
-        cols[f"shaft_{name}"] = tq
+        cols[f"shaft_{name}"] = tq + _np(result.rigid_torque(name))  # a rigid shaft's lock
     for i, name in enumerate(result.work_names):
         cols[name] = _np(result.work[:, i])
     cols["kinetic_energy"] = _np(result.kinetic)
@@ -310,8 +310,12 @@ def run_and_write(
     *,
     config=None,
     overrides: dict | None = None,
+    reduction=None,
 ) -> dict:
     """Simulate `scenario` and write `out/metrics.json`, `out/signals.csv` and the figures.
+
+    `reduction`: the shafts held rigid (`simulate`'s argument; None: the full model); the
+    shafts used are recorded as `metrics["rigid_shafts"]`.
 
     The output folder is checked before the solve (`OutputError`, a `ValueError`, if it cannot
     be written) and written atomically (`OutputFolder`). `config` is the `SolverConfig`
@@ -332,9 +336,10 @@ def run_and_write(
         tmp = folder.path
         # check=False: a run that stops early is written with its status (what it did, and
         # where and why it stopped), not lost; the CLI then exits 1.
-        result = simulate(scenario, params, config, check=False)
+        result = simulate(scenario, params, config, check=False, reduction=reduction)
         cols = signals(result, params, scenario)
         metrics = scenario_metrics(result, params, scenario)
+        metrics["rigid_shafts"] = list(result.rigid_shafts)
         metrics["status"] = status_text(result)
         metrics["events"] = events(result)
         metrics["energy_account_J"] = energy_account(result)

@@ -31,6 +31,8 @@ from ._parameter import Parameters, check_declared, parameter, setting
 from ._params import Params
 from ._powertrain import ACTUATORS, actuator_index, initial_state, make_powertrain
 from ._profile import StepProfile, step_profile
+from ._reduction import ModelReduction
+from ._reduction import reduction as named_reduction
 from ._validate import checked
 
 T_END_MAX = 60.0
@@ -224,6 +226,9 @@ class Result(eqx.Module):
     Energy (J): `work` (N, nw) accumulated source work and dissipation (`work_names`),
     `kinetic`, `elastic` (N,), `energy_residual` (N,): stored - initial stored - source work +
     dissipation, which is zero for an exact solution.
+    Reduced model (`_reduction`): `rigid_shafts` names the shafts held rigid, `rigid_torques`
+    (N, len(rigid_shafts)) N m the torque each carries beyond its frozen twist
+    (`rigid_torque`); empty for the full model.
     """
 
     ts: jax.Array
@@ -242,9 +247,11 @@ class Result(eqx.Module):
     kinetic: jax.Array
     elastic: jax.Array
     energy_residual: jax.Array
+    rigid_torques: jax.Array
     hybrid: HybridSolution
     work_names: tuple[str, ...] = eqx.field(static=True)
     output_interval: float = eqx.field(static=True, default=1e-3)
+    rigid_shafts: tuple[str, ...] = eqx.field(static=True, default=())
 
     @property
     def valid(self) -> jax.Array:
@@ -269,6 +276,13 @@ class Result(eqx.Module):
     def acceleration(self, name: str) -> jax.Array:
         """(N,) rad/s^2 of coordinate `name`."""
         return self.accelerations[:, coordinate_index(name)]
+
+    def rigid_torque(self, spring: str) -> jax.Array:
+        """(N,) N m the constraint of rigid shaft `spring` carries, to add to the spring's
+        `K (w . theta)` for the shaft torque; zeros for an elastic shaft."""
+        if spring not in self.rigid_shafts:
+            return jnp.zeros_like(self.ts)
+        return self.rigid_torques[:, self.rigid_shafts.index(spring)]
 
     def actuator(self, name: str) -> jax.Array:
         """(N,) actuator state `name` (`ACTUATORS`: "p_CL1" bar, "sleeve_x" m, ...)."""
@@ -349,12 +363,14 @@ def output_grid(scenario: Scenario) -> np.ndarray:
 
 
 @eqx.filter_jit
-def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Result:
+def _simulate(
+    params: Params, scenario: Scenario, config: SolverConfig, rigid: tuple[str, ...] = ()
+) -> Result:
     # Values set by eqx.tree_at or traced in were never seen by the constructors' checks: a
     # NaN or out-of-range value stops the run here, naming the field.
     params, scenario = checked((params, scenario), (params, "Params"), (scenario, "Scenario"))
     system = make_powertrain(
-        params, scenario.schedule, scenario.chamfer_alignment, scenario.engine_speed
+        params, scenario.schedule, scenario.chamfer_alignment, scenario.engine_speed, rigid
     )
     net = system.network
     nc = len(net.coupling_names)
@@ -417,9 +433,11 @@ def _simulate(params: Params, scenario: Scenario, config: SolverConfig) -> Resul
         mask(kin),
         mask(ela),
         mask(residual),
+        mask(ev.constraint_torques),
         sol,
         work_names(net),
         scenario.output_interval,
+        net.constraint_names,
     )
 
 
@@ -439,8 +457,13 @@ def simulate(
     params: Params | None = None,
     config: SolverConfig | None = None,
     check: bool = True,
+    reduction: ModelReduction | str | None = None,
 ) -> Result:
     """Simulate a scenario (a `Scenario` or the name of one in `SCENARIOS`).
+
+    `reduction`: shafts held rigid (a `_reduction.ModelReduction`, or the name of one in
+    `REDUCTIONS`, e.g. "batch"); None, the full elastic model. A frequency cut is resolved
+    with the concrete `params` (`ModelReduction.shafts`).
 
     jit-compiled once per scenario structure (initial state, horizon, output grid) and solver
     config; every parameter and schedule value is traced, so `jax.grad` and `jax.vmap` apply
@@ -458,12 +481,15 @@ def simulate(
             raise ValueError(f"scenario: allowed names {sorted(SCENARIOS)}, got {scenario!r}")
         scenario = SCENARIOS[scenario]()
     params = Params() if params is None else params
+    if isinstance(reduction, str):
+        reduction = named_reduction(reduction)
+    rigid = () if reduction is None else reduction.shafts(params)
     config = SolverConfig(n_phases=scenario.max_phases) if config is None else config
     # The name is static but changes nothing in the computation: drop it, so that studies of
     # the same structure share one compiled function. A weakly typed leaf (`jnp.asarray(0.01)`
     # set by `eqx.tree_at`) would be another compile of the same function: make it strong.
     params, scenario = _strongly_typed((params, dataclasses.replace(scenario, name="")))
-    result = _simulate(params, scenario, config)
+    result = _simulate(params, scenario, config, rigid)
     status = result.hybrid.status
     if check and not isinstance(status, jax.core.Tracer) and int(status) != Status.OK:
         raise SimulationError(
