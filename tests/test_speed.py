@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import dctjax
+from dctjax._hybrid import SolverConfig
 from dctjax._metrics import scenario_metrics, shift_times, torque_hole, vehicle_jerk
 from dctjax._network import constrained_solution, lock_velocity_reset
 from dctjax._reduction import (
@@ -234,3 +235,27 @@ def test_batch_reduction_keeps_every_metric_within_2_percent(batch_against_full)
         n: sorted(k for k, v in c.items() if not v["ok"]) for n, c in batch_against_full.items()
     }
     assert not any(misses.values()), misses
+
+
+# -- step-size controller --------------------------------------------------------------------
+
+
+def test_pid_coefficients_are_validated():
+    with pytest.raises(ValueError, match=r"SolverConfig.pcoeff: allowed a value in \[0, 1\]"):
+        SolverConfig(pcoeff=1.5)
+    with pytest.raises(ValueError, match=r"SolverConfig.icoeff: allowed a value in \[0, 1\]"):
+        SolverConfig(icoeff=-0.1)
+
+
+def test_pid_controller_rejects_fewer_steps_for_the_same_shift(params, short_shift):
+    # At the stability limit the integral controller alternates accepts and rejects; a PI
+    # controller keeps the step steadier. The solution stays within the tolerance's reach.
+    scenario, full = short_shift
+    config = SolverConfig(n_phases=scenario.max_phases, pcoeff=0.4, icoeff=0.3)
+    pid = simulate(scenario, params, config)
+    assert int(np.sum(pid.hybrid.num_rejected_steps)) < 0.7 * int(
+        np.sum(full.hybrid.num_rejected_steps)
+    )
+    s = scenario.schedule
+    np.testing.assert_allclose(shift_times(pid, s), shift_times(full, s), atol=1e-5)
+    np.testing.assert_allclose(pid.omega, full.omega, atol=1e-3 * np.max(np.abs(full.omega)))

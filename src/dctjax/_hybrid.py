@@ -395,6 +395,10 @@ class SolverConfig(eqx.Module):
     below zero after them stops the run with `Status.STUCK_GUARD`.
     `adjoint`: "reverse" (default) or "forward" (`diffrax.ForwardMode`, for `jax.jvp` and
     `jax.jacfwd`: one pass carrying one tangent per parameter, no checkpoints).
+    `pcoeff`, `icoeff`: the coefficients of diffrax's PID step-size controller (default 0 and 1,
+    diffrax's integral controller; diffrax suggests e.g. 0.4 and 0.3 for mildly stiff problems,
+    where the step sits at the stability limit and an integral controller alternates accepted
+    and rejected steps).
     `fixed_step`: None (default) for the adaptive PID controller; a step in s for constant
     steps (`FixedSteps`: steps of exactly `fixed_step` from each phase's traced start). The
     adaptive solution is smooth in the parameters only down to its tolerance, because the
@@ -421,6 +425,8 @@ class SolverConfig(eqx.Module):
     save_window: int = eqx.field(static=True, default=256)
     adjoint: str = eqx.field(static=True, default="reverse")
     event_sweeps: int = eqx.field(static=True, default=4)
+    pcoeff: float = eqx.field(static=True, default=0.0)
+    icoeff: float = eqx.field(static=True, default=1.0)
 
     def __check_init__(self):
         make_solver(self.solver)  # raises a ValueError naming the allowed solvers
@@ -446,6 +452,10 @@ class SolverConfig(eqx.Module):
             value = getattr(self, name)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise ValueError(f"SolverConfig.{name}: allowed an int >= 1, got {value!r}")
+        for name in ("pcoeff", "icoeff"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
+                raise ValueError(f"SolverConfig.{name}: allowed a value in [0, 1], got {value!r}")
         for name in ("rtol", "atol", "dt0"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0.0 < value < float("inf")):
@@ -751,7 +761,9 @@ def simulate_hybrid(
         direction=False,
     )
     if config.fixed_step is None:
-        controller = FinitePIDController(rtol=config.rtol, atol=config.atol)
+        controller = FinitePIDController(
+            rtol=config.rtol, atol=config.atol, pcoeff=config.pcoeff, icoeff=config.icoeff
+        )
         dt0 = config.dt0
     else:
         controller, dt0 = FixedSteps(), config.fixed_step
