@@ -179,12 +179,14 @@ def make_powertrain(
     chamfer_alignment,
     engine_speed,
     friction: FrictionLaws | None = None,
+    rigid: tuple[str, ...] = (),
 ) -> DctPowertrain:
     """The powertrain system; `chamfer_alignment` (rad) as `Scenario.chamfer_alignment`,
     `engine_speed` (rad/s) the initial engine speed, which sets CL1's preparation level;
-    `friction` the contacts' laws (None: all exact)."""
+    `friction` the contacts' laws (None: all exact); `rigid` the shafts held rigid
+    (`dct_network`)."""
     return DctPowertrain(
-        dct_network(params.driveline),
+        dct_network(params.driveline, rigid),
         params,
         schedule,
         jnp.asarray(chamfer_alignment, jnp.float64),

@@ -61,7 +61,7 @@ import optimistix as optx
 from ._friction import Smoothing, regularised_torque
 from ._network import (
     Network,
-    constrained_accelerations,
+    constrained_solution,
     free_forces,
     kinetic_energy,
     lock_velocity_reset,
@@ -437,6 +437,10 @@ class SolverConfig(eqx.Module):
     below zero after them stops the run with `Status.STUCK_GUARD`.
     `adjoint`: "reverse" (default) or "forward" (`diffrax.ForwardMode`, for `jax.jvp` and
     `jax.jacfwd`: one pass carrying one tangent per parameter, no checkpoints).
+    `pcoeff`, `icoeff`: the coefficients of diffrax's PID step-size controller (default 0 and 1,
+    diffrax's integral controller; diffrax suggests e.g. 0.4 and 0.3 for mildly stiff problems,
+    where the step sits at the stability limit and an integral controller alternates accepted
+    and rejected steps).
     `fixed_step`: None (default) for the adaptive PID controller; a step in s for constant
     steps (`FixedSteps`: steps of exactly `fixed_step` from each phase's traced start). The
     adaptive solution is smooth in the parameters only down to its tolerance, because the
@@ -465,6 +469,8 @@ class SolverConfig(eqx.Module):
     save_window: int = eqx.field(static=True, default=256)
     adjoint: str = eqx.field(static=True, default="reverse")
     event_sweeps: int = eqx.field(static=True, default=4)
+    pcoeff: float = eqx.field(static=True, default=0.0)
+    icoeff: float = eqx.field(static=True, default=1.0)
 
     def __check_init__(self):
         make_solver(self.solver)  # raises a ValueError naming the allowed solvers
@@ -490,6 +496,10 @@ class SolverConfig(eqx.Module):
             value = getattr(self, name)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise ValueError(f"SolverConfig.{name}: allowed an int >= 1, got {value!r}")
+        for name in ("pcoeff", "icoeff"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
+                raise ValueError(f"SolverConfig.{name}: allowed a value in [0, 1], got {value!r}")
         for name in ("rtol", "atol", "dt0", "slip_offset", "event_rtol", "event_atol"):
             value = getattr(self, name)
             if isinstance(value, jax.core.Tracer):
@@ -516,6 +526,7 @@ class Evaluation(eqx.Module):
     actuator_rates: jax.Array
     work_rates: jax.Array
     guards: jax.Array
+    constraint_torques: jax.Array  # (nk,) N m, of the network's rigid constraints
 
 
 def work_names(net: Network) -> tuple[str, ...]:
@@ -549,7 +560,7 @@ def evaluate(
         )
         friction = jnp.where(smoothed, law, friction)
     force = free_forces(net, angles(t, y, memory), y.omega, src, friction, locks)
-    accel, lam = constrained_accelerations(net, force, locks)
+    accel, lam, mu = constrained_solution(net, force, locks)
     slip = net.coupling_weights @ y.omega
     transmitted = jnp.where(locks > 0, lam, friction)
     power_sources = src * (net.source_weights @ y.omega)
@@ -571,6 +582,7 @@ def evaluate(
         system.actuator_rates(t, y, mode, memory),
         work_rates,
         guards,
+        mu,
     )
 
 
@@ -881,7 +893,11 @@ def simulate_hybrid(
     if config.fixed_step is None:
         implicit = isinstance(make_solver(config.solver), dfx.AbstractImplicitSolver)
         controller = FinitePIDController(
-            rtol=config.rtol, atol=config.atol, check_error=not implicit
+            rtol=config.rtol,
+            atol=config.atol,
+            pcoeff=config.pcoeff,
+            icoeff=config.icoeff,
+            check_error=not implicit,
         )
         dt0 = config.dt0
     else:
@@ -900,6 +916,11 @@ def simulate_hybrid(
     # A lock that no longer holds (or a slip direction that does not match) at t0 would never
     # fire an event; start from the mode the forces at t0 imply.
     mode0 = consistent_mode(system, t0, y0, mode0, fresh_memory(nc, y0.omega.shape[0], stage_shape))
+    if system.network.constraint_weights is not None:
+        # Rigid constraints hold w . omega = 0 as an invariant of the solve (the solver keeps
+        # linear invariants): a start off it would drift the frozen twists. Project onto it.
+        omega0, _ = lock_velocity_reset(system.network, y0.omega, mode0.locks)
+        y0 = State(y0.theta, omega0, y0.actuators, y0.work)
     y0 = State(y0.theta - frame * t0, y0.omega, y0.actuators, y0.work)
     # A phase that takes max_steps steps and advances less than this has stalled.
     progress = 1e-9 * jnp.abs(t1 - t0)
