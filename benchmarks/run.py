@@ -25,6 +25,10 @@
    phases one after another; peak memory.
 5. Work-precision on `clutch-shift`: error against a tight reference (rtol 1e-11) and time,
    rtol 1e-3 ... 1e-8.
+6. Friction laws on `clutch-shift` (`benchmarks/friction_cost.py`): forward, steps, compile and
+   `jax.grad` time of the shift cost under the exact and the smoothed law, their ratios, and a
+   50-point sweep of the CL2 inertia-phase pressure (cost and gradient of both laws,
+   `friction_sweep.png` beside the results file).
 
 Results with their date and machine, and where the gradient time goes: benchmarks/README.md.
 """
@@ -34,6 +38,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import resource
 import time
 
@@ -370,6 +375,13 @@ def main(argv=None):
         )
     res["work_precision"] = wp
 
+    # 6. Friction laws: cost and smoothness.
+    from benchmarks.friction_cost import friction_cost
+    from benchmarks.friction_cost import report as friction_report
+
+    sweep_plot = os.path.join(os.path.dirname(os.path.abspath(args.out)), "friction_sweep.png")
+    res["friction"] = friction_cost(args.quick, plot=sweep_plot)
+
     print(
         f"study {res['study']} ({res['t_end_s']} s), {res['solver']} rtol=atol={config.rtol}, "
         f"{res['device']}; gradient and work-precision on {res['gradient_study']}, "
@@ -432,6 +444,7 @@ def main(argv=None):
             f"rtol {w['rtol']:.0e}: {w['time_s'] * 1e3:8.1f} ms  steps {w['steps']:6d}  "
             f"max speed error {w['max_speed_error_radps']:.2e} rad/s  status {w['status']}"
         )
+    print(friction_report(res["friction"]))
     with open(args.out, "w") as f:
         json.dump(res, f, indent=2)
     return res

@@ -154,3 +154,24 @@ def test_exact_is_the_default_and_compiles_without_smoothing(params):
         params, sc.schedule, 0.0, sc.engine_speed, friction_laws("smoothed:0.1")
     )
     assert smoothed.smoothing(Mode(np.zeros(3), np.ones(3), np.asarray(5))) is not None
+
+
+# Slow: compiles of the exact and the implicit smoothed program, ~3 min on 2 cores.
+@pytest.mark.slow
+def test_bias_shrinks_with_the_speed_scale_on_the_clutch_shift():
+    """Every metric's bias against the exact law shrinks from v = 0.01 to 0.003 rad/s, and at
+    0.003 rad/s all are within 2 % (times 2 ms) except CL1's friction energy: the exact CL1 is
+    locked until it releases with no torque (1e-4 J), the smoothed one creeps at a slip of
+    order v under the engine torque, so its dissipation is proportional to v."""
+    from dctjax._compare_friction import friction_bias
+
+    report = friction_bias((0.01, 0.003), ("clutch-shift",), progress=lambda _: None)
+    assert all(r["status"] == 0 for r in report["runs"]["clutch-shift"].values())
+    for row in report["rows"]:
+        coarse, fine = abs(row["bias"]["0.01"]), abs(row["bias"]["0.003"])
+        assert fine < coarse, row
+        if row["metric"] == "clutch1_energy_J":
+            ratio = row["smoothed"]["0.003"] / row["smoothed"]["0.01"]
+            assert 0.25 < ratio < 0.35, ratio  # ~ v
+        else:
+            assert row["within"]["0.003"], row

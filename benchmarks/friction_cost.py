@@ -1,0 +1,187 @@
+"""Cost and smoothness of the two friction laws on the `clutch-shift` scenario (section 6 of
+`benchmarks/run.py`, or alone: `python -m benchmarks.friction_cost [--quick] [--scale V]`).
+
+- forward time, solver steps, compile time and `jax.grad` time of the shift cost
+  (`_metrics.shift_cost` over `cost_window`, with respect to the 25 schedule parameters) under
+  the exact law (`SOLVER_PRESETS["exact"]`) and under `Smoothed(V, static_width=20)` on CL1
+  and CL2 (`SOLVER_PRESETS["smoothed"]`), with the ratios smoothed / exact;
+- a sweep of `cl2_inertia_pressure` (the CL2 pressure of the inertia phase, bar) over +-10 %
+  of its default: the shift cost and its `jax.grad` under both laws, written as
+  `friction_sweep.png` (cost and gradient on shared axes; the gradient beside the central
+  differences of the swept cost) and returned in the results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+
+import equinox as eqx
+import jax
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+import dctjax  # noqa: F401  (float64)
+from dctjax._friction import Smoothed
+from dctjax._hybrid import SOLVER_PRESETS
+from dctjax._metrics import cost_window, shift_cost
+from dctjax._params import Params
+from dctjax._simulate import clutch_shift_scenario, simulate
+
+SCALE = 0.01
+"""rad/s: the smoothed law's speed scale here (the smallest of `compare-friction`'s default
+scales that the smoothed preset solves in seconds)."""
+
+
+def _timed(f, *args, repeat=2):
+    out = jax.block_until_ready(f(*args))
+    best = np.inf
+    for _ in range(repeat):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        best = min(best, time.perf_counter() - t)
+    return out, best
+
+
+def _law_figures(scenario, params, config, law, x0, rebuild, window):
+    def run(x):
+        sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))
+        return simulate(sc, params, config, friction=law)
+
+    def cost(x):
+        return shift_cost(run(x), params, window)
+
+    fwd = jax.jit(lambda x: (cost(x), run(x).hybrid.num_steps))
+    t = time.perf_counter()
+    (c, steps) = jax.block_until_ready(fwd(x0))
+    first = time.perf_counter() - t
+    _, t_fwd = _timed(fwd, x0)
+    grad = jax.jit(jax.grad(cost))
+    t = time.perf_counter()
+    jax.block_until_ready(grad(x0))
+    first_grad = time.perf_counter() - t
+    _, t_grad = _timed(grad, x0, repeat=1)
+    return {
+        "cost": float(c),
+        "forward_s": t_fwd,
+        "steps": int(np.sum(np.asarray(steps))),
+        "compile_s": first - t_fwd,
+        "grad_s": t_grad,
+        "grad_compile_s": first_grad - t_grad,
+        "grad_over_forward": t_grad / t_fwd,
+    }, cost
+
+
+def friction_cost(quick=False, scale=SCALE, points=50, plot="benchmarks/friction_sweep.png"):
+    """The figures of the module docstring as a dict (and the sweep plot at `plot`)."""
+    params = Params()
+    scenario = clutch_shift_scenario()
+    if quick:
+        scenario = dataclasses.replace(scenario, t_end=0.3)
+        points = 4
+    window = cost_window(scenario)
+    arrs, static = eqx.partition(scenario.schedule, eqx.is_inexact_array)
+    x0, unravel = ravel_pytree(arrs)
+    names = [
+        f.name
+        for f in dataclasses.fields(scenario.schedule)
+        if eqx.is_inexact_array(getattr(scenario.schedule, f.name))
+    ]
+    i = names.index("cl2_inertia_pressure")
+
+    def rebuild(x):
+        return eqx.combine(unravel(x), static)
+
+    laws = {
+        "exact": (SOLVER_PRESETS["exact"], None),
+        "smoothed": (SOLVER_PRESETS["smoothed"], Smoothed(scale, 20.0)),
+    }
+    res = {"scenario": scenario.name, "t_end_s": scenario.t_end, "speed_scale_radps": scale}
+    sweep = {"cl2_inertia_pressure_bar": None}
+    p0 = float(x0[i])
+    ps = np.linspace(0.9 * p0, 1.1 * p0, points)
+    sweep["cl2_inertia_pressure_bar"] = ps.tolist()
+    for label, (base, law) in laws.items():
+        config = dataclasses.replace(base, n_phases=scenario.max_phases)
+        figures, cost = _law_figures(scenario, params, config, law, x0, rebuild, window)
+        res[label] = figures | {"solver": config.solver}
+        value_grad = jax.jit(jax.value_and_grad(lambda p, cost=cost: cost(x0.at[i].set(p))))
+        values, grads = [], []
+        for p in ps:
+            v, g = value_grad(p)
+            values.append(float(v))
+            grads.append(float(g))
+        sweep[label] = {"cost": values, "grad": grads}
+    res["ratios_smoothed_over_exact"] = {
+        k: res["smoothed"][k] / res["exact"][k]
+        for k in ("forward_s", "steps", "compile_s", "grad_s")
+    }
+    res["sweep"] = sweep
+    if plot:
+        _plot(sweep, plot, scale)
+        res["sweep_plot"] = plot
+    return res
+
+
+def _plot(sweep, path, scale):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ps = np.asarray(sweep["cl2_inertia_pressure_bar"])
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for label, style in (("exact", "-"), ("smoothed", "--")):
+        name = label if label == "exact" else f"smoothed v = {scale:g} rad/s"
+        c = np.asarray(sweep[label]["cost"])
+        g = np.asarray(sweep[label]["grad"])
+        a.plot(ps, c, style, marker=".", label=name)
+        b.plot(ps, g, style, marker=".", label=f"{name}: jax.grad")
+        mid = 0.5 * (ps[1:] + ps[:-1])
+        b.plot(mid, np.diff(c) / np.diff(ps), style, lw=0.6, alpha=0.6, label=f"{name}: FD")
+    a.set_xlabel("cl2_inertia_pressure (bar)")
+    a.set_ylabel("shift cost")
+    b.set_xlabel("cl2_inertia_pressure (bar)")
+    b.set_ylabel("d cost / d pressure (1/bar)")
+    a.legend(fontsize=7)
+    b.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def report(res) -> str:
+    lines = [f"friction laws on {res['scenario']} ({res['t_end_s']} s):"]
+    for label in ("exact", "smoothed"):
+        f = res[label]
+        lines.append(
+            f"  {label:8s} {f['solver']:9s} forward {f['forward_s'] * 1e3:8.1f} ms  steps "
+            f"{f['steps']:7d}  compile {f['compile_s']:5.1f} s  grad {f['grad_s'] * 1e3:8.1f} ms "
+            f"(= {f['grad_over_forward']:.1f} forward, compile {f['grad_compile_s']:.1f} s)"
+        )
+    r = res["ratios_smoothed_over_exact"]
+    lines.append(
+        "  smoothed / exact: " + ", ".join(f"{k.removesuffix('_s')} {v:.2f}x" for k, v in r.items())
+    )
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--scale", type=float, default=SCALE)
+    ap.add_argument("--points", type=int, default=50)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    res = friction_cost(args.quick, args.scale, args.points)
+    print(report(res))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(res, f, indent=1)
+    return res
+
+
+if __name__ == "__main__":
+    main()
