@@ -98,7 +98,11 @@ _EVENT_MESSAGES = {
 }
 
 EVENT_NONE, EVENT_LOCK, EVENT_BREAK, EVENT_REVERSE, EVENT_SYSTEM, EVENT_SYNC, EVENT_SLIP = EventKind
-EVENT_KINDS = {k: k.message for k in EventKind if k != EventKind.NONE}
+EVENT_KINDS = {
+    k: k.message for k in EventKind if k not in (EventKind.NONE, EventKind.SYNC, EventKind.SLIP)
+}
+"""The exact law's event kinds by message (the detections of a smoothed law, `SYNC` and
+`SLIP`, are named by `EventKind.message`)."""
 
 
 class Status(enum.IntEnum):

@@ -24,7 +24,7 @@ import numpy as np
 from . import _synchroniser as sy
 from ._dct import COORDINATES, LOCKS, SOURCES, dct_network
 from ._dct_friction import friction_laws
-from ._hybrid import EVENT_KINDS, EVENT_SYSTEM
+from ._hybrid import EVENT_SYSTEM, EventKind
 from ._network import Network
 from ._plots import plot_common, plot_shift, plot_synchroniser
 from ._powertrain import ACTUATORS
@@ -96,9 +96,9 @@ def events(result) -> list[dict]:
                 else f"S2 {sy.STAGE_NAMES[int(st)]}"
             )
         else:
-            name = f"{LOCKS[int(c)]} {EVENT_KINDS[int(k)]}"
+            name = f"{LOCKS[int(c)]} {EventKind(int(k)).message}"
             if int(c) == 2 and previous is not None and previous < sy.LOCKED:
-                name = f"S2 ({sy.STAGE_NAMES[int(st)]}) {EVENT_KINDS[int(k)]}"
+                name = f"S2 ({sy.STAGE_NAMES[int(st)]}) {EventKind(int(k)).message}"
         previous = int(st)
         out.append({"t": float(t), "name": name})
     return out
