@@ -1,6 +1,6 @@
 """Step profile of a run: where the solver's steps go, phase by phase of the hybrid scan.
 
-Each phase of `_hybrid.simulate_hybrid` is one diffrax solve in a fixed mode. The profile lists,
+Each phase of `hybrid._solve.simulate_hybrid` is one diffrax solve in a fixed mode. The profile lists,
 for every phase that ran, its simulated span (s), the steps it accepted and rejected, the
 transitions that settled its start, and what ended it: an event (named as in `events`: the
 coupling and `EventKind`, or the synchroniser stage entered), the end of its output window,
@@ -19,7 +19,7 @@ import dataclasses
 import numpy as np
 
 from ..components import _synchroniser as sy
-from ..hybrid._solve import EVENT_KINDS, EVENT_NONE, EVENT_SYSTEM, SOLVER_RESULT_NAMES
+from ..hybrid._solve import EVENT_NONE, EVENT_SYSTEM, SOLVER_RESULT_NAMES, EventKind
 from ._topology import LOCKS
 
 S2 = LOCKS.index("S2")
@@ -33,9 +33,9 @@ def event_name(coupling: int, kind: int, stage: int, previous: int | None) -> st
         if previous == stage == sy.INDEXING:
             return "S2 roof apex crossed (flank change)"
         return f"S2 {sy.STAGE_NAMES[stage]}"
-    name = f"{LOCKS[coupling]} {EVENT_KINDS[kind]}"
+    name = f"{LOCKS[coupling]} {EventKind(kind).message}"
     if coupling == S2 and previous is not None and previous < sy.LOCKED:
-        name = f"S2 ({sy.STAGE_NAMES[stage]}) {EVENT_KINDS[kind]}"
+        name = f"S2 ({sy.STAGE_NAMES[stage]}) {EventKind(kind).message}"
     return name
 
 

@@ -2,7 +2,7 @@
 
 `Exact()` is the reference: a slipping coupling transmits `direction * T_dynamic` with the slip
 direction fixed for a phase, a stuck one is an exact lock constraint held up to `T_static`,
-and the hybrid solve switches between them at events (`_hybrid`).
+and the hybrid solve switches between them at events (`hybrid._solve`).
 
 `Smoothed(speed_scale)` regularises Coulomb friction (a "tanh" law) so that the
 coupling is always slipping with a torque that is a smooth function of its slip `s`:
