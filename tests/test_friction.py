@@ -175,3 +175,20 @@ def test_bias_shrinks_with_the_speed_scale_on_the_clutch_shift():
             assert 0.25 < ratio < 0.35, ratio  # ~ v
         else:
             assert row["within"]["0.003"], row
+
+
+@pytest.mark.parametrize(
+    "argv, names",
+    [
+        (["--scales", "0.1,-1"], "speed_scale"),
+        (["--scales", "0.1,x"], "--scales"),
+        (["--scenarios", "nope"], "--scenarios"),
+        (["--static-width", "0.5"], "static_width"),
+    ],
+)
+def test_compare_friction_cli_refuses_bad_input_before_any_solve(capsys, tmp_path, argv, names):
+    status = main(["compare-friction", "--out", str(tmp_path / "out"), *argv])
+    out, err = capsys.readouterr()
+    assert status == 2
+    assert "Traceback" not in out + err
+    assert names in err
