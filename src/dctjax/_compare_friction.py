@@ -34,7 +34,7 @@ cheap down to the smallest the smoothed preset solves in seconds; benchmarks/REA
 
 STATIC_WIDTH = 20.0
 """The smoothed law's static width in the report (`Smoothed.static_width`; estimate: the peak
-is 97.5 % of the static capacity, so the stuck CL1 of the shift preparation holds nearly to its
+is 97.4 % of the static capacity, so the stuck CL1 of the shift preparation holds nearly to its
 1.2x margin)."""
 
 METRICS: tuple[str, ...] = (

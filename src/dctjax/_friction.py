@@ -40,8 +40,9 @@ import jax.numpy as jnp
 
 DEFAULT_DETECTION = 3.0
 """Detection speed of a smoothed coupling in units of its speed scale (estimate: tanh(3) =
-0.995, so the contact is within 0.5 % of full torque when it is detected synchronised, and with
-`static_width` the creep slip under any torque within the peak stays below ~2.5 v)."""
+0.995, so the contact is within 0.5 % of full torque when it is detected synchronised; with
+`static_width` = 20 the torque at 3 v is 97.4 % of the static capacity, the peak (at 3.2 v) is
+hardly more, so a stuck contact is detected synchronised under any torque it can hold)."""
 
 
 class AbstractFrictionLaw(eqx.Module):
