@@ -341,7 +341,7 @@ _CHILD = textwrap.dedent("""
     import os, sys, json
     import numpy as np
     {setup}
-    from dctjax import _montecarlo as mc
+    from dctjax.jobs import _montecarlo as mc
     from dctjax._simulate import synchroniser_study
     r = mc.monte_carlo(synchroniser_study("short", t_sync=0.1), {n}, seed=3,
                        chunk_size={chunk}, out={out!r}, progress=False, figures=False)
