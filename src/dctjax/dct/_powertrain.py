@@ -35,19 +35,11 @@ S2 synchroniser's states (`_engagement.ENGAGEMENT_STATES`: sleeve, solenoid and 
 at its stage events). S2's slip psi' = theta8A'/gamma2 - theta9' is gear 2 minus the hub."""
 P1, P2, THR = range(3)
 S2_FIRST_ACTUATOR = 3
-(
-    X,
-    V,
-    VALVE,
-    PSI0,
-    FLANK,
-    IMPULSE,
-    BACK,
-    SYNC_DIR,
-    CONTACT_FLANK,
-    CONTACT_SLIP,
-    INTERLOCK_SLIP,
-) = range(S2_FIRST_ACTUATOR, len(ACTUATORS))
+# S2's states in the powertrain's actuator vector: the component's slots (`_engagement`) moved
+# to its first actuator.
+X, V, VALVE, PSI0, FLANK, IMPULSE, BACK, SYNC_DIR, CONTACT_FLANK, CONTACT_SLIP, INTERLOCK_SLIP = (
+    S2_FIRST_ACTUATOR + ACTUATORS[S2_FIRST_ACTUATOR:].index(name) for name in ENGAGEMENT_STATES
+)
 
 CL1, CL2, S2 = (LOCKS.index(c) for c in ("CL1", "CL2", "S2"))
 T_I = SOURCES.index("T_I")
