@@ -1,7 +1,7 @@
 """Cost and smoothness of the two friction laws on the `clutch-shift` scenario (section 6 of
 `benchmarks/run.py`, or alone: `python -m benchmarks.friction_cost [--quick] [--scale V]`).
 
-- forward time, solver steps, compile time and `jax.grad` time of the shift cost
+- forward time, solver steps, compile time and `jax.value_and_grad` time of the shift cost
   (`_metrics.shift_cost` over `cost_window`, with respect to the 25 schedule parameters) under
   the exact law (`SOLVER_PRESETS["exact"]`) and under `Smoothed(V, static_width=20)` on CL1
   and CL2 (`SOLVER_PRESETS["smoothed"]`), with the ratios smoothed / exact;
@@ -58,11 +58,13 @@ def _law_figures(scenario, params, config, law, x0, rebuild, window):
     (c, steps) = jax.block_until_ready(fwd(x0))
     first = time.perf_counter() - t
     _, t_fwd = _timed(fwd, x0)
-    grad = jax.jit(jax.grad(cost))
+    # The cost and its gradient in one pass (reverse mode computes the cost anyway); the sweep
+    # below reuses this compiled function.
+    value_grad = jax.jit(jax.value_and_grad(cost))
     t = time.perf_counter()
-    jax.block_until_ready(grad(x0))
+    jax.block_until_ready(value_grad(x0))
     first_grad = time.perf_counter() - t
-    _, t_grad = _timed(grad, x0, repeat=1)
+    _, t_grad = _timed(value_grad, x0, repeat=1)
     return {
         "cost": float(c),
         "forward_s": t_fwd,
@@ -71,7 +73,7 @@ def _law_figures(scenario, params, config, law, x0, rebuild, window):
         "grad_s": t_grad,
         "grad_compile_s": first_grad - t_grad,
         "grad_over_forward": t_grad / t_fwd,
-    }, cost
+    }, value_grad
 
 
 def friction_cost(quick=False, scale=SCALE, points=50, plot="benchmarks/friction_sweep.png"):
@@ -105,14 +107,13 @@ def friction_cost(quick=False, scale=SCALE, points=50, plot="benchmarks/friction
     sweep["cl2_inertia_pressure_bar"] = ps.tolist()
     for label, (base, law) in laws.items():
         config = dataclasses.replace(base, n_phases=scenario.max_phases)
-        figures, cost = _law_figures(scenario, params, config, law, x0, rebuild, window)
+        figures, value_grad = _law_figures(scenario, params, config, law, x0, rebuild, window)
         res[label] = figures | {"solver": config.solver}
-        value_grad = jax.jit(jax.value_and_grad(lambda p, cost=cost: cost(x0.at[i].set(p))))
         values, grads = [], []
         for p in ps:
-            v, g = value_grad(p)
+            v, g = value_grad(x0.at[i].set(p))
             values.append(float(v))
-            grads.append(float(g))
+            grads.append(float(g[i]))
         sweep[label] = {"cost": values, "grad": grads}
     res["ratios_smoothed_over_exact"] = {
         k: res["smoothed"][k] / res["exact"][k]

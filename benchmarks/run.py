@@ -1,6 +1,6 @@
 """Benchmarks of dctjax against what a user would pick instead, all figures from one run.
 
-    python -m benchmarks.run [--quick] [--out benchmarks/results.json]
+    python -m benchmarks.run [--quick] [--only SECTION]... [--out benchmarks/results.json]
 
 1. Forward: the `baseline` study (synchroniser from 0.7 s and the clutch-to-clutch shift, 1.8 s;
    8 events with the default parameters, about 110 with `paper_exact`) with dctjax after compile (and with `UnrolledBosh3`, the same method with
@@ -185,29 +185,34 @@ def scipy_hybrid(params, scenario, rtol, atol, max_step=np.inf):
     return omega1, steps, nfev, time.perf_counter() - start
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="tiny sizes (smoke run)")
-    ap.add_argument("--out", default="benchmarks/results.json")
-    args = ap.parse_args(argv)
-    params = Params()
+SECTIONS = ("forward", "gradient", "monte-carlo", "work-precision", "friction")
+"""The sections of the module docstring, in order (`--only` picks some: the figures of one
+section do not depend on another's)."""
+
+
+def _studies(quick):
+    """(forward study, Monte-Carlo engagement, gradient and work-precision scenario)."""
     study = SCENARIOS["baseline"]()
     engagement = dataclasses.replace(synchroniser_study("engagement"), t_end=0.86, max_phases=24)
     shift = clutch_shift_scenario()
-    if args.quick:
+    if quick:
         study = dataclasses.replace(engagement, t_end=0.75)
         shift = dataclasses.replace(shift, t_end=0.3)
-    config = SolverConfig(n_phases=study.max_phases)
-    res: dict = {
-        "study": study.name,
-        "t_end_s": study.t_end,
-        "rtol": float(config.rtol),
-        "atol": float(config.atol),
-        "solver": config.solver,
-        "device": str(jax.devices()[0]),
-    }
-    scenario = study
+    return study, engagement, shift
 
+
+def forward_section(res, params, quick):
+    """1-2. Forward, compile, step profile, UnrolledBosh3 and scipy; the report lines."""
+    study, _, _ = _studies(quick)
+    config = SolverConfig(n_phases=study.max_phases)
+    res.update(
+        study=study.name,
+        t_end_s=study.t_end,
+        rtol=float(config.rtol),
+        atol=float(config.atol),
+        solver=config.solver,
+    )
+    scenario = study
     # 1-2. Forward and compile.
     fwd = eqx.filter_jit(lambda p, s: simulate(s, p, config))
     r, first = _first_call(fwd, params, scenario)
@@ -246,7 +251,7 @@ def main(argv=None):
         "ratio_to_dctjax": dt / t_fwd,
         "max_engine_speed_deviation_radps": float(np.nanmax(np.abs(w - ours))),
     }
-    if not args.quick:
+    if not quick:
         # The paper's max step 1e-5 s: 1e5 steps per simulated second at ~1 ms a step here, so
         # it is timed over the first `short` s (steady driving, no event) and scaled to t_end.
         short = 0.02
@@ -260,7 +265,37 @@ def main(argv=None):
             "note": f"timed over the first {short} s and scaled to {scenario.t_end} s",
         }
 
-    # 3. Gradient of the shift cost with respect to all schedule parameters.
+    lines = []
+    lines.append(
+        f"forward            {t_fwd * 1e3:9.1f} ms  steps {res['forward_steps']}  "
+        f"compile {res['forward_compile_s']:.1f} s  "
+        f"({res['forward_stablehlo_lines']} StableHLO lines)"
+    )
+    lines.append(profile.table())
+    s = res["forward_unrolled_bosh3"]
+    lines.append(
+        f"forward, UnrolledBosh3 {s['time_s'] * 1e3:.1f} ms  steps {s['steps']}  "
+        f"({t_fwd / s['time_s']:.2f}x faster than the default)  compile {s['compile_s']:.1f} s"
+        f"  max |dw1| {s['max_engine_speed_deviation_radps']:.2e} rad/s"
+    )
+    for label in ("scipy", "scipy_max_step_1e-5"):
+        if label in res:
+            s = res[label]
+            lines.append(
+                f"{label:<19}{s['time_s'] * 1e3:9.1f} ms  steps {s['steps']}  rhs "
+                f"{s['rhs_evaluations']}  ratio {s['ratio_to_dctjax']:.1f}x  "
+                + (
+                    f"max |dw1| {s['max_engine_speed_deviation_radps']:.2e} rad/s"
+                    if "note" not in s
+                    else s["note"]
+                )
+            )
+    return lines
+
+
+def gradient_section(res, params, quick):
+    """3. Gradient of the shift cost: reverse (default and short phases) and forward mode."""
+    _, _, shift = _studies(quick)
     scenario = shift
     config = SolverConfig(n_phases=shift.max_phases)
     res["gradient_study"] = shift.name
@@ -328,7 +363,32 @@ def main(argv=None):
         "max_difference_to_reverse_rel_to_max": _rel_to_max(g_fwd, g_rev),
     }
 
-    # 4. Monte-Carlo throughput over the chamfer alignment.
+    lines = []
+    g = res["gradient"]
+    lines.append(
+        f"gradient ({g['parameters']} params) {g['time_s'] * 1e3:.1f} ms = "
+        f"{g['ratio_to_forward']:.1f} forward; FD {g['finite_differences_s'] * 1e3:.0f} ms "
+        f"({g['speedup_vs_finite_differences']:.1f}x slower); compile {g['compile_s']:.1f} s"
+    )
+    g = res["gradient_short_phases"]
+    lines.append(
+        f"gradient, short phases {g['config']} {g['time_s'] * 1e3:.1f} ms = "
+        f"{g['ratio_to_forward']:.1f} forward ({g['ratio_to_forward_same_solver']:.1f} forward "
+        f"solves with its solver); compile {g['compile_s']:.1f} s; max rel. "
+        f"difference to the default {g['max_difference_to_default_rel_to_max']:.1e} of max |grad|"
+    )
+    g = res["gradient_forward_mode"]
+    lines.append(
+        f"gradient, forward mode {g['time_s'] * 1e3:.1f} ms = {g['ratio_to_forward']:.1f} "
+        f"forward; compile {g['compile_s']:.1f} s; max rel. difference to reverse "
+        f"{g['max_difference_to_reverse_rel_to_max']:.1e} of max |grad|"
+    )
+    return lines
+
+
+def monte_carlo_section(res, params, quick):
+    """4. Monte-Carlo throughput over the chamfer alignment."""
+    _, engagement, _ = _studies(quick)
     single_config = SolverConfig(n_phases=engagement.max_phases, solver=MC_CONFIG.solver)
     pitch = 2 * np.pi / 40
 
@@ -347,7 +407,7 @@ def main(argv=None):
             "n_phases": MC_CONFIG.n_phases,
         }
     }
-    for n in (1, 4) if args.quick else (1, 16, 64, 256):
+    for n in (1, 4) if quick else (1, 16, 64, 256):
         batch = jax.jit(jax.vmap(lambda a: one(a, MC_CONFIG)))
         xs = jnp.linspace(-0.5, 0.5, n, endpoint=False) * pitch
         status = np.asarray(jax.block_until_ready(batch(xs))[2])  # compile run
@@ -362,18 +422,35 @@ def main(argv=None):
     res["monte_carlo"] = mc
     res["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
-    # 5. Work-precision.
+    lines = []
+    lines.append(f"Monte-Carlo batch config {mc['config']}")
+    for n, m in mc.items():
+        if n == "config":
+            continue
+        lines.append(
+            f"vmap N={n:>4}: {m['vmap_sims_per_s']:8.2f} sims/s vs loop "
+            f"{m['loop_sims_per_s']:.2f} sims/s  ratio {m['ratio']:.2f}"
+            + ("" if m["all_ok"] else "  (some lanes failed)")
+        )
+    lines.append(f"peak RSS {res['peak_rss_MiB']:.0f} MiB")
+    return lines
+
+
+def work_precision_section(res, params, quick):
+    """5. Work-precision on `clutch-shift` against a tight reference."""
+    _, _, scenario = _studies(quick)
     ref = simulate(scenario, params, SolverConfig(rtol=1e-11, atol=1e-11, max_steps=400000))
     wp = []
-    for tol in (1e-4, 1e-8) if args.quick else (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8):
+    # One compiled solve for every tolerance: rtol and atol are traced leaves of the config.
+    f = eqx.filter_jit(lambda p, s, cfg: simulate(s, p, cfg))
+    for tol in (1e-4, 1e-8) if quick else (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8):
         cfg = SolverConfig(rtol=tol, atol=tol)
-        f = eqx.filter_jit(lambda p, s, cfg=cfg: simulate(s, p, cfg))
-        rr = jax.block_until_ready(f(params, scenario))
+        rr = jax.block_until_ready(f(params, scenario, cfg))
         err = float(np.nanmax(np.abs(np.asarray(rr.omega) - np.asarray(ref.omega))))
         wp.append(
             {
                 "rtol": tol,
-                "time_s": _time(f, params, scenario),
+                "time_s": _time(f, params, scenario, cfg),
                 "steps": int(np.sum(np.asarray(rr.hybrid.num_steps))),
                 "max_speed_error_radps": err,
                 "status": int(rr.hybrid.status),
@@ -381,79 +458,65 @@ def main(argv=None):
         )
     res["work_precision"] = wp
 
-    # 6. Friction laws: cost and smoothness.
-    from benchmarks.friction_cost import friction_cost
-    from benchmarks.friction_cost import report as friction_report
-
-    sweep_plot = os.path.join(os.path.dirname(os.path.abspath(args.out)), "friction_sweep.png")
-    res["friction"] = friction_cost(args.quick, plot=sweep_plot)
-
-    print(
-        f"study {res['study']} ({res['t_end_s']} s), {res['solver']} rtol=atol={float(config.rtol)}, "
-        f"{res['device']}; gradient and work-precision on {res['gradient_study']}, "
-        "Monte-Carlo over chamfer alignment (engagement, 0.86 s)"
-    )
-    print(
-        f"forward            {t_fwd * 1e3:9.1f} ms  steps {res['forward_steps']}  "
-        f"compile {res['forward_compile_s']:.1f} s  "
-        f"({res['forward_stablehlo_lines']} StableHLO lines)"
-    )
-    print(profile.table())
-    s = res["forward_unrolled_bosh3"]
-    print(
-        f"forward, UnrolledBosh3 {s['time_s'] * 1e3:.1f} ms  steps {s['steps']}  "
-        f"({t_fwd / s['time_s']:.2f}x faster than the default)  compile {s['compile_s']:.1f} s"
-        f"  max |dw1| {s['max_engine_speed_deviation_radps']:.2e} rad/s"
-    )
-    for label in ("scipy", "scipy_max_step_1e-5"):
-        if label in res:
-            s = res[label]
-            print(
-                f"{label:<19}{s['time_s'] * 1e3:9.1f} ms  steps {s['steps']}  rhs "
-                f"{s['rhs_evaluations']}  ratio {s['ratio_to_dctjax']:.1f}x  "
-                + (
-                    f"max |dw1| {s['max_engine_speed_deviation_radps']:.2e} rad/s"
-                    if "note" not in s
-                    else s["note"]
-                )
-            )
-    g = res["gradient"]
-    print(
-        f"gradient ({g['parameters']} params) {g['time_s'] * 1e3:.1f} ms = "
-        f"{g['ratio_to_forward']:.1f} forward; FD {g['finite_differences_s'] * 1e3:.0f} ms "
-        f"({g['speedup_vs_finite_differences']:.1f}x slower); compile {g['compile_s']:.1f} s"
-    )
-    g = res["gradient_short_phases"]
-    print(
-        f"gradient, short phases {g['config']} {g['time_s'] * 1e3:.1f} ms = "
-        f"{g['ratio_to_forward']:.1f} forward ({g['ratio_to_forward_same_solver']:.1f} forward "
-        f"solves with its solver); compile {g['compile_s']:.1f} s; max rel. "
-        f"difference to the default {g['max_difference_to_default_rel_to_max']:.1e} of max |grad|"
-    )
-    g = res["gradient_forward_mode"]
-    print(
-        f"gradient, forward mode {g['time_s'] * 1e3:.1f} ms = {g['ratio_to_forward']:.1f} "
-        f"forward; compile {g['compile_s']:.1f} s; max rel. difference to reverse "
-        f"{g['max_difference_to_reverse_rel_to_max']:.1e} of max |grad|"
-    )
-    print(f"Monte-Carlo batch config {mc['config']}")
-    for n, m in mc.items():
-        if n == "config":
-            continue
-        print(
-            f"vmap N={n:>4}: {m['vmap_sims_per_s']:8.2f} sims/s vs loop "
-            f"{m['loop_sims_per_s']:.2f} sims/s  ratio {m['ratio']:.2f}"
-            + ("" if m["all_ok"] else "  (some lanes failed)")
-        )
-    print(f"peak RSS {res['peak_rss_MiB']:.0f} MiB")
+    lines = []
     for w in wp:
-        print(
+        lines.append(
             f"rtol {w['rtol']:.0e}: {w['time_s'] * 1e3:8.1f} ms  steps {w['steps']:6d}  "
             f"max speed error {w['max_speed_error_radps']:.2e} rad/s  status {w['status']}"
         )
-    print(friction_report(res["friction"]))
-    with open(args.out, "w") as f:
+    return lines
+
+
+def friction_section(res, params, quick, out):
+    """6. Friction laws: cost and smoothness (`benchmarks/friction_cost.py`)."""
+    from benchmarks.friction_cost import friction_cost
+    from benchmarks.friction_cost import report as friction_report
+
+    sweep_plot = os.path.join(os.path.dirname(os.path.abspath(out)), "friction_sweep.png")
+    res["friction"] = friction_cost(quick, plot=sweep_plot)
+    return [friction_report(res["friction"])]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="tiny sizes (smoke run)")
+    ap.add_argument("--out", default="benchmarks/results.json")
+    ap.add_argument(
+        "--only",
+        action="append",
+        choices=SECTIONS,
+        help="run this section only (repeat for several; default: all)",
+    )
+    args = ap.parse_args(argv)
+    params = Params()
+    res: dict = {"device": str(jax.devices()[0]), "sections": list(args.only or SECTIONS)}
+    print(
+        f"{res['device']}; sections {', '.join(res['sections'])}"
+        + (" (quick sizes)" if args.quick else ""),
+        flush=True,
+    )
+    for name in res["sections"]:
+        t = time.perf_counter()
+        if name == "forward":
+            lines = forward_section(res, params, args.quick)
+        elif name == "gradient":
+            lines = gradient_section(res, params, args.quick)
+        elif name == "monte-carlo":
+            lines = monte_carlo_section(res, params, args.quick)
+        elif name == "work-precision":
+            lines = work_precision_section(res, params, args.quick)
+        else:
+            lines = friction_section(res, params, args.quick, args.out)
+        print(f"-- {name} ({time.perf_counter() - t:.0f} s with its compiles)", flush=True)
+        print("\n".join(lines), flush=True)
+    res["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak RSS {res['peak_rss_MiB']:.0f} MiB")
+    # Written whole to a temporary file and renamed, so an interrupted run leaves the previous
+    # results file intact.
+    tmp = f"{args.out}.tmp"
+    with open(tmp, "w") as f:
         json.dump(res, f, indent=2)
+    os.replace(tmp, args.out)
     return res
 
 

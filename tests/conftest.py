@@ -69,6 +69,8 @@ def studies(params):
 # that read the `studies` (or the `cruise`) fixture share a worker, so it is solved once (and tests
 # there that run a study's structure with other values reuse that compile). A module may name
 # its group itself (`pytestmark = pytest.mark.xdist_group(...)`) to share a compile with another.
+# A slow test is its own group: each compiles its own programs for minutes, and a module's slow
+# tests kept on one worker would leave the other idle (a test may still name a group itself).
 SHARED_FIXTURE_GROUPS = ("studies", "cruise")
 
 
@@ -81,5 +83,8 @@ def pytest_collection_modifyitems(config, items):
         if shared or module not in module_group:
             module_group[module] = shared or module_group.get(module, module)
     for item in items:
-        if not item.get_closest_marker("xdist_group"):
+        if item.get_closest_marker("slow"):
+            if not any(m.name == "xdist_group" for m in item.own_markers):
+                item.add_marker(pytest.mark.xdist_group(item.nodeid))
+        elif not item.get_closest_marker("xdist_group"):
             item.add_marker(pytest.mark.xdist_group(module_group[item.nodeid.split("::")[0]]))

@@ -1,26 +1,88 @@
-"""The benchmark script runs end to end with tiny sizes (its figures come from `make bench`)."""
+"""The benchmark script runs end to end with tiny sizes (its figures come from `make bench`):
+each section alone, as a user runs it (`python -m benchmarks.run --quick --only SECTION`), in its
+own process, so that a failure names its section, a crash of the process is a test failure with
+its traceback, and the sections spread over workers."""
 
 import json
+import pathlib
+import subprocess
+import sys
 
 import equinox as eqx
 import jax
 import pytest
 
-from benchmarks.run import main
+from benchmarks.run import SECTIONS
 from dctjax import ShiftSchedule
 
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
-# About 4-5 min on the 2-core CI machine (it compiles forward, scipy's RHS, the gradient, vmap
-# and two tolerances), which took the default run to 13 min; run it with -m slow.
-@pytest.mark.slow
-def test_benchmarks_quick(tmp_path):
-    out = tmp_path / "results.json"
-    res = main(["--quick", "--out", str(out)])
-    saved = json.loads(out.read_text())
-    assert saved["forward_steps"] == res["forward_steps"] > 0
+
+def _check_forward(res):
+    assert res["forward_steps"] > 0
+    assert res["forward_stablehlo_lines"] > 0
     # The scipy trajectory of the same hybrid model must agree, or its timing means nothing.
     assert res["scipy"]["max_engine_speed_deviation_radps"] < 1e-3
+    assert res["forward_unrolled_bosh3"]["max_engine_speed_deviation_radps"] < 1e-3
+
+
+def _check_gradient(res):
     # The gradient is with respect to every traced value of the schedule.
     n_schedule = len(jax.tree.leaves(eqx.filter(ShiftSchedule(), eqx.is_inexact_array)))
     assert res["gradient"]["parameters"] == n_schedule
-    assert all(w["status"] == 0 for w in res["work_precision"])
+    assert res["gradient_short_phases"]["max_difference_to_default_rel_to_max"] < 1e-3
+    assert res["gradient_forward_mode"]["max_difference_to_reverse_rel_to_max"] < 1e-3
+
+
+def _check_monte_carlo(res):
+    mc = res["monte_carlo"]
+    assert all(m["all_ok"] for n, m in mc.items() if n != "config")
+
+
+def _check_work_precision(res):
+    wp = res["work_precision"]
+    assert all(w["status"] == 0 for w in wp)
+    # The tighter tolerance is the more accurate.
+    assert wp[-1]["max_speed_error_radps"] < wp[0]["max_speed_error_radps"]
+
+
+def _check_friction(res):
+    f = res["friction"]
+    assert f["exact"]["steps"] > 0 and f["smoothed"]["steps"] > 0
+    sweep = f["sweep"]
+    assert len(sweep["exact"]["grad"]) == len(sweep["cl2_inertia_pressure_bar"])
+
+
+CHECKS = {
+    "forward": _check_forward,
+    "gradient": _check_gradient,
+    "monte-carlo": _check_monte_carlo,
+    "work-precision": _check_work_precision,
+    "friction": _check_friction,
+}
+
+
+def test_every_section_has_its_check():
+    assert tuple(CHECKS) == SECTIONS
+
+
+# Several minutes a section on the 2-core CI machine (each compiles its forward, gradient or
+# batch programs); run with -m slow.
+@pytest.mark.slow
+@pytest.mark.parametrize("section", SECTIONS)
+def test_benchmark_section_quick(tmp_path, section):
+    out = tmp_path / "results.json"
+    cmd = [sys.executable, "-X", "faulthandler", "-m", "benchmarks.run", "--quick"]
+    run = subprocess.run(
+        cmd + ["--only", section, "--out", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
+    assert run.returncode == 0, f"exit {run.returncode}\n{run.stdout[-4000:]}\n{run.stderr[-8000:]}"
+    assert f"-- {section} (" in run.stdout
+    saved = json.loads(out.read_text())
+    assert saved["sections"] == [section]
+    assert not (tmp_path / "results.json.tmp").exists()
+    CHECKS[section](saved)
