@@ -162,8 +162,8 @@ def _compiles(caplog, fn):
 
 
 def test_a_tolerance_change_reuses_the_compiled_solve(cruise, params, caplog):
-    """rtol, atol, dt0 and the event tolerances are traced: the cruise at other tolerances
-    runs in the program the `cruise` fixture compiled. The log capture is checked on a probe
+    """rtol, atol, dt0, the event tolerances and the step-size controller's coefficients are
+    traced: the cruise at other settings runs in the program the `cruise` fixture compiled. The log capture is checked on a probe
     whose Python-float argument is static, which does recompile."""
 
     @eqx.filter_jit
@@ -179,3 +179,9 @@ def test_a_tolerance_change_reuses_the_compiled_solve(cruise, params, caplog):
     # and the tolerance did reach the solver: fewer steps at the looser tolerance
     r_loose = simulate(scenario, params, config)
     assert int(np.sum(r_loose.hybrid.num_steps)) < int(np.sum(r_default.hybrid.num_steps))
+    pid = SolverConfig(pcoeff=0.4, icoeff=0.3)
+    msgs = _compiles(caplog, lambda: simulate(scenario, params, pid))
+    assert not any("_simulate" in m for m in msgs), msgs
+    # and the coefficients reached the controller: another step sequence
+    r_pid = simulate(scenario, params, pid)
+    assert int(np.sum(r_pid.hybrid.num_steps)) != int(np.sum(r_default.hybrid.num_steps))

@@ -473,8 +473,9 @@ class SolverConfig(eqx.Module):
     save_window: int = eqx.field(static=True, default=256)
     adjoint: str = eqx.field(static=True, default="reverse")
     event_sweeps: int = eqx.field(static=True, default=4)
-    pcoeff: float = eqx.field(static=True, default=0.0)
-    icoeff: float = eqx.field(static=True, default=1.0)
+    # Traced too: a run with other controller coefficients reuses the compiled solve.
+    pcoeff: float = eqx.field(default=0.0, converter=_traced_setting)
+    icoeff: float = eqx.field(default=1.0, converter=_traced_setting)
 
     def __check_init__(self):
         make_solver(self.solver)  # raises a ValueError naming the allowed solvers
@@ -502,8 +503,15 @@ class SolverConfig(eqx.Module):
                 raise ValueError(f"SolverConfig.{name}: allowed an int >= 1, got {value!r}")
         for name in ("pcoeff", "icoeff"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
-                raise ValueError(f"SolverConfig.{name}: allowed a value in [0, 1], got {value!r}")
+            if isinstance(value, jax.core.Tracer):
+                continue
+            number = isinstance(value, (np.ndarray, jax.Array)) and jnp.issubdtype(
+                value.dtype, jnp.floating
+            )
+            if not (number and np.shape(value) == () and 0.0 <= float(value) <= 1.0):
+                raise ValueError(
+                    f"SolverConfig.{name}: allowed a value in [0, 1], got {np.asarray(value).tolist()!r}"
+                )
         for name in ("rtol", "atol", "dt0", "slip_offset", "event_rtol", "event_atol"):
             value = getattr(self, name)
             if isinstance(value, jax.core.Tracer):
