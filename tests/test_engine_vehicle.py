@@ -8,31 +8,33 @@ import pytest
 import dctjax
 from dctjax.components._engine import _SPEEDS, _THROTTLES, _TORQUE
 
+# One compiled map over speeds and one compiled derivative: called op by op, each of the many
+# evaluations below dispatched (and compiled) its operations one at a time.
+_torque = jax.jit(dctjax.engine_torque)
+_map = jax.jit(jax.vmap(dctjax.engine_torque, in_axes=(None, 0, None)))
+_dtorque_dspeed = jax.jit(jax.grad(dctjax.engine_torque, argnums=1))
+
 
 def test_map_reproduces_the_table(params):
     e = params.engine
     for i, th in enumerate(_THROTTLES):
         for j, w in enumerate(_SPEEDS):
-            assert float(dctjax.engine_torque(e, float(w), th)) == pytest.approx(
-                _TORQUE[i][j], abs=1e-9
-            )
+            assert float(_torque(e, float(w), th)) == pytest.approx(_TORQUE[i][j], abs=1e-9)
 
 
 def test_map_is_smooth_monotone_and_held_outside(params):
     e = params.engine
     ws = jnp.linspace(80.0, 700.0, 2001)
-    tq = jax.vmap(lambda w: dctjax.engine_torque(e, w, 0.37))(ws)
-    dtq = jax.grad(lambda w: dctjax.engine_torque(e, w, 0.37))
+    tq = _map(e, ws, 0.37)
     for knot in _SPEEDS[1:-1]:  # C1: no kink at the knots
-        assert float(dtq(knot - 1e-7)) == pytest.approx(float(dtq(knot + 1e-7)), abs=1e-5)
-    lo = np.minimum(
-        np.asarray(jax.vmap(lambda w: dctjax.engine_torque(e, w, 0.3))(ws)),
-        np.asarray(jax.vmap(lambda w: dctjax.engine_torque(e, w, 0.4))(ws)),
-    )
+        left = _dtorque_dspeed(e, float(knot) - 1e-7, 0.37)
+        right = _dtorque_dspeed(e, float(knot) + 1e-7, 0.37)
+        assert float(left) == pytest.approx(float(right), abs=1e-5)
+    lo = np.minimum(np.asarray(_map(e, ws, 0.3)), np.asarray(_map(e, ws, 0.4)))
     assert np.all(np.asarray(tq) >= lo - 1e-9)  # monotone in throttle
-    assert float(dctjax.engine_torque(e, 50.0, 1.0)) == pytest.approx(110.0)
-    assert float(dctjax.engine_torque(e, 800.0, 0.0)) == pytest.approx(-28.0)
-    assert float(jax.grad(dctjax.engine_torque, argnums=2)(e, 300.0, 0.25)) > 0
+    assert float(_torque(e, 50.0, 1.0)) == pytest.approx(110.0)
+    assert float(_torque(e, 800.0, 0.0)) == pytest.approx(-28.0)
+    assert float(jax.jit(jax.grad(dctjax.engine_torque, argnums=2))(e, 300.0, 0.25)) > 0
 
 
 def test_road_load_eq21(params):
