@@ -302,14 +302,17 @@ def test_interrupted_run_resumed_ends_as_an_uninterrupted_one(small, tmp_path):
 
 
 @pytest.mark.slow
-def test_cmaes_runs_on_the_same_objective(small):
+def test_cmaes_runs_on_the_same_objective(small, monkeypatch):
     """CMA-ES sees the gradient method's objective: at the start it is the sum of the weights
     (each term over its start value), with the start's violation; its best-so-far curve counts
-    one simulation a candidate and never rises."""
+    one simulation a candidate and never rises; a clash is never its best (as for the
+    gradient run's accepted points)."""
     pytest.importorskip("cmaes", reason="the CMA-ES comparison needs the cmaes extra")
+    from dctjax.jobs import _compare
     from dctjax.jobs._compare import penalised, run_cmaes
 
-    cost, f, v = penalised(small, small.u0)
+    cost, f, v, clashed = penalised(small, small.u0)
+    assert not clashed
     assert f == pytest.approx(2.0, rel=1e-12)
     assert v == pytest.approx(
         small.violation(
@@ -322,3 +325,8 @@ def test_cmaes_runs_on_the_same_objective(small):
     assert run["simulations"] == 8 and [n for n, _ in run["curve"]] == list(range(1, 9))
     best = [b for _, b in run["curve"]]
     assert all(b2 <= b1 for b1, b2 in zip(best, best[1:], strict=False))
+    # Every candidate a clash: none is best, and each pays the clash penalty.
+    monkeypatch.setattr(_compare, "clash", lambda lanes: True)
+    assert penalised(small, small.u0)[0] == pytest.approx(cost + _compare.EXACT_PENALTY)
+    run = run_cmaes(small, 4, population=4, progress=False)
+    assert run["best_objective"] == float("inf")

@@ -2,8 +2,9 @@
 `pip install 'dctjax[cmaes]'`), on the same objective, constraints, start and box.
 
 Both minimise the objective of `_optimise.Problem` with the constraints as an exact penalty
-for CMA-ES (`EXACT_PENALTY` times the sum of the normalised violations; an infeasible point is
-never "best"). Simulations are counted alike: a forward run of the study is one simulation
+for CMA-ES (`EXACT_PENALTY` times the sum of the normalised violations, plus `EXACT_PENALTY`
+for a synchroniser clash or a failed run); an infeasible point, or one that clashes, is never
+"best", for either method. Simulations are counted alike: a forward run of the study is one simulation
 (per alignment lane), a gradient evaluation is one simulation plus its measured cost ratio
 (`gradient_ratio`: the time of one value-and-gradient over that of one forward run, timed on
 this machine in alternation).
@@ -17,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._optimise import CONSTRAINTS, Problem
+from ._optimise import CONSTRAINTS, Problem, clash
 
 EXACT_PENALTY = 100.0
 """Weight of the normalised constraint violations in CMA-ES's cost (estimate: large against
@@ -46,8 +47,10 @@ def gradient_ratio(problem: Problem, repeats: int = 3) -> float:
     return float(np.median(ratios))
 
 
-def penalised(problem: Problem, u) -> tuple[float, float, float]:
-    """(penalised cost, objective, largest normalised violation) at u, forward only."""
+def penalised(problem: Problem, u) -> tuple[float, float, float, bool]:
+    """(penalised cost, objective, largest normalised violation, clash) at u, forward only.
+    `clash`: a lane's synchroniser locked without ring unblocking, or a lane's run failed
+    (`_optimise.clash`, the check the gradient run applies to its accepted points)."""
     lanes = problem._lanes_jit(jnp.asarray(u), problem.windows)
     terms, g, _ = problem._evaluate(jnp.asarray(u), lanes)
     f = float(problem.objective(terms))
@@ -55,7 +58,9 @@ def penalised(problem: Problem, u) -> tuple[float, float, float]:
         float(np.sum(np.maximum(np.asarray(g[k]) / problem.CONSTRAINT_SCALES[k], 0.0)))
         for k in CONSTRAINTS
     )
-    return f + EXACT_PENALTY * v, f, problem.violation(g)
+    clashed = clash(lanes)
+    cost = f + EXACT_PENALTY * (v + float(clashed))
+    return cost, f, problem.violation(g), clashed
 
 
 def run_cmaes(
@@ -92,9 +97,9 @@ def run_cmaes(
             if used + lanes > simulations:
                 break
             x = opt.ask()
-            cost, f, v = penalised(problem, x)
+            cost, f, v, clashed = penalised(problem, x)
             used += lanes
-            if v <= problem.study.optimiser.feasibility_tol and f < best:
+            if v <= problem.study.optimiser.feasibility_tol and not clashed and f < best:
                 best, best_x = f, x.copy()
             curve.append((used, best))
             told.append((x, cost))
