@@ -60,6 +60,7 @@ from dctjax._simulate import (
     synchroniser_study,
 )
 from dctjax.analysis._metrics import cost_window, shift_cost
+from dctjax.analysis._report import replace_file
 from dctjax.dct._params import Params
 from dctjax.dct._powertrain import initial_state, make_powertrain
 from dctjax.hybrid._solve import (
@@ -185,11 +186,6 @@ def scipy_hybrid(params, scenario, rtol, atol, max_step=np.inf):
     return omega1, steps, nfev, time.perf_counter() - start
 
 
-SECTIONS = ("forward", "gradient", "monte-carlo", "work-precision", "friction")
-"""The sections of the module docstring, in order (`--only` picks some: the figures of one
-section do not depend on another's)."""
-
-
 def _studies(quick):
     """(forward study, Monte-Carlo engagement, gradient and work-precision scenario)."""
     study = SCENARIOS["baseline"]()
@@ -201,7 +197,7 @@ def _studies(quick):
     return study, engagement, shift
 
 
-def forward_section(res, params, quick):
+def forward_section(res, params, quick, out):
     """1-2. Forward, compile, step profile, UnrolledBosh3 and scipy; the report lines."""
     study, _, _ = _studies(quick)
     config = SolverConfig(n_phases=study.max_phases)
@@ -293,7 +289,7 @@ def forward_section(res, params, quick):
     return lines
 
 
-def gradient_section(res, params, quick):
+def gradient_section(res, params, quick, out):
     """3. Gradient of the shift cost: reverse (default and short phases) and forward mode."""
     _, _, shift = _studies(quick)
     scenario = shift
@@ -386,7 +382,7 @@ def gradient_section(res, params, quick):
     return lines
 
 
-def monte_carlo_section(res, params, quick):
+def monte_carlo_section(res, params, quick, out):
     """4. Monte-Carlo throughput over the chamfer alignment."""
     _, engagement, _ = _studies(quick)
     single_config = SolverConfig(n_phases=engagement.max_phases, solver=MC_CONFIG.solver)
@@ -420,7 +416,6 @@ def monte_carlo_section(res, params, quick):
             "all_ok": bool(np.all(status == 0)),
         }
     res["monte_carlo"] = mc
-    res["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
     lines = []
     lines.append(f"Monte-Carlo batch config {mc['config']}")
@@ -432,11 +427,10 @@ def monte_carlo_section(res, params, quick):
             f"{m['loop_sims_per_s']:.2f} sims/s  ratio {m['ratio']:.2f}"
             + ("" if m["all_ok"] else "  (some lanes failed)")
         )
-    lines.append(f"peak RSS {res['peak_rss_MiB']:.0f} MiB")
     return lines
 
 
-def work_precision_section(res, params, quick):
+def work_precision_section(res, params, quick, out):
     """5. Work-precision on `clutch-shift` against a tight reference."""
     _, _, scenario = _studies(quick)
     ref = simulate(scenario, params, SolverConfig(rtol=1e-11, atol=1e-11, max_steps=400000))
@@ -477,6 +471,18 @@ def friction_section(res, params, quick, out):
     return [friction_report(res["friction"])]
 
 
+SECTIONS = {
+    "forward": forward_section,
+    "gradient": gradient_section,
+    "monte-carlo": monte_carlo_section,
+    "work-precision": work_precision_section,
+    "friction": friction_section,
+}
+"""The sections of the module docstring, in order, each `f(res, params, quick, out)` filling
+`res` and returning its report lines (`--only` picks some: the figures of one section do not
+depend on another's)."""
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="tiny sizes (smoke run)")
@@ -484,7 +490,7 @@ def main(argv=None):
     ap.add_argument(
         "--only",
         action="append",
-        choices=SECTIONS,
+        choices=tuple(SECTIONS),
         help="run this section only (repeat for several; default: all)",
     )
     args = ap.parse_args(argv)
@@ -497,26 +503,18 @@ def main(argv=None):
     )
     for name in res["sections"]:
         t = time.perf_counter()
-        if name == "forward":
-            lines = forward_section(res, params, args.quick)
-        elif name == "gradient":
-            lines = gradient_section(res, params, args.quick)
-        elif name == "monte-carlo":
-            lines = monte_carlo_section(res, params, args.quick)
-        elif name == "work-precision":
-            lines = work_precision_section(res, params, args.quick)
-        else:
-            lines = friction_section(res, params, args.quick, args.out)
+        lines = SECTIONS[name](res, params, args.quick, args.out)
         print(f"-- {name} ({time.perf_counter() - t:.0f} s with its compiles)", flush=True)
         print("\n".join(lines), flush=True)
     res["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS {res['peak_rss_MiB']:.0f} MiB")
-    # Written whole to a temporary file and renamed, so an interrupted run leaves the previous
-    # results file intact.
-    tmp = f"{args.out}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(res, f, indent=2)
-    os.replace(tmp, args.out)
+
+    # Atomic: an interrupted run leaves the previous results file intact.
+    def write(path):
+        with open(path, "w") as f:
+            json.dump(res, f, indent=2)
+
+    replace_file(args.out, write)
     return res
 
 

@@ -63,7 +63,7 @@ CHECKS = {
 
 
 def test_every_section_has_its_check():
-    assert tuple(CHECKS) == SECTIONS
+    assert tuple(CHECKS) == tuple(SECTIONS)
 
 
 # Several minutes a section on the 2-core CI machine (each compiles its forward, gradient or

@@ -501,27 +501,22 @@ class SolverConfig(eqx.Module):
             value = getattr(self, name)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise ValueError(f"SolverConfig.{name}: allowed an int >= 1, got {value!r}")
-        for name in ("pcoeff", "icoeff"):
+        positive = ("rtol", "atol", "dt0", "slip_offset", "event_rtol", "event_atol")
+        for name in ("pcoeff", "icoeff") + positive:
             value = getattr(self, name)
             if isinstance(value, jax.core.Tracer):
                 continue
             number = isinstance(value, (np.ndarray, jax.Array)) and jnp.issubdtype(
                 value.dtype, jnp.floating
             )
-            if not (number and np.shape(value) == () and 0.0 <= float(value) <= 1.0):
+            x = float(value) if number and np.shape(value) == () else float("nan")
+            if name in positive:
+                ok, allowed = 0.0 < x < float("inf"), "a finite value > 0"
+            else:
+                ok, allowed = 0.0 <= x <= 1.0, "a value in [0, 1]"
+            if not ok:
                 raise ValueError(
-                    f"SolverConfig.{name}: allowed a value in [0, 1], got {np.asarray(value).tolist()!r}"
-                )
-        for name in ("rtol", "atol", "dt0", "slip_offset", "event_rtol", "event_atol"):
-            value = getattr(self, name)
-            if isinstance(value, jax.core.Tracer):
-                continue
-            number = isinstance(value, (np.ndarray, jax.Array)) and jnp.issubdtype(
-                value.dtype, jnp.floating
-            )
-            if not (number and np.shape(value) == () and 0.0 < float(value) < float("inf")):
-                raise ValueError(
-                    f"SolverConfig.{name}: allowed a finite value > 0, got {np.asarray(value).tolist()!r}"
+                    f"SolverConfig.{name}: allowed {allowed}, got {np.asarray(value).tolist()!r}"
                 )
 
 
