@@ -87,32 +87,31 @@ def _hermite(x, y, slopes, xq):
     """Cubic Hermite interpolation of y(x) with the given knot `slopes`, at `xq` (end values
     held outside).
 
-    The interval is picked by a one-hot mask, not by indexing with the traced interval number:
-    a traced index lowers to a clamped dynamic slice for each of the six knot values, and this
-    function is traced into every evaluation of the vector field (the engine map was a quarter
-    of the compiled program). Only the picked interval has a nonzero weight, so the sums are
-    exactly the picked values.
+    Every interval's cubic is evaluated at `xq` (elementwise over the intervals) and the one
+    holding `xq` is picked by a one-hot mask in a single sum: not by indexing with the traced
+    interval number (a clamped dynamic slice for each of the six knot values) nor by one masked
+    sum per knot value. This function is traced into every evaluation of the vector field, and
+    each gather or reduction is a kernel of its own. The other intervals' weights are exactly
+    zero (their values finite: `xq` is clipped to the table), so the sum is exactly the picked
+    interval's value.
     """
     xq = jnp.clip(xq, x[0], x[-1])
     i = jnp.clip(jnp.searchsorted(x, xq, side="right", method="compare_all") - 1, 0, x.shape[0] - 2)
     one_hot = (jnp.arange(x.shape[0] - 1) == i).astype(x.dtype)
-
-    def pick(v):
-        return jnp.sum(v * one_hot, axis=-1)
-
-    x0, x1 = pick(x[:-1]), pick(x[1:])
+    x0, x1 = x[:-1], x[1:]
     h = x1 - x0
     s = (xq - x0) / h
     h00 = (1 + 2 * s) * (1 - s) ** 2
     h10 = s * (1 - s) ** 2
     h01 = s**2 * (3 - 2 * s)
     h11 = s**2 * (s - 1)
-    return (
-        h00 * pick(y[..., :-1])
-        + h10 * h * pick(slopes[..., :-1])
-        + h01 * pick(y[..., 1:])
-        + h11 * h * pick(slopes[..., 1:])
+    value = (
+        h00 * y[..., :-1]
+        + h10 * h * slopes[..., :-1]
+        + h01 * y[..., 1:]
+        + h11 * h * slopes[..., 1:]
     )
+    return jnp.sum(value * one_hot, axis=-1)
 
 
 def pchip(x: Float[Array, " m"], y: Float[Array, "... m"], xq: Scalar) -> Float[Array, "..."]:

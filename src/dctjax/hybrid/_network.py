@@ -44,8 +44,12 @@ class Network(eqx.Module):
       removes (static; used to build the constrained coordinates of a lock set).
     - `constraint_names` (static), `rigid` (`RigidConstraints`) or None: rigid constraints
       `w . omega = 0`, held in every mode with the locked couplings (None: none, the solve is
-      that of the couplings alone). Their derived matrices are computed by `build` from the
-      inertias: a network whose inertia is changed afterwards needs `rigid_constraints` again.
+      that of the couplings alone).
+    - `lock_inverses`: the couplings' `lock_inverse_table` when `rigid` is None (else it is
+      `rigid.lock_inverses`), or None.
+
+    The derived matrices (`rigid`, `lock_inverses`) are computed by `build` from the inertias and
+    weights: a network whose inertia or weights are changed afterwards must be built again.
     """
 
     coordinates: tuple[str, ...] = eqx.field(static=True)
@@ -63,6 +67,7 @@ class Network(eqx.Module):
     coupling_weights: Float[Array, "nc n"]
     constraint_names: tuple[str, ...] = eqx.field(static=True, default=())
     rigid: RigidConstraints | None = None
+    lock_inverses: Float[Array, "m nc nc"] | None = None
 
     @property
     def size(self) -> int:
@@ -86,7 +91,8 @@ class RigidConstraints(eqx.Module):
     - `force_map` `[G; W_c G; R]` (n + nc + nk, n): one product with a force gives the free
       accelerations, the couplings' right-hand side and the free constraint torques;
     - `lock_map` `[G W_c^T; R W_c^T]` (n + nk, nc): what the coupling lock torques take off them;
-    - `coupling_schur` `W_c G W_c^T` (nc, nc): the couplings' lock matrix.
+    - `coupling_schur` `W_c G W_c^T` (nc, nc): the couplings' lock matrix;
+    - `lock_inverses`: its `lock_inverse_table`.
     """
 
     weights: Float[Array, "nk n"]
@@ -94,6 +100,7 @@ class RigidConstraints(eqx.Module):
     force_map: Float[Array, "m n"]
     lock_map: Float[Array, "k nc"]
     coupling_schur: Float[Array, "nc nc"]
+    lock_inverses: Float[Array, "m nc nc"] | None
 
 
 def rigid_constraints(inertia, weights, coupling_weights) -> RigidConstraints:
@@ -106,12 +113,14 @@ def rigid_constraints(inertia, weights, coupling_weights) -> RigidConstraints:
     inverse_mass = projector * minv
     torque_map = s_inv_w * minv
     wc = coupling_weights
+    coupling_schur = wc @ inverse_mass @ wc.T
     return RigidConstraints(
         weights,
         projector,
         jnp.concatenate([inverse_mass, wc @ inverse_mass, torque_map]),
         jnp.concatenate([inverse_mass @ wc.T, torque_map @ wc.T]),
-        wc @ inverse_mass @ wc.T,
+        coupling_schur,
+        lock_inverse_table(coupling_schur),
     )
 
 
@@ -190,6 +199,7 @@ class NetworkBuilder:
         eliminated = [c[1] for c in self._couplings]
         if len(set(eliminated)) != len(eliminated):
             raise ValueError("each coupling must eliminate a different coordinate")
+        coupling_weights = stack([c[2] for c in self._couplings], n)
         return Network(
             coordinates=tuple(self.coordinates),
             spring_names=tuple(s[0] for s in self._springs),
@@ -216,6 +226,9 @@ class NetworkBuilder:
             )
             if self._constraints
             else None,
+            lock_inverses=None
+            if self._constraints
+            else lock_inverse_table((coupling_weights / inertia) @ coupling_weights.T),
         )
 
 
@@ -280,17 +293,50 @@ def _rigid_lock_solve(net: Network, locks, rhs):
     inverse mass of the rigidly constrained system (`RigidConstraints`)."""
     locks = jnp.asarray(locks, jnp.float64)
     schur = net.rigid.coupling_schur
-    masked = locks[:, None] * schur * locks[None, :] + jnp.diag(1.0 - locks)
-    return jnp.linalg.solve(masked, locks * rhs)
+    return _table_lock_solve(net.rigid.lock_inverses, schur, locks, rhs)
 
 
 def _masked_lock_solve(net: Network, locks, rhs):
-    """Solve (W M^-1 W^T) x = rhs on the locked rows, x = 0 on the others (one nc x nc solve)."""
-    locks = jnp.asarray(locks, jnp.float64)
+    """Solve (W M^-1 W^T) x = rhs on the locked rows, x = 0 on the others."""
     W = net.coupling_weights
     schur = (W / net.inertia) @ W.T
-    masked = locks[:, None] * schur * locks[None, :] + jnp.diag(1.0 - locks)
-    return jnp.linalg.solve(masked, locks * rhs)
+    return _table_lock_solve(net.lock_inverses, schur, locks, rhs)
+
+
+LOCK_TABLE_MAX_COUPLINGS = 8
+"""Networks with at most this many couplings get a `lock_inverse_table` (2^nc lock sets, 2 MiB
+at nc = 8; a design choice); larger ones solve their lock system in each evaluation."""
+
+
+def lock_inverse_table(schur: Float[Array, "nc nc"]) -> Float[Array, "m nc nc"] | None:
+    """The inverse of the lock matrix `schur` restricted to each lock set, zero outside it:
+    `table[k]` for the set whose bit i (`k >> i & 1`) says coupling i is locked, (2^nc, nc, nc).
+
+    The lock matrix depends on the inertias and weights alone, so every lock set's inverse is
+    computed once (differentiably) instead of a solve in each evaluation of the model: a LAPACK
+    LU with pivoting, two triangular solves and a permutation, about a dozen kernels, traced
+    into every guard, transition and step. None above `LOCK_TABLE_MAX_COUPLINGS` couplings.
+    """
+    nc = schur.shape[0]
+    if nc > LOCK_TABLE_MAX_COUPLINGS:
+        return None
+    sets = jnp.asarray((np.arange(2**nc)[:, None] >> np.arange(nc)) & 1, schur.dtype)
+
+    def inverse(locks):
+        masked = locks[:, None] * schur * locks[None, :] + jnp.diag(1.0 - locks)
+        return jnp.linalg.inv(masked) * locks[:, None] * locks[None, :]
+
+    return jax.vmap(inverse)(sets)
+
+
+def _table_lock_solve(table, schur, locks, rhs):
+    """x with `schur x = rhs` on the locked rows (`locks` 0/1 floats), x = 0 on the others."""
+    locks = jnp.asarray(locks, jnp.float64)
+    if table is None:
+        masked = locks[:, None] * schur * locks[None, :] + jnp.diag(1.0 - locks)
+        return jnp.linalg.solve(masked, locks * rhs)
+    code = jnp.sum(jnp.where(locks > 0, 2 ** jnp.arange(locks.shape[0]), 0))
+    return table[code] @ rhs
 
 
 def network_accelerations(net: Network, theta, omega, source_torques, coupling_torques, locks):

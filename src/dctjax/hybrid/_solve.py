@@ -322,12 +322,16 @@ class EventRootFinder(optx.Bisection):
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         del options, tags, result
         lower, upper = state.lower, state.upper  # bisection keeps lower <= upper in t
-        for _ in range(self.newton_steps):
+
+        # A loop, not unrolled: the guard's JVP (a model evaluation and its tangent) is traced
+        # and compiled once for all the steps.
+        def newton(_, y):
             g, slope = jax.jvp(lambda t: fn(t, args)[0], (y,), (jnp.ones_like(y),))
             trial = y - g / jnp.where(slope == 0, 1.0, slope)
             take = (slope != 0) & jnp.isfinite(trial) & (trial >= lower) & (trial <= upper)
-            y = jnp.where(take, trial, y)
-        return y, aux, {}
+            return jnp.where(take, trial, y)
+
+        return jax.lax.fori_loop(0, self.newton_steps, newton, y), aux, {}
 
 
 class FixedSteps(dfx.ConstantStepSize):
