@@ -17,6 +17,7 @@ import dataclasses
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._parameter import describe_bounds
 
@@ -54,19 +55,34 @@ def traced_checks(module, prefix: str = "") -> list[tuple[str, jax.Array]]:
 def checked(tree, *modules_and_prefixes):
     """`tree` unchanged, with a run-time error if a declared field of a module is out of bounds.
 
-    `modules_and_prefixes`: `(module, prefix)` pairs whose fields are checked (`traced_checks`).
-    The error names the first bad field in the order of the pairs and their fields. Use the
-    returned `tree` downstream: an unused result would let the check be compiled away.
+    `modules_and_prefixes`: `(module, prefix)` pairs whose fields are checked (as
+    `traced_checks` would). The error names the first bad field in the order of the pairs and
+    their fields. Use the returned `tree` downstream: an unused result would let the check be
+    compiled away.
+
+    Every element of every field is checked in one vectorised comparison against its field's
+    bounds (one check per field would be a compiled kernel per field, over a hundred in each
+    program that simulates).
     """
-    bad, messages = [], []
+    values, lower, upper, inclusive, owner, messages = [], [], [], [], [], []
     for module, prefix in modules_and_prefixes:
-        bad.extend(b for _, b in traced_checks(module, prefix))
-        messages.extend(
-            f"{name}: must be finite and in the allowed range {describe_bounds(bounds)} (a "
-            "value set without its constructor, e.g. by eqx.tree_at, bypasses that check)"
-            for name, bounds, _ in _declared(module, prefix)
-        )
-    if not bad:
+        for name, bounds, value in _declared(module, prefix):
+            lo, hi, lo_incl = bounds
+            x = jnp.ravel(jnp.asarray(value, jnp.float64))
+            values.append(x)
+            lower.append(np.full(x.shape, lo, np.float64))
+            upper.append(np.full(x.shape, hi, np.float64))
+            inclusive.append(np.full(x.shape, bool(lo_incl)))
+            owner.append(np.full(x.shape, len(messages), np.int32))
+            messages.append(
+                f"{name}: must be finite and in the allowed range {describe_bounds(bounds)} (a "
+                "value set without its constructor, e.g. by eqx.tree_at, bypasses that check)"
+            )
+    if not values:
         return tree
-    bad = jnp.stack(bad)
-    return eqx.branched_error_if(tree, jnp.any(bad), jnp.argmax(bad), tuple(messages))
+    x = jnp.concatenate(values)
+    lo, hi = np.concatenate(lower), np.concatenate(upper)
+    above = jnp.where(np.concatenate(inclusive), x >= lo, x > lo)
+    bad = ~(jnp.isfinite(x) & above & (x <= hi))
+    field = jnp.asarray(np.concatenate(owner))[jnp.argmax(bad)]
+    return eqx.branched_error_if(tree, jnp.any(bad), field, tuple(messages))

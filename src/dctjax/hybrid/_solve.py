@@ -724,13 +724,13 @@ def _transition(
     memory: Memory,
     fired,
     offset,
-    settle: bool = False,
+    settle=False,
 ):
     """Mode change after a phase ended on its guard (`fired`); identity when not fired.
 
-    The most negative guard (couplings and stage) is the one transitioned. With `settle`, it
-    is transitioned only if it is at or below zero (`fired` then says whether the run is
-    active): one sweep of the phase-start settling.
+    The most negative guard (couplings and stage) is the one transitioned. With `settle` (a
+    bool, traced or not), it is transitioned only if it is at or below zero (`fired` then says
+    whether the run is active): one sweep of the phase-start settling.
     """
     net = system.network
     ev = evaluate(system, t, y, mode, memory, offset)
@@ -738,8 +738,7 @@ def _transition(
     stage_g = jnp.min(stage_guards)
     j = jnp.argmin(jnp.ravel(stage_guards))
     stage_fired = jax.nn.one_hot(j, stage_guards.size).reshape(stage_guards.shape) > 0
-    if settle:
-        fired = fired & (jnp.minimum(jnp.min(ev.guards), stage_g) <= 0)
+    fired = fired & (~jnp.asarray(settle) | (jnp.minimum(jnp.min(ev.guards), stage_g) <= 0))
     coupling_first = jnp.min(ev.guards) <= stage_g
     i = jnp.argmin(ev.guards)
     onehot = jax.nn.one_hot(i, net.coupling_weights.shape[0])
@@ -824,20 +823,32 @@ class EventRecord(eqx.Module):
 
 
 def _settle(
-    system: AbstractSystem, t, y: State, mode: Mode, memory: Memory, active, offset, sweeps: int
+    system: AbstractSystem,
+    t,
+    y: State,
+    mode: Mode,
+    memory: Memory,
+    pending,
+    active,
+    offset,
+    sweeps: int,
 ):
-    """Transition, one at a time, the guards at or below zero at `(t, y)` (`sweeps` at most).
+    """The transition of the event that ended the previous phase at `t` (if `pending`), then,
+    one at a time, the guards at or below zero at `(t, y)` (`sweeps` at most, if `active`).
 
-    Returns the new `(y, mode, memory)` and the `EventRecord` of the sweeps, (sweeps,) (time
-    `NEVER` and kind `EVENT_NONE` where nothing fired).
+    One loop of `1 + sweeps` transitions, so that the transition (two model evaluations and a
+    stage transition) is traced and compiled once. Returns the new `(y, mode, memory)` and the
+    `EventRecord`, (1 + sweeps,): first the pending event (time `NEVER` if none), then the
+    sweeps (time `NEVER` and kind `EVENT_NONE` where nothing fired).
     """
 
     def sweep(k, carry):
         y, mode, memory, rec = carry
+        first = k == 0
         y, mode, memory, kind, coupling = _transition(
-            system, t, y, mode, memory, active, offset, settle=True
+            system, t, y, mode, memory, jnp.where(first, pending, active), offset, settle=~first
         )
-        did = kind != EVENT_NONE
+        did = jnp.where(first, pending, kind != EVENT_NONE)
         rec = EventRecord(
             rec.times.at[k].set(jnp.where(did, t, NEVER)),
             rec.couplings.at[k].set(jnp.where(did, coupling, -1).astype(jnp.int32)),
@@ -846,19 +857,21 @@ def _settle(
         )
         return y, mode, memory, rec
 
+    size = 1 + sweeps
     record = EventRecord(
-        jnp.full(sweeps, NEVER, jnp.result_type(t)),
-        jnp.full(sweeps, -1, jnp.int32),
-        jnp.zeros(sweeps, jnp.int32),
-        jnp.broadcast_to(mode.stage, (sweeps,) + mode.stage.shape),
+        jnp.full(size, NEVER, jnp.result_type(t)),
+        jnp.full(size, -1, jnp.int32),
+        jnp.zeros(size, jnp.int32),
+        jnp.broadcast_to(mode.stage, (size,) + mode.stage.shape),
     )
-    return jax.lax.fori_loop(0, sweeps, sweep, (y, mode, memory, record))
+    return jax.lax.fori_loop(0, size, sweep, (y, mode, memory, record))
 
 
 class _PhaseCarry(eqx.Module):
     """What one phase of `simulate_hybrid` hands the next: the time, state, mode and memory
-    where it stopped, the output grid filled so far (the state, lock flags, slip directions
-    and stages at each grid time; NaN where not reached) and the run's `Status`."""
+    where it stopped (before the transition of the event it stopped on, if `pending`), the
+    output grid filled so far (the state, lock flags, slip directions and stages at each grid
+    time; NaN where not reached) and the run's `Status`."""
 
     t: jax.Array
     y: State
@@ -869,6 +882,7 @@ class _PhaseCarry(eqx.Module):
     grid_directions: jax.Array
     grid_stages: jax.Array
     status: jax.Array
+    pending: jax.Array
 
 
 def simulate_hybrid(
@@ -936,13 +950,18 @@ def simulate_hybrid(
     # A phase that takes max_steps steps and advances less than this has stalled.
     progress = 1e-9 * jnp.abs(t1 - t0)
 
-    def phase(carry: _PhaseCarry, _):
+    def phase(carry: _PhaseCarry, last):
         t, y, mode, memory, status = carry.t, carry.y, carry.mode, carry.memory, carry.status
-        active = (t < t1) & (status == Status.OK)
-        # Settle the start: guards that reached zero together with the event that ended the
-        # previous phase (or at t0) are transitioned now; a guard left at or below zero could
-        # never fire (diffrax detects a falling guard only from a positive value).
-        y, mode, memory, settled = _settle(system, t, y, mode, memory, active, offset, sweeps)
+        # The scan has one iteration more than `n_phases`, the `last`: it only transitions the
+        # event the last phase ended on (the transition is traced once, in `_settle`).
+        active = (t < t1) & (status == Status.OK) & ~last
+        # Transition the event that ended the previous phase, then settle the start: guards
+        # that reached zero together with it (or at t0) are transitioned now; a guard left at
+        # or below zero could never fire (diffrax detects a falling guard only from a positive
+        # value).
+        y, mode, memory, settled = _settle(
+            system, t, y, mode, memory, carry.pending, active, offset, sweeps
+        )
         ev = evaluate(system, t, y, mode, memory, offset)
         g_start = jnp.minimum(jnp.min(ev.guards), jnp.min(system.stage_guard(t, y, mode, memory)))
         finite = (
@@ -1013,21 +1032,12 @@ def simulate_hybrid(
             jnp.broadcast_to(mode.stage, (width,) + stage_shape).astype(carry.grid_stages.dtype),
             carry.grid_stages,
         )
-        y_new, mode_new, memory_new, kind, coupling = _transition(
-            system, t_end, y_end, mode, memory, fired, offset
-        )
+        # The event is transitioned at the next iteration's start (`pending`; an event implies
+        # `keep`).
         t_next = jnp.where(keep, t_end, t)
-        y_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), y_new, y)
-        mode_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), mode_new, mode)
-        memory_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), memory_new, memory)
-        events = EventRecord(
-            jnp.append(settled.times, jnp.where(fired, t_end, NEVER)),
-            jnp.append(settled.couplings, jnp.where(fired, coupling, -1).astype(jnp.int32)),
-            jnp.append(settled.kinds, jnp.where(fired, kind, EVENT_NONE).astype(jnp.int32)),
-            jnp.concatenate([settled.stages, mode_new.stage.astype(settled.stages.dtype)[None]]),
-        )
+        y_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), y_end, y)
         out = (
-            events,
+            settled,
             sol.stats["num_steps"],
             jnp.where(running, solver_result_code(sol.result), 0),
             sol.stats["num_rejected_steps"],
@@ -1035,7 +1045,7 @@ def simulate_hybrid(
             t_next,
         )
         carry = _PhaseCarry(
-            t_next, y_next, mode_next, memory_next, grid, glocks, gdirs, gstage, status_new
+            t_next, y_next, mode, memory, grid, glocks, gdirs, gstage, status_new, fired
         )
         return carry, out
 
@@ -1049,9 +1059,20 @@ def simulate_hybrid(
         jnp.full((n_grid, nc), jnp.nan),
         jnp.full((n_grid,) + stage_shape, jnp.nan),
         jnp.asarray(Status.OK, jnp.int32),
+        jnp.asarray(False),
     )
+    n_phases = config.n_phases
     final, (events, nsteps, results, rejected, p_start, p_end) = jax.lax.scan(
-        phase, init, None, length=config.n_phases
+        phase, init, jnp.arange(n_phases + 1) == n_phases
+    )
+    # Iteration k recorded the event that ended phase k - 1, then phase k's settling sweeps:
+    # shifted by one entry, phase k's settling and then its end event. The first entry (no
+    # phase before) and the last iteration's sweeps (none: it is not active) are dropped.
+    events = jax.tree.map(
+        lambda x: x.reshape((-1,) + x.shape[2:])[1 : 1 + n_phases * (1 + sweeps)], events
+    )
+    nsteps, results, rejected, p_start, p_end = (
+        x[:n_phases] for x in (nsteps, results, rejected, p_start, p_end)
     )
     t_f, y_f, mode_f, memory_f, status = final.t, final.y, final.mode, final.memory, final.status
     grid, glocks, gdirs, gstage = (
@@ -1064,9 +1085,6 @@ def simulate_hybrid(
     status = jnp.where((status == Status.OK) & (t_f < t1), Status.OUT_OF_PHASES, status)
     grid = State(grid.theta + frame * ts[:, None], grid.omega, grid.actuators, grid.work)
     y_f = State(y_f.theta + frame * t_f, y_f.omega, y_f.actuators, y_f.work)
-    etimes, ecoupling, ekind, estage = (
-        x.reshape((-1,) + x.shape[2:]) for x in (etimes, ecoupling, ekind, estage)
-    )
     return HybridSolution(
         ts,
         grid,
