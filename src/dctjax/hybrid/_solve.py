@@ -629,6 +629,13 @@ def _guard(t, y, args, **kwargs):
     return jnp.minimum(jnp.min(ev.guards), jnp.min(system.stage_guard(t, y, mode, memory)))
 
 
+def _evaluate_pair(system, t, ys, modes, memory, offset=1e-7):
+    """`evaluate` at two states and modes, as one batched evaluation (traced once)."""
+    stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), (ys[0], modes[0]), (ys[1], modes[1]))
+    out = jax.vmap(lambda y, mode: evaluate(system, t, y, mode, memory, offset))(*stacked)
+    return jax.tree.map(lambda x: x[0], out), jax.tree.map(lambda x: x[1], out)
+
+
 def consistent_mode(system: AbstractSystem, t, y: State, mode: Mode, memory: Memory) -> Mode:
     """Make `mode` consistent with the forces at `(t, y)`: run once at `simulate_hybrid`'s t0.
 
@@ -653,11 +660,10 @@ def consistent_mode(system: AbstractSystem, t, y: State, mode: Mode, memory: Mem
 
     def visit(k, mode):
         i = k % nc
-        ev = evaluate(system, t, y, mode, memory)
         locked = mode.locks[i] > 0
-        breaks = locked & (jnp.abs(ev.lock_torques[i]) > ev.static_capacity[i])
         trial = Mode(mode.locks.at[i].set(1.0), mode.directions, mode.stage)
-        ev_trial = evaluate(system, t, y, trial, memory)
+        ev, ev_trial = _evaluate_pair(system, t, (y, y), (mode, trial), memory)
+        breaks = locked & (jnp.abs(ev.lock_torques[i]) > ev.static_capacity[i])
         holds = (
             ~locked
             & exact[i]
@@ -734,13 +740,14 @@ def _transition(
     """
     net = system.network
     ev = evaluate(system, t, y, mode, memory, offset)
+    g = ev.guards
     stage_guards = system.stage_guard(t, y, mode, memory)
     stage_g = jnp.min(stage_guards)
     j = jnp.argmin(jnp.ravel(stage_guards))
     stage_fired = jax.nn.one_hot(j, stage_guards.size).reshape(stage_guards.shape) > 0
-    fired = fired & (~jnp.asarray(settle) | (jnp.minimum(jnp.min(ev.guards), stage_g) <= 0))
-    coupling_first = jnp.min(ev.guards) <= stage_g
-    i = jnp.argmin(ev.guards)
+    fired = fired & (~jnp.asarray(settle) | (jnp.minimum(jnp.min(g), stage_g) <= 0))
+    coupling_first = jnp.min(g) <= stage_g
+    i = jnp.argmin(g)
     onehot = jax.nn.one_hot(i, net.coupling_weights.shape[0])
     was_locked = mode.locks[i] > 0
     # Slipping coupling reached zero slip: lock if the lock can hold, else reverse.
