@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from ..hybrid._network import lock_velocity_reset
-from ..hybrid._solve import AbstractSystem, Memory, Mode, State, angles, evaluate
+from ..hybrid._solve import AbstractSystem, Memory, Mode, State, angles, evaluate_pair
 from . import _synchroniser as sy
 
 ENGAGEMENT_STATES: tuple[str, ...] = (
@@ -309,8 +309,6 @@ class SynchroniserEngagement(AbstractSynchroniser):
         premature = cone_per_n <= chamfer_per_n
         # Speed synchronised: the stuck cone must carry T_SYN (eq. 27) within its static limit.
         trial = Mode(mode.locks.at[k].set(1.0), mode.directions, mode.stage)
-        ev = evaluate(system, t, y, trial, memory)
-        sticks = jnp.abs(ev.lock_torques[k]) <= sy.cone_static_torque(s, jnp.maximum(force, 0.0))
         # Unblocking starts held on the ring chamfer if its friction band can carry the torque.
         # The cone event leaves a slip of the order of the event tolerance; it is projected to
         # exactly zero (a momentum-conserving correction), so that the new phase's slip guard
@@ -320,7 +318,9 @@ class SynchroniserEngagement(AbstractSynchroniser):
             mode.locks.at[k].set(1.0), mode.directions, self._set_stage(mode, sy.RING_UNBLOCK)
         )
         y_ring = State(y.theta, omega_synced, y.actuators, y.work)
-        ev_ring = evaluate(system, t, y_ring, ring_mode, memory)
+        # The two trial evaluations as one batch (the transition is traced into the program).
+        ev, ev_ring = evaluate_pair(system, t, (y, y_ring), (trial, ring_mode), memory)
+        sticks = jnp.abs(ev.lock_torques[k]) <= sy.cone_static_torque(s, jnp.maximum(force, 0.0))
         ring_holds = jnp.abs(ev_ring.lock_torques[k]) <= ev_ring.static_capacity[k]
         ring_dir = jnp.where(ev_ring.lock_torques[k] >= 0, 1.0, -1.0)
         phi = self.alignment(net, t, y, memory)

@@ -629,8 +629,9 @@ def _guard(t, y, args, **kwargs):
     return jnp.minimum(jnp.min(ev.guards), jnp.min(system.stage_guard(t, y, mode, memory)))
 
 
-def _evaluate_pair(system, t, ys, modes, memory, offset=1e-7):
-    """`evaluate` at two states and modes, as one batched evaluation (traced once)."""
+def evaluate_pair(system: AbstractSystem, t, ys, modes, memory: Memory, offset=1e-7):
+    """`evaluate` at two states `ys` and modes `modes` (pairs) at one time, as one batched
+    evaluation: traced once, where two calls would each be traced and compiled."""
     stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), (ys[0], modes[0]), (ys[1], modes[1]))
     out = jax.vmap(lambda y, mode: evaluate(system, t, y, mode, memory, offset))(*stacked)
     return jax.tree.map(lambda x: x[0], out), jax.tree.map(lambda x: x[1], out)
@@ -662,7 +663,7 @@ def consistent_mode(system: AbstractSystem, t, y: State, mode: Mode, memory: Mem
         i = k % nc
         locked = mode.locks[i] > 0
         trial = Mode(mode.locks.at[i].set(1.0), mode.directions, mode.stage)
-        ev, ev_trial = _evaluate_pair(system, t, (y, y), (mode, trial), memory)
+        ev, ev_trial = evaluate_pair(system, t, (y, y), (mode, trial), memory)
         breaks = locked & (jnp.abs(ev.lock_torques[i]) > ev.static_capacity[i])
         holds = (
             ~locked
@@ -737,6 +738,10 @@ def _transition(
     The most negative guard (couplings and stage) is the one transitioned. With `settle` (a
     bool, traced or not), it is transitioned only if it is at or below zero (`fired` then says
     whether the run is active): one sweep of the phase-start settling.
+
+    Returns `(y, mode, memory, kind, coupling, ev, stage_g)`: the new state, mode and memory,
+    the `EventKind` and coupling of the transition, and the `Evaluation` and smallest stage guard
+    at the state before it.
     """
     net = system.network
     ev = evaluate(system, t, y, mode, memory, offset)
@@ -815,7 +820,7 @@ def _transition(
         ),
     )
     coupling = jnp.where(do_stage, -1 - j, i)
-    return y_new, mode_new, memory_new, kind, coupling
+    return y_new, mode_new, memory_new, kind, coupling, ev, stage_g
 
 
 class EventRecord(eqx.Module):
@@ -843,17 +848,20 @@ def _settle(
     """The transition of the event that ended the previous phase at `t` (if `pending`), then,
     one at a time, the guards at or below zero at `(t, y)` (`sweeps` at most, if `active`).
 
-    One loop of `1 + sweeps` transitions, so that the transition (two model evaluations and a
-    stage transition) is traced and compiled once. Returns the new `(y, mode, memory)` and the
-    `EventRecord`, (1 + sweeps,): first the pending event (time `NEVER` if none), then the
-    sweeps (time `NEVER` and kind `EVENT_NONE` where nothing fired).
+    One loop of `2 + sweeps` transitions, so that the transition (two model evaluations and a
+    stage transition) is traced and compiled once; the last one transitions nothing and only
+    evaluates the settled state. Returns the new `(y, mode, memory)`, the `EventRecord`,
+    (1 + sweeps,): first the pending event (time `NEVER` if none), then the sweeps (time `NEVER`
+    and kind `EVENT_NONE` where nothing fired), and the settled state's `Evaluation` and
+    smallest stage guard.
     """
 
     def sweep(k, carry):
-        y, mode, memory, rec = carry
+        y, mode, memory, rec, _, _ = carry
         first = k == 0
-        y, mode, memory, kind, coupling = _transition(
-            system, t, y, mode, memory, jnp.where(first, pending, active), offset, settle=~first
+        fired = jnp.where(first, pending, active & (k <= sweeps))
+        y, mode, memory, kind, coupling, ev, stage_g = _transition(
+            system, t, y, mode, memory, fired, offset, settle=~first
         )
         did = jnp.where(first, pending, kind != EVENT_NONE)
         rec = EventRecord(
@@ -862,16 +870,21 @@ def _settle(
             rec.kinds.at[k].set(jnp.where(did, kind, EVENT_NONE).astype(jnp.int32)),
             rec.stages.at[k].set(mode.stage.astype(rec.stages.dtype)),
         )
-        return y, mode, memory, rec
+        return y, mode, memory, rec, ev, stage_g
 
-    size = 1 + sweeps
+    size = 2 + sweeps
     record = EventRecord(
         jnp.full(size, NEVER, jnp.result_type(t)),
         jnp.full(size, -1, jnp.int32),
         jnp.zeros(size, jnp.int32),
         jnp.broadcast_to(mode.stage, (size,) + mode.stage.shape),
     )
-    return jax.lax.fori_loop(0, size, sweep, (y, mode, memory, record))
+    shapes = jax.eval_shape(lambda: _transition(system, t, y, mode, memory, False, offset)[5:])
+    ev0, stage_g0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+    y, mode, memory, record, ev, stage_g = jax.lax.fori_loop(
+        0, size, sweep, (y, mode, memory, record, ev0, stage_g0)
+    )
+    return y, mode, memory, jax.tree.map(lambda a: a[:-1], record), ev, stage_g
 
 
 class _PhaseCarry(eqx.Module):
@@ -966,11 +979,10 @@ def simulate_hybrid(
         # that reached zero together with it (or at t0) are transitioned now; a guard left at
         # or below zero could never fire (diffrax detects a falling guard only from a positive
         # value).
-        y, mode, memory, settled = _settle(
+        y, mode, memory, settled, ev, stage_g = _settle(
             system, t, y, mode, memory, carry.pending, active, offset, sweeps
         )
-        ev = evaluate(system, t, y, mode, memory, offset)
-        g_start = jnp.minimum(jnp.min(ev.guards), jnp.min(system.stage_guard(t, y, mode, memory)))
+        g_start = jnp.minimum(jnp.min(ev.guards), stage_g)
         finite = (
             _all_finite(y)
             & _all_finite((ev.accelerations, ev.actuator_rates, ev.work_rates))
