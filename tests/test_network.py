@@ -10,6 +10,7 @@ import numpy as np
 import dctjax
 from dctjax.hybrid._network import (
     LOCK_TABLE_MAX_COUPLINGS,
+    _direct_lock_solve,
     _table_lock_solve,
     lock_inverse_table,
 )
@@ -37,7 +38,7 @@ def test_table_solves_every_lock_set_of_the_dct():
     rhs = jnp.asarray([3.0, -1.5, 0.25])[:nc]
     for bits in itertools.product((0.0, 1.0), repeat=nc):
         locks = jnp.asarray(bits)
-        got = np.asarray(_table_lock_solve(net.lock_inverses, schur, locks, rhs))
+        got = np.asarray(_table_lock_solve(net.lock_inverses, locks, rhs))
         want = _direct(schur, locks, rhs)
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max(initial=1))
         assert np.all(got[np.asarray(bits) == 0] == 0.0)
@@ -51,10 +52,10 @@ def test_table_solve_is_differentiable_like_the_direct_solve():
 
     def by_table(inertia):
         schur = _schur(net, inertia)
-        return _table_lock_solve(lock_inverse_table(schur), schur, locks, rhs)[1]
+        return _table_lock_solve(lock_inverse_table(schur), locks, rhs)[1]
 
     def by_lu(inertia):
-        return _table_lock_solve(None, _schur(net, inertia), locks, rhs)[1]
+        return _direct_lock_solve(_schur(net, inertia), locks, rhs)[1]
 
     g_table = np.asarray(jax.grad(by_table)(net.inertia))
     g_lu = np.asarray(jax.grad(by_lu)(net.inertia))
@@ -70,5 +71,5 @@ def test_many_couplings_solve_directly():
     assert lock_inverse_table(schur) is None
     locks = jnp.asarray(rng.integers(0, 2, nc).astype(float))
     rhs = jnp.asarray(rng.normal(size=nc))
-    got = np.asarray(_table_lock_solve(None, schur, locks, rhs))
+    got = np.asarray(_direct_lock_solve(schur, locks, rhs))
     np.testing.assert_allclose(got, _direct(schur, locks, rhs), rtol=1e-12, atol=1e-12)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -36,29 +35,15 @@ def _declared(module, prefix: str = ""):
             yield name, f.metadata["bounds"], value
 
 
-def traced_checks(module, prefix: str = "") -> list[tuple[str, jax.Array]]:
-    """`(name, bad)` for every declared parameter field of a (nested) module.
-
-    `name` is the field's path (`"Params.driveline.K9"`; `prefix` replaces the class name);
-    `bad` a boolean 0-d array, True when any element of the value is non-finite or outside the
-    field's `bounds` (`(lower, upper, lower_inclusive)`; the upper bound inclusive). Works on
-    concrete and traced leaves alike.
-    """
-    out = []
-    for name, (lo, hi, lo_incl), value in _declared(module, prefix):
-        x = jnp.asarray(value)
-        above = (x >= lo) if lo_incl else (x > lo)
-        out.append((name, ~jnp.all(jnp.isfinite(x) & above & (x <= hi))))
-    return out
-
-
 def checked(tree, *modules_and_prefixes):
     """`tree` unchanged, with a run-time error if a declared field of a module is out of bounds.
 
-    `modules_and_prefixes`: `(module, prefix)` pairs whose fields are checked (as
-    `traced_checks` would). The error names the first bad field in the order of the pairs and
-    their fields. Use the returned `tree` downstream: an unused result would let the check be
-    compiled away.
+    `modules_and_prefixes`: `(module, prefix)` pairs whose declared fields are checked: a field
+    is bad when any element is non-finite or outside its `bounds` (`(lower, upper,
+    lower_inclusive)`; the upper bound inclusive). The error names the first bad field
+    (`"Params.driveline.K9"`; `prefix` replaces the class name) in the order of the pairs and
+    their fields. Works on concrete and traced leaves alike. Use the returned `tree`
+    downstream: an unused result would let the check be compiled away.
 
     Every element of every field is checked in one vectorised comparison against its field's
     bounds (one check per field would be a compiled kernel per field, over a hundred in each

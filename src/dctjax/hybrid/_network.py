@@ -45,8 +45,9 @@ class Network(eqx.Module):
     - `constraint_names` (static), `rigid` (`RigidConstraints`) or None: rigid constraints
       `w . omega = 0`, held in every mode with the locked couplings (None: none, the solve is
       that of the couplings alone).
-    - `lock_inverses`: the couplings' `lock_inverse_table` when `rigid` is None (else it is
-      `rigid.lock_inverses`), or None.
+    - `lock_inverses`: the `lock_inverse_table` of the couplings' lock matrix (with the rigid
+      constraints held, `rigid.coupling_schur`, if any), or None above
+      `LOCK_TABLE_MAX_COUPLINGS` couplings.
 
     The derived matrices (`rigid`, `lock_inverses`) are computed by `build` from the inertias and
     weights: a network whose inertia or weights are changed afterwards must be built again.
@@ -91,8 +92,7 @@ class RigidConstraints(eqx.Module):
     - `force_map` `[G; W_c G; R]` (n + nc + nk, n): one product with a force gives the free
       accelerations, the couplings' right-hand side and the free constraint torques;
     - `lock_map` `[G W_c^T; R W_c^T]` (n + nk, nc): what the coupling lock torques take off them;
-    - `coupling_schur` `W_c G W_c^T` (nc, nc): the couplings' lock matrix;
-    - `lock_inverses`: its `lock_inverse_table`.
+    - `coupling_schur` `W_c G W_c^T` (nc, nc): the couplings' lock matrix.
     """
 
     weights: Float[Array, "nk n"]
@@ -100,7 +100,6 @@ class RigidConstraints(eqx.Module):
     force_map: Float[Array, "m n"]
     lock_map: Float[Array, "k nc"]
     coupling_schur: Float[Array, "nc nc"]
-    lock_inverses: Float[Array, "m nc nc"] | None
 
 
 def rigid_constraints(inertia, weights, coupling_weights) -> RigidConstraints:
@@ -113,14 +112,12 @@ def rigid_constraints(inertia, weights, coupling_weights) -> RigidConstraints:
     inverse_mass = projector * minv
     torque_map = s_inv_w * minv
     wc = coupling_weights
-    coupling_schur = wc @ inverse_mass @ wc.T
     return RigidConstraints(
         weights,
         projector,
         jnp.concatenate([inverse_mass, wc @ inverse_mass, torque_map]),
         jnp.concatenate([inverse_mass @ wc.T, torque_map @ wc.T]),
-        coupling_schur,
-        lock_inverse_table(coupling_schur),
+        wc @ inverse_mass @ wc.T,
     )
 
 
@@ -200,6 +197,18 @@ class NetworkBuilder:
         if len(set(eliminated)) != len(eliminated):
             raise ValueError("each coupling must eliminate a different coordinate")
         coupling_weights = stack([c[2] for c in self._couplings], n)
+        rigid = (
+            rigid_constraints(
+                inertia, stack([c[1] for c in self._constraints], n), coupling_weights
+            )
+            if self._constraints
+            else None
+        )
+        schur = (
+            (coupling_weights / inertia) @ coupling_weights.T
+            if rigid is None
+            else rigid.coupling_schur
+        )
         return Network(
             coordinates=tuple(self.coordinates),
             spring_names=tuple(s[0] for s in self._springs),
@@ -217,18 +226,10 @@ class NetworkBuilder:
             if self._dampers
             else jnp.zeros(0),
             source_weights=stack([s[1] for s in self._sources], n),
-            coupling_weights=stack([c[2] for c in self._couplings], n),
+            coupling_weights=coupling_weights,
             constraint_names=tuple(c[0] for c in self._constraints),
-            rigid=rigid_constraints(
-                inertia,
-                stack([c[1] for c in self._constraints], n),
-                stack([c[2] for c in self._couplings], n),
-            )
-            if self._constraints
-            else None,
-            lock_inverses=None
-            if self._constraints
-            else lock_inverse_table((coupling_weights / inertia) @ coupling_weights.T),
+            rigid=rigid,
+            lock_inverses=lock_inverse_table(schur),
         )
 
 
@@ -291,16 +292,17 @@ def constrained_solution(net: Network, force, locks):
 def _rigid_lock_solve(net: Network, locks, rhs):
     """Solve `(W_c G W_c^T) x = rhs` on the locked couplings, x = 0 on the others, with G the
     inverse mass of the rigidly constrained system (`RigidConstraints`)."""
-    locks = jnp.asarray(locks, jnp.float64)
-    schur = net.rigid.coupling_schur
-    return _table_lock_solve(net.rigid.lock_inverses, schur, locks, rhs)
+    if net.lock_inverses is not None:
+        return _table_lock_solve(net.lock_inverses, locks, rhs)
+    return _direct_lock_solve(net.rigid.coupling_schur, locks, rhs)
 
 
 def _masked_lock_solve(net: Network, locks, rhs):
     """Solve (W M^-1 W^T) x = rhs on the locked rows, x = 0 on the others."""
+    if net.lock_inverses is not None:
+        return _table_lock_solve(net.lock_inverses, locks, rhs)
     W = net.coupling_weights
-    schur = (W / net.inertia) @ W.T
-    return _table_lock_solve(net.lock_inverses, schur, locks, rhs)
+    return _direct_lock_solve((W / net.inertia) @ W.T, locks, rhs)
 
 
 LOCK_TABLE_MAX_COUPLINGS = 8
@@ -323,20 +325,28 @@ def lock_inverse_table(schur: Float[Array, "nc nc"]) -> Float[Array, "m nc nc"] 
     sets = jnp.asarray((np.arange(2**nc)[:, None] >> np.arange(nc)) & 1, schur.dtype)
 
     def inverse(locks):
-        masked = locks[:, None] * schur * locks[None, :] + jnp.diag(1.0 - locks)
-        return jnp.linalg.inv(masked) * locks[:, None] * locks[None, :]
+        return jnp.linalg.inv(_masked(schur, locks)) * locks[:, None] * locks[None, :]
 
     return jax.vmap(inverse)(sets)
 
 
-def _table_lock_solve(table, schur, locks, rhs):
-    """x with `schur x = rhs` on the locked rows (`locks` 0/1 floats), x = 0 on the others."""
-    locks = jnp.asarray(locks, jnp.float64)
-    if table is None:
-        masked = locks[:, None] * schur * locks[None, :] + jnp.diag(1.0 - locks)
-        return jnp.linalg.solve(masked, locks * rhs)
-    code = jnp.sum(jnp.where(locks > 0, 2 ** jnp.arange(locks.shape[0]), 0))
+def _masked(schur, locks):
+    """The lock matrix on the locked rows and columns (`locks` 0/1 floats), the identity on the
+    others: one nc x nc system serves every lock set."""
+    return locks[:, None] * schur * locks[None, :] + jnp.diag(1.0 - locks)
+
+
+def _table_lock_solve(table, locks, rhs):
+    """x with `schur x = rhs` on the locked rows, x = 0 on the others, from the
+    `lock_inverse_table` of `schur`."""
+    code = jnp.sum(jnp.where(jnp.asarray(locks) > 0, 2 ** jnp.arange(locks.shape[0]), 0))
     return table[code] @ rhs
+
+
+def _direct_lock_solve(schur, locks, rhs):
+    """`_table_lock_solve` by an LU solve, for networks without a table."""
+    locks = jnp.asarray(locks, jnp.float64)
+    return jnp.linalg.solve(_masked(schur, locks), locks * rhs)
 
 
 def network_accelerations(net: Network, theta, omega, source_torques, coupling_torques, locks):

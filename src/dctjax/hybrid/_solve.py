@@ -629,11 +629,12 @@ def _guard(t, y, args, **kwargs):
     return jnp.minimum(jnp.min(ev.guards), jnp.min(system.stage_guard(t, y, mode, memory)))
 
 
-def evaluate_pair(system: AbstractSystem, t, ys, modes, memory: Memory, offset=1e-7):
+def evaluate_pair(system: AbstractSystem, t, ys, modes, memory: Memory, *slip_offset):
     """`evaluate` at two states `ys` and modes `modes` (pairs) at one time, as one batched
-    evaluation: traced once, where two calls would each be traced and compiled."""
+    evaluation: traced once, where two calls would each be traced and compiled. `slip_offset`,
+    if given, is `evaluate`'s."""
     stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), (ys[0], modes[0]), (ys[1], modes[1]))
-    out = jax.vmap(lambda y, mode: evaluate(system, t, y, mode, memory, offset))(*stacked)
+    out = jax.vmap(lambda y, mode: evaluate(system, t, y, mode, memory, *slip_offset))(*stacked)
     return jax.tree.map(lambda x: x[0], out), jax.tree.map(lambda x: x[1], out)
 
 
@@ -745,14 +746,13 @@ def _transition(
     """
     net = system.network
     ev = evaluate(system, t, y, mode, memory, offset)
-    g = ev.guards
     stage_guards = system.stage_guard(t, y, mode, memory)
     stage_g = jnp.min(stage_guards)
     j = jnp.argmin(jnp.ravel(stage_guards))
     stage_fired = jax.nn.one_hot(j, stage_guards.size).reshape(stage_guards.shape) > 0
-    fired = fired & (~jnp.asarray(settle) | (jnp.minimum(jnp.min(g), stage_g) <= 0))
-    coupling_first = jnp.min(g) <= stage_g
-    i = jnp.argmin(g)
+    fired = fired & (~jnp.asarray(settle) | (jnp.minimum(jnp.min(ev.guards), stage_g) <= 0))
+    coupling_first = jnp.min(ev.guards) <= stage_g
+    i = jnp.argmin(ev.guards)
     onehot = jax.nn.one_hot(i, net.coupling_weights.shape[0])
     was_locked = mode.locks[i] > 0
     # Slipping coupling reached zero slip: lock if the lock can hold, else reverse.
