@@ -145,7 +145,7 @@ def scipy_hybrid(params, scenario, rtol, atol, max_step=np.inf):
 
     def _step(t, x, m):
         _, md, mm, _ = args_of(m)
-        y, md, mm, _, _ = _transition(system, t, unravel(x), md, mm, jnp.asarray(True), 1e-7)
+        y, md, mm, *_ = _transition(system, t, unravel(x), md, mm, jnp.asarray(True), 1e-7)
         return ravel_pytree(y)[0], ravel_pytree((md, mm))[0]
 
     transition = jax.jit(_step)
