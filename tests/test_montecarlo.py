@@ -20,6 +20,7 @@ import pytest
 from dctjax._cli import main
 from dctjax._simulate import synchroniser_study
 from dctjax.analysis._report import OutputError
+from dctjax.hybrid._solve import BATCH_CONFIG
 from dctjax.jobs import _montecarlo as mc
 
 N, CHUNK = 16, 8
@@ -37,15 +38,26 @@ def run16(tmp_path_factory):
 
 
 SOLVER_RTOL, SOLVER_ATOL = 1e-5, 1e-7
-"""Agreement of runs whose compiled programs differ (sharded, a single run against a batch):
-the solver's accuracy, not round-off. Measured: 1.6e-8 s in the speed-synchronisation time
-sharded over 2 devices, 2.6e-8 s in the ring unblocking of a single run (rtol, atol 1e-8)."""
+"""Agreement of runs whose compiled programs differ (sharded, a single run against a batch, a
+warm start against a cold one): the solver's accuracy, not round-off. Measured: 1.6e-8 s in the
+speed-synchronisation time sharded over 2 devices, 2.6e-8 s in the ring unblocking of a single
+run (rtol, atol 1e-8)."""
+
+SOLVER_ATOL_MM = 1e3 * float(BATCH_CONFIG.atol)
+"""The same for the lengths in mm (the sleeve's back-travel): the solver's absolute tolerance
+on the sleeve position (m), in mm. Measured: 4.0e-7 mm between a warm and a cold start."""
+
+
+def _atol(column, atol):
+    return max(atol, SOLVER_ATOL_MM) if atol and column.endswith("_mm") else atol
 
 
 def _same(a, b, rtol=0.0, atol=0.0):
+    """Every column of `a` equals `b`'s to `rtol` and `atol` (in the column's unit; lengths in mm
+    at least to `SOLVER_ATOL_MM` when `atol` is not zero)."""
     assert a.keys() == b.keys()
     for k in a:
-        np.testing.assert_allclose(a[k], b[k], rtol=rtol, atol=atol, err_msg=k)
+        np.testing.assert_allclose(a[k], b[k], rtol=rtol, atol=_atol(k, atol), err_msg=k)
 
 
 # --- no compile ---------------------------------------------------------------------------
@@ -455,7 +467,7 @@ def test_vectorised_metrics_match_synchroniser_metrics(run16):
         for k in mc.METRICS:
             if k in m and not isinstance(m[k], str):
                 np.testing.assert_allclose(
-                    run16.table[k][i], m[k], rtol=SOLVER_RTOL, atol=SOLVER_ATOL, err_msg=k
+                    run16.table[k][i], m[k], rtol=SOLVER_RTOL, atol=_atol(k, SOLVER_ATOL), err_msg=k
                 )
 
 
