@@ -2,14 +2,15 @@
 
 A JAX (diffrax, equinox, optax) reimplementation and extension of P.D. Walker and N. Zhang,
 "Modelling and simulation of gear synchronisation and shifting in dual-clutch transmission
-equipped powertrains", Proc IMechE Part C (2013). float64 is enabled on import.
+equipped powertrains", Proc IMechE Part C (2013). float64 is enabled on import, and on the CPU
+XLA's classic fusion emitters, which compile dctjax's programs faster (`_xla`).
 
 Layout and dependency rule (`tests/test_architecture.py`): the engine knows no component.
 Each layer imports only from the layers above it in this list, and the import graph has no
 cycle:
 
 1. generic types and checks: `_custom_types`, `_parameter` (values with units, sources and
-   ranges), `_validate`, `_overrides`;
+   ranges), `_validate`, `_overrides`; `_xla` (the XLA settings made on import);
 2. `hybrid/`: the generic engine (lumped networks with exact locks, solvers, the friction
    laws, exact or smoothed, the phase-scan hybrid solve, events, status); it imports nothing
    of the model;
@@ -27,6 +28,7 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
+from . import _xla as _xla  # noqa: E402  (before any array exists: XLA_FLAGS is read at start)
 from ._overrides import with_overrides as with_overrides  # noqa: E402
 from ._parameter import parameter_table as parameter_table  # noqa: E402
 from ._simulate import SCENARIOS as SCENARIOS  # noqa: E402

@@ -291,11 +291,12 @@ def write_json(path: str, data: dict) -> list[str]:
 
 def provenance(scenario, params, config, overrides: dict | None) -> dict[str, Any]:
     """What produced a run: package version, every value of `params` and `scenario` (as
-    overridden), the overrides given and the solver settings."""
+    overridden), the overrides given, the solver settings and the XLA flags of the process."""
     from .._parameter import as_dict
 
     return {
         "dctjax_version": package_version(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "parameters": as_dict(params),
         "scenario": as_dict(scenario),
         "overrides": dict(overrides or {}),

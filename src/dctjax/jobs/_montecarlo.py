@@ -726,7 +726,9 @@ def _manifest(study, scenario, params, config, inputs, n, seed, sampler, chunk, 
         },
         "provenance": provenance(scenario, params, config, None),
     }
-    data["provenance"].pop("dctjax_version")  # a resumed run may follow an upgrade
+    # A resumed run may follow an upgrade or other XLA flags (results to the solver's accuracy).
+    data["provenance"].pop("dctjax_version")
+    data["provenance"].pop("xla_flags")
     return strict_json(data)[0]
 
 
