@@ -158,10 +158,14 @@ def test_huge_k9_stops_at_the_first_non_finite_step(params, short):
 
 
 def test_stalled_phase_is_no_progress(params, short):
-    """A phase that spends max_steps steps advancing ~1e-13 s is an error, not a phase end."""
-    config = SolverConfig(dt0=1e-16, max_steps=4, n_phases=4)
+    """A phase that spends max_steps steps advancing ~1e-12 s is an error, not a phase end.
+    The step is held at dt0 = 1e-16 s by a controller that never grows it (zero PID
+    coefficients; diffrax does not shrink an accepted step), all traced settings: the run
+    reuses the compiled solve of `short`."""
+    config = SolverConfig(n_phases=short.max_phases, dt0=1e-16, pcoeff=0.0, icoeff=0.0)
     r = simulate(short, params, config, check=False)
     assert int(r.hybrid.status) == Status.NO_PROGRESS
+    assert int(np.sum(np.asarray(r.hybrid.num_steps))) == config.max_steps
     assert float(r.hybrid.t_final) < 1e-9
     with pytest.raises(SimulationError, match="without advancing time"):
         simulate(short, params, config)
