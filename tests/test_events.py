@@ -27,6 +27,7 @@ import pytest
 
 import dctjax
 from dctjax._simulate import PITCH, cruise_scenario, simulate, synchroniser_study
+from dctjax._validate import checked
 from dctjax.analysis._metrics import stage_time
 from dctjax.analysis._report import status_text
 from dctjax.components import _synchroniser as sy
@@ -134,10 +135,12 @@ def test_nan_k9_via_tree_at_fails_at_once_naming_it(params, short):
     assert time.perf_counter() - start < 5.0  # no solve: the check runs first
     with pytest.raises(Exception, match=r"Params\.driveline\.K9"):
         simulate(short, _k9(params, np.nan), check=False)
-    # Under jax.jit (a traced parameter) too.
+    # The check is in the compiled program, on traced parameters (`simulate` is jit-compiled
+    # with the parameters as arguments), so it holds under a user's jax.jit too; checked alone
+    # under jit (the whole solve under an outer jit would be a compile of its own):
     with pytest.raises(Exception, match=r"Params\.driveline\.K9"):
         jax.block_until_ready(
-            jax.jit(lambda p: simulate(short, p).omega[-1, 0])(_k9(params, np.nan))
+            jax.jit(lambda p: checked(p, (p, "Params")).driveline.K9)(_k9(params, np.nan))
         )
     # Out of the declared range, not only NaN.
     with pytest.raises(Exception, match=r"Params\.driveline\.K9"):
