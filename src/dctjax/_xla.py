@@ -3,10 +3,10 @@
 A dctjax program is compiled once per scenario structure, and on the CPU its compile costs more
 than its run (docs/design.md, "What the compile costs"). XLA's CPU backend has two code
 generators for fused kernels: the MLIR fusion emitters (XLA's default) and the classic
-elemental emitters. With the classic ones dctjax's programs compile in about a third less time
-and run as fast. Their elementary functions (exp, log, tanh, ...) round differently, so results
-differ from a run with XLA's default at the solver's accuracy, not more (benchmarks/README.md,
-"Compile: XLA's CPU emitters").
+elemental emitters. With the classic ones dctjax's programs compile in a quarter to two fifths
+less time and run as fast. Their elementary functions (exp, log, tanh, ...) round differently,
+so results differ from a run with XLA's default at the solver's accuracy, not more
+(benchmarks/README.md, "Compile: XLA's CPU emitters").
 
 `configure` adds `CPU_FLAG` to `XLA_FLAGS` when all of these hold:
 
