@@ -51,7 +51,9 @@ def jaxlib_knows(option: str) -> bool:
     import jaxlib
 
     needle = option.encode()
-    for path in sorted(pathlib.Path(jaxlib.__file__).parent.glob("*.so")):
+    folder = pathlib.Path(jaxlib.__file__).parent
+    libraries = sorted(p for ext in ("so", "dylib", "pyd", "dll") for p in folder.glob(f"*.{ext}"))
+    for path in libraries:
         try:
             with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
                 if m.find(needle) >= 0:
@@ -66,7 +68,8 @@ def _backend_started() -> bool:
         from jax._src import xla_bridge
     except ImportError:  # a JAX without the private module: assume it started, add nothing
         return True
-    return bool(xla_bridge.backends_are_initialized())
+    started = getattr(xla_bridge, "backends_are_initialized", None)
+    return True if started is None else bool(started())
 
 
 def configure(environ=os.environ, backend_started=_backend_started, knows=jaxlib_knows) -> Setting:
