@@ -204,11 +204,6 @@ class NetworkBuilder:
             if self._constraints
             else None
         )
-        schur = (
-            (coupling_weights / inertia) @ coupling_weights.T
-            if rigid is None
-            else rigid.coupling_schur
-        )
         return Network(
             coordinates=tuple(self.coordinates),
             spring_names=tuple(s[0] for s in self._springs),
@@ -229,7 +224,7 @@ class NetworkBuilder:
             coupling_weights=coupling_weights,
             constraint_names=tuple(c[0] for c in self._constraints),
             rigid=rigid,
-            lock_inverses=lock_inverse_table(schur),
+            lock_inverses=lock_inverse_table(_lock_matrix(coupling_weights, inertia, rigid)),
         )
 
 
@@ -278,31 +273,32 @@ def constrained_solution(net: Network, force, locks):
     rigid shaft's torque is its spring's `K (w . theta)` plus this)."""
     minv = 1.0 / net.inertia
     if net.rigid is None:
-        lam = _masked_lock_solve(net, locks, net.coupling_weights @ (minv * force))
+        lam = _lock_solve(net, locks, net.coupling_weights @ (minv * force))
         return minv * (force - net.coupling_weights.T @ lam), lam, jnp.zeros(0)
     # The constrained system's matrices are prepared once (`RigidConstraints`): two products
     # and the nc x nc lock solve, as many operations as without constraints.
     n, nc = net.size, net.coupling_weights.shape[0]
     free = net.rigid.force_map @ force
-    lam = _rigid_lock_solve(net, locks, free[n : n + nc])
+    lam = _lock_solve(net, locks, free[n : n + nc])
     locked = net.rigid.lock_map @ lam
     return free[:n] - locked[:n], lam, free[n + nc :] - locked[n:]
 
 
-def _rigid_lock_solve(net: Network, locks, rhs):
-    """Solve `(W_c G W_c^T) x = rhs` on the locked couplings, x = 0 on the others, with G the
-    inverse mass of the rigidly constrained system (`RigidConstraints`)."""
-    if net.lock_inverses is not None:
-        return _table_lock_solve(net.lock_inverses, locks, rhs)
-    return _direct_lock_solve(net.rigid.coupling_schur, locks, rhs)
+def _lock_matrix(coupling_weights, inertia, rigid: RigidConstraints | None):
+    """The couplings' lock matrix: `W_c M^-1 W_c^T`, or with rigid constraints held
+    `W_c G W_c^T` (G the constrained system's inverse mass, `rigid.coupling_schur`)."""
+    if rigid is not None:
+        return rigid.coupling_schur
+    return (coupling_weights / inertia) @ coupling_weights.T
 
 
-def _masked_lock_solve(net: Network, locks, rhs):
-    """Solve (W M^-1 W^T) x = rhs on the locked rows, x = 0 on the others."""
+def _lock_solve(net: Network, locks, rhs):
+    """Solve `_lock_matrix x = rhs` on the locked couplings, x = 0 on the others: a lookup in
+    `net.lock_inverses`, or an LU solve for a network without the table."""
     if net.lock_inverses is not None:
         return _table_lock_solve(net.lock_inverses, locks, rhs)
-    W = net.coupling_weights
-    return _direct_lock_solve((W / net.inertia) @ W.T, locks, rhs)
+    lock_matrix = _lock_matrix(net.coupling_weights, net.inertia, net.rigid)
+    return _direct_lock_solve(lock_matrix, locks, rhs)
 
 
 LOCK_TABLE_MAX_COUPLINGS = 8
@@ -366,9 +362,9 @@ def lock_velocity_reset(net: Network, omega, locks):
         # Onto the rigid constraints first, then, within them, onto the locks: M-orthogonal
         # projections onto nested subspaces compose.
         omega = net.rigid.projector @ omega
-        impulse = _rigid_lock_solve(net, locks, net.coupling_weights @ omega)
+        impulse = _lock_solve(net, locks, net.coupling_weights @ omega)
         return omega - net.rigid.lock_map[: net.size] @ impulse, impulse
-    impulse = _masked_lock_solve(net, locks, net.coupling_weights @ omega)
+    impulse = _lock_solve(net, locks, net.coupling_weights @ omega)
     return omega - (net.coupling_weights.T @ impulse) / net.inertia, impulse
 
 

@@ -750,8 +750,9 @@ def _transition(
     stage_g = jnp.min(stage_guards)
     j = jnp.argmin(jnp.ravel(stage_guards))
     stage_fired = jax.nn.one_hot(j, stage_guards.size).reshape(stage_guards.shape) > 0
-    fired = fired & (~jnp.asarray(settle) | (jnp.minimum(jnp.min(ev.guards), stage_g) <= 0))
-    coupling_first = jnp.min(ev.guards) <= stage_g
+    coupling_g = jnp.min(ev.guards)
+    fired = fired & (~jnp.asarray(settle) | (jnp.minimum(coupling_g, stage_g) <= 0))
+    coupling_first = coupling_g <= stage_g
     i = jnp.argmin(ev.guards)
     onehot = jax.nn.one_hot(i, net.coupling_weights.shape[0])
     was_locked = mode.locks[i] > 0
