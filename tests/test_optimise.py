@@ -2,11 +2,13 @@
 projection, the schedule TOML, the CLI; in the slow set the gradient against finite
 differences and an interrupted run resumed."""
 
+import copy
 import dataclasses
 import os
 import subprocess
 import sys
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,11 +26,14 @@ from dctjax.components._control import (
 )
 from dctjax.hybrid._solve import NEVER
 from dctjax.jobs._optimise import (
+    Optimiser,
     Problem,
+    _two_loop,
     knot_grids,
     load_study,
     optimise,
     profile_scenario,
+    project_chain,
     project_schedule,
     schedule_toml,
     study_from_dict,
@@ -57,6 +62,8 @@ from dctjax.jobs._optimise import (
             r"in \[1e-06, 1\]",
         ),
         ({"optimiser": {"max_steps": "many"}}, r"\[optimiser\] max_steps: allowed an integer"),
+        ({"optimiser": {"method": "bfgs"}}, r"\[optimiser\] method: allowed 'lbfgs', 'adam'"),
+        ({"optimiser": {"backtracks": 0}}, r"\[optimiser\] backtracks: allowed an integer"),
         ({"constraints": {"cl2_energy_allowance": -0.1}}, r"cl2_energy_allowance: allowed"),
         ({"robust": {"quantile": 1.5}}, r"\[robust\] quantile: allowed a number in \[0, 1\]"),
         ({"solver": {"fixed_step": 1e-3}}, r"\[solver\] fixed_step: allowed"),
@@ -87,6 +94,37 @@ def test_shipped_studies_load():
     assert {"baseline.toml", "late_sync.toml", "robust.toml"} <= set(names)
     for name in names:
         load_study(os.path.join(folder, name))
+
+
+def test_the_studies_readme_lists_every_key_with_its_default():
+    """optimise/README.md's key table is the study's settings: every key of every table,
+    once, with its default."""
+    import pathlib
+
+    from dctjax.jobs._optimise import _TABLES, Study
+
+    text = (pathlib.Path(__file__).resolve().parents[1] / "optimise" / "README.md").read_text()
+    rows = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 3 and (cells[0].startswith("[") or cells[0] == "(top)"):
+            assert (cells[0], cells[1]) not in rows, cells
+            rows[(cells[0], cells[1])] = cells[2]
+    study = Study()
+    expected = {("(top)", "study"): study.study, ("(top)", "parameter_set"): study.parameter_set}
+    for table in _TABLES:
+        m = getattr(study, table)
+        for f in dataclasses.fields(m):
+            expected[(f"[{table}]", f.name)] = getattr(m, f.name)
+    assert set(rows) == set(expected)
+    for key, default in expected.items():
+        shown = rows[key].strip('"')
+        if isinstance(default, bool):
+            assert shown == str(default).lower(), key
+        elif isinstance(default, str):
+            assert shown == default, key
+        else:
+            assert float(shown) == pytest.approx(float(default)), key
 
 
 def test_cli_bad_config_is_exit_2_without_traceback(tmp_path, capsys):
@@ -201,6 +239,86 @@ def test_even_placement_cannot_carry_the_paper_schedule():
     assert err > 0.5
 
 
+def _chain_problem(seed):
+    rng = np.random.default_rng(seed)
+    n = 7
+    reach = rng.uniform(0.05, 0.6, n)
+    lower, upper = np.zeros(n), np.full(n, 1.2)
+    first = float(rng.uniform(0.0, 1.2))
+    x = rng.uniform(-0.5, 1.8, n)
+    return x, first, lower, upper, reach
+
+
+def _in_chain(v, first, lower, upper, reach, tol=1e-9):
+    steps = np.abs(np.diff(np.concatenate([[first], v])))
+    return bool(
+        np.all(v >= lower - tol) and np.all(v <= upper + tol) and np.all(steps <= reach + tol)
+    )
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_projection_onto_box_and_rate_limit_is_the_nearest_feasible_point(seed):
+    """`project_chain` against an independent solution of the same quadratic programme
+    (scipy's SLSQP on |v - x|^2 under the box and the rate limit): feasible, the same point,
+    a fixed point on feasible input, and no nearer than the QP's optimum."""
+    from scipy.optimize import minimize
+
+    x, first, lower, upper, reach = _chain_problem(seed)
+    v = project_chain(x, first, lower, upper, reach)
+    assert _in_chain(v, first, lower, upper, reach)
+
+    def diffs(z):
+        return np.diff(np.concatenate([[first], z]))
+
+    cons = [
+        {"type": "ineq", "fun": lambda z: reach - diffs(z)},
+        {"type": "ineq", "fun": lambda z: reach + diffs(z)},
+    ]
+    ref = minimize(
+        lambda z: float(np.sum((z - x) ** 2)),
+        np.full_like(x, first),
+        jac=lambda z: 2 * (z - x),
+        bounds=list(zip(lower, upper, strict=True)),
+        constraints=cons,
+        method="SLSQP",
+        options={"ftol": 1e-14, "maxiter": 500},
+    )
+    assert ref.success, ref.message
+    np.testing.assert_allclose(v, ref.x, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(project_chain(v, first, lower, upper, reach), v, rtol=0, atol=1e-10)
+    # Optimality on its own terms: v - x is normal to the feasible set at v, so no feasible
+    # point (here: random convex combinations of v and feasible points) is nearer to x.
+    rng = np.random.default_rng(seed + 100)
+    for _ in range(50):
+        w = project_chain(rng.uniform(0, 1.2, x.size), first, lower, upper, reach)
+        z = v + rng.uniform(0, 1) * (w - v)
+        assert np.sum((z - x) ** 2) >= np.sum((v - x) ** 2) - 1e-12
+
+
+def test_projection_rejects_an_unreachable_first_value():
+    with pytest.raises(ValueError, match="more than reach"):
+        project_chain(np.zeros(3), 5.0, np.zeros(3), np.ones(3), np.full(3, 0.1))
+
+
+def test_two_loop_direction_meets_the_secant_equation_and_descends():
+    """On a quadratic with Hessian A: the L-BFGS matrix H maps the newest pair's y to its s
+    (the secant equation), -H g is a descent direction for any g, and with A's eigenvectors
+    as steps (A-conjugate, as exact line searches would give) H is A^-1 itself."""
+    rng = np.random.default_rng(7)
+    n = 5
+    m = rng.normal(size=(n, n))
+    a = m @ m.T + n * np.eye(n)
+    pairs = [(s, a @ s) for s in rng.normal(size=(n, n))]
+    s_new, y_new = pairs[-1]
+    np.testing.assert_allclose(_two_loop(y_new, pairs), -s_new, rtol=1e-10)
+    for g in rng.normal(size=(20, n)):
+        assert float(np.dot(g, _two_loop(g, pairs))) < 0.0
+    _, vectors = np.linalg.eigh(a)
+    eigen_pairs = [(v, a @ v) for v in vectors.T]
+    g = rng.normal(size=n)
+    np.testing.assert_allclose(_two_loop(g, eigen_pairs), -np.linalg.solve(a, g), rtol=1e-10)
+
+
 def test_schedule_toml_runs_with_simulate_config(tmp_path):
     """The written schedule loads through `dctjax simulate --config`'s path into the same
     ProfileSchedule (`profile_scenario` then `with_overrides`)."""
@@ -230,7 +348,7 @@ SMALL = {
     "study": "clutch-shift",
     "design": {"knots": 5, "throttle": False, "t_sync": False, "window_length": 0.4},
     "solver": {"horizon": 0.6, "fixed_step": 1e-4},
-    "optimiser": {"learning_rate": 0.01, "max_steps": 3},
+    "optimiser": {"max_steps": 3},
 }
 """The clutch shift (S2 engaged, so no t_sync) to 0.6 s, CL1 and CL2 knots only, constant
 steps of 1e-4 s (the cost is then smooth to round-off: `SolverConfig.fixed_step`)."""
@@ -271,10 +389,11 @@ def test_gradient_matches_central_differences(small):
         i = names.index(name)
         # As in test_shift: jerk is sampled on the 1 ms grid, so the cost wiggles as the
         # lock-up clunk moves through a grid interval; the step is shrunk until the lock-up
-        # moves by at most 20 us.
+        # moves by at most 2 us (at 20 us the differences of the CL2 knots were still
+        # 0.1-0.4 % off; they reach the gradient to 1e-6 as the step falls to 1e-6).
         fd, moved = richardson(i, 1e-3)
-        if moved > 2e-5:
-            fd, moved = richardson(i, 1e-3 * 2e-5 / moved)
+        if moved > 2e-6:
+            fd, moved = richardson(i, 1e-3 * 2e-6 / moved)
         print(f"{name}: grad {grad[i]:+.8e} fd {fd:+.8e} (lock-up moved {moved:.1e} s)")
         checked.append((name, grad[i], fd))
     assert np.isfinite(float(al))
@@ -282,23 +401,52 @@ def test_gradient_matches_central_differences(small):
         assert abs(g - fd) <= 2e-3 * abs(fd) + 1e-6, (name, g, fd)
 
 
-@pytest.mark.slow
-def test_interrupted_run_resumed_ends_as_an_uninterrupted_one(small, tmp_path):
-    os.makedirs(tmp_path / "a")
-    os.makedirs(tmp_path / "b")
-    whole = optimise(small, steps=3, folder=str(tmp_path / "a"), progress=False)
-    part = optimise(small, steps=3, folder=str(tmp_path / "b"), progress=False, stop_after=1)
+def _with_method(problem, method):
+    """The same compiled problem with another optimiser (the Lagrangian does not read it)."""
+    other = copy.copy(problem)
+    other.study = eqx.tree_at(
+        lambda s: s.optimiser, problem.study, Optimiser(method=method, max_steps=3)
+    )
+    return other
+
+
+def _resumed_equals_whole(problem, folder):
+    os.makedirs(folder / "a")
+    os.makedirs(folder / "b")
+    whole = optimise(problem, steps=3, folder=str(folder / "a"), progress=False)
+    part = optimise(problem, steps=3, folder=str(folder / "b"), progress=False, stop_after=1)
     assert part["stop_reason"] == "interrupted" and len(part["history"]) == 1
-    resumed = optimise(small, steps=3, folder=str(tmp_path / "b"), resume=True, progress=False)
+    resumed = optimise(problem, steps=3, folder=str(folder / "b"), resume=True, progress=False)
     assert [h["step"] for h in resumed["history"]] == [h["step"] for h in whole["history"]]
     for a, b in zip(whole["history"], resumed["history"], strict=True):
         assert a["x"] == b["x"]
         assert a["lagrangian"] == b["lagrangian"]
         assert a["multipliers"] == b["multipliers"]
     assert resumed["best"]["x"] == whole["best"]["x"]
-    # (The objective itself may rise here: the start violates the pressure-rate limit, the
-    # ramp schedule's 2 ms edges, and the first steps buy feasibility.)
-    print([(h["objective"], h["violation"]) for h in whole["history"]])
+    return whole
+
+
+@pytest.mark.slow
+def test_interrupted_run_resumed_ends_as_an_uninterrupted_one(small, tmp_path):
+    """For both methods (one compiled problem): a run stopped after one step and resumed from
+    its checkpoint records the same steps, points, Lagrangians and multipliers as a run that
+    was never stopped."""
+    whole = _resumed_equals_whole(small, tmp_path / "lbfgs")
+    print([(h["objective"], h["violation"], h["line_search"]) for h in whole["history"][:-1]])
+    # The start is the ramp schedule projected onto the pressure-rate limit, and every
+    # iterate keeps it (the ramp schedule's 2 ms edges exceed it).
+    assert all(h["constraints"]["pressure_rate"] <= 1e-9 for h in whole["history"])
+    # L-BFGS accepts a step only on sufficient decrease: with the multipliers unchanged
+    # (multiplier_interval 5 > 3 steps) the Lagrangian falls at every accepted step, and each
+    # step's line search ran at least one forward solve.
+    lag = [h["lagrangian"] for h in whole["history"]]
+    for h, before, after in zip(whole["history"], lag, lag[1:], strict=False):
+        assert h["forward_evaluations"] >= 1
+        if h["line_search"]["kind"] != "none":
+            assert after < before
+    adam = _resumed_equals_whole(_with_method(small, "adam"), tmp_path / "adam")
+    assert all(h["forward_evaluations"] == 0 for h in adam["history"])
+    assert all(h["constraints"]["pressure_rate"] <= 1e-9 for h in adam["history"])
 
 
 @pytest.mark.slow

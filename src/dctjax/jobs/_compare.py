@@ -122,12 +122,16 @@ def run_cmaes(
 
 def gradient_curve(record: dict, ratio: float, lanes: int, tol: float) -> list[tuple[float, float]]:
     """(equivalent simulations, best objective so far among points with violation <= `tol`
-    and no clash) after each gradient step of an `optimise` record."""
-    out, best = [], np.inf
-    for k, h in enumerate(record["history"]):
+    and no clash) after each gradient step of an `optimise` record: a gradient counts 1 +
+    `ratio` simulations, each forward run of a line search one (all times `lanes`)."""
+    out, best, used = [], np.inf, 0.0
+    for h in record["history"]:
+        used += (1.0 + ratio) * lanes
         if h["violation"] <= tol and not h["clash"]:
             best = min(best, h["objective"])
-        out.append(((k + 1) * (1.0 + ratio) * lanes, best))
+        out.append((used, best))
+        # The line search that follows this point's gradient leads to the next point.
+        used += h.get("forward_evaluations", 0) * lanes
     return out
 
 
@@ -153,6 +157,7 @@ def compare(
     g_n = first(grad, target)
     c_n = first(cma["curve"], target)
     return {
+        "method": record.get("method", "adam"),
         "gradient_ratio": ratio,
         "gradient_curve": grad,
         "cmaes": cma,
@@ -177,7 +182,10 @@ def plot_comparison(path: str, comparison: dict) -> None:
         g[:, 0],
         g[:, 1],
         where="post",
-        label=f"projected Adam (gradient = 1 + {comparison['gradient_ratio']:.1f} sims)",
+        label=(
+            f"projected {comparison.get('method', 'adam').replace('lbfgs', 'L-BFGS')} "
+            f"(gradient = 1 + {comparison['gradient_ratio']:.1f} sims)"
+        ),
     )
     ax.step(c[:, 0], c[:, 1], where="post", label="CMA-ES")
     ax.set(

@@ -17,10 +17,12 @@ starts after the latest allowed lock-up). Constraints (`Constraints`), all `g <=
 duration (CL2 lock-up after the nominal preparation) within its budget, the CL2 friction energy
 within `cl2_energy_allowance` of the start, the knots' pressure rate within
 `pressure_rate_limit`, the S2 lock at least `sync_margin` before the CL1 command starts to
-fall; pressure limits are a projection onto [0, max_pressure]; a clash of the synchroniser is
-checked on every accepted point. They enter an augmented Lagrangian (Powell-Hestenes-
-Rockafellar), minimised by projected Adam; the multipliers are updated every
-`multiplier_interval` steps. With `Robust.alignments` K > 1 the terms are the mean (plus
+fall; a clash of the synchroniser is checked on every accepted point. The linear ones, the
+pressure limits [0, max_pressure] and the pressure-rate limit, are held exactly: every iterate
+is projected onto their feasible set (`Problem.project`), the start included. The others enter
+an augmented Lagrangian (Powell-Hestenes-Rockafellar), minimised by projected L-BFGS with a
+backtracking line search (or projected Adam, `Optimiser.method`); the multipliers are updated
+every `multiplier_interval` steps. With `Robust.alignments` K > 1 the terms are the mean (plus
 `quantile_weight` times the `quantile`) over K chamfer alignments in one `vmap`, the
 constraints the worst lane.
 """
@@ -170,14 +172,50 @@ class Constraints(Parameters):
     )
 
 
-class Optimiser(Parameters):
-    """Projected Adam on the augmented Lagrangian, with the stopping rule."""
+METHODS = ("lbfgs", "adam")
+"""The optimisers of `Optimiser.method`: projected L-BFGS with a backtracking (Armijo) line
+search on forward runs, or projected Adam (optax) at `learning_rate`."""
 
+
+class Optimiser(Parameters):
+    """The method on the augmented Lagrangian (`METHODS`), its settings, and the stopping
+    rule."""
+
+    method: str = eqx.field(static=True, default="lbfgs")
     learning_rate: float = setting(
         0.01,
         "-",
-        "estimate: 1 % of each design scale a step (0.1 bar, 1 ms of t_sync, 0.01 throttle)",
+        "estimate: (adam) 1 % of each design scale a step (0.1 bar, 1 ms of t_sync, 0.01 throttle)",
         (1e-6, 1.0, True),
+    )
+    memory: int = setting(
+        10,
+        "-",
+        "estimate: (lbfgs) curvature pairs kept, about half the ~22 design variables",
+        (1, 1000, True),
+        kind=int,
+    )
+    initial_step: float = setting(
+        0.1,
+        "-",
+        "estimate: (lbfgs) the largest change of a steepest-descent trial, in design "
+        "units (1 bar, 10 ms of t_sync, 0.1 throttle)",
+        (1e-6, 10.0, True),
+    )
+    backtracks: int = setting(
+        10,
+        "-",
+        "estimate: (lbfgs) step halvings of the line search before it restarts from "
+        "steepest descent (down to 1e-3 of the trial)",
+        (1, 60, True),
+        kind=int,
+    )
+    armijo: float = setting(
+        1e-4,
+        "-",
+        "Nocedal and Wright, Numerical Optimization (2006), sec. 3.1: the sufficient-"
+        "decrease constant c1",
+        (1e-8, 0.5, True),
     )
     max_steps: int = setting(
         60,
@@ -236,6 +274,8 @@ class Solver(Parameters):
 
 
 PLACEMENTS = ("schedule", "even")
+CHOICES = {"placement": PLACEMENTS, "method": METHODS}
+"""The settings that take a word, and the words allowed."""
 STUDY_CHOICES = tuple(sorted(set(SCENARIOS) - {"cruise"}))
 
 
@@ -312,11 +352,11 @@ def study_from_dict(data: dict, origin: str = "study") -> Study:
                     f"{origin}: [{table}] unknown key {key!r}; allowed: {', '.join(fields)}"
                 )
             f = fields[key]
-            if key == "placement":
-                if value not in PLACEMENTS:
+            if key in CHOICES:
+                if value not in CHOICES[key]:
                     raise ValueError(
                         f"{origin}: [{table}] {key}: allowed "
-                        f"{', '.join(map(repr, PLACEMENTS))}, got {value!r}"
+                        f"{', '.join(map(repr, CHOICES[key]))}, got {value!r}"
                     )
             elif "bounds" not in f.metadata:
                 if not isinstance(value, bool):
@@ -625,17 +665,75 @@ def cl1_fall_time(schedule: ProfileSchedule, fall: float) -> jax.Array:
     return jnp.where(jnp.any(below), jnp.where(below[0], ts[0], t_cross), t1)
 
 
+SMOOTHERSTEP_PEAK = 15.0 / 8.0
+"""-: the peak slope of a smootherstep over its mean (d/ds of 6s^5 - 15s^4 + 10s^3 at s = 1/2),
+so the peak rate of a knot interval is this times its mean rate."""
+
+
 def pressure_rates(schedule: ProfileSchedule) -> jax.Array:
     """bar/s, (n_cl1 - 1 + n_cl2 - 1,): the peak command rate between neighbouring knots of
-    CL1 and CL2 (a smootherstep's peak slope is 15/8 of its mean)."""
+    CL1 and CL2 (`SMOOTHERSTEP_PEAK` times the mean rate of the interval)."""
     return jnp.concatenate(
         [
-            1.875
+            SMOOTHERSTEP_PEAK
             * jnp.abs(jnp.diff(getattr(schedule, f"{p}_knots")))
             / jnp.diff(getattr(schedule, f"{p}_times"))
             for p in ("cl1", "cl2")
         ]
     )
+
+
+def project_chain(
+    x: np.ndarray,
+    first: float,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    reach: np.ndarray,
+    tol: float = 1e-12,
+    max_sweeps: int = 100_000,
+) -> np.ndarray:
+    """The Euclidean projection of the knot values `x` (n,) of one profile whose value before
+    them is `first` onto {`lower` <= x <= `upper`, |v[i+1] - v[i]| <= `reach`[i]} with
+    v = (first, x) (`reach` (n,), in the unit of x): the box and the rate limit of its knots.
+
+    Dykstra's alternating projections (Boyle and Dykstra, 1986) over three convex sets whose
+    own projections are exact: the box, the even neighbour pairs and the odd ones (each pair
+    moved symmetrically onto its slab). They converge to the projection onto the
+    intersection, which is never empty (the constant profile at `first` is in it when `first`
+    is in the box); a `RuntimeError` if `max_sweeps` sweeps do not bring the change of a
+    sweep below `tol`."""
+    v = np.concatenate([[first], np.asarray(x, float)])
+    lo = np.concatenate([[first], lower])
+    hi = np.concatenate([[first], upper])
+    c = np.asarray(reach, float)
+    if not (lo[1:] <= hi[1:]).all() or (c < 0).any() or not lower.size == x.size == c.size:
+        raise ValueError("project_chain: needs lower <= upper, reach >= 0 and equal sizes")
+    if not lower[0] - c[0] <= first <= upper[0] + c[0]:
+        raise ValueError(
+            f"project_chain: the fixed value {first:g} is more than reach[0] from the first "
+            "knot's box"
+        )
+
+    def pairs(z, j):
+        z = z.copy()
+        a, b = z[j:-1:2], z[j + 1 :: 2]
+        n = min(a.size, b.size)
+        a, b, r = a[:n], b[:n], c[j::2][:n]
+        mid, d = 0.5 * (a + b), np.clip(b - a, -r, r)
+        z[j : j + 2 * n : 2], z[j + 1 : j + 2 * n + 1 : 2] = mid - 0.5 * d, mid + 0.5 * d
+        return z
+
+    sets = (lambda z: np.clip(z, lo, hi), lambda z: pairs(z, 0), lambda z: pairs(z, 1))
+    increments = [np.zeros_like(v) for _ in sets]
+    for _ in range(max_sweeps):
+        before = v
+        for i, proj in enumerate(sets):
+            y = v + increments[i]
+            v = proj(y)
+            increments[i] = y - v
+        if np.max(np.abs(v - before)) <= tol:
+            return v[1:]
+    raise RuntimeError(f"project_chain: no convergence in {max_sweeps} sweeps")
 
 
 # --- the problem ---------------------------------------------------------------------------
@@ -671,10 +769,14 @@ class Problem:
                 f"[design] window_length: the last knot ({last:g} s) must be "
                 f"before the horizon ([solver] horizon = {sv.horizon:g} s)"
             )
-        self.start = project_schedule(self.ramp, grids, self.slip_pressure)
-        self.design = Design(self.start, study.design.throttle, study.design.t_sync)
-        self.u0 = self.design.vector(self.start)
+        fitted = project_schedule(self.ramp, grids, self.slip_pressure)
+        self.design = Design(fitted, study.design.throttle, study.design.t_sync)
         self.lower, self.upper = self.design.bounds(study, reference_window(self.ramp)[1])
+        self._chains = self._rate_chains()
+        # The start: the least-squares fit, then its projection onto the feasible set of the
+        # linear constraints (the box and the pressure-rate limit), where every iterate stays.
+        self.u0 = self.project(self.design.vector(fitted))
+        self.start = self.design.schedule(jnp.asarray(self.u0))
         if alignments is None:
             a0 = float(self.scenario.chamfer_alignment)
             k = study.robust.alignments
@@ -698,6 +800,30 @@ class Problem:
             k: np.asarray(v) for k, v in self._lanes_jit(jnp.asarray(self.u0), self.windows).items()
         }
         self._vg = jax.jit(jax.value_and_grad(self._lagrangian, has_aux=True))
+
+    def _rate_chains(self) -> list[tuple[slice, float, np.ndarray]]:
+        """(slice of u, fixed first value, reach (n,)) of each pressure profile, in design
+        units: the pressure-rate limit as |v[i+1] - v[i]| <= reach[i] (`pressure_rates`)."""
+        out, k = [], 0
+        scales = self.design.scales()
+        limit = self.study.constraints.pressure_rate_limit
+        for p, m in self.design.sizes().items():
+            if p in ("cl1", "cl2"):
+                times = np.asarray(getattr(self.design.start, f"{p}_times"))
+                first = float(np.asarray(getattr(self.design.start, f"{p}_knots"))[0])
+                reach = limit * np.diff(times) / SMOOTHERSTEP_PEAK / scales[k]
+                out.append((slice(k, k + m), first / scales[k], reach))
+            k += m
+        return out
+
+    def project(self, u) -> np.ndarray:
+        """The nearest design (Euclidean, in design units) to `u` inside the box and the
+        pressure-rate limit (`project_chain` for each pressure profile): the feasible set of
+        the linear constraints, onto which every iterate of `optimise` is projected."""
+        u = np.clip(np.asarray(u, float), self.lower, self.upper)
+        for sl, first, reach in self._chains:
+            u[sl] = project_chain(u[sl], first, self.lower[sl], self.upper[sl], reach)
+        return u
 
     def _config(self) -> SolverConfig:
         """Short phases with a checkpoint at every step, so that `jax.grad` recomputes
@@ -876,9 +1002,73 @@ def clash(lanes) -> bool:
 CHECKPOINT = "checkpoint.pkl"
 
 
-def _projected_gradient(u, g, lo, hi) -> float:
-    """Norm of the projected-gradient step u - P(u - g) (zero at a KKT point of the box)."""
-    return float(np.linalg.norm(u - np.clip(u - g, lo, hi)))
+def _projected_gradient(u, g, project) -> float:
+    """Norm of the projected-gradient step u - P(u - g) (zero at a KKT point of the feasible
+    set of the linear constraints, `Problem.project`)."""
+    return float(np.linalg.norm(u - project(u - g)))
+
+
+def _two_loop(g, pairs) -> np.ndarray:
+    """-H g: the L-BFGS direction from the curvature `pairs` [(s, y), ...], oldest first, with
+    the initial matrix (s'y / y'y) I of the newest pair (Nocedal and Wright, 2006, alg. 7.4)."""
+    q = np.array(g, float)
+    alphas = []
+    for s, y in reversed(pairs):
+        rho = 1.0 / float(np.dot(y, s))
+        a = rho * float(np.dot(s, q))
+        q -= a * y
+        alphas.append((rho, a, s, y))
+    s, y = pairs[-1]
+    q *= float(np.dot(s, y)) / float(np.dot(y, y))
+    for rho, a, s, y in reversed(alphas):
+        q += (a - rho * float(np.dot(y, q))) * s
+    return -q
+
+
+def _lbfgs_step(problem, u, al, grad, mult, state) -> tuple[np.ndarray, dict, dict]:
+    """One projected L-BFGS step from u (Lagrangian `al`, gradient `grad`): the direction
+    from the kept pairs (steepest descent scaled to `initial_step` if none), trials
+    P(u + a d) for a = 1, 1/2, ... accepted on sufficient decrease (Armijo, on the decrease
+    the projected step predicts), each a forward run; if none is accepted the pairs are
+    dropped and the steepest descent is tried. Returns (new u, new state, line-search
+    record); the new u is u itself when no trial decreased the Lagrangian."""
+    opt = problem.study.optimiser
+    pairs = list(state["pairs"])
+
+    def steepest():
+        return -grad * (opt.initial_step / max(float(np.max(np.abs(grad))), 1e-300))
+
+    d = _two_loop(grad, pairs) if pairs else steepest()
+    forwards = 0
+    for attempt in ("quasi-newton", "steepest") if pairs else ("steepest",):
+        if attempt == "steepest" and pairs:
+            pairs, d = [], steepest()
+        a = 1.0
+        for _ in range(opt.backtracks + 1):
+            trial = problem.project(u + a * d)
+            predicted = float(np.dot(grad, trial - u))
+            if not predicted < 0.0:
+                break  # not a descent direction once projected: no smaller step helps
+            value = float(problem.lagrangian(trial, mult, opt.penalty)[0])
+            forwards += 1
+            if np.isfinite(value) and value <= float(al) + opt.armijo * predicted:
+                new = {"pairs": pairs, "u_prev": u, "g_prev": grad, "pair_valid": True}
+                return trial, new, {"forward_evaluations": forwards, "step": a, "kind": attempt}
+            a *= 0.5
+    new = {"pairs": [], "u_prev": None, "g_prev": None, "pair_valid": False}
+    return u, new, {"forward_evaluations": forwards, "step": 0.0, "kind": "none"}
+
+
+def _add_pair(state, u, grad, memory) -> dict:
+    """The state with the pair (u - u_prev, grad - g_prev) kept if its curvature is positive
+    (s'y > 1e-10 |s| |y|, so that H stays positive definite)."""
+    if not state["pair_valid"] or state["u_prev"] is None:
+        return state
+    s, y = np.asarray(u) - state["u_prev"], np.asarray(grad) - state["g_prev"]
+    pairs = list(state["pairs"])
+    if float(np.dot(s, y)) > 1e-10 * float(np.linalg.norm(s) * np.linalg.norm(y)):
+        pairs = (pairs + [(s, y)])[-memory:]
+    return dict(state, pairs=pairs)
 
 
 def _save_checkpoint(folder: str, state: dict) -> None:
@@ -917,6 +1107,7 @@ def _record(k, f, al, terms, g, gnorm, pgnorm, mult, u, problem, seconds, lanes)
         "t_lock_s": float(np.max(np.asarray(lanes["t_lock"]))),
         "x": (np.asarray(u) * problem.design.scales()).tolist(),
         "seconds": seconds,
+        "forward_evaluations": 0,
     }
 
 
@@ -928,14 +1119,27 @@ def optimise(
     progress: bool = True,
     stop_after: int | None = None,
 ) -> dict:
-    """Projected Adam on the augmented Lagrangian of `problem`; returns the run's record
-    (history, best point, stop reason). With `folder`, a checkpoint (design vector, Adam
-    state, multipliers, history) is written there atomically after every step, and `resume`
-    continues from it exactly. `stop_after` (steps) ends the call early as an interruption
-    would (for tests of the resume)."""
+    """Minimise the augmented Lagrangian of `problem` over the feasible set of its linear
+    constraints (`Problem.project`) by `Optimiser.method`: projected L-BFGS with a
+    backtracking line search (`_lbfgs_step`) or projected Adam; returns the run's record
+    (history, best point, stop reason). With `folder`, a checkpoint (design vector, the
+    method's state, multipliers, history) is written there atomically after every step, and
+    `resume` continues from it exactly. `stop_after` (steps) ends the call early as an
+    interruption would (for tests of the resume).
+
+    A step is one value-and-gradient; an L-BFGS step adds the forward runs of its line
+    search (`forward_evaluations` in its record). If no trial decreases the Lagrangian, not
+    even along the steepest descent, the multipliers are updated at once while a constraint
+    is violated, and the run stops ("line search failed") once every constraint holds."""
     opt = problem.study.optimiser
     steps = opt.max_steps if steps is None else steps
     adam = optax.adam(opt.learning_rate)
+
+    def fresh_state():
+        if opt.method == "adam":
+            return adam.init(jnp.asarray(problem.u0))
+        return {"pairs": [], "u_prev": None, "g_prev": None, "pair_valid": False}
+
     if resume:
         ck = _load_checkpoint(folder)
         if not np.array_equal(ck["u0"], problem.u0) or ck["study"] != study_dict(problem.study):
@@ -943,10 +1147,10 @@ def optimise(
                 f"--resume {folder}: the checkpoint is of another study "
                 "(a different configuration or start)"
             )
-        u, state, mult, history = ck["u"], ck["adam"], ck["multipliers"], ck["history"]
+        u, state, mult, history = ck["u"], ck["state"], ck["multipliers"], ck["history"]
         k0, elapsed = ck["step"], ck["seconds"]
     else:
-        u, state = problem.u0.copy(), adam.init(jnp.asarray(problem.u0))
+        u, state = problem.u0.copy(), fresh_state()
         mult, history, k0, elapsed = problem.initial_multipliers(), [], 0, 0.0
     bar = None
     if progress:
@@ -962,7 +1166,9 @@ def optimise(
         grad = np.asarray(grad)
         if not (np.isfinite(float(al)) and np.all(np.isfinite(grad))):
             raise FloatingPointError(f"optimise: Lagrangian or gradient not finite at step {k}")
-        pg = _projected_gradient(np.asarray(u), grad, problem.lower, problem.upper)
+        if opt.method == "lbfgs":
+            state = _add_pair(state, u, grad, opt.memory)
+        pg = _projected_gradient(np.asarray(u), grad, problem.project)
         rec = _record(
             k,
             f,
@@ -995,13 +1201,25 @@ def optimise(
             break
         if k >= steps:
             break
-        updates, state = adam.update(jnp.asarray(grad), state, jnp.asarray(u))
-        u = np.clip(
-            np.asarray(optax.apply_updates(jnp.asarray(u), updates)), problem.lower, problem.upper
-        )
+        update_now = False
+        if opt.method == "adam":
+            updates, state = adam.update(jnp.asarray(grad), state, jnp.asarray(u))
+            u = problem.project(np.asarray(optax.apply_updates(jnp.asarray(u), updates)))
+        else:
+            u, state, search = _lbfgs_step(problem, np.asarray(u), al, grad, mult, state)
+            rec["line_search"] = search
+            rec["forward_evaluations"] = search["forward_evaluations"]
+            if search["kind"] == "none":
+                if rec["violation"] <= opt.feasibility_tol:
+                    reason = "line search failed"
+                    break
+                update_now = True
         k += 1
-        if k % opt.multiplier_interval == 0:
+        if update_now or k % opt.multiplier_interval == 0:
             mult = problem.update_multipliers(mult, g, opt.penalty)
+            if opt.method == "lbfgs":
+                # The Lagrangian changed: a pair across the update would mix two functions.
+                state = dict(state, pair_valid=False)
         if bar is not None:
             bar.update(1)
         if folder is not None:
@@ -1009,7 +1227,7 @@ def optimise(
                 folder,
                 {
                     "u": u,
-                    "adam": jax.device_get(state),
+                    "state": jax.device_get(state),
                     "multipliers": mult,
                     "history": history,
                     "step": k,
@@ -1032,6 +1250,8 @@ def optimise(
         "stop_reason": reason,
         "feasible_best": bool(feasible),
         "steps": history[-1]["step"],
+        "method": opt.method,
+        "forward_evaluations": sum(h["forward_evaluations"] for h in history),
         "seconds": time.perf_counter() - t_start,
         "multipliers": {c: np.asarray(v).tolist() for c, v in mult.items()},
     }
@@ -1394,10 +1614,13 @@ def optimise_shift(
 
 def simulation_count(history, gradient_ratio: float | None = None) -> dict:
     """Simulations an optimisation used: each gradient step is one simulation plus its
-    measured cost ratio (gradient time / forward time), if given."""
+    measured cost ratio (gradient time / forward time), if given, and each forward run of a
+    line search one."""
     n = len(history)
+    forwards = sum(h.get("forward_evaluations", 0) for h in history)
     return {
         "gradient_evaluations": n,
+        "forward_evaluations": forwards,
         "gradient_ratio": gradient_ratio,
-        "equivalent_simulations": n * (1.0 + gradient_ratio) if gradient_ratio else None,
+        "equivalent_simulations": n * (1.0 + gradient_ratio) + forwards if gradient_ratio else None,
     }

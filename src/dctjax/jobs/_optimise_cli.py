@@ -7,8 +7,8 @@ import argparse
 from collections.abc import Callable
 
 HELP = """Optimise the CL1, CL2 and throttle command profiles (knots) and the synchroniser timing
-t_sync of a study (synchroniser + shift) with optax: projected Adam on an augmented Lagrangian,
-gradients through the hybrid solve. Writes into --out, after every step, a checkpoint that
+t_sync of a study (synchroniser + shift): projected L-BFGS (or Adam, optax) on an augmented
+Lagrangian, gradients through the hybrid solve. Writes into --out, after every step, a checkpoint that
 --resume continues exactly; at the end optimise.json (history of objective, terms, constraints,
 multipliers, gradient norms, seconds; provenance), best_schedule.toml (runs with
 `dctjax simulate --scenario STUDY --config best_schedule.toml`), start_schedule.toml,
