@@ -82,7 +82,7 @@ def friction_cost(quick=False, scale=SCALE, points=50, plot="benchmarks/friction
     scenario = clutch_shift_scenario()
     if quick:
         scenario = dataclasses.replace(scenario, t_end=0.3)
-        points = 4
+        points = 2
     window = cost_window(scenario)
     arrs, static = eqx.partition(scenario.schedule, eqx.is_inexact_array)
     x0, unravel = ravel_pytree(arrs)

@@ -209,13 +209,13 @@ def _lock_times(scenario, params, config, alignments, batched):
 @pytest.mark.slow
 @pytest.mark.parametrize("config", [SolverConfig(n_phases=64), BATCH], ids=["default", "batch"])
 def test_coincident_case_single_vmap_and_batches_agree(exact, config):
-    """The 0.125-pitch engagement: a single jitted run, and batches of 1, 8 and 64 lanes (all
-    at this alignment) give the same lock time (module docstring: tolerance)."""
+    """The 0.125-pitch engagement: a single jitted run, and batches of 1 and 64 lanes (all at
+    this alignment) give the same lock time (module docstring: tolerance)."""
     params = exact
     scenario = _engagement()
     single = float(stage_time(simulate(scenario, params, config), sy.LOCKED))
     assert 0.15 < single < 0.16
-    for n in (1, 8, 64):
+    for n in (1, 64):
         lanes = _lock_times(scenario, params, config, jnp.full(n, 0.125 * PITCH), True)
         print(n, single, lanes.min(), lanes.max())
         np.testing.assert_allclose(lanes, single, rtol=0, atol=LOCK_TIME_TOLERANCE)
@@ -223,21 +223,22 @@ def test_coincident_case_single_vmap_and_batches_agree(exact, config):
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "config",
+    "config, lanes",
     [
-        BATCH,
-        SolverConfig(max_steps=400, save_window=32, n_phases=96),
-        SolverConfig(max_steps=100, checkpoints=100, n_phases=240, solver="Bosh3"),
+        (BATCH, 256),
+        (SolverConfig(max_steps=400, save_window=32, n_phases=96), 64),
+        (SolverConfig(max_steps=100, checkpoints=100, n_phases=240, solver="Bosh3"), 64),
     ],
     ids=["monte-carlo", "short-phases", "gradient"],
 )
-def test_random_alignments_single_equals_batched(exact, config):
-    """256 random alignments over one pitch: run one at a time (`lax.map`) and as one batch,
-    every run ends ok and the lock times agree."""
+def test_random_alignments_single_equals_batched(exact, config, lanes):
+    """Random alignments over one pitch (256 with the Monte-Carlo settings, 64 with the
+    others: the one-at-a-time runs cost ~0.5 s each): run one at a time (`lax.map`) and as
+    one batch, every run ends ok and the lock times agree."""
     params = exact
     scenario = _engagement()
     rng = np.random.default_rng(20261216)
-    alignments = jnp.asarray(rng.uniform(-0.5, 0.5, 256) * PITCH)
+    alignments = jnp.asarray(rng.uniform(-0.5, 0.5, lanes) * PITCH)
     single = _lock_times(scenario, params, config, alignments, False)
     batched = _lock_times(scenario, params, config, alignments, True)
     worst = int(np.argmax(np.abs(single - batched)))

@@ -356,10 +356,13 @@ steps of 1e-4 s (the cost is then smooth to round-off: `SolverConfig.fixed_step`
 
 @pytest.fixture(scope="module")
 def small():
+    """The compiled `SMALL` problem (~50 s to build): the slow tests that use it share one
+    xdist group, so that it is built once."""
     return Problem(study_from_dict(SMALL))
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("optimise-small")
 def test_gradient_matches_central_differences(small):
     """jax.grad of the augmented Lagrangian (objective, plus the penalty of the constraints
     with multipliers 1) matches Richardson-extrapolated central differences for a CL1 knot
@@ -427,6 +430,7 @@ def _resumed_equals_whole(problem, folder):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("optimise-small")
 def test_interrupted_run_resumed_ends_as_an_uninterrupted_one(small, tmp_path):
     """For both methods (one compiled problem): a run stopped after one step and resumed from
     its checkpoint records the same steps, points, Lagrangians and multipliers as a run that
@@ -450,6 +454,7 @@ def test_interrupted_run_resumed_ends_as_an_uninterrupted_one(small, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("optimise-small")
 def test_cmaes_runs_on_the_same_objective(small, monkeypatch):
     """CMA-ES sees the gradient method's objective: at the start it is the sum of the weights
     (each term over its start value), with the start's violation; its best-so-far curve counts
