@@ -26,7 +26,11 @@ the objective's start value, the sum of the weights, so that a feasible point al
 
 CMA_SIGMA = 0.05
 """Initial step of CMA-ES in the normalised design (0.5 bar, 5 ms of t_sync, 0.05 throttle;
-estimate: five Adam steps)."""
+estimate: five steps of projected Adam at its default learning rate)."""
+
+
+METHOD_NAMES = {"lbfgs": "L-BFGS", "adam": "Adam"}
+"""How the comparison's plot names each `Optimiser.method`."""
 
 
 def gradient_ratio(problem: Problem, repeats: int = 3) -> float:
@@ -183,7 +187,7 @@ def plot_comparison(path: str, comparison: dict) -> None:
         g[:, 1],
         where="post",
         label=(
-            f"projected {comparison.get('method', 'adam').replace('lbfgs', 'L-BFGS')} "
+            f"projected {METHOD_NAMES.get(comparison.get('method'), 'Adam')} "
             f"(gradient = 1 + {comparison['gradient_ratio']:.1f} sims)"
         ),
     )
