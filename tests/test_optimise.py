@@ -319,6 +319,33 @@ def test_two_loop_direction_meets_the_secant_equation_and_descends():
     np.testing.assert_allclose(_two_loop(g, eigen_pairs), -np.linalg.solve(a, g), rtol=1e-10)
 
 
+def test_a_failed_check_in_the_compiled_gradient_is_a_clear_error():
+    """A run-time check that fails inside the compiled value-and-gradient (here a stand-in
+    problem whose gradient raises as XLA does) ends the run with a FloatingPointError that
+    names the step and the check's message (the CLI prints it and exits 1)."""
+    from types import SimpleNamespace
+
+    from dctjax.jobs._optimise import Study, _runtime_reason
+
+    message = (
+        "INTERNAL: CpuCallback error calling callback: Traceback (most recent call last):\n"
+        "_EquinoxRuntimeError: A linear solver received non-finite (NaN or inf) input and "
+        "cannot determine a\nsolution.\n\nThis means that you have a bug upstream"
+    )
+
+    def failing(u, mult, penalty):
+        raise jax.errors.JaxRuntimeError(message)
+
+    problem = SimpleNamespace(
+        study=Study(), u0=np.zeros(2), initial_multipliers=dict, value_and_grad=failing
+    )
+    with pytest.raises(FloatingPointError, match=r"step 0 failed inside the compiled solve"):
+        optimise(problem, steps=3, progress=False)
+    assert _runtime_reason(jax.errors.JaxRuntimeError(message)) == (
+        "A linear solver received non-finite (NaN or inf) input and cannot determine a solution."
+    )
+
+
 def test_schedule_toml_runs_with_simulate_config(tmp_path):
     """The written schedule loads through `dctjax simulate --config`'s path into the same
     ProfileSchedule (`profile_scenario` then `with_overrides`)."""

@@ -1008,6 +1008,19 @@ def _projected_gradient(u, g, project) -> float:
     return float(np.linalg.norm(u - project(u - g)))
 
 
+def _runtime_reason(error: Exception) -> str:
+    """The message of the run-time check that failed inside a compiled function (the
+    paragraph after an equinox error's name), else the error's first line."""
+    import re
+
+    text = str(error)
+    m = re.search(r"EquinoxRuntimeError: (.*?)(?:\n\s*\n|$)", text, re.DOTALL)
+    if m:
+        return " ".join(m.group(1).split())
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return lines[0] if lines else type(error).__name__
+
+
 def _two_loop(g, pairs) -> np.ndarray:
     """-H g: the L-BFGS direction from the curvature `pairs` [(s, y), ...], oldest first, with
     the initial matrix (s'y / y'y) I of the newest pair (Nocedal and Wright, 2006, alg. 7.4)."""
@@ -1049,7 +1062,10 @@ def _lbfgs_step(problem, u, al, grad, mult, state) -> tuple[np.ndarray, dict, di
             predicted = float(np.dot(grad, trial - u))
             if not predicted < 0.0:
                 break  # not a descent direction once projected: no smaller step helps
-            value = float(problem.lagrangian(trial, mult, opt.penalty)[0])
+            try:
+                value = float(problem.lagrangian(trial, mult, opt.penalty)[0])
+            except jax.errors.JaxRuntimeError:
+                value = np.nan  # a run-time check failed at the trial: reject it
             forwards += 1
             if np.isfinite(value) and value <= float(al) + opt.armijo * predicted:
                 new = {"pairs": pairs, "u_prev": u, "g_prev": grad, "pair_valid": True}
@@ -1162,7 +1178,18 @@ def optimise(
     k = k0
     done = 0
     while True:
-        (al, (f, terms, g, lanes)), grad = problem.value_and_grad(u, mult, opt.penalty)
+        try:
+            (al, (f, terms, g, lanes)), grad = problem.value_and_grad(u, mult, opt.penalty)
+        except jax.errors.JaxRuntimeError as e:
+            raise FloatingPointError(
+                f"optimise: the value and gradient at step {k} failed inside the compiled "
+                f"solve ({_runtime_reason(e)}); "
+                + (
+                    f"the checkpoint keeps the {k} steps before it"
+                    if folder is not None and k > 0
+                    else "no step was taken"
+                )
+            ) from None
         grad = np.asarray(grad)
         if not (np.isfinite(float(al)) and np.all(np.isfinite(grad))):
             raise FloatingPointError(f"optimise: Lagrangian or gradient not finite at step {k}")
