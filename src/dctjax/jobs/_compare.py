@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._optimise import CONSTRAINTS, Problem, clash
+from ._optimise import CONSTRAINTS, METHOD_NAMES, Problem, clash
 
 EXACT_PENALTY = 100.0
 """Weight of the normalised constraint violations in CMA-ES's cost (estimate: large against
@@ -27,10 +27,6 @@ the objective's start value, the sum of the weights, so that a feasible point al
 CMA_SIGMA = 0.05
 """Initial step of CMA-ES in the normalised design (0.5 bar, 5 ms of t_sync, 0.05 throttle;
 estimate: five steps of projected Adam at its default learning rate)."""
-
-
-METHOD_NAMES = {"lbfgs": "L-BFGS", "adam": "Adam"}
-"""How the comparison's plot names each `Optimiser.method`."""
 
 
 def gradient_ratio(problem: Problem, repeats: int = 3) -> float:

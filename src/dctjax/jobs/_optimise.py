@@ -33,6 +33,7 @@ import dataclasses
 import math
 import os
 import pickle
+import re
 import time
 import tomllib
 from typing import Any, NamedTuple
@@ -175,6 +176,8 @@ class Constraints(Parameters):
 METHODS = ("lbfgs", "adam")
 """The optimisers of `Optimiser.method`: projected L-BFGS with a backtracking (Armijo) line
 search on forward runs, or projected Adam (optax) at `learning_rate`."""
+METHOD_NAMES = {"lbfgs": "L-BFGS", "adam": "Adam"}
+"""Each method's name as written in reports and figures."""
 
 
 class Optimiser(Parameters):
@@ -1011,8 +1014,6 @@ def _projected_gradient(u, g, project) -> float:
 def _runtime_reason(error: Exception) -> str:
     """The message of the run-time check that failed inside a compiled function (the
     paragraph after an equinox error's name), else the error's first line."""
-    import re
-
     text = str(error)
     m = re.search(r"EquinoxRuntimeError: (.*?)(?:\n\s*\n|$)", text, re.DOTALL)
     if m:
