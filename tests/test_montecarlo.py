@@ -31,6 +31,11 @@ def _study():
     return synchroniser_study("short", t_sync=0.1)
 
 
+# The slow tests that read the `run16` fixture run on one worker, one after the other, so the
+# fixture's batch is solved once for all of them, not once per worker they land on.
+RUN16_GROUP = pytest.mark.xdist_group("montecarlo-run16")
+
+
 @pytest.fixture(scope="module")
 def run16(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("mc") / "run")
@@ -324,6 +329,7 @@ def test_warm_start_only_where_the_inputs_do_not_reach_before_t_sync():
 
 
 @pytest.mark.slow  # the cold batch: another ~60 s compile
+@RUN16_GROUP
 def test_warm_start_equals_cold_start(run16):
     assert np.all(run16.table["warm_start"] == 1)
     cold = mc.monte_carlo(_study(), N, seed=3, chunk_size=CHUNK, progress=False, warm_start=False)
@@ -341,6 +347,7 @@ def test_warm_start_equals_cold_start(run16):
 
 
 @pytest.mark.slow  # a second batch shape: another ~60 s compile
+@RUN16_GROUP
 def test_chunked_equals_unchunked(run16):
     whole = mc.monte_carlo(_study(), N, seed=3, chunk_size=N, progress=False)
     # One batch of 16 against two of 8: XLA may vectorise differently, so to round-off.
@@ -385,6 +392,7 @@ def _wait(proc, timeout=600):
 
 
 @pytest.mark.slow
+@RUN16_GROUP
 def test_sharded_over_two_devices_gives_the_same_samples(run16, tmp_path):
     out = str(tmp_path / "run")
     code = _CHILD.format(setup="", n=N, chunk=CHUNK, out=out)
@@ -416,6 +424,7 @@ def _free_port():
 
 
 @pytest.mark.slow
+@RUN16_GROUP
 def test_two_process_jax_distributed_run(run16, tmp_path):
     """Two processes under `jax.distributed` (coordinator on 127.0.0.1): each takes its
     chunks by `jax.process_index()`; the merge reads them all."""
@@ -446,6 +455,7 @@ def test_two_process_jax_distributed_run(run16, tmp_path):
 
 
 @pytest.mark.slow
+@RUN16_GROUP
 def test_vectorised_metrics_match_synchroniser_metrics(run16):
     """The batch extractor against the per-run `synchroniser_metrics` on two samples."""
     import equinox as eqx
@@ -480,6 +490,7 @@ DESIGN = {
 
 
 @pytest.mark.slow
+@RUN16_GROUP
 def test_gradient_of_expected_engagement_matches_fd(run16):
     """d(mean engagement time, smooth P(T > limit))/d(design) through a batch of 2 common
     alignments, against central differences with the same alignments. Constant steps
@@ -521,6 +532,7 @@ def test_gradient_of_expected_engagement_matches_fd(run16):
 
 
 @pytest.mark.slow
+@RUN16_GROUP
 def test_per_sample_forward_gradients_match_fd(run16):
     """`engagement_gradients` (forward mode, one row per sample) on the two alignments of the
     reverse-mode test, against central differences of its own engagement times (the same

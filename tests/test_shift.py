@@ -228,9 +228,33 @@ def _richardson_fd(f, x0, i, h, lower):
     return (4 * d2 - d1) / 3, abs(moved)
 
 
+FIXED_STEP = dict(fixed_step=5e-5, n_phases=12, max_steps=20000)
+"""The constant-step settings of the two gradient checks of the 0.6 s clutch shift below."""
+
+
+@pytest.fixture(scope="module")
+def fixed_step_shift(params):
+    """The 0.6 s clutch shift as functions of the schedule vector x, the cost window and a
+    `SolverConfig`: (scenario, names, lower bounds, jitted (cost, lock-up time), jitted
+    gradient of the cost). The config is an argument and its tolerances are traced leaves,
+    so the two checks that use it (one xdist group, so one worker) share one gradient
+    compile, with other event tolerances."""
+    scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
+    _, names, lower, rebuild = _schedule_vector(scenario.schedule)
+
+    def cost(x, window, config):
+        sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))
+        r = simulate(sc, params, config)
+        return shift_cost(r, params, window), shift_times(r, sc.schedule)[2]
+
+    grad = jax.jit(jax.grad(lambda x, w, c: cost(x, w, c)[0]))
+    return scenario, names, lower, cost, jax.jit(cost), grad
+
+
 # About 3 min (one gradient compile, 2 x 88 forward runs of 0.6 s): in the slow set.
 @pytest.mark.slow
-def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(params):
+@pytest.mark.xdist_group("shift-fixed-step")
+def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(fixed_step_shift):
     """jax.grad of RMS jerk + torque-hole area matches finite differences to 1e-3 relative,
     for every schedule parameter, including those that move the CL1 break-away and the CL2
     lock-up.
@@ -255,29 +279,21 @@ def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(params):
     the fill pulse's duration when its pressure equals the kiss pressure, the lock-up ramp of a
     locked CL2) must give exactly zero from both.
     """
-    scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
-    config = SolverConfig(fixed_step=5e-5, n_phases=12, max_steps=20000)
-    x_default, names, lower, rebuild = _schedule_vector(scenario.schedule)
+    scenario, names, lower, _, cost_jit, grad_jit = fixed_step_shift
+    config = SolverConfig(**FIXED_STEP)
+    x_default = _schedule_vector(scenario.schedule)[0]
     close = eqx.tree_at(lambda s: s.t_prep, scenario.schedule, jnp.asarray(0.145))
     x_close = _schedule_vector(close)[0]
-
-    def cost(x, window):
-        sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))
-        r = simulate(sc, params, config)
-        return shift_cost(r, params, window), shift_times(r, sc.schedule)[2]
-
     # The window (from the nominal preparation start) is an argument, not differentiated, so
     # that both schedules share one compiled cost and gradient.
-    cost_jit = jax.jit(cost)
-    grad_jit = jax.jit(jax.grad(lambda x, w: cost(x, w)[0]))
     weak = {"t_prep", "prep_duration", "max_pressure"}
     failed = []
     for label, x0, skip in (("default", x_default, weak), ("t_prep 0.145 s", x_close, set())):
         window = jnp.array([x0[names.index("t_prep")], scenario.t_end])
-        grad = np.asarray(grad_jit(x0, window))
+        grad = np.asarray(grad_jit(x0, window, config))
 
         def f(x, window=window):
-            return cost_jit(x, window)
+            return cost_jit(x, window, config)
 
         fd = np.empty(len(names))
         for i in range(len(names)):
@@ -409,28 +425,22 @@ def test_solver_config_rejects_bad_values():
         SolverConfig(solver="Bosh4")
 
 
-# About 3 min (two gradient compiles): in the slow set.
+# About 2 min (a forward-mode compile; the reverse mode's is the FD check's): in the slow set.
 @pytest.mark.slow
-def test_forward_and_reverse_mode_gradients_agree_with_constant_steps(params):
+@pytest.mark.xdist_group("shift-fixed-step")
+def test_forward_and_reverse_mode_gradients_agree_with_constant_steps(fixed_step_shift):
     """With constant steps the solution is a smooth function of every schedule parameter, and
     jax.jacfwd (diffrax ForwardMode) and jax.grad (recursive checkpointing, through the event
     times by the implicit function theorem) are two independent computations of its exact
     derivative: they agree to 1e-8 relative for all the schedule's parameters (measured 1e-11; exact zeros
     for the parameters with no effect on the 0.6 s run)."""
-    scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
-    window = cost_window(scenario)
-    x0, _, _, rebuild = _schedule_vector(scenario.schedule)
-    kw = dict(fixed_step=5e-5, event_atol=1e-9, event_rtol=1e-15, n_phases=12)
-
-    def cost(config):
-        def f(x):
-            sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))
-            return shift_cost(simulate(sc, params, config), params, window)
-
-        return f
-
-    forward = np.asarray(jax.jit(jax.jacfwd(cost(SolverConfig(adjoint="forward", **kw))))(x0))
-    reverse = np.asarray(jax.jit(jax.grad(cost(SolverConfig(**kw))))(x0))
+    scenario, _, _, cost, _, grad = fixed_step_shift
+    window = jnp.asarray(cost_window(scenario))
+    x0 = _schedule_vector(scenario.schedule)[0]
+    kw = FIXED_STEP | dict(event_atol=1e-9, event_rtol=1e-15)
+    forward_config = SolverConfig(adjoint="forward", **kw)
+    forward = np.asarray(jax.jit(jax.jacfwd(lambda x: cost(x, window, forward_config)[0]))(x0))
+    reverse = np.asarray(grad(x0, window, SolverConfig(**kw)))
     assert np.all(np.isfinite(reverse)) and np.count_nonzero(reverse) >= 15
     scale = np.maximum(np.abs(forward), np.abs(reverse))
     assert np.all(np.abs(forward - reverse) <= 1e-8 * scale)

@@ -216,7 +216,9 @@ def batch_against_full(params):
     return out
 
 
+# The two checks of `batch_against_full` share one worker, so its ten runs are solved once.
 @pytest.mark.slow
+@pytest.mark.xdist_group("speed-batch-against-full")
 def test_batch_reduction_keeps_every_time_within_2_ms(batch_against_full):
     for name, cmp in batch_against_full.items():
         times = {k: v for k, v in cmp.items() if k.endswith("_s")}
@@ -225,6 +227,7 @@ def test_batch_reduction_keeps_every_time_within_2_ms(batch_against_full):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("speed-batch-against-full")
 @pytest.mark.xfail(
     strict=True,
     reason="not met: the S2 lock impulse is 19 % larger with K5 rigid in every study, and the "
