@@ -36,16 +36,16 @@ scales that the smoothed preset solves in seconds)."""
 
 
 def _timed(f, *args, repeat=2):
-    out = jax.block_until_ready(f(*args))
+    """Best of `repeat` runs (s) of `f`, which has already run once (its compile run)."""
     best = np.inf
     for _ in range(repeat):
         t = time.perf_counter()
         jax.block_until_ready(f(*args))
         best = min(best, time.perf_counter() - t)
-    return out, best
+    return best
 
 
-def _law_figures(scenario, params, config, law, x0, rebuild, window):
+def _law_figures(scenario, params, config, law, x0, rebuild, window, repeat=2):
     def run(x):
         sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))
         return simulate(sc, params, config, friction=law)
@@ -57,14 +57,14 @@ def _law_figures(scenario, params, config, law, x0, rebuild, window):
     t = time.perf_counter()
     (c, steps) = jax.block_until_ready(fwd(x0))
     first = time.perf_counter() - t
-    _, t_fwd = _timed(fwd, x0)
+    t_fwd = _timed(fwd, x0, repeat=repeat)
     # The cost and its gradient in one pass (reverse mode computes the cost anyway); the sweep
     # below reuses this compiled function.
     value_grad = jax.jit(jax.value_and_grad(cost))
     t = time.perf_counter()
     jax.block_until_ready(value_grad(x0))
     first_grad = time.perf_counter() - t
-    _, t_grad = _timed(value_grad, x0, repeat=1)
+    t_grad = _timed(value_grad, x0, repeat=1)
     return {
         "cost": float(c),
         "forward_s": t_fwd,
@@ -80,9 +80,11 @@ def friction_cost(quick=False, scale=SCALE, points=50, plot="benchmarks/friction
     """The figures of the module docstring as a dict (and the sweep plot at `plot`)."""
     params = Params()
     scenario = clutch_shift_scenario()
+    repeat = 2
     if quick:
+        # A smoke run: the smoothed law's runs take seconds each even on this horizon.
         scenario = dataclasses.replace(scenario, t_end=0.3)
-        points = 2
+        points, repeat = 2, 1
     window = cost_window(scenario)
     arrs, static = eqx.partition(scenario.schedule, eqx.is_inexact_array)
     x0, unravel = ravel_pytree(arrs)
@@ -107,7 +109,9 @@ def friction_cost(quick=False, scale=SCALE, points=50, plot="benchmarks/friction
     sweep["cl2_inertia_pressure_bar"] = ps.tolist()
     for label, (base, law) in laws.items():
         config = dataclasses.replace(base, n_phases=scenario.max_phases)
-        figures, value_grad = _law_figures(scenario, params, config, law, x0, rebuild, window)
+        figures, value_grad = _law_figures(
+            scenario, params, config, law, x0, rebuild, window, repeat
+        )
         res[label] = figures | {"solver": config.solver}
         values, grads = [], []
         for p in ps:
