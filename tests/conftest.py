@@ -75,6 +75,11 @@ SHARED_FIXTURE_GROUPS = ("studies", "cruise")
 
 
 def pytest_collection_modifyitems(config, items):
+    # Slow tests first (a stable sort: collection order otherwise). In a run of both sets with
+    # `--no-loadscope-reorder` (`.ci/run`) the workers take the long slow tests first and the
+    # default set's many short groups fill the end, where one worker would otherwise wait for
+    # the other's last slow test. (With xdist's default reorder, groups go largest first.)
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
     module_group = {}
     for item in items:
         module = item.nodeid.split("::")[0]
