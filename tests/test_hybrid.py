@@ -127,3 +127,47 @@ def test_unrolled_bosh3_is_diffrax_bosh3():
         )
 
     assert float(end(UnrolledBosh3())) == pytest.approx(float(end(dfx.Bosh3())), rel=1e-11)
+
+
+@pytest.mark.slow
+def test_a_lane_ends_its_phases_where_its_solver_stopped_whatever_the_other_lanes_do():
+    """Under vmap a lane's run does not depend on the other lanes' events: diffrax root-finds
+    every lane once one lane's event fires, and gives a lane without an event the end of its
+    last attempted step, past where it stopped if that step was rejected (phases cut at
+    `max_steps` are common). `simulate_hybrid` takes such a lane's end from the step
+    controller (`_solve._record_end`), so a lane run beside another equals the same lane run
+    beside its twin, bit for bit, and its output grid has no unsaved (inf) points.
+
+    The pair is the MSL coupled clutches at two torque amplitudes whose lock-ups fall in
+    different phases; before the fix the first lane's grid had an unsaved (inf) point at 0.904 s."""
+    from dctjax.hybrid._solve import SolverConfig, simulate_hybrid
+    from dctjax.rigs._coupled_clutches import (
+        CoupledClutches,
+        coupled_clutches_network,
+        initial_state,
+    )
+
+    net = coupled_clutches_network()
+    config = SolverConfig(rtol=1e-8, atol=1e-8, n_phases=400, max_steps=10, save_window=32)
+    ts = jnp.linspace(0.0, 1.0, 1001)
+
+    def run(amplitude):
+        system = CoupledClutches(net, torque_amplitude=amplitude)
+        y0, mode0 = initial_state(system)
+        return simulate_hybrid(system, y0, mode0, 0.0, 1.0, ts, config)
+
+    batch = jax.jit(jax.vmap(run))
+    a = 8.0 + 24.0 / 7.0
+    pair = batch(jnp.asarray([a, 12.0]))
+    twin = batch(jnp.asarray([a, a]))
+    assert np.all(np.asarray(pair.status) == 0)
+    assert np.all(np.isfinite(np.asarray(pair.ys.omega)))
+    assert int(np.sum(np.asarray(pair.event_kind[1]) != 0)) > 0  # the other lane has events
+    for field in ("omega", "theta", "work"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(pair.ys, field)[0]), np.asarray(getattr(twin.ys, field)[0])
+        )
+    for field in ("event_times", "phase_end", "t_final"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(pair, field)[0]), np.asarray(getattr(twin, field)[0])
+        )

@@ -341,27 +341,29 @@ class FixedSteps(dfx.ConstantStepSize):
     steps: each time an event moves `t1 - t0` across a multiple of dt0 the whole step grid of
     the phase changes, and the solution jumps by the change of its discretisation error
     (measured: 6e-5 N m in the output torque at dt0 = 5e-5 s). Here the grid moves with the
-    phase's start, and the step count changes only by the final, clipped step.
+    phase's start, and the step count changes only by the final, clipped step. Its state also
+    records where the solve is (`_record_end`).
     """
 
     def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
         if dt0 is None:
             raise ValueError("FixedSteps needs dt0")
         # num_steps = -1 is ConstantStepSize's marker for "add dt0 each step".
-        return t0 + dt0, (
+        state = (
             jnp.asarray(1, jnp.int32),
             jnp.asarray(-1, jnp.int32),
             t0,
             jnp.asarray(dt0, jnp.result_type(t0, dt0)),
         )
+        return t0 + dt0, (state, t0, y0)
 
     def adapt_step_size(
         self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
     ):
         out = super().adapt_step_size(
-            t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+            t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state[0]
         )
-        return _stop_if_nonfinite(out, y1_candidate, y_error)
+        return _record_end(_stop_if_nonfinite(out, y1_candidate, y_error), y0, y1_candidate)
 
 
 def _all_finite(tree) -> jax.Array:
@@ -388,20 +390,44 @@ def _stop_if_nonfinite(out, y1_candidate, y_error, check_error: bool = True):
     return (*rest, dfx.RESULTS.where(finite, result, dfx.RESULTS.nonfinite))
 
 
+def _record_end(out, y0, y1_candidate):
+    """A step controller's output with where the solve is after the step appended to its
+    state: `(state, t, y)`, the time and state diffrax's loop keeps (the step's end if the
+    step is kept, else its start; diffrax's `tprev` and `y` exactly).
+
+    `simulate_hybrid` ends a phase without an event there (`SaveAt(controller_state=True)`),
+    not at `diffeqsolve`'s t1 output: under `vmap`, once one lane's event fires diffrax
+    root-finds every lane, and a lane without an event gets as its end the end of its last
+    *attempted* step and the interpolant there. When that step was rejected (a phase that ran
+    out of `max_steps` on a rejected step) this is past where the lane stopped, its state the
+    rejected candidate, and the output points in between were never saved (inf). Unbatched,
+    diffrax skips the root find and returns what is recorded here.
+    """
+    keep, next_t0, next_t1, made_jump, state, result = out
+    y = jax.tree.map(lambda a, b: jnp.where(keep, a, b), y1_candidate, y0)
+    return keep, next_t0, next_t1, made_jump, (state, next_t0, y), result
+
+
 class FinitePIDController(dfx.PIDController):
     """`diffrax.PIDController` that stops the solve on a non-finite step (`_stop_if_nonfinite`);
     on finite steps it is the PID controller unchanged. `check_error=False` for an implicit
-    solver, whose failed Newton iterations show as an infinite error estimate."""
+    solver, whose failed Newton iterations show as an infinite error estimate. Its state also
+    records where the solve is (`_record_end`)."""
 
     check_error: bool = eqx.field(static=True, default=True)
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        tnext, state = super().init(terms, t0, t1, y0, dt0, args, func, error_order)
+        return tnext, (state, t0, y0)
 
     def adapt_step_size(
         self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
     ):
         out = super().adapt_step_size(
-            t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+            t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state[0]
         )
-        return _stop_if_nonfinite(out, y1_candidate, y_error, self.check_error)
+        out = _stop_if_nonfinite(out, y1_candidate, y_error, self.check_error)
+        return _record_end(out, y0, y1_candidate)
 
 
 def _traced_setting(value):
@@ -1010,7 +1036,8 @@ def simulate_hybrid(
             y,
             args=(system, mode, memory, offset),
             saveat=dfx.SaveAt(
-                subs=[dfx.SubSaveAt(ts=jnp.clip(window, t, t_stop_req)), dfx.SubSaveAt(t1=True)]
+                subs=[dfx.SubSaveAt(ts=jnp.clip(window, t, t_stop_req)), dfx.SubSaveAt(t1=True)],
+                controller_state=True,
             ),
             stepsize_controller=controller,
             event=event,
@@ -1018,8 +1045,13 @@ def simulate_hybrid(
             adjoint=adjoint,
             throw=False,
         )
-        t_end = sol.ts[1][-1]
-        y_end = jax.tree.map(lambda a: a[-1], sol.ys[1])
+        # The end: the event's root if the phase ended on one, else where the solver's loop
+        # stopped, recorded by the step controller (`_record_end`; under vmap diffrax's t1
+        # output of a lane without an event may lie past it).
+        on_event = dfx.is_event(sol.result)
+        _, t_reached, y_reached = sol.controller_state
+        t_end = jnp.where(on_event, sol.ts[1][-1], t_reached)
+        y_end = jax.tree.map(lambda a, b: jnp.where(on_event, a[-1], b), sol.ys[1], y_reached)
         # max_steps without an event ends the phase like t1 would: the next one continues
         # from there in the same mode (a run then needs n_phases >= events + chunks), unless
         # the phase did not get anywhere.

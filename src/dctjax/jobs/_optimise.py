@@ -867,6 +867,15 @@ class Problem:
                 "the start's CL2 does not lock up before the horizon "
                 f"([solver] horizon = {self.scenario.t_end:g} s)"
             )
+        # The objective and constraints are scaled by these values: a non-finite one would
+        # make every later value and gradient non-finite, so it is an error here, by name.
+        bad = [k for k, v in m.items() if k != "t_lock" and not np.all(np.isfinite(v))]
+        if bad:
+            lanes = np.flatnonzero(~np.isfinite(m[bad[0]]))
+            raise ValueError(
+                f"the start's metrics are not finite: {', '.join(bad)} (lanes {lanes.tolist()} "
+                f"of {status.size})"
+            )
         self.duration_budget = (
             c.shift_duration
             if c.shift_duration > 0
