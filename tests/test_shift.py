@@ -235,12 +235,12 @@ FIXED_STEP = dict(fixed_step=5e-5, n_phases=12, max_steps=20000)
 @pytest.fixture(scope="module")
 def fixed_step_shift(params):
     """The 0.6 s clutch shift as functions of the schedule vector x, the cost window and a
-    `SolverConfig`: (scenario, names, lower bounds, jitted (cost, lock-up time), jitted
-    gradient of the cost). The config is an argument and its tolerances are traced leaves,
+    `SolverConfig`: (scenario, its schedule vector x0, names, lower bounds, (cost, lock-up
+    time), the same jitted, jitted gradient of the cost). The config is an argument and its tolerances are traced leaves,
     so the two checks that use it (one xdist group, so one worker) share one gradient
     compile, with other event tolerances."""
     scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
-    _, names, lower, rebuild = _schedule_vector(scenario.schedule)
+    x0, names, lower, rebuild = _schedule_vector(scenario.schedule)
 
     def cost(x, window, config):
         sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))
@@ -248,7 +248,7 @@ def fixed_step_shift(params):
         return shift_cost(r, params, window), shift_times(r, sc.schedule)[2]
 
     grad = jax.jit(jax.grad(lambda x, w, c: cost(x, w, c)[0]))
-    return scenario, names, lower, cost, jax.jit(cost), grad
+    return scenario, x0, names, lower, cost, jax.jit(cost), grad
 
 
 # About 3 min (one gradient compile, 2 x 88 forward runs of 0.6 s): in the slow set.
@@ -279,9 +279,8 @@ def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(fixed_step_s
     the fill pulse's duration when its pressure equals the kiss pressure, the lock-up ramp of a
     locked CL2) must give exactly zero from both.
     """
-    scenario, names, lower, _, cost_jit, grad_jit = fixed_step_shift
+    scenario, x_default, names, lower, _, cost_jit, grad_jit = fixed_step_shift
     config = SolverConfig(**FIXED_STEP)
-    x_default = _schedule_vector(scenario.schedule)[0]
     close = eqx.tree_at(lambda s: s.t_prep, scenario.schedule, jnp.asarray(0.145))
     x_close = _schedule_vector(close)[0]
     # The window (from the nominal preparation start) is an argument, not differentiated, so
@@ -434,9 +433,8 @@ def test_forward_and_reverse_mode_gradients_agree_with_constant_steps(fixed_step
     times by the implicit function theorem) are two independent computations of its exact
     derivative: they agree to 1e-8 relative for all the schedule's parameters (measured 1e-11; exact zeros
     for the parameters with no effect on the 0.6 s run)."""
-    scenario, _, _, cost, _, grad = fixed_step_shift
+    scenario, x0, _, _, cost, _, grad = fixed_step_shift
     window = jnp.asarray(cost_window(scenario))
-    x0 = _schedule_vector(scenario.schedule)[0]
     kw = FIXED_STEP | dict(event_atol=1e-9, event_rtol=1e-15)
     forward_config = SolverConfig(adjoint="forward", **kw)
     forward = np.asarray(jax.jit(jax.jacfwd(lambda x: cost(x, window, forward_config)[0]))(x0))
