@@ -13,7 +13,7 @@ from dctjax.analysis._metrics import (
     reference_window,
 )
 from dctjax.analysis._modes import damping_ratios
-from dctjax.analysis._reproduce import STATEMENTS, Verdict, comparison_markdown, reproduce, verdicts
+from dctjax.analysis._reproduce import STATEMENTS, Verdict, comparison_markdown, verdicts
 from dctjax.components import _synchroniser as sy
 from dctjax.components._clutch import dynamic_torque, static_torque
 from dctjax.dct._powertrain import preparation_pressure
@@ -227,23 +227,6 @@ def test_verdicts_for_every_statement(studies):
     assert "default: verdict" in text and text.count("\n| ") > len(STATEMENTS)
 
 
-@pytest.mark.slow
-def test_reproduce_writes_both_parameter_sets_and_the_overlays(tmp_path):
-    results = reproduce(str(tmp_path))
-    assert set(results) == {"default", "paper-exact"}
-    text = (tmp_path / "comparison.md").read_text()
-    assert "default: verdict" in text and "paper-exact: verdict" in text
-    for name in (
-        "fig2_engine_map.png",
-        "fig7_negative_flank.png",
-        "fig8_flanks.png",
-        "fig9_high_speed.png",
-        "fig10_late_sync.png",
-    ):
-        assert (tmp_path / name).stat().st_size > 10_000
-    for name in STUDIES:
-        assert (tmp_path / name / "metrics.json").exists()
-        assert (tmp_path / "paper-exact" / name / "metrics.json").exists()
-    exact = results["paper-exact"][0]
-    # Table 3 alone: CL1 chatters after the S2 lock in every study (why the default damps).
-    assert all(exact[k]["cl1_breaks_lock_to_torque"] > 0 for k in ("baseline", "high-speed"))
+# `reproduce` end to end (both parameter sets, every study, the overlays, comparison.md, and
+# Table 3's CL1 chatter) is run by notebooks/01_paper_reproduction.ipynb, which checks what it
+# wrote (slow set): one run of it in the suite, not two.
