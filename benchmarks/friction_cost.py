@@ -9,6 +9,9 @@
   of its default: the shift cost and its `jax.grad` under both laws, written as
   `friction_sweep.png` (cost and gradient on shared axes; the gradient beside the central
   differences of the swept cost) and returned in the results.
+
+`--quick` is a smoke run of this code: a 0.3 s horizon, two sweep points, and no forward
+program (its time, compile and ratios are None), so that each law compiles one program.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import time
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
@@ -45,34 +49,37 @@ def _timed(f, *args, repeat=2):
     return best
 
 
-def _law_figures(scenario, params, config, law, x0, rebuild, window, repeat=2):
-    def run(x):
+def _law_figures(scenario, params, config, law, x0, rebuild, window, repeat=2, forward=True):
+    """The figures of one law, and its compiled `jax.value_and_grad` of the cost (with the
+    solver steps as auxiliary output). `forward=False` (`--quick`) builds no forward program:
+    the forward time, its compile and the ratio to it are then None."""
+
+    def cost_and_steps(x):
         sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))
-        return simulate(sc, params, config, friction=law)
+        r = simulate(sc, params, config, friction=law)
+        return shift_cost(r, params, window), jnp.sum(r.hybrid.num_steps)
 
-    def cost(x):
-        return shift_cost(run(x), params, window)
-
-    fwd = jax.jit(lambda x: (cost(x), run(x).hybrid.num_steps))
-    t = time.perf_counter()
-    (c, steps) = jax.block_until_ready(fwd(x0))
-    first = time.perf_counter() - t
-    t_fwd = _timed(fwd, x0, repeat=repeat)
+    figures = {"forward_s": None, "compile_s": None}
+    if forward:
+        fwd = jax.jit(cost_and_steps)
+        t = time.perf_counter()
+        jax.block_until_ready(fwd(x0))
+        first = time.perf_counter() - t
+        t_fwd = _timed(fwd, x0, repeat=repeat)
+        figures = {"forward_s": t_fwd, "compile_s": first - t_fwd}
     # The cost and its gradient in one pass (reverse mode computes the cost anyway); the sweep
     # below reuses this compiled function.
-    value_grad = jax.jit(jax.value_and_grad(cost))
+    value_grad = jax.jit(jax.value_and_grad(cost_and_steps, has_aux=True))
     t = time.perf_counter()
-    jax.block_until_ready(value_grad(x0))
+    (c, steps), _ = jax.block_until_ready(value_grad(x0))
     first_grad = time.perf_counter() - t
     t_grad = _timed(value_grad, x0, repeat=1)
-    return {
+    return figures | {
         "cost": float(c),
-        "forward_s": t_fwd,
-        "steps": int(np.sum(np.asarray(steps))),
-        "compile_s": first - t_fwd,
+        "steps": int(steps),
         "grad_s": t_grad,
         "grad_compile_s": first_grad - t_grad,
-        "grad_over_forward": t_grad / t_fwd,
+        "grad_over_forward": None if figures["forward_s"] is None else t_grad / t_fwd,
     }, value_grad
 
 
@@ -82,7 +89,8 @@ def friction_cost(quick=False, scale=SCALE, points=50, plot="benchmarks/friction
     scenario = clutch_shift_scenario()
     repeat = 2
     if quick:
-        # A smoke run: the smoothed law's runs take seconds each even on this horizon.
+        # A smoke run: the smoothed law's runs take seconds each even on this horizon, and
+        # each law builds its gradient program only (no forward program to time).
         scenario = dataclasses.replace(scenario, t_end=0.3)
         points, repeat = 2, 1
     window = cost_window(scenario)
@@ -110,18 +118,19 @@ def friction_cost(quick=False, scale=SCALE, points=50, plot="benchmarks/friction
     for label, (base, law) in laws.items():
         config = dataclasses.replace(base, n_phases=scenario.max_phases)
         figures, value_grad = _law_figures(
-            scenario, params, config, law, x0, rebuild, window, repeat
+            scenario, params, config, law, x0, rebuild, window, repeat, forward=not quick
         )
         res[label] = figures | {"solver": config.solver}
         values, grads = [], []
         for p in ps:
-            v, g = value_grad(x0.at[i].set(p))
+            (v, _), g = value_grad(x0.at[i].set(p))
             values.append(float(v))
             grads.append(float(g[i]))
         sweep[label] = {"cost": values, "grad": grads}
     res["ratios_smoothed_over_exact"] = {
         k: res["smoothed"][k] / res["exact"][k]
         for k in ("forward_s", "steps", "compile_s", "grad_s")
+        if res["exact"][k] is not None
     }
     res["sweep"] = sweep
     if plot:
@@ -161,10 +170,14 @@ def report(res) -> str:
     lines = [f"friction laws on {res['scenario']} ({res['t_end_s']} s):"]
     for label in ("exact", "smoothed"):
         f = res[label]
+        if f["forward_s"] is None:  # --quick: no forward program
+            forward, ratio = "forward not timed", ""
+        else:
+            forward = f"forward {f['forward_s'] * 1e3:8.1f} ms  compile {f['compile_s']:5.1f} s"
+            ratio = f"= {f['grad_over_forward']:.1f} forward, "
         lines.append(
-            f"  {label:8s} {f['solver']:9s} forward {f['forward_s'] * 1e3:8.1f} ms  steps "
-            f"{f['steps']:7d}  compile {f['compile_s']:5.1f} s  grad {f['grad_s'] * 1e3:8.1f} ms "
-            f"(= {f['grad_over_forward']:.1f} forward, compile {f['grad_compile_s']:.1f} s)"
+            f"  {label:8s} {f['solver']:9s} {forward}  steps {f['steps']:7d}  grad "
+            f"{f['grad_s'] * 1e3:8.1f} ms ({ratio}compile {f['grad_compile_s']:.1f} s)"
         )
     r = res["ratios_smoothed_over_exact"]
     lines.append(
