@@ -49,43 +49,113 @@ def _timed(f, *args, repeat=2):
     return best
 
 
-def _law_figures(scenario, params, config, law, x0, rebuild, window, repeat=2, forward=True):
-    """The figures of one law, and its compiled `jax.value_and_grad` of the cost (with the
-    solver steps as auxiliary output). `forward=False` (`--quick`) builds no forward program:
-    the forward time, its compile and the ratio to it are then None."""
+class ShiftCostPrograms:
+    """The shift cost (`shift_cost` over `cost_window`) of `scenario` as a function of its
+    schedule vector `x0` (the schedule's inexact leaves, raveled), under `config` and the
+    friction law `law` (None: the exact law); its programs are jitted on first use:
 
-    def cost_and_steps(x):
-        sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))
-        r = simulate(sc, params, config, friction=law)
-        return shift_cost(r, params, window), jnp.sum(r.hybrid.num_steps)
+    - `forward(x) -> (cost, solver steps)`;
+    - `value_grad(x) -> ((cost, solver steps), d cost / dx)` (`jax.value_and_grad`).
 
+    Built through `shift_cost_programs`, which hands back the same object for equal inputs, so
+    that two benchmark sections of one run on the same cost share its compiles."""
+
+    def __init__(self, scenario, params, config, law):
+        self.key = (scenario, params, config, law)
+        arrs, static = eqx.partition(scenario.schedule, eqx.is_inexact_array)
+        self.x0, unravel = ravel_pytree(arrs)
+        self.names = [
+            f.name
+            for f in dataclasses.fields(scenario.schedule)
+            if eqx.is_inexact_array(getattr(scenario.schedule, f.name))
+        ]
+        window = cost_window(scenario)
+
+        def run(x, config):
+            schedule = eqx.combine(unravel(x), static)
+            sc = eqx.tree_at(lambda s: s.schedule, scenario, schedule)
+            r = simulate(sc, params, config, friction=law)
+            return shift_cost(r, params, window), jnp.sum(r.hybrid.num_steps)
+
+        self._run = run
+        self._cost_and_steps = lambda x: run(x, config)
+        self._forward = self._value_grad = None
+        self._first_call_s = {}
+
+    def called(self, which):
+        """Whether `which` has had its first call (through `first_call`) in this process."""
+        return which in self._first_call_s
+
+    def first_call(self, which, x):
+        """`which` ("forward" or "value_grad") at `x`, and the seconds of its first call in
+        this process (its compile plus one run), whichever section made it."""
+        f = getattr(self, which)
+        t = time.perf_counter()
+        out = jax.block_until_ready(f(x))
+        self._first_call_s.setdefault(which, time.perf_counter() - t)
+        return out, self._first_call_s[which]
+
+    def cost_under(self, config):
+        """The cost alone, `x -> cost`, with another `SolverConfig` (not jitted)."""
+        return lambda x: self._run(x, config)[0]
+
+    @property
+    def forward(self):
+        if self._forward is None:
+            self._forward = jax.jit(self._cost_and_steps)
+        return self._forward
+
+    @property
+    def value_grad(self):
+        if self._value_grad is None:
+            self._value_grad = jax.jit(jax.value_and_grad(self._cost_and_steps, has_aux=True))
+        return self._value_grad
+
+
+_PROGRAMS: list[ShiftCostPrograms] = []
+
+
+def shift_cost_programs(scenario, params, config, law=None) -> ShiftCostPrograms:
+    """The `ShiftCostPrograms` of these inputs, built once per process for equal inputs
+    (`equinox.tree_equal`: same structure, static fields and array values)."""
+    key = (scenario, params, config, law)
+    for programs in _PROGRAMS:
+        if bool(eqx.tree_equal(programs.key, key)):
+            return programs
+    _PROGRAMS.append(ShiftCostPrograms(scenario, params, config, law))
+    return _PROGRAMS[-1]
+
+
+def _law_figures(programs, repeat=2, forward=True):
+    """The figures of one law from its `ShiftCostPrograms`. `forward=False` (`--quick`) builds
+    no forward program: the forward time, its compile and the ratio to it are then None."""
+    x0 = programs.x0
     figures = {"forward_s": None, "compile_s": None}
     if forward:
-        fwd = jax.jit(cost_and_steps)
-        t = time.perf_counter()
-        jax.block_until_ready(fwd(x0))
-        first = time.perf_counter() - t
-        t_fwd = _timed(fwd, x0, repeat=repeat)
+        _, first = programs.first_call("forward", x0)
+        t_fwd = _timed(programs.forward, x0, repeat=repeat)
         figures = {"forward_s": t_fwd, "compile_s": first - t_fwd}
     # The cost and its gradient in one pass (reverse mode computes the cost anyway); the sweep
-    # below reuses this compiled function.
-    value_grad = jax.jit(jax.value_and_grad(cost_and_steps, has_aux=True))
-    t = time.perf_counter()
-    (c, steps), _ = jax.block_until_ready(value_grad(x0))
-    first_grad = time.perf_counter() - t
-    t_grad = _timed(value_grad, x0, repeat=1)
+    # reuses this compiled function.
+    shared = programs.called("value_grad")
+    ((c, steps), _), first_grad = programs.first_call("value_grad", x0)
+    t_grad = _timed(programs.value_grad, x0, repeat=1)
     return figures | {
         "cost": float(c),
         "steps": int(steps),
         "grad_s": t_grad,
         "grad_compile_s": first_grad - t_grad,
         "grad_over_forward": None if figures["forward_s"] is None else t_grad / t_fwd,
-    }, value_grad
+        "grad_compiled_by_another_section": shared,
+    }
 
 
-def friction_cost(quick=False, scale=SCALE, points=50, plot="benchmarks/friction_sweep.png"):
-    """The figures of the module docstring as a dict (and the sweep plot at `plot`)."""
-    params = Params()
+def friction_cost(
+    quick=False, scale=SCALE, points=50, plot="benchmarks/friction_sweep.png", params=None
+):
+    """The figures of the module docstring as a dict (and the sweep plot at `plot`); `params`
+    defaults to `Params()`."""
+    params = Params() if params is None else params
     scenario = clutch_shift_scenario()
     repeat = 2
     if quick:
@@ -93,37 +163,25 @@ def friction_cost(quick=False, scale=SCALE, points=50, plot="benchmarks/friction
         # each law builds its gradient program only (no forward program to time).
         scenario = dataclasses.replace(scenario, t_end=0.3)
         points, repeat = 2, 1
-    window = cost_window(scenario)
-    arrs, static = eqx.partition(scenario.schedule, eqx.is_inexact_array)
-    x0, unravel = ravel_pytree(arrs)
-    names = [
-        f.name
-        for f in dataclasses.fields(scenario.schedule)
-        if eqx.is_inexact_array(getattr(scenario.schedule, f.name))
-    ]
-    i = names.index("cl2_inertia_pressure")
-
-    def rebuild(x):
-        return eqx.combine(unravel(x), static)
-
     laws = {
         "exact": (SOLVER_PRESETS["exact"], None),
         "smoothed": (SOLVER_PRESETS["smoothed"], Smoothed(scale, 20.0)),
     }
     res = {"scenario": scenario.name, "t_end_s": scenario.t_end, "speed_scale_radps": scale}
-    sweep = {"cl2_inertia_pressure_bar": None}
-    p0 = float(x0[i])
-    ps = np.linspace(0.9 * p0, 1.1 * p0, points)
-    sweep["cl2_inertia_pressure_bar"] = ps.tolist()
+    sweep = {}
     for label, (base, law) in laws.items():
         config = dataclasses.replace(base, n_phases=scenario.max_phases)
-        figures, value_grad = _law_figures(
-            scenario, params, config, law, x0, rebuild, window, repeat, forward=not quick
-        )
+        programs = shift_cost_programs(scenario, params, config, law)
+        x0 = programs.x0
+        i = programs.names.index("cl2_inertia_pressure")
+        p0 = float(x0[i])
+        ps = np.linspace(0.9 * p0, 1.1 * p0, points)
+        sweep["cl2_inertia_pressure_bar"] = ps.tolist()
+        figures = _law_figures(programs, repeat, forward=not quick)
         res[label] = figures | {"solver": config.solver}
         values, grads = [], []
         for p in ps:
-            (v, _), g = value_grad(x0.at[i].set(p))
+            (v, _), g = programs.value_grad(x0.at[i].set(p))
             values.append(float(v))
             grads.append(float(g[i]))
         sweep[label] = {"cost": values, "grad": grads}

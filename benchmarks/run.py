@@ -14,9 +14,9 @@
 2. Compile time of the forward solve and of its gradient.
 3. Gradient of the shift cost with respect to all schedule parameters, on the `clutch-shift`
    scenario (the cost and its FD check are defined there): time against one forward solve and
-   against finite differences (P + 1 forward solves); reverse mode (`jax.grad`, diffrax's
-   recursive checkpointing, at the default settings and with `GRADIENT_CONFIG`'s short
-   phases) and forward mode (`jax.jacfwd` with `SolverConfig(adjoint=
+   against finite differences (P + 1 forward solves); reverse mode (diffrax's recursive
+   checkpointing: `jax.value_and_grad` at the default settings, `jax.grad` with
+   `GRADIENT_CONFIG`'s short phases) and forward mode (`jax.jacfwd` with `SolverConfig(adjoint=
    "forward")`, one pass carrying P tangents). Each gradient is timed in alternation with the
    forward solve it is divided by (`_time_against`), so a ratio does not mix two stretches
    of a machine whose speed drifts.
@@ -30,7 +30,8 @@
 6. Friction laws on `clutch-shift` (`benchmarks/friction_cost.py`): forward, steps, compile and
    `jax.grad` time of the shift cost under the exact and the smoothed law, their ratios, and a
    50-point sweep of the CL2 inertia-phase pressure (cost and gradient of both laws,
-   `friction_sweep.png` beside the results file).
+   `friction_sweep.png` beside the results file). The exact law's programs are section 3's
+   default ones (`friction_cost.shift_cost_programs`): compiled once when both sections run.
 
 Results with their date and machine, and where the gradient time goes: benchmarks/README.md.
 """
@@ -52,6 +53,7 @@ from jax.flatten_util import ravel_pytree
 from scipy.integrate import solve_ivp
 
 import dctjax  # noqa: F401  (float64)
+from benchmarks.friction_cost import shift_cost_programs
 from dctjax._simulate import (
     SCENARIOS,
     clutch_shift_scenario,
@@ -59,7 +61,6 @@ from dctjax._simulate import (
     simulate,
     synchroniser_study,
 )
-from dctjax.analysis._metrics import cost_window, shift_cost
 from dctjax.analysis._report import replace_file
 from dctjax.dct._params import Params
 from dctjax.dct._powertrain import initial_state, make_powertrain
@@ -295,22 +296,14 @@ def gradient_section(res, params, quick, out):
     scenario = shift
     config = SolverConfig(n_phases=shift.max_phases)
     res["gradient_study"] = shift.name
-    arrs, static = eqx.partition(scenario.schedule, eqx.is_inexact_array)
-    x0, unravel = ravel_pytree(arrs)
-    window = cost_window(scenario)
-
-    def cost_with(cfg):
-        def cost(x):
-            sc = eqx.tree_at(lambda s: s.schedule, scenario, eqx.combine(unravel(x), static))
-            return shift_cost(simulate(sc, params, cfg), params, window)
-
-        return cost
-
-    cost = cost_with(config)
-    cost_j, grad_j = jax.jit(cost), jax.jit(jax.grad(cost))
-    jax.block_until_ready(cost_j(x0))
-    g_rev, first = _first_call(grad_j, x0)
-    t_cost, t_grad = _time_against(cost_j, grad_j, x0)
+    # The default setting's programs are the exact law's of the friction section (the same
+    # scenario and config): built once if both sections run.
+    programs = shift_cost_programs(scenario, params, config)
+    x0, cost_with = programs.x0, programs.cost_under
+    cost_j, value_grad_j = programs.forward, programs.value_grad
+    programs.first_call("forward", x0)
+    (_, g_rev), first = programs.first_call("value_grad", x0)
+    t_cost, t_grad = _time_against(cost_j, value_grad_j, x0)
     n_par = int(x0.shape[0])
     res["gradient"] = {
         "parameters": n_par,
@@ -467,7 +460,7 @@ def friction_section(res, params, quick, out):
     from benchmarks.friction_cost import report as friction_report
 
     sweep_plot = os.path.join(os.path.dirname(os.path.abspath(out)), "friction_sweep.png")
-    res["friction"] = friction_cost(quick, plot=sweep_plot)
+    res["friction"] = friction_cost(quick, plot=sweep_plot, params=params)
     return [friction_report(res["friction"])]
 
 

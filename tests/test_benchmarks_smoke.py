@@ -1,7 +1,10 @@
 """The benchmark script runs end to end with tiny sizes (its figures come from `make bench`):
-each section alone, as a user runs it (`python -m benchmarks.run --quick --only SECTION`), in its
-own process, so that a failure names its section, a crash of the process is a test failure with
-its traceback, and the sections spread over workers."""
+as a user runs it (`python -m benchmarks.run --quick --only SECTION ...`), each run in its own
+process, so that a failure names its sections, a crash of the process is a test failure with
+its traceback, and the runs spread over workers. Each section runs alone except the gradient
+and friction sections, which run together as in `make bench`: they share the exact law's
+compiled shift-cost programs (`benchmarks.friction_cost.shift_cost_programs`), which that
+run also checks."""
 
 import json
 import pathlib
@@ -49,6 +52,10 @@ def _check_work_precision(res):
 def _check_friction(res):
     f = res["friction"]
     assert f["exact"]["steps"] > 0 and f["smoothed"]["steps"] > 0
+    # In a run with the gradient section, the exact law's gradient program is that section's,
+    # compiled there once.
+    assert f["exact"]["grad_compiled_by_another_section"] == ("gradient" in res)
+    assert not f["smoothed"]["grad_compiled_by_another_section"]
     sweep = f["sweep"]
     assert len(sweep["exact"]["grad"]) == len(sweep["cl2_inertia_pressure_bar"])
 
@@ -62,27 +69,31 @@ CHECKS = {
 }
 
 
-def test_every_section_has_its_check():
+RUNS = (("forward",), ("gradient", "friction"), ("monte-carlo",), ("work-precision",))
+"""The smoke runs, each a process: sections that share compiled programs run together."""
+
+
+def test_every_section_has_its_check_and_one_smoke_run():
     assert tuple(CHECKS) == tuple(SECTIONS)
+    assert sorted(s for run in RUNS for s in run) == sorted(SECTIONS)
 
 
-# Several minutes a section on the 2-core CI machine (each compiles its forward, gradient or
-# batch programs); run with -m slow.
+# Several minutes a run on the 2-core CI machine (each compiles its forward, gradient or batch
+# programs); run with -m slow.
 @pytest.mark.slow
-@pytest.mark.parametrize("section", SECTIONS)
-def test_benchmark_section_quick(tmp_path, section):
+@pytest.mark.parametrize("sections", RUNS, ids="+".join)
+def test_benchmark_sections_quick(tmp_path, sections):
     out = tmp_path / "results.json"
     cmd = [sys.executable, "-X", "faulthandler", "-m", "benchmarks.run", "--quick"]
+    for section in sections:
+        cmd += ["--only", section]
     run = subprocess.run(
-        cmd + ["--only", section, "--out", str(out)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=1800,
+        cmd + ["--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=1800
     )
     assert run.returncode == 0, f"exit {run.returncode}\n{run.stdout[-4000:]}\n{run.stderr[-8000:]}"
-    assert f"-- {section} (" in run.stdout
     saved = json.loads(out.read_text())
-    assert saved["sections"] == [section]
+    assert saved["sections"] == list(sections)
     assert not (tmp_path / "results.json.tmp").exists()
-    CHECKS[section](saved)
+    for section in sections:
+        assert f"-- {section} (" in run.stdout
+        CHECKS[section](saved)
