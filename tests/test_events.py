@@ -70,7 +70,7 @@ def coincident(exact):
 
 
 def test_status_codes_and_messages():
-    assert [int(s) for s in Status] == [0, 1, 2, 3, 4, 5]
+    assert [int(s) for s in Status] == [0, 1, 2, 3, 4, 5, 6]
     assert Status.OK.message == "ok"
     for s in Status:
         assert Status.describe(jnp.asarray(int(s))) == s.message and s.message

@@ -1,4 +1,5 @@
-"""The hybrid engine's event root finder (`hybrid._solve.EventRootFinder`)."""
+"""The hybrid engine: its event root finder (`hybrid._solve.EventRootFinder`), the step
+controllers' record of where a phase ended, and the check that no output point is left unsaved."""
 
 import jax
 import jax.numpy as jnp
@@ -171,3 +172,26 @@ def test_a_lane_ends_its_phases_where_its_solver_stopped_whatever_the_other_lane
         np.testing.assert_array_equal(
             np.asarray(getattr(pair, field)[0]), np.asarray(getattr(twin, field)[0])
         )
+
+
+def test_an_unsaved_output_point_between_start_and_stop_is_found():
+    """`unsaved_output` (which turns an ok run into `Status.UNSAVED_OUTPUT`) looks at every
+    leaf of the grid from t0 to where the run got, and only there: NaN after the stop (a run
+    out of phases) or before t0 is not unsaved output."""
+    from dctjax.hybrid._solve import Status, unsaved_output
+
+    ts = jnp.linspace(0.0, 1.0, 11)
+    grid = {"omega": jnp.ones((11, 3)), "work": jnp.ones(11)}
+    assert not bool(unsaved_output(ts, 0.0, 1.0, grid))
+    for leaf, index, value in (("omega", (4, 2), jnp.inf), ("work", 7, jnp.nan)):
+        bad = dict(grid, **{leaf: grid[leaf].at[index].set(value)})
+        assert bool(unsaved_output(ts, 0.0, 1.0, bad)), (leaf, index)
+        t_bad = float(ts[index if leaf == "work" else index[0]])
+        # Past where the run got, or before its start, a non-finite point is not looked at.
+        assert not bool(unsaved_output(ts, 0.0, t_bad - 0.05, bad))
+        assert not bool(unsaved_output(ts, t_bad + 0.05, 1.0, bad))
+        assert bool(unsaved_output(ts, t_bad, t_bad, bad))  # the ends are inside
+    batched = jax.vmap(unsaved_output, in_axes=(None, None, 0, None))
+    late = dict(grid, work=grid["work"].at[9].set(jnp.nan))
+    np.testing.assert_array_equal(batched(ts, 0.0, jnp.asarray([0.5, 1.0]), late), [False, True])
+    assert "report" in Status.UNSAVED_OUTPUT.message

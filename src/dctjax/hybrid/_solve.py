@@ -119,6 +119,7 @@ class Status(enum.IntEnum):
     NON_FINITE = 3
     STUCK_GUARD = 4
     NO_PROGRESS = 5
+    UNSAVED_OUTPUT = 6
 
     @property
     def message(self) -> str:
@@ -151,6 +152,11 @@ _STATUS_MESSAGES = {
     ),
     Status.NO_PROGRESS: (
         "a phase took SolverConfig.max_steps steps without advancing time (the step size collapsed)"
+    ),
+    Status.UNSAVED_OUTPUT: (
+        "an output point between the start and where the run got holds no saved state (NaN): "
+        "a defect of dctjax's phase bookkeeping, not of the model; please report it with the "
+        "scenario and SolverConfig"
     ),
 }
 
@@ -364,6 +370,16 @@ class FixedSteps(dfx.ConstantStepSize):
             t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state[0]
         )
         return _record_end(_stop_if_nonfinite(out, y1_candidate, y_error), y0, y1_candidate)
+
+
+def unsaved_output(ts, t0, t_reached, grid) -> jax.Array:
+    """Whether an output point of `ts` (shape (n,)) in [t0, t_reached] holds a non-finite
+    (unsaved: diffrax leaves inf, the grid starts as NaN) value in any leaf of `grid` (leaves of
+    shape (n, ...)); points outside are not looked at. A bool 0-d array."""
+    n = ts.shape[0]
+    finite = [jnp.all(jnp.isfinite(x.reshape(n, -1)), axis=1) for x in jax.tree.leaves(grid)]
+    reached = (ts >= t0) & (ts <= t_reached)
+    return jnp.any(reached & ~jnp.all(jnp.stack(finite), axis=0))
 
 
 def _all_finite(tree) -> jax.Array:
@@ -1135,6 +1151,10 @@ def simulate_hybrid(
     )
     etimes, ecoupling, ekind, estage = events.times, events.couplings, events.kinds, events.stages
     status = jnp.where((status == Status.OK) & (t_f < t1), Status.OUT_OF_PHASES, status)
+    # A check of the bookkeeping itself: a phase that ended past where its solver stopped
+    # (`_record_end`) once left output points unsaved behind a status of ok.
+    unsaved = unsaved_output(ts, t0, t_f, grid)
+    status = jnp.where((status == Status.OK) & unsaved, Status.UNSAVED_OUTPUT, status)
     grid = State(grid.theta + frame * ts[:, None], grid.omega, grid.actuators, grid.work)
     y_f = State(y_f.theta + frame * t_f, y_f.omega, y_f.actuators, y_f.work)
     return HybridSolution(
