@@ -154,7 +154,8 @@ _STATUS_MESSAGES = {
         "a phase took SolverConfig.max_steps steps without advancing time (the step size collapsed)"
     ),
     Status.UNSAVED_OUTPUT: (
-        "an output point between the start and where the run got holds no saved state (NaN): "
+        "an output point between the start and where the run got holds no saved state (inf or "
+        "NaN): "
         "a defect of dctjax's phase bookkeeping, not of the model; please report it with the "
         "scenario and SolverConfig"
     ),
