@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.flatten_util import ravel_pytree
+from tests._finite_differences import richardson_fd, schedule_vector
 
 import dctjax
 from dctjax._simulate import clutch_shift_scenario, simulate
@@ -197,37 +197,6 @@ def test_vmap_over_inertia_phase_pressure_equals_loop(params):
     assert bool(jnp.all(jnp.diff(batched[:, 0]) < 0))  # more pressure, earlier lock-up
 
 
-def _schedule_vector(schedule):
-    """The schedule's parameters (every traced field, 25) as one vector, their names, lower
-    bounds and a rebuild."""
-    arrs, static = eqx.partition(schedule, eqx.is_inexact_array)
-    x0, unravel = ravel_pytree(arrs)
-    fields = [
-        f for f in dataclasses.fields(schedule) if eqx.is_inexact_array(getattr(schedule, f.name))
-    ]
-    lower = np.array([f.metadata["bounds"][0] for f in fields])
-    return x0, [f.name for f in fields], lower, lambda x: eqx.combine(unravel(x), static)
-
-
-def _richardson_fd(f, x0, i, h, lower):
-    """d f / d x_i by Richardson-extrapolated differences, (4 D(h/2) - D(h)) / 3, and how far
-    the CL2 lock-up moved between the points used (s). `f(x)` returns (cost, lock-up time).
-
-    D is the central difference, or the one-sided second-order one where x - h would leave
-    the parameter's range (inertia_throttle = 0). Truncation error O(h^4) (O(h^3) one-sided)."""
-    x = float(x0[i])
-
-    def d(step):
-        if x - step < lower:
-            (c0, t0), (c1, _), (c2, t2) = (f(x0.at[i].add(k * step)) for k in (0, 1, 2))
-            return (-3 * float(c0) + 4 * float(c1) - float(c2)) / (2 * step), float(t2 - t0)
-        (cp, tp), (cm, tm) = f(x0.at[i].add(step)), f(x0.at[i].add(-step))
-        return (float(cp) - float(cm)) / (2 * step), float(tp - tm)
-
-    (d1, moved), (d2, _) = d(h), d(h / 2)
-    return (4 * d2 - d1) / 3, abs(moved)
-
-
 FIXED_STEP = dict(fixed_step=5e-5, n_phases=12, max_steps=20000)
 """The constant-step settings of the two gradient checks of the 0.6 s clutch shift below."""
 
@@ -240,7 +209,7 @@ def fixed_step_shift(params):
     so the two checks that use it (one xdist group, so one worker) share one gradient
     compile, with other event tolerances."""
     scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
-    x0, names, lower, rebuild = _schedule_vector(scenario.schedule)
+    x0, names, lower, rebuild = schedule_vector(scenario.schedule)
 
     def cost(x, window, config):
         sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))
@@ -282,7 +251,7 @@ def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(fixed_step_s
     scenario, x_default, names, lower, _, cost_jit, grad_jit = fixed_step_shift
     config = SolverConfig(**FIXED_STEP)
     close = eqx.tree_at(lambda s: s.t_prep, scenario.schedule, jnp.asarray(0.145))
-    x_close = _schedule_vector(close)[0]
+    x_close = schedule_vector(close)[0]
     # The window (from the nominal preparation start) is an argument, not differentiated, so
     # that both schedules share one compiled cost and gradient.
     weak = {"t_prep", "prep_duration", "max_pressure"}
@@ -297,9 +266,9 @@ def test_grad_of_shift_cost_matches_fd_for_every_schedule_parameter(fixed_step_s
         fd = np.empty(len(names))
         for i in range(len(names)):
             h = 1e-3 * max(abs(float(x0[i])), 1e-2)
-            fd[i], moved = _richardson_fd(f, x0, i, h, lower[i])
+            fd[i], moved = richardson_fd(f, x0, i, h, lower[i])
             if moved > 2e-5:
-                fd[i], _ = _richardson_fd(f, x0, i, h * 2e-5 / moved, lower[i])
+                fd[i], _ = richardson_fd(f, x0, i, h * 2e-5 / moved, lower[i])
         rel = np.abs(grad - fd) / np.maximum(np.abs(fd), 1e-300)
         print(f"schedule {label}: cost {float(f(x0)[0]):.6f}")
         for n, g, d, r in zip(names, grad, fd, rel, strict=True):
@@ -343,7 +312,7 @@ def test_grad_with_adaptive_steps_matches_fd_where_fd_resolves_it(params):
     scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
     config = SolverConfig(rtol=1e-10, atol=1e-10, event_atol=1e-8)
     window = cost_window(scenario)
-    x0, names, lower, rebuild = _schedule_vector(scenario.schedule)
+    x0, names, lower, rebuild = schedule_vector(scenario.schedule)
 
     def run(x):
         sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))

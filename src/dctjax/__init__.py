@@ -38,6 +38,7 @@ from ._simulate import Scenario as Scenario
 from ._simulate import baseline_scenario as baseline_scenario
 from ._simulate import clutch_shift_scenario as clutch_shift_scenario
 from ._simulate import cruise_scenario as cruise_scenario
+from ._simulate import default_config as default_config
 from ._simulate import simulate as simulate
 from ._simulate import synchroniser_study as synchroniser_study
 from .analysis._metrics import engagement_time as engagement_time  # noqa: E402

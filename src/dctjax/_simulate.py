@@ -23,6 +23,7 @@ from .dct._topology import COORDINATES, LOCKS, SOURCES, coordinate_index
 from .hybrid._network import elastic_energy, kinetic_energy
 from .hybrid._solve import (
     NEVER,
+    SOLVER_PRESETS,
     HybridSolution,
     Memory,
     Mode,
@@ -463,6 +464,17 @@ def _strongly_typed(tree):
     return jax.tree.map(strong, tree)
 
 
+def default_config(scenario: Scenario, friction=None) -> SolverConfig:
+    """The `SolverConfig` of a run given none: the `SOLVER_PRESETS` entry of its friction law
+    ("exact" when every contact is exact, else "smoothed": a smoothed contact's stuck state is
+    stiff, which an explicit solver crosses only at its stability limit, with millions of steps
+    at v <= 0.01 rad/s and a reverse pass whose tangent grows without bound), with
+    `n_phases = scenario.max_phases`."""
+    if friction_laws(friction).is_exact:
+        return SolverConfig(n_phases=scenario.max_phases)
+    return dataclasses.replace(SOLVER_PRESETS["smoothed"], n_phases=scenario.max_phases)
+
+
 def simulate(
     scenario: Scenario | str = "cruise",
     params: Params | None = None,
@@ -491,7 +503,8 @@ def simulate(
     `friction`: the friction law of CL1, CL2 and the S2 cone (`dct._friction.friction_laws`:
     None or "exact" for the exact reference, a law such as `Smoothed(0.1)` or "smoothed:0.1"
     for every contact, or a `FrictionLaws`). A smoothed law's speed scale is traced: runs at
-    different scales share one compile.
+    different scales share one compile. `config` None: `default_config(scenario, friction)`,
+    the preset of the friction law (Bosh3 for the exact law, Kvaerno3 for a smoothed one).
     """
     if isinstance(scenario, str):
         if scenario not in SCENARIOS:
@@ -501,7 +514,7 @@ def simulate(
     if isinstance(reduction, str):
         reduction = named_reduction(reduction)
     rigid = () if reduction is None else reduction.shafts(params)
-    config = SolverConfig(n_phases=scenario.max_phases) if config is None else config
+    config = default_config(scenario, friction) if config is None else config
     # The name is static but changes nothing in the computation: drop it, so that studies of
     # the same structure share one compiled function. A weakly typed leaf (`jnp.asarray(0.01)`
     # set by `eqx.tree_at`) would be another compile of the same function: make it strong.

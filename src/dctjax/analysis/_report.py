@@ -326,7 +326,7 @@ def run_and_write(
 
     The output folder is checked before the solve (`OutputError`, a `ValueError`, if it cannot
     be written) and written atomically (`OutputFolder`). `config` is the `SolverConfig`
-    (default: `SolverConfig(n_phases=scenario.max_phases)`, as `simulate`); `overrides` (the
+    (default: `default_config(scenario, friction)`, as `simulate`); `overrides` (the
     overrides given, for the record) goes into `metrics["provenance"]`. If `keep` is a dict,
     the signal columns are left in it under "cols" (for combined figures) and the `Result` under
     "result". `friction`: the contacts' friction laws, as `simulate` takes them (recorded as
@@ -335,11 +335,10 @@ def run_and_write(
     Returns the metrics (non-finite values as floats; in the file they are null and listed
     under "non_finite_keys"). A solve that stops early is still written, with its status.
     """
-    from .._simulate import simulate
-    from ..hybrid._solve import SolverConfig
+    from .._simulate import default_config, simulate
     from ._metrics import scenario_metrics
 
-    config = SolverConfig(n_phases=scenario.max_phases) if config is None else config
+    config = default_config(scenario, friction) if config is None else config
     with OutputFolder(out) as folder:
         tmp = folder.path
         # check=False: a run that stops early is written with its status (what it did, and
