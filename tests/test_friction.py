@@ -1,17 +1,12 @@
 """The friction law as a choice: the smoothed law's shape, its parsing, and what a clutch shift
 under it does (no clutch events, the friction dissipation closing the energy account)."""
 
-import dataclasses
-
-import equinox as eqx
-import jax
 import numpy as np
 import pytest
-from tests._finite_differences import richardson_fd, schedule_vector
 
 from dctjax._cli import main
 from dctjax._simulate import clutch_shift_scenario, simulate
-from dctjax.analysis._metrics import cost_window, scenario_metrics, shift_cost, shift_times
+from dctjax.analysis._metrics import scenario_metrics
 from dctjax.dct._friction import FrictionLaws, friction_laws
 from dctjax.dct._powertrain import CL1, CL2
 from dctjax.hybrid._friction import Exact, Smoothed, parse_friction_law, regularised_torque
@@ -192,54 +187,44 @@ def test_a_run_without_a_config_gets_the_preset_of_its_friction_law():
 
 # Slow: a forward and a gradient compile (~45 s) and ~130 forward runs of 0.13 s.
 @pytest.mark.slow
-def test_smoothed_law_grad_with_adaptive_steps_matches_fd_for_every_schedule_parameter(params):
+def test_smoothed_law_grad_with_adaptive_steps_matches_fd_for_every_schedule_parameter():
     """Under the smoothed law on CL1 and CL2, `jax.grad` of RMS jerk + torque-hole area with the
     adaptive solver matches finite differences of the same to 1e-4 relative for every schedule
     parameter; a parameter with no effect gives exactly zero from both.
 
     Settings: `Smoothed(1 rad/s, static_width=20)`, Tsit5 at rtol = atol = 1e-12 (the FD noise
     the step-size controller puts on the cost is then ~1e-11 of it), event_atol 1e-9, the
-    0.6 s clutch shift. With no clutch events the cost is smooth except where the CL2 lock-up
-    detection (the start of the lock-up ramp) crosses a point of the 1 ms jerk grid, so FD is
-    that of the exact law's check: Richardson-extrapolated central differences at
-    h = 1e-3 max(|x|, 0.01), shrunk where the lock-up would move by more than 20 us. The throttle
+    0.6 s clutch shift (`benchmarks.friction_gradient.gradient_check`, which runs the same
+    check at other scales and solvers). With no clutch events the cost is smooth except where
+    the CL2 lock-up detection (the start of the lock-up ramp) crosses a point of the 1 ms jerk
+    grid, so FD is that of the exact law's check: Richardson-extrapolated central differences
+    at h = 1e-3 max(|x|, 0.01), shrunk where the lock-up would move by more than 20 us. The throttle
     (0.2) sits on a knot of the engine map, whose PCHIP is C1 there: its central difference is
     off by O(h) (measured 1.6e-4 at h = 1e-3 x), so it gets the one-sided difference.
 
     The speed scale matters for the solver, not for the check: at 0.1 rad/s Tsit5 at 1e-10 is
     held at the stuck CL1's stability limit (39 k steps on 0.6 s) and the reverse pass, which
     holds the step sizes fixed, multiplies the tangent of that mode by a stability factor just
-    above 1 at each step: d omega / d throttle came out at 1e20 after 0.25 s. An L-stable
-    implicit solver (the "smoothed" preset, Kvaerno3) has no such growth; it is the preset for a
-    smoothed law, and what `simulate` uses for one when no config is given.
+    above 1 at each step: d omega / d throttle came out at 1e20 after 0.25 s. The L-stable
+    implicit Kvaerno3 has no such growth (at 0.1 rad/s and rtol 1e-8 its gradient agrees with
+    FD to 6e-5 wherever FD resolves it: benchmarks/README.md). It is the "smoothed" preset, and
+    what `simulate` uses for a smoothed law when no config is given.
     """
-    scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
-    law = Smoothed(GRADIENT_SCALE, 20.0)
-    config = SolverConfig(rtol=1e-12, atol=1e-12, event_atol=1e-9, solver="Tsit5")
-    window = cost_window(scenario)
-    x0, names, lower, rebuild = schedule_vector(scenario.schedule)
+    from benchmarks.friction_gradient import gradient_check
 
-    def run(x):
-        sc = eqx.tree_at(lambda s: s.schedule, scenario, rebuild(x))
-        r = simulate(sc, params, config, friction=law)
-        return shift_cost(r, params, window), shift_times(r, sc.schedule)[2]
-
-    f = jax.jit(run)
-    grad = np.asarray(jax.jit(jax.grad(lambda x: run(x)[0]))(x0))
-    knots = set(np.asarray(params.engine.throttles).tolist())
-    fd = np.empty(len(names))
-    for i, name in enumerate(names):
-        on_knot = "throttle" in name and name != "throttle_lag" and float(x0[i]) in knots
-        h = 1e-3 * max(abs(float(x0[i])), 1e-2)
-        fd[i], moved = richardson_fd(f, x0, i, h, lower[i], on_knot)
-        if moved > 2e-5:
-            fd[i], _ = richardson_fd(f, x0, i, h * 2e-5 / moved, lower[i], on_knot)
-    rel = np.abs(grad - fd) / np.maximum(np.abs(fd), 1e-300)
-    for n, g, d, r in zip(names, grad, fd, rel, strict=True):
-        print(f"{n:24s} grad {g:+.8e}  fd {d:+.8e}  rel {r:.1e}")
-    assert np.all(np.isfinite(grad))
+    out = gradient_check(GRADIENT_SCALE, "Tsit5", tol=1e-12)
+    names = [r["parameter"] for r in out["rows"]]
+    grad = np.array([r["grad"] for r in out["rows"]])
+    fd = np.array([r["fd"] for r in out["rows"]])
+    for r in out["rows"]:
+        print(f"{r['parameter']:24s} grad {r['grad']:+.8e}  fd {r['fd']:+.8e}  rel {r['rel']:.1e}")
+    assert len(names) == 25 and np.all(np.isfinite(grad))
     zero = (grad == 0.0) & (fd == 0.0)
-    failed = [n for n, z, r in zip(names, zero, rel, strict=True) if not (z or r <= 1e-4)]
+    failed = [
+        r["parameter"]
+        for r, z in zip(out["rows"], zero, strict=True)
+        if not (z or r["rel"] <= 1e-4)
+    ]
     assert not failed, failed
     # Under the smoothed law CL1 creeps while "stuck", so the preparation's parameters act on
     # the run (under the exact law they act only through the step-size controller).
