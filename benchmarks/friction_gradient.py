@@ -1,7 +1,7 @@
 """`jax.grad` of the shift cost under the smoothed friction law against finite differences,
 with adaptive steps, at any speed scale, solver and tolerance:
 
-    python -m benchmarks.friction_gradient [--scale 1] [--solver Tsit5] [--tol 1e-12]
+    python -m benchmarks.friction_gradient [--scale 1] [--solver Tsit5] [--tol 1e-12] [--kappa K]
 
 The cost is RMS jerk + torque-hole area over `cost_window` on the 0.6 s clutch shift, with
 `Smoothed(scale, static_width=20)` on CL1 and CL2, with respect to the 25 schedule
@@ -33,14 +33,18 @@ from dctjax.hybrid._friction import Smoothed
 from dctjax.hybrid._solve import SolverConfig
 
 
-def gradient_check(scale=1.0, solver="Tsit5", tol=1e-12, t_end=0.6, event_atol=1e-9):
+def gradient_check(
+    scale=1.0, solver="Tsit5", tol=1e-12, t_end=0.6, event_atol=1e-9, newton_kappa=None
+):
     """A dict: the settings, the cost, the solver steps, the first-call and forward seconds,
     and per schedule parameter the gradient, the finite difference and their relative
     difference (0 where both are exactly 0)."""
     params = Params()
     scenario = dataclasses.replace(clutch_shift_scenario(), t_end=t_end)
     law = Smoothed(scale, 20.0)
-    config = SolverConfig(rtol=tol, atol=tol, event_atol=event_atol, solver=solver)
+    config = SolverConfig(
+        rtol=tol, atol=tol, event_atol=event_atol, solver=solver, newton_kappa=newton_kappa
+    )
     window = cost_window(scenario)
     x0, names, lower, rebuild = schedule_vector(scenario.schedule)
 
@@ -78,6 +82,7 @@ def gradient_check(scale=1.0, solver="Tsit5", tol=1e-12, t_end=0.6, event_atol=1
         "scale": scale,
         "solver": solver,
         "tol": tol,
+        "newton_kappa": newton_kappa,
         "cost": float(cost),
         "steps": int(steps),
         "first_call_s": first,
@@ -91,9 +96,10 @@ def main(argv=None):
     p.add_argument("--scale", type=float, default=1.0, help="speed scale v (rad/s)")
     p.add_argument("--solver", default="Tsit5", help="a diffrax solver name")
     p.add_argument("--tol", type=float, default=1e-12, help="rtol = atol")
+    p.add_argument("--kappa", type=float, help="SolverConfig.newton_kappa (implicit solvers)")
     p.add_argument("--json", help="write the result here")
     args = p.parse_args(argv)
-    out = gradient_check(args.scale, args.solver, args.tol)
+    out = gradient_check(args.scale, args.solver, args.tol, newton_kappa=args.kappa)
     print(f"cost {out['cost']:.8f}, {out['steps']} steps, forward {out['forward_s']:.3f} s")
     for r in out["rows"]:
         print(f"{r['parameter']:24s} grad {r['grad']:+.8e}  fd {r['fd']:+.8e}  rel {r['rel']:.1e}")

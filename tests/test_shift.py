@@ -391,6 +391,19 @@ def test_solver_config_rejects_bad_values():
         SolverConfig(adjoint="backsolve")
     with pytest.raises(ValueError, match="SolverConfig.solver.*UnrolledBosh3"):
         SolverConfig(solver="Bosh4")
+    with pytest.raises(ValueError, match="newton_kappa.*implicit solver.*'Bosh3'"):
+        SolverConfig(newton_kappa=0.1)
+    for kappa in (0.0, -0.1, 1.5, float("nan"), True):
+        with pytest.raises(ValueError, match=r"newton_kappa: allowed a number in \(0, 1\]"):
+            SolverConfig(solver="Kvaerno3", newton_kappa=kappa)
+
+
+def test_newton_kappa_reaches_the_implicit_solvers_newton_iteration():
+    from dctjax.hybrid._solvers import make_solver
+
+    assert make_solver("Kvaerno3", 0.1).root_finder.kappa == 0.1
+    assert make_solver("Kvaerno3").root_finder.kappa == 1e-2  # diffrax's default
+    assert dctjax.SOLVER_PRESETS["smoothed"].newton_kappa == 0.1
 
 
 # About 2 min (a forward-mode compile; the reverse mode's is the FD check's): in the slow set.

@@ -501,6 +501,11 @@ class SolverConfig(eqx.Module):
     solution: use it to check gradients against finite differences, or for an optimiser that
     needs a cost smooth to round-off. The step must resolve the fastest mode: Bosh3 is stable
     for dt * omega_max < sqrt(3), i.e. dt < 1.4e-4 s with the ~1.96 kHz shaft mode.
+    `newton_kappa`: for an implicit solver, the convergence constant of its Newton iteration
+    (diffrax's `VeryChord`: it stops when the estimated remaining error is below kappa times
+    the step tolerance); None keeps diffrax's 1e-2. The "smoothed" preset sets 0.1: at 1e-2 the
+    iteration stops converging in the studies' long cruise with a creeping smoothed CL1 (each
+    failure a rejected step), and the solve stalls (benchmarks/README.md).
     """
 
     # Tolerances and the first step are traced values (0-d float64 arrays), so a run with
@@ -523,9 +528,11 @@ class SolverConfig(eqx.Module):
     # Traced too: a run with other controller coefficients reuses the compiled solve.
     pcoeff: float = eqx.field(default=0.0, converter=_traced_setting)
     icoeff: float = eqx.field(default=1.0, converter=_traced_setting)
+    newton_kappa: float | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
-        make_solver(self.solver)  # raises a ValueError naming the allowed solvers
+        # Raises a ValueError naming the allowed solvers, or a kappa outside its range.
+        make_solver(self.solver, self.newton_kappa)
         if self.fixed_step is not None and not 0.0 < self.fixed_step < float("inf"):
             raise ValueError(
                 "SolverConfig.fixed_step: allowed None or a finite step > 0 s, "
@@ -980,7 +987,9 @@ def simulate_hybrid(
         direction=False,
     )
     if config.fixed_step is None:
-        implicit = isinstance(make_solver(config.solver), dfx.AbstractImplicitSolver)
+        implicit = isinstance(
+            make_solver(config.solver, config.newton_kappa), dfx.AbstractImplicitSolver
+        )
         controller = FinitePIDController(
             rtol=config.rtol,
             atol=config.atol,
@@ -1046,7 +1055,7 @@ def simulate_hybrid(
         t_stop_req = jnp.where(running, stop, t)
         sol = dfx.diffeqsolve(
             dfx.ODETerm(_vector_field),
-            make_solver(config.solver),
+            make_solver(config.solver, config.newton_kappa),
             t,
             t_stop_req,
             dt0,
@@ -1193,12 +1202,12 @@ the vmap throughput benchmark (`benchmarks/run.py`, estimate: 64 points of 0.5 m
 
 SOLVER_PRESETS: dict[str, SolverConfig] = {
     "exact": SolverConfig(),
-    "smoothed": SolverConfig(solver="Kvaerno3"),
+    "smoothed": SolverConfig(solver="Kvaerno3", newton_kappa=0.1),
 }
 """Named solver settings by friction law (`solver_preset`): "exact", the default explicit
 Bosh3, whose step the ~2 kHz shaft modes limit; "smoothed", diffrax's implicit Kvaerno3 (ESDIRK
 3(2), L-stable) for a smoothed friction law, whose stuck state is stiff (slope T_static / v
-across the contact). On the clutch shift at v = 0.01 rad/s Kvaerno3 takes ~12 k steps where
+across the contact), with its Newton iteration's kappa at 0.1 (`SolverConfig.newton_kappa`). On the clutch shift at v = 0.01 rad/s Kvaerno3 takes ~12 k steps where
 Bosh3 takes ~1.4 M (benchmarks/README.md, "Friction law: solver choice"). Set `n_phases` per
 run with `dataclasses.replace`."""
 

@@ -13,6 +13,7 @@ So diffrax's Bosh3 stays the default, and this is the Monte-Carlo solver (`_solv
 
 from __future__ import annotations
 
+import dataclasses
 from typing import ClassVar
 
 import diffrax as dfx
@@ -77,16 +78,32 @@ SOLVERS = {"UnrolledBosh3": UnrolledBosh3}
 """dctjax's solvers by `SolverConfig.solver` name; any other name is a diffrax class."""
 
 
-def make_solver(name: str):
+def make_solver(name: str, newton_kappa: float | None = None):
     """The solver called `name`: one of `SOLVERS` or a diffrax solver class name (explicit, or
     an implicit one such as `Kvaerno3`, whose Newton iteration takes the step controller's
-    tolerances)."""
+    tolerances). `newton_kappa` (implicit solvers only; None: diffrax's default): the
+    convergence constant of that iteration (`diffrax.VeryChord.kappa`), in (0, 1]."""
     if name in SOLVERS:
-        return SOLVERS[name]()
-    cls = getattr(dfx, name, None)
-    if not (isinstance(cls, type) and issubclass(cls, dfx.AbstractSolver)):
+        solver = SOLVERS[name]()
+    else:
+        cls = getattr(dfx, name, None)
+        if not (isinstance(cls, type) and issubclass(cls, dfx.AbstractSolver)):
+            raise ValueError(
+                f"SolverConfig.solver: allowed {sorted(SOLVERS)} or a diffrax solver "
+                f"class name such as 'Bosh3' or 'Tsit5', got {name!r}"
+            )
+        solver = cls()
+    if newton_kappa is None:
+        return solver
+    if not isinstance(solver, dfx.AbstractImplicitSolver):
         raise ValueError(
-            f"SolverConfig.solver: allowed {sorted(SOLVERS)} or a diffrax solver "
-            f"class name such as 'Bosh3' or 'Tsit5', got {name!r}"
+            f"SolverConfig.newton_kappa: allowed only with an implicit solver such as "
+            f"'Kvaerno3' (None otherwise), got {newton_kappa!r} with {name!r}"
         )
-    return cls()
+    number = isinstance(newton_kappa, float | int) and not isinstance(newton_kappa, bool)
+    if not (number and 0.0 < newton_kappa <= 1.0):
+        raise ValueError(
+            f"SolverConfig.newton_kappa: allowed a number in (0, 1], got {newton_kappa!r}"
+        )
+    finder = dfx.with_stepsize_controller_tols(dfx.VeryChord)(kappa=float(newton_kappa))
+    return dataclasses.replace(solver, root_finder=finder)
