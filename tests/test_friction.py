@@ -232,25 +232,10 @@ def test_smoothed_law_grad_with_adaptive_steps_matches_fd_for_every_schedule_par
         assert grad[names.index(n)] != 0.0, n
 
 
-# Slow: compiles of the exact and the implicit smoothed program, ~3 min on 2 cores.
-@pytest.mark.slow
-def test_bias_shrinks_with_the_speed_scale_on_the_clutch_shift():
-    """Every metric's bias against the exact law shrinks from v = 0.01 to 0.003 rad/s, and at
-    0.003 rad/s all are within 2 % (times 2 ms) except CL1's friction energy: the exact CL1 is
-    locked until it releases with no torque (1e-4 J), the smoothed one creeps at a slip of
-    order v under the engine torque, so its dissipation is proportional to v."""
-    from dctjax.jobs._compare_friction import friction_bias
-
-    report = friction_bias((0.01, 0.003), ("clutch-shift",), progress=lambda _: None)
-    assert all(r["status"] == 0 for r in report["runs"]["clutch-shift"].values())
-    for row in report["rows"]:
-        coarse, fine = abs(row["bias"]["0.01"]), abs(row["bias"]["0.003"])
-        assert fine < coarse, row
-        if row["metric"] == "clutch1_energy_J":
-            ratio = row["smoothed"]["0.003"] / row["smoothed"]["0.01"]
-            assert 0.25 < ratio < 0.35, ratio  # ~ v
-        else:
-            assert row["within"]["0.003"], row
+# The bias of the smoothed law against the exact one (it shrinks from v = 0.01 to 0.003 rad/s,
+# and at 0.003 rad/s every metric of the clutch shift but CL1's creep energy is within 2 % /
+# 2 ms) is checked in notebooks/05_friction_law.ipynb, which runs `friction_bias` on every
+# study and the clutch shift: one run of it in the slow set, not two.
 
 
 @pytest.mark.parametrize(
