@@ -1207,9 +1207,10 @@ SOLVER_PRESETS: dict[str, SolverConfig] = {
 """Named solver settings by friction law (`solver_preset`): "exact", the default explicit
 Bosh3, whose step the ~2 kHz shaft modes limit; "smoothed", diffrax's implicit Kvaerno3 (ESDIRK
 3(2), L-stable) for a smoothed friction law, whose stuck state is stiff (slope T_static / v
-across the contact), with its Newton iteration's kappa at 0.1 (`SolverConfig.newton_kappa`). On the clutch shift at v = 0.01 rad/s Kvaerno3 takes ~12 k steps where
-Bosh3 takes ~1.4 M (benchmarks/README.md, "Friction law: solver choice"). Set `n_phases` per
-run with `dataclasses.replace`."""
+across the contact), with its Newton iteration's kappa at 0.1 (`SolverConfig.newton_kappa`).
+On the clutch shift at v = 0.01 rad/s Kvaerno3 takes ~6.7 k steps where Bosh3 takes ~1.4 M
+(benchmarks/README.md). `default_config` gives a run without a config the preset of its
+friction law. Set `n_phases` per run with `dataclasses.replace`."""
 
 
 def solver_preset(name: str) -> SolverConfig:
