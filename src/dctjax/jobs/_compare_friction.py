@@ -98,6 +98,9 @@ def _run(scenario, params, config, friction):
         "status": status,
         "steps": int(np.sum(np.asarray(r.hybrid.num_steps))),
         "wall_s": seconds,
+        # The energy account's residual relative to the engine work (the smoothed friction's
+        # dissipation, creep included, is in the account).
+        "energy_residual_rel": float(m["energy_residual_rel"]) if m else float("nan"),
         "metrics": {k: float(m[k]) for k in METRICS if k in m},
     }
 
@@ -199,14 +202,16 @@ def _markdown(report: dict) -> str:
         )
     lines += [
         "",
-        "| scenario | law | status | steps | wall s (first call compiles) |",
-        "|---|---|---|---|---|",
+        "| scenario | law | status | steps | energy residual / engine work "
+        "| wall s (first call compiles) |",
+        "|---|---|---|---|---|---|",
     ]
     for name, runs in report["runs"].items():
         for law, run in runs.items():
             label = "exact" if law == "exact" else f"smoothed {law} rad/s"
             lines.append(
-                f"| {name} | {label} | {run['status']} | {run['steps']} | {run['wall_s']:.2f} |"
+                f"| {name} | {label} | {run['status']} | {run['steps']} "
+                f"| {run['energy_residual_rel']:.1e} | {run['wall_s']:.2f} |"
             )
     verdict = (
         "every metric within"
