@@ -300,11 +300,16 @@ def provenance(scenario, params, config, overrides: dict | None) -> dict[str, An
         "parameters": as_dict(params),
         "scenario": as_dict(scenario),
         "overrides": dict(overrides or {}),
-        "solver_config": {
-            f.name: np.asarray(v).item() if isinstance(v, np.ndarray) else v
-            for f in dataclasses.fields(config)
-            for v in [getattr(config, f.name)]
-        },
+        "solver_config": config_record(config),
+    }
+
+
+def config_record(config) -> dict[str, Any]:
+    """Every field of a `SolverConfig` as plain values, for a run's record."""
+    return {
+        f.name: np.asarray(v).item() if isinstance(v, np.ndarray) else v
+        for f in dataclasses.fields(config)
+        for v in [getattr(config, f.name)]
     }
 
 

@@ -158,7 +158,12 @@ def friction_bias(
                 }
             )
     smallest = str(min(scales))
+    from ..analysis._report import config_record, package_version
+
     return {
+        "dctjax_version": package_version(),
+        "exact_config": config_record(exact_config),
+        "smoothed_config": config_record(smoothed_config),
         "scales_radps": list(scales),
         "static_width": static_width,
         "exact_solver": exact_config.solver,
@@ -183,7 +188,8 @@ def _markdown(report: dict) -> str:
         "# Smoothed against exact friction",
         "",
         f"Smoothed law: `Smoothed(v, static_width={report['static_width']})` on CL1, CL2 and the "
-        f"S2 cone, solver {report['smoothed_solver']}; exact law: solver "
+        f"S2 cone, solver {report['smoothed_solver']} (Newton kappa "
+        f"{report['smoothed_config']['newton_kappa']}); exact law: solver "
         f"{report['exact_solver']}. Bias: ms for times (within: <= "
         f"{report['time_tolerance_ms']:g} ms), % of the exact value otherwise (within: <= "
         f"{report['relative_tolerance_pct']:g} %); `*` marks a bias outside.",
