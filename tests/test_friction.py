@@ -253,3 +253,55 @@ def test_compare_friction_cli_refuses_bad_input_before_any_solve(capsys, tmp_pat
     assert status == 2
     assert "Traceback" not in out + err
     assert names in err
+
+
+def _small_report():
+    """A `friction_bias` report of one scenario, one scale and one metric (no solve)."""
+    run = {"status": 0, "steps": 10, "energy_residual_rel": 1e-9, "wall_s": 0.1}
+    return {
+        "scales_radps": [0.01],
+        "static_width": 20.0,
+        "exact_solver": "Bosh3",
+        "smoothed_solver": "Kvaerno3",
+        "smoothed_config": {"newton_kappa": 0.1},
+        "time_tolerance_ms": 2.0,
+        "relative_tolerance_pct": 2.0,
+        "runs": {"clutch-shift": {"exact": run, "0.01": run}},
+        "rows": [
+            {
+                "scenario": "clutch-shift",
+                "metric": "rms_jerk_mps3",
+                "unit": "%",
+                "exact": 37.8,
+                "smoothed": {"0.01": 37.7},
+                "bias": {"0.01": -0.27},
+                "within": {"0.01": True},
+            }
+        ],
+        "all_within_at_smallest_scale": True,
+        "outside_at_smallest_scale": [],
+    }
+
+
+def test_compare_friction_output_is_written_whole_and_replaces_only_a_dctjax_output(tmp_path):
+    from dctjax.jobs._compare_friction import write_friction_bias
+
+    out = tmp_path / "bias"
+    paths = write_friction_bias(_small_report(), str(out))
+    assert [p.rsplit("/", 1)[1] for p in paths] == [
+        "friction_bias.json",
+        "friction_bias.md",
+        "friction_bias.png",
+    ]
+    assert all((out / p.rsplit("/", 1)[1]).is_file() for p in paths)
+    assert "Newton kappa 0.1" in (out / "friction_bias.md").read_text()
+    write_friction_bias(_small_report(), str(out))  # a dctjax output: replaced
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bias"]  # no partial folder left
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "keep.txt").write_text("mine")
+    with pytest.raises(ValueError, match="not a dctjax output"):
+        write_friction_bias(_small_report(), str(other))
+    assert (other / "keep.txt").read_text() == "mine"
+    # The CLI finds such an --out before any solve.
+    assert main(["compare-friction", "--out", str(other), "--scenarios", "clutch-shift"]) == 2

@@ -258,15 +258,20 @@ def _plot(report: dict, path: str) -> None:
 
 
 def write_friction_bias(report: dict, out: str) -> list[str]:
-    """Write `friction_bias.json`, `.md` and `.png` into `out` (created); returns the paths."""
-    from ..analysis._report import strict_json
+    """Write `friction_bias.json`, `.md` and `.png` into the folder `out`, atomically (the
+    analysis package's `OutputFolder`: `out` appears whole or not at all, and replaces only an
+    empty folder or an earlier dctjax output); returns the paths."""
+    from ..analysis._report import OUTPUT_MARKER, OutputFolder, strict_json, write_json
 
-    os.makedirs(out, exist_ok=True)
-    paths = [os.path.join(out, f"friction_bias.{ext}") for ext in ("json", "md", "png")]
-    clean, _ = strict_json(report)
-    with open(paths[0], "w") as f:
-        json.dump(clean, f, indent=1)
-    with open(paths[1], "w") as f:
-        f.write(_markdown(report))
-    _plot(report, paths[2])
-    return paths
+    names = [f"friction_bias.{ext}" for ext in ("json", "md", "png")]
+    with OutputFolder(out) as folder:
+        tmp = [os.path.join(folder.path, n) for n in names]
+        clean, _ = strict_json(report)
+        with open(tmp[0], "w") as f:
+            json.dump(clean, f, indent=1)
+        with open(tmp[1], "w") as f:
+            f.write(_markdown(report))
+        _plot(report, tmp[2])
+        # The marker of a dctjax output, so that a later run may replace this folder.
+        write_json(os.path.join(folder.path, OUTPUT_MARKER), {"compare_friction": names[0]})
+    return [os.path.join(out, n) for n in names]

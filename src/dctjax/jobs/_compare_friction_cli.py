@@ -3,7 +3,6 @@ the heavy imports wait until the command runs, so `dctjax --help` stays fast).""
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 
 HELP = (
@@ -21,6 +20,7 @@ def _floats(text: str, name: str) -> tuple[float, ...]:
 
 def run(args, error: Callable[..., int]) -> int:
     from .._simulate import SCENARIOS
+    from ..analysis._report import OutputFolder
     from ..hybrid._friction import Smoothed
     from ._compare_friction import SCENARIO_NAMES, STATIC_WIDTH, friction_bias, write_friction_bias
 
@@ -37,9 +37,7 @@ def run(args, error: Callable[..., int]) -> int:
         for n in names:
             if n not in SCENARIOS:
                 raise ValueError(f"--scenarios: allowed names {sorted(SCENARIOS)}, got {n!r}")
-        os.makedirs(args.out, exist_ok=True)
-        if not os.access(args.out, os.W_OK):
-            raise ValueError(f"--out {args.out!r}: not writable")
+        OutputFolder(args.out).discard()  # an unwritable --out is found before the solves
     except (ValueError, OSError) as e:
         return error(e)
     report = friction_bias(scales, names, static_width=width)
