@@ -32,6 +32,9 @@ from dctjax.dct._params import Params
 from dctjax.hybrid._friction import Smoothed
 from dctjax.hybrid._solve import SolverConfig
 
+THROTTLE_FIELDS = ("throttle", "inertia_throttle")
+"""The schedule's throttle fractions: the inputs of the engine map, which is C1 at its knots."""
+
 
 def gradient_check(
     scale=1.0, solver="Tsit5", tol=1e-12, t_end=0.6, event_atol=1e-9, newton_kappa=None
@@ -70,7 +73,7 @@ def gradient_check(
     knots = set(np.asarray(params.engine.throttles).tolist())
     rows = []
     for i, name in enumerate(names):
-        on_knot = "throttle" in name and name != "throttle_lag" and float(x0[i]) in knots
+        on_knot = name in THROTTLE_FIELDS and float(x0[i]) in knots
         h = 1e-3 * max(abs(float(x0[i])), 1e-2)
         fd, moved = richardson_fd(f, x0, i, h, lower[i], on_knot)
         if moved > 2e-5:

@@ -21,6 +21,7 @@ import numpy as np
 
 from .._simulate import SCENARIOS, STUDIES, simulate
 from ..analysis._metrics import scenario_metrics
+from ..analysis._report import config_record, package_version
 from ..dct._params import Params
 from ..hybrid._friction import Smoothed
 from ..hybrid._solve import SOLVER_PRESETS, SolverConfig
@@ -158,8 +159,6 @@ def friction_bias(
                 }
             )
     smallest = str(min(scales))
-    from ..analysis._report import config_record, package_version
-
     return {
         "dctjax_version": package_version(),
         "exact_config": config_record(exact_config),
