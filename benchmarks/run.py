@@ -65,6 +65,7 @@ from dctjax.analysis._report import replace_file
 from dctjax.dct._params import Params
 from dctjax.dct._powertrain import initial_state, make_powertrain
 from dctjax.hybrid._solve import (
+    INTEGRAL_CONTROLLER,
     SolverConfig,
     _guard,
     _transition,
@@ -211,9 +212,11 @@ def forward_section(res, params, quick, out):
     )
     scenario = study
     # 1-2. Forward and compile.
-    fwd = eqx.filter_jit(lambda p, s: simulate(s, p, config))
-    r, first = _first_call(fwd, params, scenario)
-    t_fwd = _time(fwd, params, scenario)
+    # The config is an argument: its tolerances and controller coefficients are traced, so
+    # the integral controller below runs the same compiled solve.
+    fwd = eqx.filter_jit(lambda p, s, c: simulate(s, p, c))
+    r, first = _first_call(fwd, params, scenario, config)
+    t_fwd = _time(fwd, params, scenario, config)
     res["forward_s"] = t_fwd
     res["forward_compile_s"] = first - t_fwd
     res["forward_steps"] = int(np.sum(np.asarray(r.hybrid.num_steps)))
@@ -223,8 +226,30 @@ def forward_section(res, params, quick, out):
     res["forward_step_profile"] = profile.to_dict()
     # The size of the program XLA compiles: a machine-independent companion of the compile
     # time, which drifts with the machine's load.
-    res["forward_stablehlo_lines"] = fwd.lower(params, scenario).as_text().count("\n")
+    res["forward_stablehlo_lines"] = fwd.lower(params, scenario, config).as_text().count("\n")
     ours = np.asarray(r.omega[:, 0])
+    # The cost per accepted step against diffrax's integral step-size controller, the default
+    # before the PI controller: the same compiled solve (the coefficients are traced), timed
+    # in alternation with the default.
+    integral = dataclasses.replace(config, **INTEGRAL_CONTROLLER)
+    r_int = jax.block_until_ready(fwd(params, scenario, integral))
+    t_def, t_int = _time_against(
+        lambda: fwd(params, scenario, config), lambda: fwd(params, scenario, integral)
+    )
+    p_def, p_int = r.step_profile(t_def), r_int.step_profile(t_int)
+    res["forward_integral_controller"] = {
+        "time_s": t_int,
+        "default_time_s": t_def,
+        "accepted": p_int.accepted,
+        "rejected": p_int.rejected,
+        "default_accepted": p_def.accepted,
+        "default_rejected": p_def.rejected,
+        "cost_per_accepted_step_s": t_int / p_int.accepted,
+        "default_cost_per_accepted_step_s": t_def / p_def.accepted,
+        "max_engine_speed_deviation_radps": float(
+            np.nanmax(np.abs(np.asarray(r_int.omega[:, 0]) - ours))
+        ),
+    }
     # The same method with its stages unrolled (`_solvers.UnrolledBosh3`, the Monte-Carlo
     # solver) instead of diffrax's stage loop: what the unrolling buys, and what it costs.
     fwd_alt = eqx.filter_jit(
@@ -269,6 +294,15 @@ def forward_section(res, params, quick, out):
         f"({res['forward_stablehlo_lines']} StableHLO lines)"
     )
     lines.append(profile.table())
+    s = res["forward_integral_controller"]
+    lines.append(
+        f"forward, integral controller {s['time_s'] * 1e3:.1f} ms  steps {s['accepted']} + "
+        f"{s['rejected']} rejected, {s['cost_per_accepted_step_s'] * 1e6:.2f} us an accepted "
+        f"step; default (PI) {s['default_time_s'] * 1e3:.1f} ms  {s['default_accepted']} + "
+        f"{s['default_rejected']}, {s['default_cost_per_accepted_step_s'] * 1e6:.2f} us: "
+        f"{s['cost_per_accepted_step_s'] / s['default_cost_per_accepted_step_s']:.2f}x lower "
+        f"per accepted step  max |dw1| {s['max_engine_speed_deviation_radps']:.2e} rad/s"
+    )
     s = res["forward_unrolled_bosh3"]
     lines.append(
         f"forward, UnrolledBosh3 {s['time_s'] * 1e3:.1f} ms  steps {s['steps']}  "

@@ -179,7 +179,7 @@ def test_a_tolerance_change_reuses_the_compiled_solve(cruise, params, caplog):
     # and the tolerance did reach the solver: fewer steps at the looser tolerance
     r_loose = simulate(scenario, params, config)
     assert int(np.sum(r_loose.hybrid.num_steps)) < int(np.sum(r_default.hybrid.num_steps))
-    pid = SolverConfig(pcoeff=0.4, icoeff=0.3)
+    pid = SolverConfig(pcoeff=0.2, icoeff=0.5)
     msgs = _compiles(caplog, lambda: simulate(scenario, params, pid))
     assert not any("_simulate" in m for m in msgs), msgs
     # and the coefficients reached the controller: another step sequence

@@ -18,7 +18,7 @@ from dctjax.dct._reduction import (
     shafts_above,
 )
 from dctjax.hybrid._network import constrained_solution, lock_velocity_reset
-from dctjax.hybrid._solve import SolverConfig
+from dctjax.hybrid._solve import INTEGRAL_CONTROLLER, SolverConfig
 
 pytestmark = pytest.mark.xdist_group("speed")
 
@@ -250,15 +250,18 @@ def test_pid_coefficients_are_validated():
         SolverConfig(icoeff=-0.1)
 
 
-def test_pid_controller_rejects_fewer_steps_for_the_same_shift(params, short_shift):
-    # At the stability limit the integral controller alternates accepts and rejects; a PI
-    # controller keeps the step steadier. The solution stays within the tolerance's reach.
-    scenario, full = short_shift
-    config = SolverConfig(n_phases=scenario.max_phases, pcoeff=0.4, icoeff=0.3)
-    pid = simulate(scenario, params, config)
+def test_default_pi_controller_rejects_fewer_steps_than_the_integral_one(params, short_shift):
+    # At the stability limit the integral controller alternates accepts and rejects; the
+    # default PI controller keeps the step steadier. The solution stays within the
+    # tolerance's reach.
+    scenario, pid = short_shift
+    config = SolverConfig(n_phases=scenario.max_phases, **INTEGRAL_CONTROLLER)
+    integral = simulate(scenario, params, config)
     assert int(np.sum(pid.hybrid.num_rejected_steps)) < 0.7 * int(
-        np.sum(full.hybrid.num_rejected_steps)
+        np.sum(integral.hybrid.num_rejected_steps)
     )
     s = scenario.schedule
-    np.testing.assert_allclose(shift_times(pid, s), shift_times(full, s), atol=1e-5)
-    np.testing.assert_allclose(pid.omega, full.omega, atol=1e-3 * np.max(np.abs(full.omega)))
+    np.testing.assert_allclose(shift_times(pid, s), shift_times(integral, s), atol=1e-5)
+    np.testing.assert_allclose(
+        pid.omega, integral.omega, atol=1e-3 * np.max(np.abs(integral.omega))
+    )

@@ -93,7 +93,8 @@ from .hybrid._network import constrained_accelerations as constrained_accelerati
 from .hybrid._network import lock_velocity_reset as lock_velocity_reset
 from .hybrid._network import network_accelerations as network_accelerations
 from .hybrid._solve import BATCH_CONFIG as BATCH_CONFIG  # noqa: E402
-from .hybrid._solve import SOLVER_PRESETS as SOLVER_PRESETS  # noqa: E402
+from .hybrid._solve import INTEGRAL_CONTROLLER as INTEGRAL_CONTROLLER
+from .hybrid._solve import SOLVER_PRESETS as SOLVER_PRESETS
 from .hybrid._solve import SimulationError as SimulationError
 from .hybrid._solve import SolverConfig as SolverConfig
 from .hybrid._solve import Status as Status

@@ -488,10 +488,11 @@ class SolverConfig(eqx.Module):
     below zero after them stops the run with `Status.STUCK_GUARD`.
     `adjoint`: "reverse" (default) or "forward" (`diffrax.ForwardMode`, for `jax.jvp` and
     `jax.jacfwd`: one pass carrying one tangent per parameter, no checkpoints).
-    `pcoeff`, `icoeff`: the coefficients of diffrax's PID step-size controller (default 0 and 1,
-    diffrax's integral controller; diffrax suggests e.g. 0.4 and 0.3 for mildly stiff problems,
-    where the step sits at the stability limit and an integral controller alternates accepted
-    and rejected steps).
+    `pcoeff`, `icoeff`: the coefficients of diffrax's PID step-size controller. The default,
+    0.4 and 0.3, is a PI controller (diffrax's suggestion for mildly stiff problems): on this
+    model the step sits at the stability limit of the shaft modes, where diffrax's integral
+    controller (0 and 1, `INTEGRAL_CONTROLLER`) alternates accepted and rejected steps; the PI
+    controller rejects about half as many for the same solution (benchmarks/README.md).
     `fixed_step`: None (default) for the adaptive PID controller; a step in s for constant
     steps (`FixedSteps`: steps of exactly `fixed_step` from each phase's traced start). The
     adaptive solution is smooth in the parameters only down to its tolerance, because the
@@ -526,8 +527,8 @@ class SolverConfig(eqx.Module):
     adjoint: str = eqx.field(static=True, default="reverse")
     event_sweeps: int = eqx.field(static=True, default=4)
     # Traced too: a run with other controller coefficients reuses the compiled solve.
-    pcoeff: float = eqx.field(default=0.0, converter=_traced_setting)
-    icoeff: float = eqx.field(default=1.0, converter=_traced_setting)
+    pcoeff: float = eqx.field(default=0.4, converter=_traced_setting)
+    icoeff: float = eqx.field(default=0.3, converter=_traced_setting)
     newton_kappa: float | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
@@ -1198,6 +1199,13 @@ unrolled Bosh3 (`_solvers`: faster forward, the same method). Set `n_phases` (an
 `save_window` for the output grid) per run with `dataclasses.replace`; the values are those of
 the vmap throughput benchmark (`benchmarks/run.py`, estimate: 64 points of 0.5 ms are 32 ms,
 ~300 steps of the ~1e-4 s stability-limited step)."""
+
+
+INTEGRAL_CONTROLLER = {"pcoeff": 0.0, "icoeff": 1.0}
+"""`SolverConfig` coefficients of diffrax's integral step-size controller, the default before
+the PI controller: `dataclasses.replace(config, **INTEGRAL_CONTROLLER)` (the same compiled
+solve: the coefficients are traced). Kept for comparisons of the cost per accepted step
+(`make bench`)."""
 
 
 SOLVER_PRESETS: dict[str, SolverConfig] = {
