@@ -30,7 +30,7 @@ from dctjax._simulate import clutch_shift_scenario, simulate
 from dctjax.analysis._metrics import cost_window, shift_cost, shift_times
 from dctjax.dct._params import Params
 from dctjax.hybrid._friction import Smoothed
-from dctjax.hybrid._solve import SolverConfig
+from dctjax.hybrid._solve import SolverConfig, controller_coefficients
 
 THROTTLE_FIELDS = ("throttle", "inertia_throttle")
 """The schedule's throttle fractions: the inputs of the engine map, which is C1 at its knots."""
@@ -46,7 +46,12 @@ def gradient_check(
     scenario = dataclasses.replace(clutch_shift_scenario(), t_end=t_end)
     law = Smoothed(scale, 20.0)
     config = SolverConfig(
-        rtol=tol, atol=tol, event_atol=event_atol, solver=solver, newton_kappa=newton_kappa
+        rtol=tol,
+        atol=tol,
+        event_atol=event_atol,
+        solver=solver,
+        newton_kappa=newton_kappa,
+        **controller_coefficients(solver),
     )
     window = cost_window(scenario)
     x0, names, lower, rebuild = schedule_vector(scenario.schedule)

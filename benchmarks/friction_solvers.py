@@ -21,7 +21,7 @@ from dctjax._simulate import clutch_shift_scenario, simulate
 from dctjax.analysis._metrics import scenario_metrics
 from dctjax.dct._params import Params
 from dctjax.hybrid._friction import Smoothed
-from dctjax.hybrid._solve import SolverConfig
+from dctjax.hybrid._solve import SolverConfig, controller_coefficients
 
 
 def measure(solver: str, scales, static_width=20.0, rtol=1e-8, atol=1e-8, max_steps=60000):
@@ -30,7 +30,12 @@ def measure(solver: str, scales, static_width=20.0, rtol=1e-8, atol=1e-8, max_st
     sc = clutch_shift_scenario()
     params = Params()
     config = SolverConfig(
-        n_phases=sc.max_phases, solver=solver, rtol=rtol, atol=atol, max_steps=max_steps
+        n_phases=sc.max_phases,
+        solver=solver,
+        rtol=rtol,
+        atol=atol,
+        max_steps=max_steps,
+        **controller_coefficients(solver),
     )
     rows = []
     for k, v in enumerate(scales):

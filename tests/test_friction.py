@@ -183,6 +183,8 @@ def test_a_run_without_a_config_gets_the_preset_of_its_friction_law():
         assert config.solver == SOLVER_PRESETS["smoothed"].solver == "Kvaerno3"
         assert config.n_phases == sc.max_phases
         assert float(config.rtol) == float(SOLVER_PRESETS["smoothed"].rtol)
+        # Kvaerno3 keeps diffrax's integral controller: the default PI one took 2.5x its steps.
+        assert (float(config.pcoeff), float(config.icoeff)) == (0.0, 1.0)
 
 
 # Slow: a forward and a gradient compile (~45 s) and ~130 forward runs of 0.13 s.

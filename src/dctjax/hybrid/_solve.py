@@ -492,7 +492,9 @@ class SolverConfig(eqx.Module):
     0.4 and 0.3, is a PI controller (diffrax's suggestion for mildly stiff problems): on this
     model the step sits at the stability limit of the shaft modes, where diffrax's integral
     controller (0 and 1, `INTEGRAL_CONTROLLER`) alternates accepted and rejected steps; the PI
-    controller rejects about half as many for the same solution (benchmarks/README.md).
+    controller rejects about half as many for the same solution (benchmarks/README.md). Not
+    for the implicit Kvaerno3 under a smoothed law, where it takes 2.5x the integral
+    controller's steps: the "smoothed" preset keeps the integral controller.
     `fixed_step`: None (default) for the adaptive PID controller; a step in s for constant
     steps (`FixedSteps`: steps of exactly `fixed_step` from each phase's traced start). The
     adaptive solution is smooth in the parameters only down to its tolerance, because the
@@ -1208,14 +1210,24 @@ solve: the coefficients are traced). Kept for comparisons of the cost per accept
 (`make bench`)."""
 
 
+def controller_coefficients(solver: str) -> dict:
+    """`SolverConfig` step-size controller coefficients that suit `solver` (a name as in
+    `SolverConfig.solver`): `INTEGRAL_CONTROLLER` for an implicit solver (as the "smoothed"
+    preset has), none (the default PI controller) for an explicit one."""
+    implicit = isinstance(make_solver(solver), dfx.AbstractImplicitSolver)
+    return dict(INTEGRAL_CONTROLLER) if implicit else {}
+
+
 SOLVER_PRESETS: dict[str, SolverConfig] = {
     "exact": SolverConfig(),
-    "smoothed": SolverConfig(solver="Kvaerno3", newton_kappa=0.1),
+    "smoothed": SolverConfig(solver="Kvaerno3", newton_kappa=0.1, **INTEGRAL_CONTROLLER),
 }
 """Named solver settings by friction law (`solver_preset`): "exact", the default explicit
 Bosh3, whose step the ~2 kHz shaft modes limit; "smoothed", diffrax's implicit Kvaerno3 (ESDIRK
 3(2), L-stable) for a smoothed friction law, whose stuck state is stiff (slope T_static / v
-across the contact), with its Newton iteration's kappa at 0.1 (`SolverConfig.newton_kappa`).
+across the contact), with its Newton iteration's kappa at 0.1 (`SolverConfig.newton_kappa`)
+and diffrax's integral step-size controller (`INTEGRAL_CONTROLLER`: with the PI controller of
+the default it took 16.7 k steps on the clutch shift at 0.01 rad/s against 6.65 k).
 On the clutch shift at v = 0.01 rad/s Kvaerno3 takes ~6.7 k steps where Bosh3 takes ~1.4 M
 (benchmarks/README.md). `default_config` gives a run without a config the preset of its
 friction law. Set `n_phases` per run with `dataclasses.replace`."""
