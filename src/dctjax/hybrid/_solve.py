@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import abc
 import enum
+import types
 
 import diffrax as dfx
 import equinox as eqx
@@ -1203,11 +1204,11 @@ the vmap throughput benchmark (`benchmarks/run.py`, estimate: 64 points of 0.5 m
 ~300 steps of the ~1e-4 s stability-limited step)."""
 
 
-INTEGRAL_CONTROLLER = {"pcoeff": 0.0, "icoeff": 1.0}
-"""`SolverConfig` coefficients of diffrax's integral step-size controller, the default before
-the PI controller: `dataclasses.replace(config, **INTEGRAL_CONTROLLER)` (the same compiled
-solve: the coefficients are traced). Kept for comparisons of the cost per accepted step
-(`make bench`)."""
+INTEGRAL_CONTROLLER = types.MappingProxyType({"pcoeff": 0.0, "icoeff": 1.0})
+"""`SolverConfig` coefficients (read-only) of diffrax's integral step-size controller, the
+default before the PI controller: `dataclasses.replace(config, **INTEGRAL_CONTROLLER)` (the
+same compiled solve: the coefficients are traced). Kept for comparisons of the cost per
+accepted step (`make bench`) and for implicit solvers (`controller_coefficients`)."""
 
 
 def controller_coefficients(solver: str) -> dict:
