@@ -12,7 +12,6 @@ relative (%) for the others. A metric is *within* when the bias is below `TIME_T
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import time
@@ -21,7 +20,13 @@ import numpy as np
 
 from .._simulate import SCENARIOS, STUDIES, simulate
 from ..analysis._metrics import scenario_metrics
-from ..analysis._report import config_record, package_version
+from ..analysis._report import (
+    OUTPUT_MARKER,
+    OutputFolder,
+    config_record,
+    package_version,
+    write_json,
+)
 from ..dct._params import Params
 from ..hybrid._friction import Smoothed
 from ..hybrid._solve import SOLVER_PRESETS, SolverConfig
@@ -260,14 +265,10 @@ def write_friction_bias(report: dict, out: str) -> list[str]:
     """Write `friction_bias.json`, `.md` and `.png` into the folder `out`, atomically (the
     analysis package's `OutputFolder`: `out` appears whole or not at all, and replaces only an
     empty folder or an earlier dctjax output); returns the paths."""
-    from ..analysis._report import OUTPUT_MARKER, OutputFolder, strict_json, write_json
-
     names = [f"friction_bias.{ext}" for ext in ("json", "md", "png")]
     with OutputFolder(out) as folder:
         tmp = [os.path.join(folder.path, n) for n in names]
-        clean, _ = strict_json(report)
-        with open(tmp[0], "w") as f:
-            json.dump(clean, f, indent=1)
+        write_json(tmp[0], report)
         with open(tmp[1], "w") as f:
             f.write(_markdown(report))
         _plot(report, tmp[2])
