@@ -1,3 +1,77 @@
 """The generic hybrid engine: lumped torsional networks with exact Lagrange locks (`_network`),
 solver construction (`_solvers`), and the phase-scan hybrid solve with its events, root finder,
 step-size control, configuration and status (`_solve`). It knows no component and no DCT."""
+
+# The engine's public names, so that the layers below import them from the package and not
+# from the module that happens to define them.
+from ._friction import DEFAULT_DETECTION as DEFAULT_DETECTION
+from ._friction import AbstractFrictionLaw as AbstractFrictionLaw
+from ._friction import Exact as Exact
+from ._friction import Smoothed as Smoothed
+from ._friction import Smoothing as Smoothing
+from ._friction import law_arrays as law_arrays
+from ._friction import parse_friction_law as parse_friction_law
+from ._friction import regularised_torque as regularised_torque
+from ._network import LOCK_TABLE_MAX_COUPLINGS as LOCK_TABLE_MAX_COUPLINGS
+from ._network import Network as Network
+from ._network import NetworkBuilder as NetworkBuilder
+from ._network import RigidConstraints as RigidConstraints
+from ._network import constrained_accelerations as constrained_accelerations
+from ._network import constrained_basis as constrained_basis
+from ._network import constrained_solution as constrained_solution
+from ._network import damping_matrix as damping_matrix
+from ._network import elastic_energy as elastic_energy
+from ._network import free_forces as free_forces
+from ._network import kinetic_energy as kinetic_energy
+from ._network import lock_inverse_table as lock_inverse_table
+from ._network import lock_velocity_reset as lock_velocity_reset
+from ._network import network_accelerations as network_accelerations
+from ._network import quasi_static_angles as quasi_static_angles
+from ._network import rigid_constraints as rigid_constraints
+from ._network import stiffness_matrix as stiffness_matrix
+from ._solve import BATCH_CONFIG as BATCH_CONFIG
+from ._solve import EVENT_BREAK as EVENT_BREAK
+from ._solve import EVENT_KINDS as EVENT_KINDS
+from ._solve import EVENT_LOCK as EVENT_LOCK
+from ._solve import EVENT_NONE as EVENT_NONE
+from ._solve import EVENT_REVERSE as EVENT_REVERSE
+from ._solve import EVENT_SLIP as EVENT_SLIP
+from ._solve import EVENT_SYNC as EVENT_SYNC
+from ._solve import EVENT_SYSTEM as EVENT_SYSTEM
+from ._solve import INTEGRAL_CONTROLLER as INTEGRAL_CONTROLLER
+from ._solve import NEVER as NEVER
+from ._solve import SOLVER_PRESETS as SOLVER_PRESETS
+from ._solve import SOLVER_RESULT_NAMES as SOLVER_RESULT_NAMES
+from ._solve import STATUS_OK as STATUS_OK
+from ._solve import STATUS_OUT_OF_PHASES as STATUS_OUT_OF_PHASES
+from ._solve import STATUS_SOLVER_FAILED as STATUS_SOLVER_FAILED
+from ._solve import AbstractSystem as AbstractSystem
+from ._solve import Evaluation as Evaluation
+from ._solve import EventKind as EventKind
+from ._solve import EventRecord as EventRecord
+from ._solve import EventRootFinder as EventRootFinder
+from ._solve import FinitePIDController as FinitePIDController
+from ._solve import FixedSteps as FixedSteps
+from ._solve import HybridSolution as HybridSolution
+from ._solve import Memory as Memory
+from ._solve import Mode as Mode
+from ._solve import SimulationError as SimulationError
+from ._solve import SolverConfig as SolverConfig
+from ._solve import State as State
+from ._solve import Status as Status
+from ._solve import angles as angles
+from ._solve import consistent_mode as consistent_mode
+from ._solve import controller_coefficients as controller_coefficients
+from ._solve import evaluate as evaluate
+from ._solve import evaluate_pair as evaluate_pair
+from ._solve import fresh_memory as fresh_memory
+from ._solve import simulate_hybrid as simulate_hybrid
+from ._solve import solver_preset as solver_preset
+from ._solve import solver_result_code as solver_result_code
+from ._solve import solver_result_message as solver_result_message
+from ._solve import synchronised as synchronised
+from ._solve import unsaved_output as unsaved_output
+from ._solve import work_names as work_names
+from ._solvers import SOLVERS as SOLVERS
+from ._solvers import UnrolledBosh3 as UnrolledBosh3
+from ._solvers import make_solver as make_solver
