@@ -24,7 +24,7 @@ from benchmarks.solvers import _alternate
 from dctjax._simulate import SCENARIOS, simulate
 from dctjax.analysis._metrics import scenario_metrics
 from dctjax.dct._params import Params
-from dctjax.hybrid._solve import SolverConfig
+from dctjax.hybrid import SolverConfig
 
 
 def main(argv=None) -> dict:

@@ -31,8 +31,7 @@ import dctjax  # noqa: F401  (float64)
 from dctjax._simulate import clutch_shift_scenario, simulate
 from dctjax.analysis._metrics import cost_window, shift_cost
 from dctjax.dct._params import Params
-from dctjax.hybrid._friction import Smoothed
-from dctjax.hybrid._solve import SOLVER_PRESETS
+from dctjax.hybrid import SOLVER_PRESETS, Smoothed
 
 SCALE = 0.01
 """rad/s: the smoothed law's speed scale here (the smallest of `compare-friction`'s default

@@ -29,8 +29,7 @@ import dctjax  # noqa: F401  (float64)
 from dctjax._simulate import clutch_shift_scenario, simulate
 from dctjax.analysis._metrics import cost_window, shift_cost, shift_times
 from dctjax.dct._params import Params
-from dctjax.hybrid._friction import Smoothed
-from dctjax.hybrid._solve import SolverConfig, controller_coefficients
+from dctjax.hybrid import Smoothed, SolverConfig, controller_coefficients
 
 THROTTLE_FIELDS = ("throttle", "inertia_throttle")
 """The schedule's throttle fractions: the inputs of the engine map, which is C1 at its knots."""

@@ -14,14 +14,14 @@ import argparse
 import json
 import time
 
+import jax
 import numpy as np
 
 import dctjax  # noqa: F401  (float64)
 from dctjax._simulate import clutch_shift_scenario, simulate
 from dctjax.analysis._metrics import scenario_metrics
 from dctjax.dct._params import Params
-from dctjax.hybrid._friction import Smoothed
-from dctjax.hybrid._solve import SolverConfig, controller_coefficients
+from dctjax.hybrid import Smoothed, SolverConfig, controller_coefficients, status_code
 
 
 def measure(solver: str, scales, static_width=20.0, rtol=1e-8, atol=1e-8, max_steps=60000):
@@ -47,9 +47,9 @@ def measure(solver: str, scales, static_width=20.0, rtol=1e-8, atol=1e-8, max_st
         for _ in range(2):
             t = time.perf_counter()
             r = simulate(sc, params, config, check=False, friction=law)
-            r.hybrid.status.block_until_ready()
+            jax.block_until_ready(r.hybrid.status)
             times.append(time.perf_counter() - t)
-        status = int(r.hybrid.status)
+        status = int(status_code(r.hybrid.status))
         row = {
             "solver": solver,
             "speed_scale": v,

@@ -28,7 +28,7 @@ from dctjax._simulate import SCENARIOS, STUDIES, simulate
 from dctjax.analysis._metrics import scenario_metrics
 from dctjax.dct._params import Params
 from dctjax.dct._reduction import ModelReduction, highest_mode
-from dctjax.hybrid._solve import SolverConfig
+from dctjax.hybrid import SolverConfig, status_code
 
 TIME_TOLERANCE_S = 2e-3
 """s: the acceptance band of a time metric (stage, phase and event times)."""
@@ -155,8 +155,8 @@ def main(argv=None) -> dict:
                 (v["difference"] for k, v in cmp.items() if not k.endswith("_s")), default=0
             )
             entry[name] = {
-                "status_full": int(r_full.hybrid.status),
-                "status_reduced": int(r_red.hybrid.status),
+                "status_full": int(status_code(r_full.hybrid.status)),
+                "status_reduced": int(status_code(r_red.hybrid.status)),
                 "steps_full": m_full["solver_steps"],
                 "steps_reduced": m_red["solver_steps"],
                 "forward_full_s": t_full,

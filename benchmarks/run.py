@@ -64,14 +64,9 @@ from dctjax._simulate import (
 from dctjax.analysis._report import replace_file
 from dctjax.dct._params import Params
 from dctjax.dct._powertrain import initial_state, make_powertrain
-from dctjax.hybrid._solve import (
-    INTEGRAL_CONTROLLER,
-    SolverConfig,
-    _guard,
-    _transition,
-    _vector_field,
-    fresh_memory,
-)
+from dctjax.hybrid import INTEGRAL_CONTROLLER, SolverConfig, fresh_memory, status_code
+from dctjax.hybrid._event import _transition
+from dctjax.hybrid._system import _guard, _vector_field
 
 # Monte-Carlo batches: phases of at most 64 output points (32 ms) or 500 steps, so lanes stay
 # in step; 80 phases cover 0.86 s (27 windows) plus the ~10 events of an engagement. The
@@ -418,7 +413,7 @@ def monte_carlo_section(res, params, quick, out):
     def one(a, cfg=single_config):
         sc = eqx.tree_at(lambda s: s.chamfer_alignment, engagement, a)
         r = simulate(sc, params, cfg)
-        return r.omega[-1, 0], r.actuators[-1, 8], r.hybrid.status
+        return r.omega[-1, 0], r.actuators[-1, 8], status_code(r.hybrid.status)
 
     single = jax.jit(one)
     jax.block_until_ready(single(0.1 * pitch))
@@ -474,7 +469,7 @@ def work_precision_section(res, params, quick, out):
                 "time_s": _time(f, params, scenario, cfg),
                 "steps": int(np.sum(np.asarray(rr.hybrid.num_steps))),
                 "max_speed_error_radps": err,
-                "status": int(rr.hybrid.status),
+                "status": int(status_code(rr.hybrid.status)),
             }
         )
     res["work_precision"] = wp

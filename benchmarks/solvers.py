@@ -31,7 +31,7 @@ import dctjax  # noqa: F401  (float64)
 from dctjax._simulate import PITCH, SCENARIOS, simulate
 from dctjax.dct._params import Params
 from dctjax.dct._reduction import ModelReduction, reduction
-from dctjax.hybrid._solve import SolverConfig
+from dctjax.hybrid import SolverConfig, status_code
 from dctjax.jobs import _montecarlo as mc
 
 SOLVERS = ("Bosh3", "UnrolledBosh3")
@@ -74,7 +74,7 @@ def main(argv=None) -> dict:
         def one(a, cfg, red=red):
             sc = eqx.tree_at(lambda q: q.chamfer_alignment, engagement, a)
             r = simulate(sc, params, cfg, check=False, reduction=red)
-            return r.omega[-1, 0], jnp.sum(r.hybrid.num_steps), r.hybrid.status
+            return r.omega[-1, 0], jnp.sum(r.hybrid.num_steps), status_code(r.hybrid.status)
 
         batches = {
             s: jax.jit(jax.vmap(lambda a, s=s: one(a, dataclasses.replace(batch_cfg, solver=s))))

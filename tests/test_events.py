@@ -31,10 +31,15 @@ from dctjax._validate import checked
 from dctjax.analysis._metrics import stage_time
 from dctjax.analysis._report import status_text
 from dctjax.components import _synchroniser as sy
-from dctjax.hybrid._solve import (
+from dctjax.hybrid import (
+    EVENT_KINDS,
+    EventKind,
     SimulationError,
     SolverConfig,
     Status,
+    status_code,
+    status_from_code,
+    status_message,
 )
 
 BATCH = SolverConfig(max_steps=500, save_window=64, n_phases=64, solver="UnrolledBosh3")
@@ -69,14 +74,57 @@ def coincident(exact):
     return simulate(_engagement(), exact, BATCH)
 
 
-def test_status_codes_and_messages():
-    assert [int(s) for s in Status] == [0, 1, 2, 3, 4, 5, 6]
-    assert Status.OK.message == "ok"
-    for s in Status:
-        assert Status.describe(jnp.asarray(int(s))) == s.message and s.message
-    assert "n_phases" in Status.OUT_OF_PHASES.message
-    assert "unknown" in Status.describe(17)
+STATUS_ORDER = (
+    "ok",
+    "out_of_phases",
+    "solver_failed",
+    "non_finite",
+    "stuck_guard",
+    "no_progress",
+    "unsaved_output",
+)
+"""`Status`'s members in code order: the codes are written to tables (Monte-Carlo's
+samples.csv), so a reordering would change what old tables mean."""
+
+
+def test_status_is_an_enumeration_of_messages():
+    """`Status` is a JAX enumeration whose values are the messages: one member per outcome,
+    codes in a fixed order for tables, a message for each, and no integer aliases."""
+    assert len(Status) == len(STATUS_ORDER)
+    for k, name in enumerate(STATUS_ORDER):
+        item = getattr(Status, name)
+        assert int(status_code(item)) == k
+        assert bool(status_from_code(k) == item) and bool(status_from_code(np.int32(k)) == item)
+        assert Status[item] == status_message(k) and Status[item]
+    assert Status[Status.ok] == "ok"
+    assert "n_phases" in Status[Status.out_of_phases]
+    assert bool(Status.ok != Status.non_finite)
+    with pytest.raises(ValueError, match="allowed integers 0 to 6"):
+        status_from_code(7)
+    with pytest.raises(ValueError, match="allowed integers 0 to 6"):
+        status_from_code(-1)
+    with pytest.raises(ValueError):
+        Status.ok == 0  # noqa: B015  (items compare only with items)
+    batch = status_from_code(np.array([0, 4, 0]))
+    np.testing.assert_array_equal(np.asarray(batch == Status.stuck_guard), [False, True, False])
+    np.testing.assert_array_equal(np.asarray(status_code(batch)), [0, 4, 0])
+    for alias in ("STATUS_OK", "STATUS_OUT_OF_PHASES", "STATUS_SOLVER_FAILED", "EVENT_LOCK"):
+        assert not hasattr(dctjax.hybrid, alias), alias
+    error = SimulationError("failed", 3, 0.5)
+    assert bool(error.status == Status.non_finite) and error.t == 0.5
     assert dctjax.Status is Status and dctjax.SimulationError is SimulationError
+
+
+def test_event_kinds_carry_their_messages():
+    assert [int(k) for k in EventKind] == list(range(7))
+    assert EventKind.LOCK.message == "lock" and EventKind.NONE.message == "no event"
+    assert all(k.message for k in EventKind)
+    assert EVENT_KINDS == {
+        EventKind.LOCK: "lock",
+        EventKind.BREAK: "break-away",
+        EventKind.REVERSE: "slip reversal",
+        EventKind.SYSTEM: "stage",
+    }
 
 
 def test_engagement_at_the_coincident_alignment_engages(coincident):
@@ -86,7 +134,7 @@ def test_engagement_at_the_coincident_alignment_engages(coincident):
     round-off moved the re-seat to 0.12407 s, so this run no longer exercises the tie itself.
     The settling of guards at a phase start is checked deterministically below.)"""
     h = coincident.hybrid
-    assert int(h.status) == Status.OK
+    assert bool(h.status == Status.ok)
     t_lock = float(stage_time(coincident, sy.LOCKED))
     print("lock", t_lock)
     assert 0.15 < t_lock < 0.16
@@ -97,7 +145,7 @@ def test_engagement_at_the_coincident_alignment_engages(coincident):
 def test_stuck_guard_is_an_error_not_a_silent_run(params, monkeypatch):
     """A guard at or below zero at a phase start that no transition can clear (here a stage
     guard forced to -1, so no sign change is ever seen): the run stops there with
-    `Status.STUCK_GUARD` and `simulate` raises, instead of running on with its events blind."""
+    `Status.stuck_guard` and `simulate` raises, instead of running on with its events blind."""
     from dctjax.dct._powertrain import DctPowertrain
 
     monkeypatch.setattr(
@@ -107,10 +155,10 @@ def test_stuck_guard_is_an_error_not_a_silent_run(params, monkeypatch):
     scenario = dataclasses.replace(cruise_scenario(), t_end=0.037)
     with pytest.raises(SimulationError, match="guard") as info:
         simulate(scenario, params)
-    assert info.value.status == Status.STUCK_GUARD
+    assert bool(info.value.status == Status.stuck_guard)
     assert info.value.t == 0.0
     r = simulate(scenario, params, check=False)
-    assert int(r.hybrid.status) == Status.STUCK_GUARD
+    assert bool(r.hybrid.status == Status.stuck_guard)
     assert "guard" in status_text(r) and f"t = {float(r.hybrid.t_final):.6f} s" in status_text(r)
     assert np.all(np.isnan(np.asarray(r.omega)[1:]))  # nothing past the stop is reported
 
@@ -153,9 +201,9 @@ def test_huge_k9_stops_at_the_first_non_finite_step(params, short):
     with pytest.raises(SimulationError, match="non-finite") as info:
         simulate(short, _k9(params, 1e308))
     assert time.perf_counter() - start < 5.0
-    assert info.value.status == Status.NON_FINITE
+    assert bool(info.value.status == Status.non_finite)
     r = simulate(short, _k9(params, 1e308), check=False)
-    assert int(r.hybrid.status) == Status.NON_FINITE
+    assert bool(r.hybrid.status == Status.non_finite)
     assert int(np.sum(np.asarray(r.hybrid.num_steps))) < 10
     assert "non-finite" in status_text(r)
 
@@ -167,7 +215,7 @@ def test_stalled_phase_is_no_progress(params, short):
     reuses the compiled solve of `short`."""
     config = SolverConfig(n_phases=short.max_phases, dt0=1e-16, pcoeff=0.0, icoeff=0.0)
     r = simulate(short, params, config, check=False)
-    assert int(r.hybrid.status) == Status.NO_PROGRESS
+    assert bool(r.hybrid.status == Status.no_progress)
     assert int(np.sum(np.asarray(r.hybrid.num_steps))) == config.max_steps
     assert float(r.hybrid.t_final) < 1e-9
     with pytest.raises(SimulationError, match="without advancing time"):
@@ -180,9 +228,9 @@ def test_cli_reports_a_failed_run_without_traceback(monkeypatch, capsys, tmp_pat
     def failing(*args, **kwargs):
         raise SimulationError(
             "simulation of 'cruise' failed: "
-            + Status.NON_FINITE.message
+            + Status[Status.non_finite]
             + "; stopped at t = 0.010000 s",
-            Status.NON_FINITE,
+            Status.non_finite,
             0.01,
         )
 
@@ -277,7 +325,7 @@ def test_coupled_clutches_never_restart_from_a_cut_off_segment():
     with pytest.raises(SimulationError, match="phases"):
         simulate_coupled_clutches(ts, config=config)
     run = simulate_coupled_clutches(ts, config=config, check=False)
-    assert np.all(run["status"] == Status.OUT_OF_PHASES)
+    assert np.all(run["status"] == int(status_code(Status.out_of_phases)))
     t_stop = run["t_final"][0]
     assert t_stop < 0.4
     assert np.all(np.isnan(run["w1"][ts > t_stop]))

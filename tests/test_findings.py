@@ -17,6 +17,7 @@ from dctjax.analysis._reproduce import STATEMENTS, Verdict, comparison_markdown,
 from dctjax.components import _synchroniser as sy
 from dctjax.components._clutch import dynamic_torque, static_torque
 from dctjax.dct._powertrain import preparation_pressure
+from dctjax.hybrid import Status
 
 BASELINE_STEPS_TABLE3 = 67079
 """Solver steps of the baseline study with Table 3's damping alone (`make bench`, the figure the
@@ -196,7 +197,7 @@ def test_negative_flank_opposes_the_relative_speed(studies):
 @pytest.mark.parametrize("name", STUDIES)
 def test_energy_residual_below_1e_6_of_engine_work(studies, name):
     r, m = studies[name][1], studies[name][2]
-    assert int(r.hybrid.status) == 0
+    assert bool(r.hybrid.status == Status.ok)
     assert m["energy_residual_rel"] < 1e-6
     # The structural dampers' dissipation is in the account.
     assert m["energy_residual_rel"] >= 0.0

@@ -9,15 +9,14 @@ from dctjax._simulate import clutch_shift_scenario, simulate
 from dctjax.analysis._metrics import scenario_metrics
 from dctjax.dct._friction import FrictionLaws, friction_laws
 from dctjax.dct._powertrain import CL1, CL2
-from dctjax.hybrid._friction import Exact, Smoothed, parse_friction_law, regularised_torque
-from dctjax.hybrid._solve import (
-    EVENT_BREAK,
-    EVENT_LOCK,
-    EVENT_REVERSE,
-    EVENT_SLIP,
-    EVENT_SYNC,
+from dctjax.hybrid import (
+    EventKind,
+    Exact,
     Mode,
+    Smoothed,
     SolverConfig,
+    parse_friction_law,
+    regularised_torque,
 )
 
 DYN, STAT = 100.0, 120.0  # N m: capacities with the default clutches' mu_S / mu_D = 1.17
@@ -113,13 +112,13 @@ def test_smoothed_shift_has_no_clutch_events_and_no_lock(smoothed_shift):
     kinds = np.asarray(h.event_kind)
     couplings = np.asarray(h.event_coupling)
     clutch = (couplings == CL1) | (couplings == CL2)
-    for kind in (EVENT_LOCK, EVENT_BREAK, EVENT_REVERSE):
+    for kind in (EventKind.LOCK, EventKind.BREAK, EventKind.REVERSE):
         assert not np.any(clutch & (kinds == kind)), kind
     valid = np.asarray(r.valid)
     assert np.all(np.asarray(r.locks)[valid][:, [CL1, CL2]] == 0.0)
     # What the controller and the metrics need is detected: CL1 slipping, CL2 synchronised.
-    assert np.any((couplings == CL1) & (kinds == EVENT_SLIP))
-    assert np.any((couplings == CL2) & (kinds == EVENT_SYNC))
+    assert np.any((couplings == CL1) & (kinds == EventKind.SLIP))
+    assert np.any((couplings == CL2) & (kinds == EventKind.SYNC))
 
 
 def test_smoothed_shift_closes_the_energy_account(smoothed_shift, params):

@@ -1,6 +1,14 @@
-"""The hybrid engine: its event root finder (`hybrid._solve.EventRootFinder`), the step
-controllers' record of where a phase ended, and the check that no output point is left unsaved."""
+"""The hybrid engine: its event root finder (`hybrid.EventRootFinder`), the step
+controllers' record of where a phase ended, the check that no output point is left unsaved, the
+systems' interface (abstract hooks, final systems) and the private diffrax state the step
+controllers rely on."""
 
+import importlib
+import inspect
+import pathlib
+import typing
+
+import diffrax as dfx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,7 +16,21 @@ import optimistix as optx
 import pytest
 
 import dctjax  # noqa: F401  (enables float64)
-from dctjax.hybrid._solve import EventRootFinder
+from dctjax import hybrid
+from dctjax.dct._powertrain import DctPowertrain
+from dctjax.hybrid import (
+    AbstractSystem,
+    EventRootFinder,
+    FinitePIDController,
+    FixedSteps,
+    SolverConfig,
+    Status,
+    UnrolledBosh3,
+    simulate_hybrid,
+    unsaved_output,
+)
+from dctjax.rigs._coupled_clutches import CoupledClutches, coupled_clutches_network, initial_state
+from dctjax.rigs._two_synchronisers import TwoSynchroniserRig
 
 
 def _root(level, atol, newton_steps):
@@ -64,9 +86,6 @@ def test_fixed_steps_keep_their_size_when_the_interval_changes():
     """`FixedSteps` steps dt0 from t0 and clips only the last step: the step grid of a phase
     moves with its start, not with its length (diffrax's ConstantStepSize would spread the
     interval over ceil(length / dt0) equal steps)."""
-    import diffrax as dfx
-
-    from dctjax.hybrid._solve import FixedSteps
 
     def grid(t1):
         sol = dfx.diffeqsolve(
@@ -88,8 +107,6 @@ def test_fixed_steps_keep_their_size_when_the_interval_changes():
 
 
 def _van_der_pol(solver, mu, saveat):
-    import diffrax as dfx
-
     def field(t, y, args):
         return jnp.stack([y[1], args * (1 - y[0] ** 2) * y[1] - y[0]])
 
@@ -111,10 +128,6 @@ def test_unrolled_bosh3_is_diffrax_bosh3():
     """The unrolled stages are the same method as `diffrax.Bosh3`: the same accepted steps on a
     stiffish Van der Pol oscillator (mu = 3), the same dense output to round-off amplified
     over ~1400 steps (measured 6e-15), and the same reverse-mode derivative with respect to mu."""
-    import diffrax as dfx
-
-    from dctjax.hybrid._solvers import UnrolledBosh3
-
     saveat = dfx.SaveAt(ts=jnp.linspace(0.0, 6.0, 61))
     ours = _van_der_pol(UnrolledBosh3(), jnp.asarray(3.0), saveat)
     ref = _van_der_pol(dfx.Bosh3(), jnp.asarray(3.0), saveat)
@@ -141,13 +154,6 @@ def test_a_lane_ends_its_phases_where_its_solver_stopped_whatever_the_other_lane
 
     The pair is the MSL coupled clutches at two torque amplitudes whose lock-ups fall in
     different phases; before the fix the first lane's grid had an unsaved (inf) point at 0.904 s."""
-    from dctjax.hybrid._solve import SolverConfig, simulate_hybrid
-    from dctjax.rigs._coupled_clutches import (
-        CoupledClutches,
-        coupled_clutches_network,
-        initial_state,
-    )
-
     net = coupled_clutches_network()
     config = SolverConfig(rtol=1e-8, atol=1e-8, n_phases=400, max_steps=10, save_window=32)
     ts = jnp.linspace(0.0, 1.0, 1001)
@@ -161,7 +167,7 @@ def test_a_lane_ends_its_phases_where_its_solver_stopped_whatever_the_other_lane
     a = 8.0 + 24.0 / 7.0
     pair = batch(jnp.asarray([a, 12.0]))
     twin = batch(jnp.asarray([a, a]))
-    assert np.all(np.asarray(pair.status) == 0)
+    assert np.all(np.asarray(pair.status == Status.ok))
     assert np.all(np.isfinite(np.asarray(pair.ys.omega)))
     assert int(np.sum(np.asarray(pair.event_kind[1]) != 0)) > 0  # the other lane has events
     for field in ("omega", "theta", "work"):
@@ -175,11 +181,9 @@ def test_a_lane_ends_its_phases_where_its_solver_stopped_whatever_the_other_lane
 
 
 def test_an_unsaved_output_point_between_start_and_stop_is_found():
-    """`unsaved_output` (which turns an ok run into `Status.UNSAVED_OUTPUT`) looks at every
+    """`unsaved_output` (which turns an ok run into `Status.unsaved_output`) looks at every
     leaf of the grid from t0 to where the run got, and only there: NaN after the stop (a run
     out of phases) or before t0 is not unsaved output."""
-    from dctjax.hybrid._solve import Status, unsaved_output
-
     ts = jnp.linspace(0.0, 1.0, 11)
     grid = {"omega": jnp.ones((11, 3)), "work": jnp.ones(11)}
     assert not bool(unsaved_output(ts, 0.0, 1.0, grid))
@@ -194,4 +198,136 @@ def test_an_unsaved_output_point_between_start_and_stop_is_found():
     batched = jax.vmap(unsaved_output, in_axes=(None, None, 0, None))
     late = dict(grid, work=grid["work"].at[9].set(jnp.nan))
     np.testing.assert_array_equal(batched(ts, 0.0, jnp.asarray([0.5, 1.0]), late), [False, True])
-    assert "report" in Status.UNSAVED_OUTPUT.message
+    assert "report" in Status[Status.unsaved_output]
+
+
+# -- the systems' interface -------------------------------------------------------------------
+
+HOOKS = {"forces", "actuator_rates", "smoothing", "stage_guard", "stage_transition"}
+SYSTEMS = (DctPowertrain, CoupledClutches, TwoSynchroniserRig)
+
+
+def test_every_hook_of_a_system_is_abstract_and_the_systems_are_final():
+    """`AbstractSystem` implements none of its hooks (the abstract/final pattern): each
+    concrete system states every one, overrides no concrete method of an abstract base, and is
+    final. A system that leaves a hook out cannot be built."""
+    assert set(AbstractSystem.__abstractmethods__) == HOOKS
+    for system in SYSTEMS:
+        assert getattr(system, "__final__", False), system.__name__
+        assert not system.__abstractmethods__, system.__name__
+        for hook in HOOKS:
+            assert hook in vars(system), (system.__name__, hook)
+        for base in system.__mro__[1:]:
+            for name, value in vars(base).items():
+                if callable(value) and not getattr(value, "__isabstractmethod__", False):
+                    if base.__module__.startswith("dctjax.") and not name.startswith("__"):
+                        assert name not in vars(system), (system.__name__, base.__name__, name)
+
+    class NoStages(AbstractSystem):
+        network: object
+
+        def forces(self, t, y, mode, memory):
+            return jnp.zeros(0), (jnp.zeros(0), jnp.zeros(0))
+
+        def actuator_rates(self, t, y, mode, memory):
+            return jnp.zeros(0)
+
+        def smoothing(self, mode):
+            return None
+
+    with pytest.raises(TypeError, match="abstract"):
+        NoStages(coupled_clutches_network())
+
+
+def test_every_concrete_system_of_the_package_is_listed():
+    """`SYSTEMS` holds every concrete `AbstractSystem` of the package (so the test above sees
+    each one)."""
+    found = set()
+    src = pathlib.Path(dctjax.__file__).parent
+    for path in sorted(src.rglob("_*.py")):
+        if path.name == "__init__.py":
+            continue
+        module = importlib.import_module(
+            "dctjax." + ".".join(path.relative_to(src).with_suffix("").parts)
+        )
+        for value in vars(module).values():
+            if inspect.isclass(value) and issubclass(value, AbstractSystem):
+                if value is not AbstractSystem and not inspect.isabstract(value):
+                    found.add(value)
+    assert found == set(SYSTEMS)
+
+
+# -- the private diffrax state the step controllers read ---------------------------------------
+
+
+def test_diffrax_is_the_tested_minor_version():
+    """`FixedSteps` and `FinitePIDController` read diffrax's private controller state
+    (below); pyproject pins diffrax to the minor version whose state they were written for.
+    On an upgrade, check the tests below against the new diffrax, then move the pin."""
+    major, minor = (int(x) for x in dfx.__version__.split(".")[:2])
+    assert (major, minor) == (0, 7), dfx.__version__
+
+
+def test_diffrax_controller_interfaces_are_the_ones_the_controllers_extend():
+    """The arguments of the methods the controllers override, in diffrax's order."""
+    init = ["self", "terms", "t0", "t1", "y0", "dt0", "args", "func", "error_order"]
+    adapt = [
+        "self",
+        "t0",
+        "t1",
+        "y0",
+        "y1_candidate",
+        "args",
+        "y_error",
+        "error_order",
+        "controller_state",
+    ]
+    for cls in (dfx.ConstantStepSize, dfx.PIDController):
+        assert list(inspect.signature(cls.init).parameters) == init, cls
+        assert list(inspect.signature(cls.adapt_step_size).parameters) == adapt, cls
+
+
+def test_constant_step_size_state_adds_dt0_on_the_minus_one_marker():
+    """`FixedSteps.init` builds `ConstantStepSize`'s state tuple `(steps_completed,
+    num_steps, t0, t1_or_dt0)` with `num_steps = -1`, diffrax's marker for "add dt0 each
+    step"; `adapt_step_size` returns `(keep, next_t0, next_t1, made_jump, state, result)`."""
+    t0, t1, dt0 = 0.0, 0.25, 0.1
+    tnext, state = FixedSteps().init(None, t0, 1.0, None, dt0, None, None, None)
+    (inner, t_rec, y_rec) = state
+    assert float(tnext) == t0 + dt0 and float(t_rec) == t0 and y_rec is None
+    assert len(inner) == 4 and int(inner[1]) == -1
+    y = jnp.ones(2)
+    out = dfx.ConstantStepSize().adapt_step_size(t0, t1, y, y, None, None, None, inner)
+    keep, next_t0, next_t1, made_jump, new_state, result = out
+    assert bool(keep) and float(next_t0) == t1 and not bool(made_jump)
+    assert float(next_t1) == pytest.approx(t1 + dt0, rel=1e-15)
+    assert len(new_state) == 4 and int(new_state[0]) == 2 and int(new_state[1]) == -1
+    assert bool(result == dfx.RESULTS.successful)
+
+
+@pytest.mark.parametrize("controller", [FixedSteps(), FinitePIDController(rtol=1e-6, atol=1e-6)])
+def test_the_controllers_record_where_the_solve_ended(controller):
+    """`SaveAt(controller_state=True)` returns the controllers' `(state, t, y)`: the time and
+    state where diffrax's loop stopped (`_record_end`), which `simulate_hybrid` ends a phase
+    at. Checked against the solve's own t1 output."""
+    sol = dfx.diffeqsolve(
+        dfx.ODETerm(lambda t, y, a: -y),
+        dfx.Bosh3(),
+        0.0,
+        1.05,
+        0.1,
+        jnp.asarray([1.0, 2.0]),
+        stepsize_controller=controller,
+        saveat=dfx.SaveAt(t1=True, controller_state=True),
+        max_steps=64,
+    )
+    _, t_reached, y_reached = sol.controller_state
+    assert float(t_reached) == 1.05
+    np.testing.assert_array_equal(np.asarray(y_reached), np.asarray(sol.ys[-1]))
+
+
+def test_status_codes_are_read_from_equinox_items():
+    """`status_code` reads an item's index from equinox's `EnumerationItem._value`."""
+    assert hasattr(Status.ok, "_value") and int(Status.ok._value) == 0
+    assert int(hybrid.status_code(Status.unsaved_output)) == len(Status) - 1
+    assert typing.get_type_hints(hybrid.HybridSolution)["status"] is Status

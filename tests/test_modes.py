@@ -34,7 +34,7 @@ def test_shuffle_modes(params):
 
 def test_modes_satisfy_the_eigenproblem(params):
     net = dctjax.dct_network(params.driveline)
-    from dctjax.hybrid._network import stiffness_matrix
+    from dctjax.hybrid import stiffness_matrix
 
     K = np.asarray(stiffness_matrix(net))
     M = np.diag(np.asarray(net.inertia))

@@ -20,7 +20,7 @@ import pytest
 from dctjax._cli import main
 from dctjax._simulate import synchroniser_study
 from dctjax.analysis._report import OutputError
-from dctjax.hybrid._solve import BATCH_CONFIG
+from dctjax.hybrid import BATCH_CONFIG
 from dctjax.jobs import _montecarlo as mc
 
 N, CHUNK = 16, 8

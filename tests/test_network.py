@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import dctjax
-from dctjax.hybrid._network import (
+from dctjax.hybrid import (
     LOCK_TABLE_MAX_COUPLINGS,
     _direct_lock_solve,
     _table_lock_solve,

@@ -24,7 +24,7 @@ from dctjax.components._control import (
     clutch1_command,
     profile_commands,
 )
-from dctjax.hybrid._solve import NEVER
+from dctjax.hybrid import NEVER
 from dctjax.jobs._optimise import (
     Optimiser,
     Problem,

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from dctjax.components import _synchroniser as sy
-from dctjax.hybrid._solve import Status
+from dctjax.hybrid import Status
 from dctjax.rigs._two_synchronisers import INERTIA, SYNCHRONISERS, simulate_rig, stage_events
 
 
@@ -15,7 +15,7 @@ def rig():
 
 
 def test_rig_runs_both_engagements_through_their_stage_events(rig):
-    assert int(rig.solution.status) == Status.OK
+    assert bool(rig.solution.status == Status.ok)
     events = stage_events(rig)
     by_sync = {name: [stage for _, n, stage in events if n == name] for name in SYNCHRONISERS}
     expected = [sy.SPEED_SYNC, sy.RING_UNBLOCK, sy.SECOND_FREE_FLY, sy.INDEXING]

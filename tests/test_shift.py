@@ -17,13 +17,7 @@ from dctjax.analysis._metrics import cost_window, scenario_metrics, shift_cost, 
 from dctjax.components._clutch import clamp_force
 from dctjax.components._control import AbstractController
 from dctjax.dct._powertrain import CL1, CL2, DctPowertrain, initial_state, make_powertrain
-from dctjax.hybrid._solve import (
-    EVENT_BREAK,
-    EVENT_LOCK,
-    SolverConfig,
-    fresh_memory,
-    simulate_hybrid,
-)
+from dctjax.hybrid import EventKind, SolverConfig, Status, fresh_memory, simulate_hybrid
 
 
 @pytest.fixture(scope="module")
@@ -49,13 +43,13 @@ def test_shift_phases_and_lockup(shift, params):
             )
         }
     )
-    assert int(r.hybrid.status) == 0
+    assert bool(r.hybrid.status == Status.ok)
     assert 0.040 <= m["torque_phase_s"] <= 0.060
     assert 0.200 <= m["inertia_phase_s"] <= 0.300
     kinds = list(
         zip(np.asarray(r.hybrid.event_coupling), np.asarray(r.hybrid.event_kind), strict=True)
     )
-    assert (CL2, EVENT_LOCK) in kinds
+    assert (CL2, EventKind.LOCK) in kinds
     # Engine speed after lock-up, averaged over one shuffle period, on the 4th-gear ratio.
     assert abs(m["engine_speed_after_lockup_radps"] / m["engine_speed_4th_ratio_radps"] - 1) < 0.01
     f4 = dctjax.shuffle_frequency(params, 4)
@@ -106,8 +100,8 @@ def test_stick_slip_breakaway_and_relock_exact(params):
     ]
     print(events)
     # Capacity falls below the ~67 N m CL1 carries once the lagged pressure is under 2.3 bar.
-    assert events[0][1:] == (CL1, EVENT_BREAK) and 0.05 < events[0][0] < 0.12
-    relock = [e for e in events if e[1:] == (CL1, EVENT_LOCK)]
+    assert events[0][1:] == (CL1, EventKind.BREAK) and 0.05 < events[0][0] < 0.12
+    relock = [e for e in events if e[1:] == (CL1, EventKind.LOCK)]
     assert relock and relock[-1][0] > 0.12
     net = system.network
     slip = np.asarray(sol.ys.omega @ net.coupling_weights[CL1])
@@ -186,7 +180,7 @@ def test_vmap_over_inertia_phase_pressure_equals_loop(params):
     def run(p2):
         sc = eqx.tree_at(lambda s: s.schedule.cl2_inertia_pressure, scenario, p2)
         r = simulate(sc, params)
-        t_lock = dctjax.analysis._metrics.event_time(r, CL2, EVENT_LOCK)
+        t_lock = dctjax.analysis._metrics.event_time(r, CL2, EventKind.LOCK)
         return jnp.stack([t_lock, r.omega[-1, 0], shift_cost(r, params, window)])
 
     batched = jax.jit(jax.vmap(run))(pressures)
@@ -365,7 +359,7 @@ def test_short_phases_give_the_same_shift(shift, params):
     r1 = simulate(scenario, params, SolverConfig(n_phases=80, max_steps=400, save_window=32))
     m1 = scenario_metrics(r1, params, scenario)
     steps = np.asarray(r1.hybrid.num_steps)
-    assert int(r1.hybrid.status) == 0
+    assert bool(r1.hybrid.status == Status.ok)
     assert np.sum(steps > 0) > 30  # the run really was cut into short phases
     assert steps.max() <= 400
     e0, e1 = (np.asarray(r.hybrid.event_times) for r in (r0, r1))
@@ -399,7 +393,7 @@ def test_solver_config_rejects_bad_values():
 
 
 def test_newton_kappa_reaches_the_implicit_solvers_newton_iteration():
-    from dctjax.hybrid._solvers import make_solver
+    from dctjax.hybrid import make_solver
 
     assert make_solver("Kvaerno3", 0.1).root_finder.kappa == 0.1
     assert make_solver("Kvaerno3").root_finder.kappa == 1e-2  # diffrax's default
@@ -430,14 +424,14 @@ def test_run_out_of_phases_keeps_what_it_did(shift, params):
     """Too few phases stop the run early: `simulate` raises; with check=False the status says
     where, and the result holds the run up to there (equal to the full run) and NaN after."""
     from dctjax.analysis._report import status_text
-    from dctjax.hybrid._solve import STATUS_OUT_OF_PHASES, SimulationError
+    from dctjax.hybrid import SimulationError
 
     scenario, full, _ = shift
     with pytest.raises(SimulationError, match="n_phases"):
         simulate(scenario, params, SolverConfig(n_phases=3))
     r = simulate(scenario, params, SolverConfig(n_phases=3), check=False)
     t_final = float(r.hybrid.t_final)
-    assert int(r.hybrid.status) == STATUS_OUT_OF_PHASES
+    assert bool(r.hybrid.status == Status.out_of_phases)
     assert 0.0 < t_final < scenario.t_end
     assert f"t = {t_final:.6f} s" in status_text(r) and "n_phases" in status_text(r)
     ts = np.asarray(r.ts)

@@ -9,12 +9,12 @@ from scipy.integrate import solve_ivp
 
 import dctjax
 from dctjax._simulate import simulate
-from dctjax.hybrid._solve import SolverConfig
+from dctjax.hybrid import SolverConfig, Status
 
 
 def test_cruise_runs_and_energy_balances(cruise):
     _, r = cruise
-    assert int(r.hybrid.status) == 0
+    assert bool(r.hybrid.status == Status.ok)
     assert not np.any(np.asarray(r.hybrid.event_kind))  # no state change in a cruise
     engine_work = float(r.work[-1, 0])
     assert engine_work > 1e4

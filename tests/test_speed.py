@@ -17,8 +17,12 @@ from dctjax.dct._reduction import (
     reduction,
     shafts_above,
 )
-from dctjax.hybrid._network import constrained_solution, lock_velocity_reset
-from dctjax.hybrid._solve import INTEGRAL_CONTROLLER, SolverConfig
+from dctjax.hybrid import (
+    INTEGRAL_CONTROLLER,
+    SolverConfig,
+    constrained_solution,
+    lock_velocity_reset,
+)
 
 pytestmark = pytest.mark.xdist_group("speed")
 

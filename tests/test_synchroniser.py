@@ -18,7 +18,7 @@ from dctjax.analysis._metrics import (
     sync_lock_impulse,
 )
 from dctjax.components import _synchroniser as sy
-from dctjax.hybrid._solve import SolverConfig
+from dctjax.hybrid import SolverConfig, Status, status_code
 
 SYN = sy.Synchroniser()
 
@@ -88,7 +88,7 @@ def test_bad_synchroniser_values_raise(field, value, match):
 def _stage_order(result):
     h = result.hybrid
     firsts = [float(stage_time(result, k)) for k in range(1, 6)]
-    return firsts, int(h.status)
+    return firsts, int(status_code(h.status))
 
 
 def test_baseline_stages_in_order_and_timing(studies):
@@ -151,7 +151,7 @@ def test_weak_cone_reports_premature_unblocking(params):
     r = simulate(scenario, weak)
     m = scenario_metrics(r, weak, scenario)
     print(m["sync_outcome"], m["indexing_relative_speed_radps"], m["sync_lock_impulse_Nms"])
-    assert int(r.hybrid.status) == 0
+    assert bool(r.hybrid.status == Status.ok)
     assert m["sync_outcome"] == "clash"
     # The gear meets the dog teeth nearly unsynchronised (~44 rad/s before the shift).
     assert abs(m["indexing_relative_speed_radps"]) > 20.0
@@ -214,7 +214,12 @@ def test_vmap_over_16_alignments_shows_both_flanks(params):
 
     def run(a):
         r = simulate(eqx.tree_at(lambda s: s.chamfer_alignment, scenario, a), params)
-        return (r.actuators[-1, 11], r.actuators[-1, 9], stage_time(r, sy.LOCKED), r.hybrid.status)
+        return (
+            r.actuators[-1, 11],
+            r.actuators[-1, 9],
+            stage_time(r, sy.LOCKED),
+            status_code(r.hybrid.status),
+        )
 
     flank, back, t_lock, status = (np.asarray(x) for x in jax.jit(jax.vmap(run))(alignments))
     print(np.c_[np.asarray(alignments) / pitch, flank, back, t_lock])

@@ -84,21 +84,21 @@ from .dct._topology import dct_network as dct_network
 from .dct._topology import powertrain_accelerations as powertrain_accelerations
 from .dct._topology import rigid_speeds as rigid_speeds
 from .dct._topology import state_locks as state_locks
-from .hybrid._friction import AbstractFrictionLaw as AbstractFrictionLaw  # noqa: E402
-from .hybrid._friction import Exact as Exact
-from .hybrid._friction import Smoothed as Smoothed
-from .hybrid._network import Network as Network  # noqa: E402
-from .hybrid._network import NetworkBuilder as NetworkBuilder
-from .hybrid._network import constrained_accelerations as constrained_accelerations
-from .hybrid._network import lock_velocity_reset as lock_velocity_reset
-from .hybrid._network import network_accelerations as network_accelerations
-from .hybrid._solve import BATCH_CONFIG as BATCH_CONFIG  # noqa: E402
-from .hybrid._solve import INTEGRAL_CONTROLLER as INTEGRAL_CONTROLLER
-from .hybrid._solve import SOLVER_PRESETS as SOLVER_PRESETS
-from .hybrid._solve import SimulationError as SimulationError
-from .hybrid._solve import SolverConfig as SolverConfig
-from .hybrid._solve import Status as Status
-from .hybrid._solve import solver_preset as solver_preset
+from .hybrid import BATCH_CONFIG as BATCH_CONFIG  # noqa: E402
+from .hybrid import INTEGRAL_CONTROLLER as INTEGRAL_CONTROLLER
+from .hybrid import SOLVER_PRESETS as SOLVER_PRESETS
+from .hybrid import AbstractFrictionLaw as AbstractFrictionLaw  # noqa: E402
+from .hybrid import Exact as Exact
+from .hybrid import Network as Network  # noqa: E402
+from .hybrid import NetworkBuilder as NetworkBuilder
+from .hybrid import SimulationError as SimulationError
+from .hybrid import Smoothed as Smoothed
+from .hybrid import SolverConfig as SolverConfig
+from .hybrid import Status as Status
+from .hybrid import constrained_accelerations as constrained_accelerations
+from .hybrid import lock_velocity_reset as lock_velocity_reset
+from .hybrid import network_accelerations as network_accelerations
+from .hybrid import solver_preset as solver_preset
 from .jobs._calibrate import calibrate as calibrate  # noqa: E402
 from .jobs._compare_friction import friction_bias as friction_bias  # noqa: E402
 from .jobs._compare_friction import write_friction_bias as write_friction_bias

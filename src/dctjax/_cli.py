@@ -412,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse has printed its message; return its status
         return e.code if isinstance(e.code, int) else 2
-    from .hybrid._solve import SimulationError
+    from .hybrid import SimulationError
 
     try:
         return args.func(args)

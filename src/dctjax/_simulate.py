@@ -20,8 +20,7 @@ from .dct._profile import StepProfile, step_profile
 from .dct._reduction import ModelReduction
 from .dct._reduction import reduction as named_reduction
 from .dct._topology import COORDINATES, LOCKS, SOURCES, coordinate_index
-from .hybrid._network import elastic_energy, kinetic_energy
-from .hybrid._solve import (
+from .hybrid import (
     NEVER,
     SOLVER_PRESETS,
     HybridSolution,
@@ -30,8 +29,10 @@ from .hybrid._solve import (
     SimulationError,
     SolverConfig,
     Status,
+    elastic_energy,
     evaluate,
     fresh_memory,
+    kinetic_energy,
     simulate_hybrid,
     solver_result_message,
     work_names,
@@ -339,20 +340,20 @@ def _non_finite_quantities(result) -> list[str]:
 def status_text(result) -> str:
     """ "ok", or what stopped the run, when, and what to change (`Status` messages)."""
     h = result.hybrid
-    s = int(h.status)
-    if s == Status.OK:
+    s = h.status
+    if s == Status.ok:
         return "ok"
-    text = f"{Status.describe(s)}; stopped at t = {float(h.t_final):.6f} s"
-    if s == Status.OUT_OF_PHASES:
+    text = f"{Status[s]}; stopped at t = {float(h.t_final):.6f} s"
+    if s == Status.out_of_phases:
         text += f" after all {len(np.asarray(h.num_steps))} phases"
-    elif s == Status.NON_FINITE:
+    elif s == Status.non_finite:
         bad = _non_finite_quantities(result)
         text += (
             f" (non-finite: {', '.join(bad[:5])})"
             if bad
             else " (the state there is finite; the next step's state or derivative was not)"
         )
-    elif s == Status.SOLVER_FAILED:
+    elif s == Status.solver_failed:
         codes = np.asarray(h.solver_results)
         failed = sorted({solver_result_message(c) for c in codes if c not in (0, 1, 2)})
         if failed:
@@ -495,7 +496,7 @@ def simulate(
 
     A parameter or scenario value that is non-finite or outside its declared range raises at
     once (an `equinox` runtime error naming the field), also under `jit`. With `check` (the
-    default) a run whose status is not `Status.OK` raises `SimulationError` (message, time);
+    default) a run whose status is not `Status.ok` raises `SimulationError` (message, time);
     `check=False` returns it with its status, e.g. for batch jobs that sort failures out
     themselves. Under `jit`, `vmap` or `grad` the status is traced and not checked here: read
     `result.hybrid.status` there.
@@ -522,10 +523,10 @@ def simulate(
     laws = friction_laws(friction)
     result = _simulate(params, scenario, config, None if laws.is_exact else laws, rigid)
     status = result.hybrid.status
-    if check and not isinstance(status, jax.core.Tracer) and int(status) != Status.OK:
+    if check and not status.is_traced() and status != Status.ok:
         raise SimulationError(
             f"simulation of {scenario.name!r} failed: {status_text(result)}",
-            int(status),
+            status,
             float(result.hybrid.t_final),
         )
     return result

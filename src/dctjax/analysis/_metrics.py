@@ -15,7 +15,7 @@ import numpy as np
 
 from ..components import _synchroniser as sy
 from ..dct._powertrain import BACK, CL1, CL2, CONTACT_FLANK, CONTACT_SLIP, IMPULSE, INTERLOCK_SLIP
-from ..hybrid._solve import EVENT_BREAK, EVENT_LOCK, EVENT_SLIP, EVENT_SYNC, EVENT_SYSTEM, NEVER
+from ..hybrid import NEVER, EventKind
 from ._modes import shuffle_frequency
 
 
@@ -71,7 +71,7 @@ def stage_time(result, stage: int, after=0.0):
     Differentiable: event times are traced (implicit function theorem on the stage guard).
     """
     h = result.hybrid
-    hit = (h.event_kind == EVENT_SYSTEM) & (h.event_stage == stage) & (h.event_times >= after)
+    hit = (h.event_kind == EventKind.SYSTEM) & (h.event_stage == stage) & (h.event_times >= after)
     return jnp.min(jnp.where(hit, h.event_times, NEVER))
 
 
@@ -93,17 +93,17 @@ def shift_times(result, schedule):
     for good); earlier ones are stick-slip: micro-slips of CL1 near its slip point, or the
     synchroniser's lock impulse meeting the reduced CL1 capacity (the paper's Figure 10).
     Under a smoothed friction law (`hybrid._friction`) the lock-up and break-away are the
-    detections of synchronisation (`EVENT_SYNC`) and slipping (`EVENT_SLIP`).
+    detections of synchronisation (`EventKind.SYNC`) and slipping (`EventKind.SLIP`).
     """
     t_torque = schedule.t_torque
     t_lock = jnp.minimum(
-        event_time(result, CL2, EVENT_LOCK, after=t_torque),
-        event_time(result, CL2, EVENT_SYNC, after=t_torque),
+        event_time(result, CL2, EventKind.LOCK, after=t_torque),
+        event_time(result, CL2, EventKind.SYNC, after=t_torque),
     )
     h = result.hybrid
     hit = (
         (h.event_coupling == CL1)
-        & ((h.event_kind == EVENT_BREAK) | (h.event_kind == EVENT_SLIP))
+        & ((h.event_kind == EventKind.BREAK) | (h.event_kind == EventKind.SLIP))
         & (h.event_times >= schedule.t_prep)
         & (h.event_times < t_lock)
     )
@@ -286,7 +286,8 @@ def scenario_metrics(result, params, scenario) -> dict:
         }
     )
     t_cl1_early = min(
-        float(event_time(result, CL1, kind, after=s.t_prep)) for kind in (EVENT_BREAK, EVENT_SLIP)
+        float(event_time(result, CL1, kind, after=s.t_prep))
+        for kind in (EventKind.BREAK, EventKind.SLIP)
     )
     m["cl1_stick_slip_s"] = t_cl1_early if t_cl1_early < t_break else float("nan")
     if scenario.state == 1:

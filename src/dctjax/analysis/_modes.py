@@ -7,7 +7,7 @@ import numpy as np
 
 from .._custom_types import Array, Float
 from ..dct._topology import COORDINATE_INDEX, STATE_LOCKS, _driveline_of, dct_network
-from ..hybrid._network import Network, constrained_basis, damping_matrix, stiffness_matrix
+from ..hybrid import Network, constrained_basis, damping_matrix, stiffness_matrix
 
 RIGID_TOLERANCE = 1e-9
 """Eigenvalues below this fraction of the largest are rigid-body modes (reported as 0 Hz)."""

@@ -27,7 +27,7 @@ from ..dct._friction import friction_laws
 from ..dct._powertrain import ACTUATORS
 from ..dct._profile import event_name
 from ..dct._topology import COORDINATES, LOCKS, SOURCES, dct_network
-from ..hybrid._network import Network
+from ..hybrid import Network
 from ._plots import plot_common, plot_shift, plot_synchroniser
 
 

@@ -26,7 +26,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .._simulate import SCENARIOS, STUDIES, simulate
-from ..hybrid._solve import EVENT_KINDS
+from ..hybrid import EVENT_KINDS
 from ._metrics import PARTIAL_CLASH_SPEED
 from ._plots import plot_engine_map, plot_flanks, plot_study_overlay
 from ._report import OutputFolder, check_writable_folder, replace_file, run_and_write

@@ -17,8 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..hybrid._network import lock_velocity_reset
-from ..hybrid._solve import AbstractSystem, Memory, Mode, State, angles, evaluate_pair
+from ..hybrid import AbstractSystem, Memory, Mode, State, angles, evaluate_pair, lock_velocity_reset
 from . import _synchroniser as sy
 
 ENGAGEMENT_STATES: tuple[str, ...] = (

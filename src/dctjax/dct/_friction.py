@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import equinox as eqx
 
-from ..hybrid._friction import AbstractFrictionLaw, Exact, Smoothed, parse_friction_law
+from ..hybrid import AbstractFrictionLaw, Exact, Smoothed, parse_friction_law
 
 CONTACTS: tuple[str, ...] = ("cl1", "cl2", "cone")
 """The contacts whose law can be chosen, in the order of the couplings (CL1, CL2, S2)."""

@@ -3,6 +3,8 @@ and the S2 synchroniser whose stages (`_synchroniser`) are the system's stage ev
 
 from __future__ import annotations
 
+import typing
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,9 +17,19 @@ from ..components._control import AbstractController, ShiftSchedule
 from ..components._engagement import ENGAGEMENT_STATES, SynchroniserEngagement
 from ..components._engine import EngineTable, engine_table, engine_torque
 from ..components._vehicle import road_load
-from ..hybrid._friction import Smoothing, law_arrays
-from ..hybrid._network import Network, free_forces, quasi_static_angles
-from ..hybrid._solve import AbstractSystem, Memory, Mode, State, evaluate, work_names
+from ..hybrid import (
+    AbstractSystem,
+    Memory,
+    Mode,
+    Network,
+    Smoothing,
+    State,
+    evaluate,
+    free_forces,
+    law_arrays,
+    quasi_static_angles,
+    work_names,
+)
 from ._friction import FrictionLaws
 from ._params import Params
 from ._topology import (
@@ -57,6 +69,7 @@ def actuator_index(name: str) -> int:
 ENGINE, WHEEL1, WHEEL2 = (COORDINATE_INDEX[c] for c in ("theta1", "theta13", "theta15"))
 
 
+@typing.final
 class DctPowertrain(AbstractSystem):
     """Figure 1 with eq. 21 road load, Figure 2 engine map, eq. 22 clutches and Figure 5 control.
 
@@ -97,12 +110,6 @@ class DctPowertrain(AbstractSystem):
         if self.friction is None or not self.friction.cone.is_smoothed:
             return 0.0
         return self.friction.cone.detection * self.friction.cone.speed_scale
-
-    def source_torques(self, t, y: State, mode: Mode, memory: Memory):
-        return self.forces(t, y, mode, memory)[0]
-
-    def capacities(self, t, y: State, mode: Mode, memory: Memory):
-        return self.forces(t, y, mode, memory)[1]
 
     def forces(self, t, y: State, mode: Mode, memory: Memory):
         # S2's parts (sleeve force, cone and chamfer torques) feed both its chamfer drive T_I

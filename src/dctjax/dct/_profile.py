@@ -19,7 +19,7 @@ import dataclasses
 import numpy as np
 
 from ..components import _synchroniser as sy
-from ..hybrid._solve import EVENT_NONE, EVENT_SYSTEM, SOLVER_RESULT_NAMES, EventKind
+from ..hybrid import SOLVER_RESULT_NAMES, EventKind
 from ._topology import LOCKS
 
 S2 = LOCKS.index("S2")
@@ -29,7 +29,7 @@ def event_name(coupling: int, kind: int, stage: int, previous: int | None) -> st
     """Name of one event: `"CL2 lock"`, `"S2 ring unblocking"` (a stage entered), `"S2 (speed
     synchronisation) slip reversal"` (a cone event before the lock). `stage` is the synchroniser
     stage after the event, `previous` the one after the event before it (None for the first)."""
-    if kind == EVENT_SYSTEM:
+    if kind == EventKind.SYSTEM:
         if previous == stage == sy.INDEXING:
             return "S2 roof apex crossed (flank change)"
         return f"S2 {sy.STAGE_NAMES[stage]}"
@@ -165,7 +165,7 @@ def step_profile(result, forward_s: float | None = None) -> StepProfile:
         names = []
         for j in range(per):
             kind = int(ekind[k, j])
-            if kind == EVENT_NONE:
+            if kind == EventKind.NONE:
                 continue
             stage = int(estage[k, j])
             names.append(event_name(int(ecoupling[k, j]), kind, stage, previous))
@@ -173,7 +173,7 @@ def step_profile(result, forward_s: float | None = None) -> StepProfile:
         ran = end[k] > start[k] or steps[k] > 0 or names
         if not ran:
             continue
-        fired = int(ekind[k, per - 1]) != EVENT_NONE
+        fired = int(ekind[k, per - 1]) != EventKind.NONE
         settled = tuple(names[:-1] if fired else names)
         if fired:
             ended = names[-1]

@@ -26,7 +26,7 @@ import jax
 import numpy as np
 import scipy.linalg
 
-from ..hybrid._network import Network, stiffness_matrix
+from ..hybrid import Network, stiffness_matrix
 from ._topology import STATE_LOCKS, _driveline_of, dct_network
 
 MIN_CUT_HZ = 100.0

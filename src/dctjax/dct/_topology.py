@@ -37,7 +37,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .._custom_types import Array, Float
-from ..hybrid._network import Network, NetworkBuilder, network_accelerations
+from ..hybrid import Network, NetworkBuilder, network_accelerations
 from ._driveline import STRUCTURALLY_DAMPED, Driveline
 
 COORDINATES: tuple[str, ...] = (

@@ -1,9 +1,22 @@
 """The generic hybrid engine: lumped torsional networks with exact Lagrange locks (`_network`),
-solver construction (`_solvers`), and the phase-scan hybrid solve with its events, root finder,
-step-size control, configuration and status (`_solve`). It knows no component and no DCT."""
+friction laws (`_friction`), solver construction (`_solvers`), and the phase-scan hybrid solve
+(`_solve`) with, each in its own module as diffrax lays them out, its status (`_status`), state
+(`_state`), system interface (`_system`), events (`_event`), root finder (`_root_finder`),
+step-size controllers (`_step_size_controller`) and configuration (`_config`). It knows no
+component and no DCT."""
 
 # The engine's public names, so that the layers below import them from the package and not
 # from the module that happens to define them.
+from ._config import BATCH_CONFIG as BATCH_CONFIG
+from ._config import INTEGRAL_CONTROLLER as INTEGRAL_CONTROLLER
+from ._config import SOLVER_PRESETS as SOLVER_PRESETS
+from ._config import SolverConfig as SolverConfig
+from ._config import controller_coefficients as controller_coefficients
+from ._config import solver_preset as solver_preset
+from ._event import EVENT_KINDS as EVENT_KINDS
+from ._event import EventKind as EventKind
+from ._event import EventRecord as EventRecord
+from ._event import consistent_mode as consistent_mode
 from ._friction import DEFAULT_DETECTION as DEFAULT_DETECTION
 from ._friction import AbstractFrictionLaw as AbstractFrictionLaw
 from ._friction import Exact as Exact
@@ -29,49 +42,32 @@ from ._network import network_accelerations as network_accelerations
 from ._network import quasi_static_angles as quasi_static_angles
 from ._network import rigid_constraints as rigid_constraints
 from ._network import stiffness_matrix as stiffness_matrix
-from ._solve import BATCH_CONFIG as BATCH_CONFIG
-from ._solve import EVENT_BREAK as EVENT_BREAK
-from ._solve import EVENT_KINDS as EVENT_KINDS
-from ._solve import EVENT_LOCK as EVENT_LOCK
-from ._solve import EVENT_NONE as EVENT_NONE
-from ._solve import EVENT_REVERSE as EVENT_REVERSE
-from ._solve import EVENT_SLIP as EVENT_SLIP
-from ._solve import EVENT_SYNC as EVENT_SYNC
-from ._solve import EVENT_SYSTEM as EVENT_SYSTEM
-from ._solve import INTEGRAL_CONTROLLER as INTEGRAL_CONTROLLER
-from ._solve import NEVER as NEVER
-from ._solve import SOLVER_PRESETS as SOLVER_PRESETS
-from ._solve import SOLVER_RESULT_NAMES as SOLVER_RESULT_NAMES
-from ._solve import STATUS_OK as STATUS_OK
-from ._solve import STATUS_OUT_OF_PHASES as STATUS_OUT_OF_PHASES
-from ._solve import STATUS_SOLVER_FAILED as STATUS_SOLVER_FAILED
-from ._solve import AbstractSystem as AbstractSystem
-from ._solve import Evaluation as Evaluation
-from ._solve import EventKind as EventKind
-from ._solve import EventRecord as EventRecord
-from ._solve import EventRootFinder as EventRootFinder
-from ._solve import FinitePIDController as FinitePIDController
-from ._solve import FixedSteps as FixedSteps
+from ._root_finder import EventRootFinder as EventRootFinder
 from ._solve import HybridSolution as HybridSolution
-from ._solve import Memory as Memory
-from ._solve import Mode as Mode
-from ._solve import SimulationError as SimulationError
-from ._solve import SolverConfig as SolverConfig
-from ._solve import State as State
-from ._solve import Status as Status
-from ._solve import angles as angles
-from ._solve import consistent_mode as consistent_mode
-from ._solve import controller_coefficients as controller_coefficients
-from ._solve import evaluate as evaluate
-from ._solve import evaluate_pair as evaluate_pair
-from ._solve import fresh_memory as fresh_memory
 from ._solve import simulate_hybrid as simulate_hybrid
-from ._solve import solver_preset as solver_preset
-from ._solve import solver_result_code as solver_result_code
-from ._solve import solver_result_message as solver_result_message
-from ._solve import synchronised as synchronised
 from ._solve import unsaved_output as unsaved_output
-from ._solve import work_names as work_names
 from ._solvers import SOLVERS as SOLVERS
 from ._solvers import UnrolledBosh3 as UnrolledBosh3
 from ._solvers import make_solver as make_solver
+from ._state import NEVER as NEVER
+from ._state import Memory as Memory
+from ._state import Mode as Mode
+from ._state import State as State
+from ._state import angles as angles
+from ._state import fresh_memory as fresh_memory
+from ._status import SOLVER_RESULT_NAMES as SOLVER_RESULT_NAMES
+from ._status import SimulationError as SimulationError
+from ._status import Status as Status
+from ._status import solver_result_code as solver_result_code
+from ._status import solver_result_message as solver_result_message
+from ._status import status_code as status_code
+from ._status import status_from_code as status_from_code
+from ._status import status_message as status_message
+from ._step_size_controller import FinitePIDController as FinitePIDController
+from ._step_size_controller import FixedSteps as FixedSteps
+from ._system import AbstractSystem as AbstractSystem
+from ._system import Evaluation as Evaluation
+from ._system import evaluate as evaluate
+from ._system import evaluate_pair as evaluate_pair
+from ._system import synchronised as synchronised
+from ._system import work_names as work_names

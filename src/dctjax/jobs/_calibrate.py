@@ -45,7 +45,7 @@ from .._simulate import SCENARIOS, Scenario, output_grid, simulate
 from ..analysis._metrics import output_torque
 from ..dct._params import Params
 from ..dct._topology import COORDINATES, LOCKS, dct_network
-from ..hybrid._solve import SolverConfig
+from ..hybrid import SolverConfig
 
 # --------------------------------------------------------------------------------------------
 # Channels

@@ -28,8 +28,7 @@ from ..analysis._report import (
     write_json,
 )
 from ..dct._params import Params
-from ..hybrid._friction import Smoothed
-from ..hybrid._solve import SOLVER_PRESETS, SolverConfig
+from ..hybrid import SOLVER_PRESETS, Smoothed, SolverConfig, status_code
 
 SCENARIO_NAMES: tuple[str, ...] = STUDIES + ("clutch-shift",)
 """The paper's four studies and the clutch-to-clutch shift alone."""
@@ -97,7 +96,7 @@ def _config(base: SolverConfig, scenario) -> SolverConfig:
 def _run(scenario, params, config, friction):
     t = time.perf_counter()
     r = simulate(scenario, params, config, check=False, friction=friction)
-    status = int(r.hybrid.status)
+    status = int(status_code(r.hybrid.status))
     seconds = time.perf_counter() - t
     m = scenario_metrics(r, params, scenario) if status == 0 else {}
     return {

@@ -21,7 +21,7 @@ def _floats(text: str, name: str) -> tuple[float, ...]:
 def run(args, error: Callable[..., int]) -> int:
     from .._simulate import SCENARIOS
     from ..analysis._report import OutputFolder
-    from ..hybrid._friction import Smoothed
+    from ..hybrid import Smoothed
     from ._compare_friction import SCENARIO_NAMES, STATIC_WIDTH, friction_bias, write_friction_bias
 
     try:

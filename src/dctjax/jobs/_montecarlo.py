@@ -51,7 +51,7 @@ from ..dct._powertrain import (
     IMPULSE,
     INTERLOCK_SLIP,
 )
-from ..hybrid._solve import BATCH_CONFIG, EVENT_LOCK, EVENT_SYSTEM, NEVER, SolverConfig
+from ..hybrid import BATCH_CONFIG, NEVER, EventKind, SolverConfig, Status, status_code
 
 ENGAGEMENT_MARGIN = 0.2
 """s: the "engagement" horizon ends this long after the solenoid command `t_sync`. An estimate:
@@ -107,9 +107,9 @@ METRICS = (
     "solver_steps",
 )
 """Per-sample columns (`synchroniser_metrics`'s definitions and units); `contact_flank` is +1,
--1 or 0 (`FLANKS`), `outcome` an index into `OUTCOMES`, `status` the `STATUS_*` code. The table
-adds `sample` (index) and the inputs before them and `warm_start` (1 where the sample started
-from the shared state at `t_sync`) after them."""
+-1 or 0 (`FLANKS`), `outcome` an index into `OUTCOMES`, `status` the `Status` code
+(`status_code`). The table adds `sample` (index) and the inputs before them and `warm_start`
+(1 where the sample started from the shared state at `t_sync`) after them."""
 
 SHIFT_METRICS = ("cl2_lock_s", "shift_duration_s")
 """Extra columns of the "full" horizon (s): CL2 lock-up after the torque phase starts, and
@@ -382,7 +382,11 @@ def engagement_metrics(hybrid, schedule, full: bool = False) -> dict[str, jax.Ar
     h = hybrid
 
     def first(stage):
-        hit = (h.event_kind == EVENT_SYSTEM) & (h.event_stage == stage) & (h.event_times >= t_sync)
+        hit = (
+            (h.event_kind == EventKind.SYSTEM)
+            & (h.event_stage == stage)
+            & (h.event_times >= t_sync)
+        )
         return jnp.min(jnp.where(hit, h.event_times, NEVER))
 
     t = {k: first(k) for k in range(1, 6)}
@@ -431,13 +435,13 @@ def engagement_metrics(hybrid, schedule, full: bool = False) -> dict[str, jax.Ar
         "indexing_relative_speed_radps": jnp.where(locked | chamfer, acts[CONTACT_SLIP], nan),
         "interlock_relative_speed_radps": interlock,
         "outcome": outcome,
-        "status": h.status,
+        "status": status_code(h.status),
         "solver_steps": jnp.sum(h.num_steps),
     }
     if full:
         hit = (
             (h.event_coupling == CL2)
-            & (h.event_kind == EVENT_LOCK)
+            & (h.event_kind == EventKind.LOCK)
             & (h.event_times >= schedule.t_torque)
         )
         t_lock = jnp.min(jnp.where(hit, h.event_times, NEVER))
@@ -460,7 +464,7 @@ def _lane(params, scenario, config, start: Start | None, n_points: int):
     """The hybrid solve of one sample, without the output-grid evaluation of `simulate` (the
     metrics need the events and the final state only)."""
     from ..dct._powertrain import initial_state, make_powertrain
-    from ..hybrid._solve import fresh_memory, simulate_hybrid
+    from ..hybrid import fresh_memory, simulate_hybrid
 
     system = make_powertrain(
         params, scenario.schedule, scenario.chamfer_alignment, scenario.engine_speed
@@ -514,8 +518,6 @@ def prefix_start(params, study, inputs: Sequence[Input] = (), values=None) -> St
     run did not finish, or a sampled input changes that state (checked by running the
     prefix again at the smallest and largest sample of each input: the state must be the
     same to the bit)."""
-    from ..hybrid._solve import STATUS_OK
-
     if float(study.schedule.t_sync) <= 0.0:
         return None
     sc = prefix_scenario(study)
@@ -528,7 +530,7 @@ def prefix_start(params, study, inputs: Sequence[Input] = (), values=None) -> St
         [float(_get(params if i.where == "params" else sc, i.path)) for i in inputs]
     )
     ref, status, events = run(nominal)
-    if int(status) != STATUS_OK or bool(events):
+    if bool(status != Status.ok) or bool(events):
         return None
     if values is not None:
         for j in range(len(inputs)):

@@ -66,7 +66,7 @@ from ..components._control import (
 )
 from ..dct._params import Params
 from ..dct._powertrain import make_powertrain
-from ..hybrid._solve import NEVER, SolverConfig, Status
+from ..hybrid import NEVER, SolverConfig, Status, status_code, status_message
 
 # --- settings ------------------------------------------------------------------------------
 
@@ -647,7 +647,7 @@ def run_metrics(
         "t_s2_lock": t_s2,
         "t_cl1_fall": cl1_fall_time(schedule, cl1_fall),
         "cl2_energy": energy[last],
-        "status": result.hybrid.status,
+        "status": status_code(result.hybrid.status),
         "ring_unblocked": stage_time(result, sy.RING_UNBLOCK, after=0.0) < NEVER,
     }
 
@@ -857,10 +857,10 @@ class Problem:
         m = self._lanes_jit(jnp.asarray(self.u0), self._windows(budget))
         m = {k: np.asarray(v) for k, v in m.items()}
         status = np.asarray(m["status"])
-        if np.any(status != Status.OK):
+        if np.any(status != status_code(Status.ok)):
             raise ValueError(
                 f"the start's run did not finish (status "
-                f"{Status.describe(int(status[status != Status.OK][0]))})"
+                f"{status_message(status[status != status_code(Status.ok)][0])})"
             )
         if not np.all(m["t_lock"] < NEVER):
             raise ValueError(
@@ -1005,7 +1005,8 @@ def clash(lanes) -> bool:
     status = np.asarray(lanes["status"])
     locked = np.asarray(lanes["t_s2_lock"]) < NEVER
     return bool(
-        np.any(status != Status.OK) or np.any(locked & ~np.asarray(lanes["ring_unblocked"]))
+        np.any(status != status_code(Status.ok))
+        or np.any(locked & ~np.asarray(lanes["ring_unblocked"]))
     )
 
 
@@ -1378,7 +1379,7 @@ def exact_metrics(
         sc, problem.params, SolverConfig(n_phases=problem.config.n_phases + 100), check=False
     )
     m = scenario_metrics(r, problem.params, sc)
-    m["status"] = Status.describe(int(r.hybrid.status)) if int(r.hybrid.status) else "ok"
+    m["status"] = Status[r.hybrid.status]
     return m, r
 
 
@@ -1419,7 +1420,7 @@ def verify(
             )
             r = simulate(s, problem.params, config, check=False)
             m = scenario_metrics(r, problem.params, s)
-            m["ok"] = int(r.hybrid.status) == Status.OK
+            m["ok"] = bool(r.hybrid.status == Status.ok)
             rows.append(m)
         summary = {}
         for k in VERIFY_KEYS:

@@ -24,7 +24,7 @@ new forces (`simulate_hybrid` calls `consistent_mode`): a locked clutch that can
 breaks away, and slip directions follow the sign of the slip. The segments run in one `lax.scan`
 inside one jit, so a single segment body is compiled.
 
-A segment that does not end with `Status.OK` (phases run out, a failed solve) ends the run: the
+A segment that does not end with `Status.ok` (phases run out, a failed solve) ends the run: the
 later segments do not start from its cut-off state (they save nothing, NaN, and keep its status),
 and `simulate_coupled_clutches` raises `SimulationError` unless asked not to. Its phases are
 sized from the output grid (`simulate_coupled_clutches`), so a dense grid does not run out.
@@ -37,24 +37,29 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..hybrid._network import Network, NetworkBuilder, kinetic_energy
-from ..hybrid._solve import (
+from ..hybrid import (
     EVENT_KINDS,
-    EVENT_NONE,
     AbstractSystem,
+    EventKind,
     Memory,
     Mode,
+    Network,
+    NetworkBuilder,
     SimulationError,
     SolverConfig,
     State,
     Status,
+    kinetic_energy,
     simulate_hybrid,
+    status_code,
+    status_message,
     work_names,
 )
 
@@ -87,6 +92,7 @@ def _array(x):
     return jnp.asarray(x, jnp.float64)
 
 
+@typing.final
 class CoupledClutches(AbstractSystem):
     """The MSL CoupledClutches example (module docstring) as an `AbstractSystem`.
 
@@ -120,20 +126,29 @@ class CoupledClutches(AbstractSystem):
         f3 = jnp.where(stage >= 2, 1.0, 0.0)
         return self.fn_max * jnp.stack([f1, f2, f3])
 
-    def source_torques(self, t, y: State, mode: Mode, memory: Memory):
-        """The sine torque on J1 (1,), N m."""
-        return jnp.atleast_1d(
+    def forces(self, t, y: State, mode: Mode, memory: Memory):
+        """The sine torque on J1 (1,) N m; sliding `mu cgeo max(fn, 0)` and sticking
+        `peak mu cgeo max(fn, 0)` capacities (3,) N m."""
+        torque = jnp.atleast_1d(
             self.torque_amplitude * jnp.sin(2 * jnp.pi * self.torque_frequency * t)
         )
-
-    def capacities(self, t, y: State, mode: Mode, memory: Memory):
-        """Sliding `mu cgeo max(fn, 0)` and sticking `peak mu cgeo max(fn, 0)` (3,) N m."""
         fn = jnp.maximum(self.normal_forces(t, mode.stage), 0.0)
         dynamic = self.cgeo * self.mu * fn
-        return dynamic, self.peak * dynamic
+        return torque, (dynamic, self.peak * dynamic)
 
     def actuator_rates(self, t, y: State, mode: Mode, memory: Memory):
         return jnp.zeros(0)
+
+    def smoothing(self, mode: Mode) -> None:
+        """Every clutch has the exact Coulomb law (MSL's)."""
+        return None
+
+    def stage_guard(self, t, y: State, mode: Mode, memory: Memory):
+        """No stage events: the steps are segment boundaries (module docstring)."""
+        return jnp.asarray(jnp.inf)
+
+    def stage_transition(self, t, y: State, mode: Mode, memory: Memory):
+        return y, mode
 
 
 def initial_state(system: CoupledClutches) -> tuple[State, Mode]:
@@ -160,7 +175,7 @@ class CoupledClutchesRun(eqx.Module):
     event_times: jax.Array
     event_kind: jax.Array
     event_coupling: jax.Array
-    status: jax.Array
+    status: Status  # (3,) batched over the segments
     t_final: jax.Array
     num_steps: jax.Array
     y_final: State
@@ -178,7 +193,7 @@ def _run(system: CoupledClutches, ts, t_end, config: SolverConfig) -> CoupledClu
         stage, ta, tb = x
         # After a failed segment the state is where that one stopped, not at ta: solve nothing
         # (an empty interval) and pass its status on.
-        go = status == Status.OK
+        go = status == Status.ok
         sol = simulate_hybrid(
             system,
             y,
@@ -188,7 +203,7 @@ def _run(system: CoupledClutches, ts, t_end, config: SolverConfig) -> CoupledClu
             ts,
             config,
         )
-        status = jnp.where(go, sol.status, status)
+        status = Status.where(go, sol.status, status)
         out = (
             sol.ys.omega,
             sol.ys.work,
@@ -204,7 +219,7 @@ def _run(system: CoupledClutches, ts, t_end, config: SolverConfig) -> CoupledClu
         return (y_next, mode_next, status), out
 
     xs = (jnp.arange(3), bounds[:-1], bounds[1:])
-    (y_f, _, _), outs = jax.lax.scan(segment, (y0, mode0, jnp.asarray(Status.OK, jnp.int32)), xs)
+    (y_f, _, _), outs = jax.lax.scan(segment, (y0, mode0, Status.ok), xs)
     return CoupledClutchesRun(*outs, y_f, kinetic_energy(system.network, y0.omega))
 
 
@@ -220,7 +235,7 @@ def simulate_coupled_clutches(
     `config.n_phases` is the phase budget of a segment for its events; each segment gets
     `ceil(len(ts) / save_window) + 1` phases more for the output grid (a phase ends at the last
     grid point of its save window). With `check` (default) a segment that did not end with
-    `Status.OK` raises `SimulationError`; `check=False` returns the run with `status` (values
+    `Status.ok` raises `SimulationError`; `check=False` returns the run with `status` (values
     past the failure are NaN).
 
     Returns a dict of numpy arrays:
@@ -231,7 +246,8 @@ def simulate_coupled_clutches(
       dissipation (zero for an exact solution);
     - `event_time` (ne,) s, `event_kind` (ne,) str (`lock`, `break-away`, `slip reversal`),
       `event_coupling` (ne,) str (`clutch1`..`clutch3`): the engine's events in time order;
-    - `status` (3,) the `Status` of each segment, `t_final` (3,) s, `num_steps` (3, n_phases).
+    - `status` (3,) the `Status` code of each segment (`status_code`), `t_final` (3,) s,
+      `num_steps` (3, n_phases).
     """
     system = CoupledClutches(coupled_clutches_network()) if system is None else system
     config = DEFAULT_CONFIG if config is None else config
@@ -241,13 +257,14 @@ def simulate_coupled_clutches(
     windows = math.ceil(len(ts_np) / min(config.save_window, len(ts_np)))
     config = dataclasses.replace(config, n_phases=config.n_phases + windows + 1)
     run = _run(system, jnp.asarray(ts_np), jnp.asarray(t_end, jnp.float64), config)
-    status = np.asarray(run.status)
-    if check and np.any(status != Status.OK):
-        k = int(np.flatnonzero(status != Status.OK)[0])
+    status = np.asarray(status_code(run.status))
+    failed = np.flatnonzero(status != int(status_code(Status.ok)))
+    if check and failed.size:
+        k = int(failed[0])
         t_stop = float(np.asarray(run.t_final)[k])
         raise SimulationError(
             f"CoupledClutches segment {k} failed: "
-            f"{Status.describe(status[k])}; stopped at t = {t_stop:.6f} s",
+            f"{status_message(status[k])}; stopped at t = {t_stop:.6f} s",
             int(status[k]),
             t_stop,
         )
@@ -268,7 +285,7 @@ def simulate_coupled_clutches(
     et = np.asarray(run.event_times).ravel()
     ek = np.asarray(run.event_kind).ravel()
     ec = np.asarray(run.event_coupling).ravel()
-    fired = ek != EVENT_NONE
+    fired = ek != EventKind.NONE
     order = np.argsort(et[fired], kind="stable")
     names = net.coupling_names
     return {

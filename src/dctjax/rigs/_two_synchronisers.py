@@ -18,6 +18,8 @@ stage) with its `Synchroniser` values: they are not a measured rig.
 
 from __future__ import annotations
 
+import typing
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -26,15 +28,18 @@ import numpy as np
 from ..components import _synchroniser as sy
 from ..components._control import _ramp
 from ..components._engagement import ENGAGEMENT_STATES, SynchroniserEngagement
-from ..hybrid._network import Network, NetworkBuilder, elastic_energy, kinetic_energy
-from ..hybrid._solve import (
-    EVENT_NONE,
+from ..hybrid import (
     AbstractSystem,
+    EventKind,
     HybridSolution,
     Memory,
     Mode,
+    Network,
+    NetworkBuilder,
     SolverConfig,
     State,
+    elastic_energy,
+    kinetic_energy,
     simulate_hybrid,
     work_names,
 )
@@ -66,6 +71,7 @@ def rig_network() -> Network:
     return b.build()
 
 
+@typing.final
 class TwoSynchroniserRig(AbstractSystem):
     """The rig as a hybrid system: two `SynchroniserEngagement`s wired into one network.
 
@@ -95,16 +101,14 @@ class TwoSynchroniserRig(AbstractSystem):
             for k, name in enumerate(SYNCHRONISERS)
         )
 
-    def source_torques(self, t, y: State, mode: Mode, memory: Memory):
-        return self.forces(t, y, mode, memory)[0]
-
-    def capacities(self, t, y: State, mode: Mode, memory: Memory):
-        return self.forces(t, y, mode, memory)[1]
-
     def forces(self, t, y: State, mode: Mode, memory: Memory):
         parts = [e.parts(self.network, t, y, mode, memory) for e in self.engagements]
         dyn, stat, drive = (jnp.stack(p) for p in zip(*parts, strict=True))
         return drive, (dyn, stat)
+
+    def smoothing(self, mode: Mode) -> None:
+        """Both cones and dog clutches have the exact law."""
+        return None
 
     def actuator_rates(self, t, y: State, mode: Mode, memory: Memory):
         commands = (_ramp(t, self.t_a, EDGE), _ramp(t, self.t_b, EDGE))
@@ -200,7 +204,7 @@ def stage_events(run: RigRun) -> list[tuple[float, str, int]]:
     stages = np.asarray(sol.event_stage)
     events = []
     for i in np.argsort(times, kind="stable"):
-        if coupling[i] <= -1 and kinds[i] != EVENT_NONE:
+        if coupling[i] <= -1 and kinds[i] != EventKind.NONE:
             k = -1 - int(coupling[i])
             events.append((float(times[i]), SYNCHRONISERS[k], int(stages[i, k])))
     return events
