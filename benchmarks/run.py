@@ -64,9 +64,15 @@ from dctjax._simulate import (
 from dctjax.analysis._report import replace_file
 from dctjax.dct._params import Params
 from dctjax.dct._powertrain import initial_state, make_powertrain
-from dctjax.hybrid import INTEGRAL_CONTROLLER, SolverConfig, fresh_memory, status_code
-from dctjax.hybrid._event import _transition
-from dctjax.hybrid._system import _guard, _vector_field
+from dctjax.hybrid import (
+    INTEGRAL_CONTROLLER,
+    SolverConfig,
+    event_guard,
+    event_transition,
+    fresh_memory,
+    status_code,
+    vector_field,
+)
 
 # Monte-Carlo batches: phases of at most 64 output points (32 ms) or 500 steps, so lanes stay
 # in step; 80 phases cover 0.86 s (27 windows) plus the ~10 events of an engagement. The
@@ -137,12 +143,12 @@ def scipy_hybrid(params, scenario, rtol, atol, max_step=np.inf):
         md, mm = unravel_mm(m)
         return (system, eqx.tree_at(lambda q: q.stage, md, md.stage.astype(jnp.int32)), mm, 1e-7)
 
-    rhs = jax.jit(lambda t, x, m: ravel_pytree(_vector_field(t, unravel(x), args_of(m)))[0])
-    guard = jax.jit(lambda t, x, m: _guard(t, unravel(x), args_of(m)))
+    rhs = jax.jit(lambda t, x, m: ravel_pytree(vector_field(t, unravel(x), args_of(m)))[0])
+    guard = jax.jit(lambda t, x, m: event_guard(t, unravel(x), args_of(m)))
 
     def _step(t, x, m):
         _, md, mm, _ = args_of(m)
-        y, md, mm, *_ = _transition(system, t, unravel(x), md, mm, jnp.asarray(True), 1e-7)
+        y, md, mm, *_ = event_transition(system, t, unravel(x), md, mm, jnp.asarray(True), 1e-7)
         return ravel_pytree(y)[0], ravel_pytree((md, mm))[0]
 
     transition = jax.jit(_step)

@@ -17,6 +17,7 @@ from ._event import EVENT_KINDS as EVENT_KINDS
 from ._event import EventKind as EventKind
 from ._event import EventRecord as EventRecord
 from ._event import consistent_mode as consistent_mode
+from ._event import event_transition as event_transition
 from ._friction import DEFAULT_DETECTION as DEFAULT_DETECTION
 from ._friction import AbstractFrictionLaw as AbstractFrictionLaw
 from ._friction import Exact as Exact
@@ -69,5 +70,7 @@ from ._system import AbstractSystem as AbstractSystem
 from ._system import Evaluation as Evaluation
 from ._system import evaluate as evaluate
 from ._system import evaluate_pair as evaluate_pair
+from ._system import event_guard as event_guard
 from ._system import synchronised as synchronised
+from ._system import vector_field as vector_field
 from ._system import work_names as work_names

@@ -1,5 +1,5 @@
 """Events of the hybrid solve: their kinds (`EventKind`) and record (`EventRecord`), the mode
-change at an event (`_transition`), the settling of a phase's start (`_settle`) and the
+change at an event (`event_transition`), the settling of a phase's start (`_settle`) and the
 consistent mode at t0 (`consistent_mode`)."""
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ def consistent_mode(system: AbstractSystem, t, y: State, mode: Mode, memory: Mem
     return jax.lax.fori_loop(0, nc * nc, visit, mode)
 
 
-def _transition(
+def event_transition(
     system: AbstractSystem,
     t,
     y: State,
@@ -226,7 +226,7 @@ def _settle(
         y, mode, memory, rec, _, _ = carry
         first = k == 0
         fired = jnp.where(first, pending, active & (k <= sweeps))
-        y, mode, memory, kind, coupling, ev, stage_g = _transition(
+        y, mode, memory, kind, coupling, ev, stage_g = event_transition(
             system, t, y, mode, memory, fired, offset, settle=~first
         )
         did = jnp.where(first, pending, kind != EventKind.NONE)
@@ -245,7 +245,7 @@ def _settle(
         jnp.zeros(size, jnp.int32),
         jnp.broadcast_to(mode.stage, (size,) + mode.stage.shape),
     )
-    shapes = jax.eval_shape(lambda: _transition(system, t, y, mode, memory, False, offset)[5:])
+    shapes = jax.eval_shape(lambda: event_transition(system, t, y, mode, memory, False, offset)[5:])
     ev0, stage_g0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
     y, mode, memory, record, ev, stage_g = jax.lax.fori_loop(
         0, size, sweep, (y, mode, memory, record, ev0, stage_g0)

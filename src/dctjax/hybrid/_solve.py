@@ -35,7 +35,7 @@ decisions (which coupling fired, lock or reverse) are piecewise constant in the 
 **Coincident events and a consistent start.** One phase ends on one event, but two guards may
 cross zero at the same instant (a break-away on the very step a stage boundary is reached).
 Every phase therefore starts by settling its mode: up to `SolverConfig.event_sweeps` times, the
-most negative guard at or below zero is transitioned as if it had fired (`_transition`). A
+most negative guard at or below zero is transitioned as if it had fired (`event_transition`). A
 phase whose guard is still at or below zero after that could never see it cross (diffrax fires
 a falling guard only from a positive value), so the run stops with `Status.stuck_guard` instead
 of going on in a mode that no longer holds.
@@ -61,7 +61,7 @@ from ._solvers import make_solver
 from ._state import NEVER, Memory, Mode, State, fresh_memory
 from ._status import Status, solver_result_code
 from ._step_size_controller import FinitePIDController, FixedSteps, _all_finite
-from ._system import AbstractSystem, _guard, _vector_field
+from ._system import AbstractSystem, event_guard, vector_field
 
 
 class HybridSolution(eqx.Module):
@@ -156,7 +156,7 @@ def simulate_hybrid(
     # end. Stating it skips Bisection's bracket check, which under vmap would also run for lanes
     # without an event (diffrax root-finds the whole batch if any lane fired) and raise there.
     event = dfx.Event(
-        _guard,
+        event_guard,
         EventRootFinder(
             rtol=config.event_rtol,
             atol=config.event_atol,
@@ -235,7 +235,7 @@ def simulate_hybrid(
         stop = jnp.where(window[-1] > t, jnp.minimum(t1, window[-1]), t1)  # past the grid
         t_stop_req = jnp.where(running, stop, t)
         sol = dfx.diffeqsolve(
-            dfx.ODETerm(_vector_field),
+            dfx.ODETerm(vector_field),
             make_solver(config.solver, config.newton_kappa),
             t,
             t_stop_req,

@@ -112,7 +112,7 @@ def evaluate(
     power_sources = src * (net.source_weights @ y.omega)
     power_dampers = net.damping * (net.damper_weights @ y.omega) ** 2
     power_couplings = (1.0 - locks) * friction * slip
-    # The last accumulator (lock impacts) changes only at events (see `_transition`).
+    # The last accumulator (lock impacts) changes only at events (see `event_transition`).
     work_rates = jnp.concatenate([power_sources, power_dampers, power_couplings, jnp.zeros(1)])
     guards = jnp.where(mode.locks > 0, stat - jnp.abs(lam), mode.directions * slip + slip_offset)
     if smooth is not None:
@@ -152,13 +152,19 @@ def _detection_guards(smooth: Smoothing, slip, memory: Memory) -> jax.Array:
     return jnp.where(smooth.detection > 0, guard, NEVER)
 
 
-def _vector_field(t, y: State, args) -> State:
+def vector_field(t, y: State, args) -> State:
+    """The ODE right-hand side of a phase (diffrax's `ODETerm` signature): `args` is
+    `(system, mode, memory, slip_offset)`; the angle rate is relative to the rotating frame of
+    `memory.frame_speed`."""
     system, mode, memory, offset = args
     ev = evaluate(system, t, y, mode, memory, offset)
     return State(y.omega - memory.frame_speed, ev.accelerations, ev.actuator_rates, ev.work_rates)
 
 
-def _guard(t, y, args, **kwargs):
+def event_guard(t, y, args, **kwargs):
+    """The phase's one scalar guard (diffrax's `Event` condition signature, `args` as for
+    `vector_field`): the minimum of the couplings' guards and the stage guards, positive until
+    an event."""
     system, mode, memory, offset = args
     ev = evaluate(system, t, y, mode, memory, offset)
     return jnp.minimum(jnp.min(ev.guards), jnp.min(system.stage_guard(t, y, mode, memory)))
