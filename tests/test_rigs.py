@@ -4,7 +4,9 @@ synchronisers, each with its own stage slot, engaged one after the other."""
 import numpy as np
 import pytest
 
+from dctjax.components import _engagement as eg
 from dctjax.components import _synchroniser as sy
+from dctjax.dct import _powertrain as pt
 from dctjax.hybrid import Status
 from dctjax.rigs._two_synchronisers import INERTIA, SYNCHRONISERS, simulate_rig, stage_events
 
@@ -61,3 +63,17 @@ def test_rig_energy_residual_below_1e_6_of_its_stored_energy(rig):
     # The account is not vacuous: the synchronisers dissipated some 4 % of it.
     work = np.asarray(rig.solution.ys.work)[-1]
     assert 0.01 * stored0 < work[2:].sum() < 0.1 * stored0
+
+
+def test_engagement_slots_have_one_definition():
+    """The synchroniser's state slots (`X`, `IMPULSE`, ...) are the component's alone: the
+    powertrain holds S2's states as one block (`S2_STATES`) indexed by them and places them
+    with the component's offset (`SynchroniserEngagement.slot`), the rig one block per
+    synchroniser."""
+    slots = ("X", "V", "VALVE", "PSI0", "FLANK", "IMPULSE", "BACK", "SYNC_DIR")
+    slots += ("CONTACT_FLANK", "CONTACT_SLIP", "INTERLOCK_SLIP")
+    assert [getattr(eg, s) for s in slots] == list(range(len(eg.ENGAGEMENT_STATES)))
+    for s in slots:  # the powertrain defines none of its own
+        assert vars(pt).get(s, getattr(eg, s)) == getattr(eg, s), s
+    assert pt.ACTUATORS[pt.S2_STATES] == eg.ENGAGEMENT_STATES
+    assert pt.ACTUATORS[pt.S2_STATES][eg.IMPULSE] == "sync_lock_impulse"

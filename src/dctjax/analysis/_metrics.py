@@ -14,7 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..components import _synchroniser as sy
-from ..dct._powertrain import BACK, CL1, CL2, CONTACT_FLANK, CONTACT_SLIP, IMPULSE, INTERLOCK_SLIP
+from ..components._engagement import BACK, CONTACT_FLANK, CONTACT_SLIP, IMPULSE, INTERLOCK_SLIP
+from ..dct._powertrain import CL1, CL2, S2_STATES
 from ..hybrid import NEVER, EventKind
 from ._modes import shuffle_frequency
 
@@ -316,7 +317,7 @@ def synchroniser_metrics(result, scenario) -> dict:
         return b - a if a < NEVER and b < NEVER else nan
 
     last = int(np.flatnonzero(np.asarray(result.valid))[-1])
-    acts = np.asarray(result.actuators[last])
+    acts = np.asarray(result.actuators[last])[S2_STATES]  # S2's states (`_engagement` slots)
     locked = t[sy.LOCKED] < NEVER
     chamfer = t[sy.INDEXING] < NEVER
     stages = np.asarray(result.hybrid.stages)

@@ -14,7 +14,15 @@ from ..components._clutch import (
     pressure_for_static_torque,
 )
 from ..components._control import AbstractController, ShiftSchedule
-from ..components._engagement import ENGAGEMENT_STATES, SynchroniserEngagement
+from ..components._engagement import (
+    CONTACT_FLANK,
+    ENGAGEMENT_STATES,
+    FLANK,
+    SYNC_DIR,
+    VALVE,
+    SynchroniserEngagement,
+    X,
+)
 from ..components._engine import EngineTable, engine_table, engine_torque
 from ..components._vehicle import road_load
 from ..hybrid import (
@@ -47,11 +55,9 @@ S2 synchroniser's states (`_engagement.ENGAGEMENT_STATES`: sleeve, solenoid and 
 at its stage events). S2's slip psi' = theta8A'/gamma2 - theta9' is gear 2 minus the hub."""
 P1, P2, THR = range(3)
 S2_FIRST_ACTUATOR = 3
-# S2's states in the powertrain's actuator vector: the component's slots (`_engagement`) moved
-# to its first actuator.
-X, V, VALVE, PSI0, FLANK, IMPULSE, BACK, SYNC_DIR, CONTACT_FLANK, CONTACT_SLIP, INTERLOCK_SLIP = (
-    S2_FIRST_ACTUATOR + ACTUATORS[S2_FIRST_ACTUATOR:].index(name) for name in ENGAGEMENT_STATES
-)
+S2_STATES = slice(S2_FIRST_ACTUATOR, S2_FIRST_ACTUATOR + len(ENGAGEMENT_STATES))
+"""S2's states in the actuator vector: index the slice with the component's slots
+(`_engagement.X`, `IMPULSE`, ...); `DctPowertrain.synchroniser.slot` gives one's index here."""
 
 CL1, CL2, S2 = (LOCKS.index(c) for c in ("CL1", "CL2", "S2"))
 T_I = SOURCES.index("T_I")
@@ -219,6 +225,7 @@ def initial_state(system: DctPowertrain, state: int, engine_speed, t0, memory: M
     cmd = system.commands(t0, memory)
     x0 = 0.0 if state == 1 else s.full_travel
     acts = jnp.zeros(len(ACTUATORS))
+    s2 = system.synchroniser
     acts = (
         acts.at[P1]
         .set(cmd[0])
@@ -226,15 +233,15 @@ def initial_state(system: DctPowertrain, state: int, engine_speed, t0, memory: M
         .set(cmd[1])
         .at[THR]
         .set(cmd[2])
-        .at[X]
+        .at[s2.slot(X)]
         .set(x0)
-        .at[VALVE]
+        .at[s2.slot(VALVE)]
         .set(cmd[3])
-        .at[FLANK]
+        .at[s2.slot(FLANK)]
         .set(1.0)
-        .at[SYNC_DIR]
+        .at[s2.slot(SYNC_DIR)]
         .set(1.0)
-        .at[CONTACT_FLANK]
+        .at[s2.slot(CONTACT_FLANK)]
         .set(0.0)
     )
     y = State(jnp.zeros(net.size), omega, acts, jnp.zeros(len(work_names(net))))

@@ -43,14 +43,8 @@ import numpy as np
 
 from ..analysis._metrics import PARTIAL_CLASH_SPEED, EngagementOutcome, stage_time
 from ..components import _synchroniser as sy
-from ..dct._powertrain import (
-    BACK,
-    CL2,
-    CONTACT_FLANK,
-    CONTACT_SLIP,
-    IMPULSE,
-    INTERLOCK_SLIP,
-)
+from ..components._engagement import BACK, CONTACT_FLANK, CONTACT_SLIP, IMPULSE, INTERLOCK_SLIP
+from ..dct._powertrain import CL2, S2_STATES
 from ..hybrid import BATCH_CONFIG, NEVER, EventKind, SolverConfig, Status, status_code
 
 ENGAGEMENT_MARGIN = 0.2
@@ -395,7 +389,7 @@ def engagement_metrics(hybrid, schedule, full: bool = False) -> dict[str, jax.Ar
     def span(a, b):
         return jnp.where((a < NEVER) & (b < NEVER), b - a, nan)
 
-    acts = h.y_final.actuators
+    acts = h.y_final.actuators[S2_STATES]  # S2's states (`_engagement` slots)
     locked = t[sy.LOCKED] < NEVER
     chamfer = t[sy.INDEXING] < NEVER
     unblocked = t[sy.RING_UNBLOCK] < NEVER
