@@ -9,7 +9,7 @@ import dctjax
 
 SRC = pathlib.Path(dctjax.__file__).parent
 LAYERS = [
-    {"_custom_types", "_parameter", "_validate", "_overrides", "_xla"},
+    {"_custom_types", "_parameter", "_validate", "_overrides", "_xla", "_output"},
     {"hybrid"},
     {"components"},
     {"dct", "rigs"},

@@ -10,7 +10,9 @@ Each layer imports only from the layers above it in this list, and the import gr
 cycle:
 
 1. generic types and checks: `_custom_types`, `_parameter` (values with units, sources and
-   ranges), `_validate`, `_overrides`; `_xla` (the XLA settings made on import);
+   ranges), `_validate`, `_overrides`; `_xla` (the XLA settings made on import); `_output`
+   (every job's output folder: its marker, atomic writes, work folders for resumable jobs,
+   the JSON, CSV and Parquet writers, provenance);
 2. `hybrid/`: the generic engine (lumped networks with exact locks, solvers, the friction
    laws, exact or smoothed, the phase-scan hybrid solve, events, status); it imports nothing
    of the model;

@@ -28,6 +28,13 @@ def _solve_status(metrics: dict, out: str) -> int:
     """0 for a finished solve; otherwise say so on stderr and return 1."""
     if metrics["status"] == "ok":
         return 0
+    if not metrics.get("written", True):
+        return _error(
+            f"the solve did not finish: {metrics['status']}. {out} keeps its earlier "
+            "output (a run that did not finish does not replace it; give a new --out to "
+            "keep this run's record).",
+            1,
+        )
     return _error(
         f"the solve did not finish: {metrics['status']}. {out} holds the run up to "
         'there (metrics.json "status").',
@@ -36,9 +43,10 @@ def _solve_status(metrics: dict, out: str) -> int:
 
 
 def _run(args) -> int:
+    from ._output import OutputError, check_output
     from ._overrides import parse_assignment, toml_overrides, with_overrides
     from ._simulate import SCENARIOS
-    from .analysis._report import OutputError, OutputFolder, run_and_write
+    from .analysis._report import run_and_write
     from .dct._friction import friction_laws
     from .dct._params import parameter_set
 
@@ -71,7 +79,7 @@ def _run(args) -> int:
         params, scenario = with_overrides(base, scenario, overrides, origins)
         friction = friction_laws(args.friction)
         model = _model_reduction(args, params)
-        OutputFolder(args.out).discard()  # an unwritable --out is found before the solve
+        check_output(args.out, "simulate")  # an unwritable --out is found before the solve
     except ValueError as e:
         return _error(e)
     keep: dict | None = {} if args.profile else None
@@ -188,15 +196,18 @@ def _params(args) -> int:
 
 
 def _demo(args) -> int:
+    from ._output import OutputContainer, OutputError, check_output, check_writable_folder
     from ._simulate import SCENARIOS
-    from .analysis._report import OutputError, OutputFolder, check_writable_folder, run_and_write
+    from .analysis._report import run_and_write
+    from .analysis._reproduce import owned_entries
     from .dct._params import Params
 
     names = ("cruise", "clutch-shift")
     try:
         check_writable_folder(args.out)
         for name in names:
-            OutputFolder(os.path.join(args.out, name)).discard()
+            check_output(os.path.join(args.out, name), "simulate")
+        OutputContainer(args.out, "reproduce", owned_entries()).discard()
     except OutputError as e:
         return _error(e)
     status = 0

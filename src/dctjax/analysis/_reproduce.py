@@ -18,21 +18,39 @@ import dataclasses
 import enum
 import math
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 
 import numpy as np
 
+from .._output import OutputContainer, write_text
 from .._simulate import SCENARIOS, STUDIES, simulate
-from ..hybrid._solve import EVENT_KINDS
+from ..hybrid import EVENT_KINDS
 from ._metrics import PARTIAL_CLASH_SPEED
 from ._plots import plot_engine_map, plot_flanks, plot_study_overlay
-from ._report import OutputFolder, check_writable_folder, replace_file, run_and_write
+from ._report import run_and_write
 
 PARAMETER_SET_FOLDERS = {"default": "", "paper-exact": "paper-exact"}
 """Where each parameter set's study folders go, relative to the output folder."""
+
+FIGURES = (
+    "fig8_flanks.png",
+    "fig7_negative_flank.png",
+    "fig9_high_speed.png",
+    "fig10_late_sync.png",
+    "fig2_engine_map.png",
+)
+"""The overlay figures that `reproduce` writes at the top of its output folder."""
+
+JOB = "reproduce"
+"""The job's name in its output folders' markers."""
+
+
+def owned_entries(sets: tuple[str, ...] = ("default", "paper-exact")) -> tuple[str, ...]:
+    """The entries of the output folder that `reproduce` writes (and replaces): the study
+    folders, the parameter sets' folders, the figures and `comparison.md`."""
+    tops = [PARAMETER_SET_FOLDERS[k] or name for k in sets for name in (STUDIES)]
+    return tuple(dict.fromkeys(t.split(os.sep)[0] for t in tops)) + FIGURES + ("comparison.md",)
 
 
 class Verdict(enum.Enum):
@@ -573,14 +591,23 @@ def study_extras(result, metrics: dict, schedule) -> dict:
     }
 
 
-def _run_set(out: str, set_name: str, params, keep_cols: dict) -> tuple[dict, dict]:
-    """Run the four studies with one parameter set; return (metrics, solver statistics)."""
+def _run_set(staging, out: str, set_name: str, params, keep_cols: dict) -> tuple[dict, dict]:
+    """Run the four studies with one parameter set into the `OutputContainer` `staging` of
+    the output folder `out`; return (metrics, solver statistics)."""
     metrics, stats = {}, {}
-    folder = os.path.join(out, PARAMETER_SET_FOLDERS[set_name])
+    sub = PARAMETER_SET_FOLDERS[set_name]
+    folder = staging.folder(sub) if sub else staging.path
     for name in STUDIES:
         scenario = SCENARIOS[name]()
         keep: dict = {}
-        m = run_and_write(scenario, params, os.path.join(folder, name), keep)
+        m = run_and_write(
+            scenario,
+            params,
+            os.path.join(folder, name),
+            keep,
+            job=JOB,
+            shown_as=os.path.join(out, sub, name),
+        )
         t0 = time.perf_counter()
         result = simulate(scenario, params, check=False)  # its status is in m["status"]
         result.omega.block_until_ready()
@@ -677,55 +704,39 @@ def reproduce(out: str, sets: tuple[str, ...] = ("default", "paper-exact")) -> d
     figures and comparison.md. Returns `{set: (metrics by study, solver stats by study)}`."""
     from ..dct._params import parameter_set
 
-    check_writable_folder(out)
-    for k in sets:  # fail now, not after the first study's solve
-        check_writable_folder(os.path.join(out, PARAMETER_SET_FOLDERS[k]))
-        for name in STUDIES:
-            OutputFolder(os.path.join(out, PARAMETER_SET_FOLDERS[k], name)).discard()
-    results, cols = {}, {}
-    for k in sets:
-        results[k] = _run_set(out, k, parameter_set(k), cols)
-    first = sets[0]
-    params = parameter_set(first)
-    m = results[first][0]
-    lo, hi = m[B]["t_sync_s"] - 0.02, max(m[B]["sync_lock_s"], m[N]["sync_lock_s"]) + 0.03
-    staging = tempfile.mkdtemp(prefix=".figures.partial-", dir=out)
-    try:
-        figures = [
-            plot_flanks(staging, [(n, cols[(first, n)], m[n], m[n]["t_sync_s"]) for n in (B, N)]),
-            plot_study_overlay(
-                staging,
-                "fig7_negative_flank.png",
-                "Figure 7: positive and negative chamfer flank (synchroniser engagement)",
-                [(n, cols[(first, n)]) for n in (B, N)],
-                params,
-                (lo, hi),
-            ),
-            plot_study_overlay(
-                staging,
-                "fig9_high_speed.png",
-                "Figure 9: 300 and 400 rad/s",
-                [(n, cols[(first, n)]) for n in (B, H)],
-                params,
-            ),
-            plot_study_overlay(
-                staging,
-                "fig10_late_sync.png",
-                "Figure 10: synchroniser from 0.7 s and from 0.9 s",
-                [(n, cols[(first, n)]) for n in (B, L)],
-                params,
-                (0.6, 1.8),
-            ),
-            plot_engine_map(staging, params),
-        ]
-        for figure in figures:
-            os.replace(figure, os.path.join(out, os.path.basename(figure)))
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-
-    def write_table(path):
-        with open(path, "w") as f:
-            f.write(comparison_markdown(results))
-
-    replace_file(os.path.join(out, "comparison.md"), write_table)
+    with OutputContainer(out, JOB, owned_entries(sets)) as staging:  # checked before a solve
+        results, cols = {}, {}
+        for k in sets:
+            results[k] = _run_set(staging, out, k, parameter_set(k), cols)
+        first = sets[0]
+        params = parameter_set(first)
+        m = results[first][0]
+        lo, hi = m[B]["t_sync_s"] - 0.02, max(m[B]["sync_lock_s"], m[N]["sync_lock_s"]) + 0.03
+        tmp = staging.path
+        plot_flanks(tmp, [(n, cols[(first, n)], m[n], m[n]["t_sync_s"]) for n in (B, N)])
+        plot_study_overlay(
+            tmp,
+            "fig7_negative_flank.png",
+            "Figure 7: positive and negative chamfer flank (synchroniser engagement)",
+            [(n, cols[(first, n)]) for n in (B, N)],
+            params,
+            (lo, hi),
+        )
+        plot_study_overlay(
+            tmp,
+            "fig9_high_speed.png",
+            "Figure 9: 300 and 400 rad/s",
+            [(n, cols[(first, n)]) for n in (B, H)],
+            params,
+        )
+        plot_study_overlay(
+            tmp,
+            "fig10_late_sync.png",
+            "Figure 10: synchroniser from 0.7 s and from 0.9 s",
+            [(n, cols[(first, n)]) for n in (B, L)],
+            params,
+            (0.6, 1.8),
+        )
+        plot_engine_map(tmp, params)
+        write_text(os.path.join(tmp, "comparison.md"), comparison_markdown(results))
     return results

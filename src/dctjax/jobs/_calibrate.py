@@ -26,7 +26,6 @@ residual structure per channel (RMS, lag-1 autocorrelation).
 from __future__ import annotations
 
 import csv
-import dataclasses
 import math
 import os
 import re
@@ -40,12 +39,13 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from .._output import OutputFolder, provenance, write_json, write_text
 from .._overrides import _Names, toml_overrides, with_overrides
 from .._simulate import SCENARIOS, Scenario, output_grid, simulate
 from ..analysis._metrics import output_torque
 from ..dct._params import Params
 from ..dct._topology import COORDINATES, LOCKS, dct_network
-from ..hybrid._solve import SolverConfig
+from ..hybrid import SolverConfig
 
 # --------------------------------------------------------------------------------------------
 # Channels
@@ -1002,14 +1002,12 @@ def calibrate(
     fails. Returns the report. `ValueError` for a bad input, `CalibrationError` for a fit that
     fails, `OutputError` for an output folder that cannot be written.
     """
-    from ..analysis._report import OUTPUT_MARKER, OutputFolder, package_version, write_json
-
     exps = [
         e if isinstance(e, Experiment) else experiment(e[0], e[1], channels, params)
         for e in experiments
     ]
     prob = problem(exps, fit, tie, nuisance, noise, config)
-    folder = OutputFolder(out) if out is not None else None  # checked before the solve
+    folder = OutputFolder(out, "calibrate") if out is not None else None  # checked now
     try:
         report, residuals = solve(prob, max_steps=max_steps, progress=progress)
     except BaseException:
@@ -1018,29 +1016,21 @@ def calibrate(
         raise
     overrides = calibrated_overrides(prob, report)
     report["calibrated_overrides"] = overrides
-    report["provenance"] = {
-        "dctjax_version": package_version(),
-        "experiments": [e.source for e in exps],
-        "fit": [f if isinstance(f, str) else f[0] for f in fit],
-        "tie": list(tie),
-        "nuisance": [n if isinstance(n, str) else n.name for n in nuisance],
-        "noise_given": dict(noise or {}),
-        "solver_config": {
-            f.name: getattr(prob.config, f.name) for f in dataclasses.fields(prob.config)
-        },
-    }
+    report["provenance"] = provenance(
+        config=prob.config,
+        experiments=[e.source for e in exps],
+        fit=[f if isinstance(f, str) else f[0] for f in fit],
+        tie=list(tie),
+        nuisance=[n if isinstance(n, str) else n.name for n in nuisance],
+        noise_given=dict(noise or {}),
+    )
     if folder is None:
         return report
     with folder:
         files = plot(prob, report, residuals, folder.path) if figures else []
         report["figures"] = [os.path.join(out, os.path.basename(f)) for f in files]
-        with open(os.path.join(folder.path, "calibrated.toml"), "w") as f:
-            f.write(_toml(prob, report, overrides))
+        write_text(os.path.join(folder.path, "calibrated.toml"), _toml(prob, report, overrides))
         write_json(os.path.join(folder.path, "calibration.json"), report)
-        if OUTPUT_MARKER != "calibration.json":  # lets a later run replace this folder
-            write_json(
-                os.path.join(folder.path, OUTPUT_MARKER), {"calibration": "calibration.json"}
-            )
     return report
 
 

@@ -18,18 +18,22 @@ import time
 
 import numpy as np
 
-from .._simulate import SCENARIOS, STUDIES, simulate
-from ..analysis._metrics import scenario_metrics
-from ..analysis._report import (
-    OUTPUT_MARKER,
+from .._output import (
     OutputFolder,
     config_record,
     package_version,
+    provenance,
     write_json,
+    write_text,
 )
+from .._simulate import SCENARIOS, STUDIES, simulate
+from ..analysis._metrics import scenario_metrics
 from ..dct._params import Params
+from ..hybrid import SOLVER_PRESETS, SolverConfig
 from ..hybrid._friction import Smoothed
-from ..hybrid._solve import SOLVER_PRESETS, SolverConfig
+
+JOB = "compare-friction"
+"""The job's name in its output folder's marker."""
 
 SCENARIO_NAMES: tuple[str, ...] = STUDIES + ("clutch-shift",)
 """The paper's four studies and the clutch-to-clutch shift alone."""
@@ -166,6 +170,12 @@ def friction_bias(
     smallest = str(min(scales))
     return {
         "dctjax_version": package_version(),
+        "provenance": provenance(
+            params=params,
+            scenarios=list(scenarios),
+            scales_radps=list(scales),
+            static_width=static_width,
+        ),
         "exact_config": config_record(exact_config),
         "smoothed_config": config_record(smoothed_config),
         "scales_radps": list(scales),
@@ -266,12 +276,9 @@ def write_friction_bias(report: dict, out: str) -> list[str]:
     analysis package's `OutputFolder`: `out` appears whole or not at all, and replaces only an
     empty folder or an earlier dctjax output); returns the paths."""
     names = [f"friction_bias.{ext}" for ext in ("json", "md", "png")]
-    with OutputFolder(out) as folder:
+    with OutputFolder(out, JOB) as folder:
         tmp = [os.path.join(folder.path, n) for n in names]
         write_json(tmp[0], report)
-        with open(tmp[1], "w") as f:
-            f.write(_markdown(report))
+        write_text(tmp[1], _markdown(report))
         _plot(report, tmp[2])
-        # The marker of a dctjax output, so that a later run may replace this folder.
-        write_json(os.path.join(folder.path, OUTPUT_MARKER), {"compare_friction": names[0]})
     return [os.path.join(out, n) for n in names]

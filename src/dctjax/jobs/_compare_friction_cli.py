@@ -19,10 +19,16 @@ def _floats(text: str, name: str) -> tuple[float, ...]:
 
 
 def run(args, error: Callable[..., int]) -> int:
+    from .._output import OutputFolder
     from .._simulate import SCENARIOS
-    from ..analysis._report import OutputFolder
     from ..hybrid._friction import Smoothed
-    from ._compare_friction import SCENARIO_NAMES, STATIC_WIDTH, friction_bias, write_friction_bias
+    from ._compare_friction import (
+        JOB,
+        SCENARIO_NAMES,
+        STATIC_WIDTH,
+        friction_bias,
+        write_friction_bias,
+    )
 
     try:
         scales = _floats(args.scales, "--scales")
@@ -37,7 +43,7 @@ def run(args, error: Callable[..., int]) -> int:
         for n in names:
             if n not in SCENARIOS:
                 raise ValueError(f"--scenarios: allowed names {sorted(SCENARIOS)}, got {n!r}")
-        OutputFolder(args.out).discard()  # an unwritable --out is found before the solves
+        OutputFolder(args.out, JOB).discard()  # an unwritable --out is found before the solves
     except (ValueError, OSError) as e:
         return error(e)
     report = friction_bias(scales, names, static_width=width)

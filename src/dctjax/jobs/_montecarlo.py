@@ -51,7 +51,7 @@ from ..dct._powertrain import (
     IMPULSE,
     INTERLOCK_SLIP,
 )
-from ..hybrid._solve import BATCH_CONFIG, EVENT_LOCK, EVENT_SYSTEM, NEVER, SolverConfig
+from ..hybrid import BATCH_CONFIG, EVENT_LOCK, EVENT_SYSTEM, NEVER, SolverConfig
 
 ENGAGEMENT_MARGIN = 0.2
 """s: the "engagement" horizon ends this long after the solenoid command `t_sync`. An estimate:
