@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import pathlib
 import socket
 import subprocess
 import sys
@@ -18,8 +19,8 @@ import numpy as np
 import pytest
 
 from dctjax._cli import main
+from dctjax._output import MARKER, DamagedFileError, OutputError, work_path
 from dctjax._simulate import synchroniser_study
-from dctjax.analysis._report import OutputError
 from dctjax.hybrid._solve import BATCH_CONFIG
 from dctjax.jobs import _montecarlo as mc
 
@@ -136,7 +137,7 @@ def test_bad_input_is_exit_2_with_a_message(argv, message, tmp_path, capsys):
 def test_a_folder_of_something_else_is_refused(tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("mine")
     assert main(["montecarlo", "--out", str(tmp_path), "--n", "4", "--no-progress"]) == 2
-    assert "not a Monte-Carlo output" in capsys.readouterr().err
+    assert "not a dctjax output" in capsys.readouterr().err
     assert os.listdir(tmp_path) == ["notes.txt"]
 
 
@@ -251,9 +252,7 @@ def test_same_seed_same_samples_and_results(run16):
     assert not np.allclose(other, mc.uniforms(N, 1, 3))
 
 
-def test_resume_after_an_interrupted_run(run16, tmp_path):
-    out = str(tmp_path / "run")
-
+def _interrupted_after_chunk_0(out):
     def interrupt(k, n_chunks):
         if k == 0:
             raise KeyboardInterrupt
@@ -262,8 +261,22 @@ def test_resume_after_an_interrupted_run(run16, tmp_path):
         mc.monte_carlo(
             _study(), N, seed=3, chunk_size=CHUNK, out=out, progress=False, on_chunk=interrupt
         )
-    assert os.listdir(os.path.join(out, "chunks")) == ["chunk_00000.npz"]
-    assert not os.path.exists(os.path.join(out, "summary.json"))
+
+
+def test_resume_after_an_interrupted_run(run16, tmp_path):
+    """An interrupted run leaves its chunks in the work folder and no output; a rerun takes
+    them up; another run is refused while the work folder is there; the finished output
+    replaces the earlier one and the work folder is removed."""
+    out = str(tmp_path / "run")
+    _interrupted_after_chunk_0(out)
+    work = work_path(out)
+    assert not os.path.exists(out)  # no partial output
+    assert os.listdir(os.path.join(work, "chunks")) == ["chunk_00000.npz"]
+    before = _tree(work)
+    # The same folder with another seed is another run: refused, nothing changed.
+    with pytest.raises(OutputError, match="different montecarlo run"):
+        mc.monte_carlo(_study(), N, seed=4, chunk_size=CHUNK, out=out, progress=False)
+    assert _tree(work) == before
     done = []
     resumed = mc.monte_carlo(
         _study(),
@@ -274,11 +287,67 @@ def test_resume_after_an_interrupted_run(run16, tmp_path):
         progress=False,
         on_chunk=lambda k, n: done.append(k),
     )
-    assert done == [1]  # chunk 0 was taken from the folder
+    assert done == [1]  # chunk 0 was taken from the work folder
     _same(run16.table, resumed.table)
-    # The same folder with another seed is another run: refused, nothing changed.
-    with pytest.raises(OutputError, match="different Monte-Carlo run"):
-        mc.monte_carlo(_study(), N, seed=4, chunk_size=CHUNK, out=out, progress=False)
+    assert not os.path.exists(work) and os.path.isfile(os.path.join(out, MARKER))
+    assert resumed.summary["provenance"]["dctjax_version"]
+    # A rerun of the finished run reads its chunks from the output: nothing is solved.
+    done.clear()
+    again = mc.monte_carlo(
+        _study(),
+        N,
+        seed=3,
+        chunk_size=CHUNK,
+        out=out,
+        progress=False,
+        on_chunk=lambda k, n: done.append(k),
+    )
+    assert done == [] and not os.path.exists(work)
+    _same(run16.table, again.table)
+
+
+def _tree(folder):
+    return {
+        os.path.relpath(os.path.join(r, f), folder): pathlib.Path(r, f).read_bytes()
+        for r, _, files in os.walk(folder)
+        for f in files
+    }
+
+
+@pytest.mark.parametrize(
+    "damage", ["truncated", "other-samples"]
+)  # (empty and garbage files: test_hostile_inputs, on the reader)
+def test_resume_with_a_damaged_chunk_recomputes_it(run16, tmp_path, damage):
+    """A chunk that cannot be read (empty, garbage, truncated) or holds other samples is
+    computed again: the resumed run finishes with the samples of an uninterrupted one."""
+    out = str(tmp_path / "run")
+    _interrupted_after_chunk_0(out)
+    chunk = os.path.join(work_path(out), "chunks", "chunk_00000.npz")
+    if damage == "truncated":
+        with open(chunk, "rb") as f:
+            data = f.read()
+        with open(chunk, "wb") as f:
+            f.write(data[: len(data) // 2])
+    elif damage == "other-samples":
+        np.savez(chunk, sample=np.arange(100, 100 + CHUNK))
+    else:
+        with open(chunk, "wb") as f:
+            f.write(damage)
+    with pytest.raises(DamagedFileError):
+        mc._load_chunk(chunk, np.arange(CHUNK), ["sample"] + list(mc.METRICS))
+    done = []
+    with pytest.warns(UserWarning, match="chunk_00000.npz"):
+        resumed = mc.monte_carlo(
+            _study(),
+            N,
+            seed=3,
+            chunk_size=CHUNK,
+            out=out,
+            progress=False,
+            on_chunk=lambda k, n: done.append(k),
+        )
+    assert done == [0, 1]
+    _same(run16.table, resumed.table)
 
 
 def test_split_by_process_index_and_merge(run16, tmp_path):

@@ -249,60 +249,6 @@ def _reproduce(args) -> int:
     return int(bool(failed))
 
 
-def _montecarlo(args) -> int:
-    from .analysis._report import OutputError
-    from .dct._params import parameter_set
-    from .jobs._montecarlo import monte_carlo, parse_vary
-
-    try:
-        vary = parse_vary(args.vary or [])
-        params = parameter_set(args.params or "default")
-        result = monte_carlo(
-            args.study,
-            args.n,
-            vary=vary,
-            seed=args.seed,
-            chunk_size=args.chunk,
-            sampler=args.sampler,
-            horizon=args.horizon,
-            params=params,
-            out=args.out,
-            progress=not args.no_progress,
-            warm_start=not args.cold_start,
-        )
-    except OutputError as e:
-        return _error(e)
-    except ValueError as e:
-        return _error(e)
-    except OSError as e:
-        return _error(f"writing {args.out} failed: {e}", 1)
-    if not result.complete:
-        print(f"this process finished its chunks; {args.out} waits for the others")
-        return 0
-    s = result.summary
-    eng = s["metrics"].get("sync_engagement_s", {})
-    print(
-        json.dumps(
-            {
-                "n": s["n"],
-                "solver_ok": s["solver_ok"],
-                "non_finite_metric_values": s["non_finite"]["total"],
-                "samples_with_non_finite_metrics": s["non_finite"]["samples"],
-                "sync_engagement_s": eng,
-                "probabilities": {k: round(v["p"], 6) for k, v in s["probabilities"].items()},
-            },
-            indent=2,
-        )
-    )
-    if s["solver_ok"] < s["n"]:
-        return _error(
-            f"{s['n'] - s['solver_ok']} of {s['n']} solves did not finish "
-            f"(column status in {args.out}/samples.csv)",
-            1,
-        )
-    return 0
-
-
 PARAMS_HELP = (
     "parameter set: 'default' (Tables 1-3 completed, with structural shaft damping) "
     "or 'paper-exact' (Table 3 damping alone)"
@@ -364,41 +310,6 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("reproduce", help="the paper's four studies and a comparison table")
     p.add_argument("--out", default="out")
     p.set_defaults(func=_reproduce)
-    p = sub.add_parser(
-        "montecarlo",
-        help="Monte-Carlo of a synchroniser study over the "
-        "chamfer alignment: per-sample table, summary.json, figures",
-    )
-    p.add_argument("--study", default="baseline", help="one of the paper's studies")
-    p.add_argument("--n", type=int, default=1024, help="number of samples")
-    p.add_argument(
-        "--out",
-        required=True,
-        help="output folder; a folder with the same run's manifest resumes it",
-    )
-    p.add_argument(
-        "--vary",
-        action="append",
-        metavar="NAME=DIST",
-        help="also sample a parameter: normal(mean,std) or uniform(a,b) (repeatable)",
-    )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--chunk", type=int, default=256, help="samples per compiled batch")
-    p.add_argument("--sampler", default="sobol", help="sobol, kronecker or random")
-    p.add_argument(
-        "--horizon",
-        default="engagement",
-        help="engagement (to 0.2 s after the "
-        "solenoid command) or full (the whole study with the shift)",
-    )
-    p.add_argument("--params", help=PARAMS_HELP)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--cold-start",
-        action="store_true",
-        help="run every sample from t = 0, not from the shared state at the solenoid command",
-    )
-    p.set_defaults(func=_montecarlo)
     p = sub.add_parser("modes", help="natural frequencies of a powertrain state")
     p.add_argument("--state", type=int, required=True)
     p.add_argument("--json", action="store_true")
@@ -413,6 +324,9 @@ def main(argv: list[str] | None = None) -> int:
     from .jobs._calibrate_cli import register as register_calibrate
 
     register_calibrate(sub, _error)
+    from .jobs._montecarlo_cli import register as register_montecarlo
+
+    register_montecarlo(sub, _error, PARAMS_HELP)
     from .jobs._optimise_cli import register as register_optimise
 
     register_optimise(sub, _error)
