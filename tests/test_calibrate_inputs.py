@@ -246,3 +246,41 @@ def test_report_verdicts_and_calibrated_toml_without_a_solve(tmp_path, toml):
     params, _ = with_overrides(Params(), clutch_shift_scenario(), tomllib.loads(text))
     assert float(params.driveline.K11) == pytest.approx(20000 * np.exp(0.1))
     assert "not identifiable" in text
+
+
+def test_a_channel_in_two_columns_is_refused_naming_both(tmp_path, toml):
+    path = _good_csv(
+        tmp_path / "twice.csv", header="time [s],output_torque [N m],output_torque [N m]"
+    )
+    with pytest.raises(ValueError) as e:
+        cal.read_csv(path)
+    assert "twice.csv" in str(e.value) and "'output_torque' in columns 2, 3" in str(e.value)
+    with pytest.raises(ValueError, match="'time' in columns 1, 3"):
+        cal.read_csv(_good_csv(tmp_path / "t.csv", header="time [s],output_torque [N m],time [s]"))
+    with pytest.raises(ValueError, match="'output_torque' asked for twice"):
+        cal.read_csv(_good_csv(tmp_path / "g.csv"), ["output_torque", "output_torque"])
+
+
+def test_an_mdf_channel_recorded_twice_is_refused(tmp_path):
+    asammdf = pytest.importorskip("asammdf", reason="asammdf not installed")
+    t = np.linspace(0.0, 0.8, 81)
+    mdf = asammdf.MDF(version="4.10")
+    mdf.append([asammdf.Signal(200 + t, t, name="output_torque", unit="N m")])
+    mdf.append([asammdf.Signal(300 + t, t, name="output_torque", unit="N m")])
+    path = str(tmp_path / "twice.mf4")
+    mdf.save(path, overwrite=True)
+    mdf.close()
+    with pytest.raises(ValueError, match=r"twice.mf4, channel 'output_torque': recorded 2 times"):
+        cal.read_mdf(path, ["output_torque"])
+    with pytest.raises(ValueError, match="asked for twice"):
+        cal.read_mdf(path, ["output_torque", "output_torque"])
+
+
+@pytest.mark.parametrize("name", ["max_phases", "t_end", "output_interval"])
+def test_a_fit_of_a_setting_is_refused(name):
+    from dctjax import Params, clutch_shift_scenario
+
+    with pytest.raises(ValueError, match=f"--fit {name}: .* is a setting"):
+        cal.fit_parameters(Params(), clutch_shift_scenario(), [name])
+    with pytest.raises(ValueError, match=f"--fit {name}: .* is a setting"):
+        cal.fit_parameters(Params(), clutch_shift_scenario(), ["K9"], [f"K11={name}"])

@@ -166,6 +166,15 @@ def read_csv(path: str, channels: Sequence[str] | None = None) -> dict[str, Chan
             )
         header.append((m.group(1), m.group(2)))
     names = [n for n, _ in header]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        cols = {n: [j + 1 for j, m in enumerate(names) if m == n] for n in twice}
+        raise ValueError(
+            f"{path}: channel(s) given in more than one column, "
+            + "; ".join(f"{n!r} in columns {', '.join(map(str, js))}" for n, js in cols.items())
+            + " (which one is meant?); keep one column per channel"
+        )
+    _refuse_repeated(path, channels)
     if "time" not in names:
         raise ValueError(f"{path}: no 'time [s]' column (columns: {', '.join(names)})")
     wanted = [n for n in names if n in CHANNELS] if channels is None else list(channels)
@@ -197,6 +206,13 @@ def read_csv(path: str, channels: Sequence[str] | None = None) -> dict[str, Chan
     return out
 
 
+def _refuse_repeated(path: str, channels: Sequence[str] | None) -> None:
+    """`ValueError` for a channel asked for twice (`--channels a,a`)."""
+    twice = sorted({c for c in channels or () if list(channels).count(c) > 1})
+    if twice:
+        raise ValueError(f"{path}: channel(s) {', '.join(map(repr, twice))} asked for twice")
+
+
 def read_mdf(path: str, channels: Sequence[str]) -> dict[str, Channel]:
     """Channels of an ASAM MDF file (MDF4, read with asammdf): each channel by its name, its
     own time base (s) and its unit (`UNITS`; an empty unit is refused)."""
@@ -211,6 +227,7 @@ def read_mdf(path: str, channels: Sequence[str]) -> dict[str, Channel]:
     except Exception as e:  # asammdf raises many types for a file that is not MDF
         raise ValueError(f"{path}: not a readable MDF file: {e}") from None
     try:
+        _refuse_repeated(path, channels)
         present = set(mdf.channels_db)
         out = {}
         for c in channels:
@@ -222,6 +239,12 @@ def read_mdf(path: str, channels: Sequence[str]) -> dict[str, Channel]:
                 raise ValueError(
                     f"{path}, channel {c!r}: missing (channels: "
                     f"{', '.join(sorted(n for n in present if n != 't'))})"
+                )
+            if len(mdf.channels_db[c]) > 1:
+                raise ValueError(
+                    f"{path}, channel {c!r}: recorded {len(mdf.channels_db[c])} times (groups "
+                    f"{', '.join(str(g) for g, _ in mdf.channels_db[c])}; which one is meant?); "
+                    "export one occurrence per channel"
                 )
             sig = mdf.get(c)
             factor = _unit_factor(str(sig.unit or ""), CHANNELS[c], f"{path}, channel {c!r}")
@@ -440,7 +463,13 @@ def parse_fit(text: str) -> tuple[str, Transform]:
 
 def _resolve(names: _Names, name: str):
     leaf = names.resolve(name, None)
-    if leaf.field.metadata.get("shape", None) != ():
+    meta = leaf.field.metadata
+    if "kind" in meta or "unit" not in meta:
+        raise ValueError(
+            f"--fit {name}: {leaf.label} is a setting (it sets the shape or horizon of the "
+            "solve), not a model parameter; nothing of it can be fitted"
+        )
+    if meta.get("shape", None) != ():
         raise ValueError(
             f"--fit {name}: {leaf.label} is not a scalar parameter (only scalar "
             "parameters declared with a unit can be fitted)"
