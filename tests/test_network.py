@@ -8,12 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import dctjax
-from dctjax.hybrid import (
-    LOCK_TABLE_MAX_COUPLINGS,
-    _direct_lock_solve,
-    _table_lock_solve,
-    lock_inverse_table,
-)
+from dctjax.hybrid import LOCK_TABLE_MAX_COUPLINGS, lock_inverse_table
+from dctjax.hybrid._network import _direct_lock_solve, _table_lock_solve
 
 
 def _schur(net, inertia=None):
