@@ -7,13 +7,38 @@ import argparse
 import json
 import os
 import sys
+import time
+import warnings
 
+import jax
 import numpy as np
+
+from ._output import (
+    OutputContainer,
+    OutputError,
+    check_output,
+    check_writable_folder,
+    recorded_command,
+    strict_json,
+)
+from ._overrides import parse_assignment, toml_overrides, with_overrides
+from ._parameter import parameter_table
+from ._simulate import SCENARIOS, simulate
+from .analysis._modes import damping_ratios, natural_frequencies
+from .analysis._report import run_and_write
+from .analysis._reproduce import PARAMETER_SET_FOLDERS, owned_entries, reproduce
+from .dct._friction import friction_laws
+from .dct._params import Params, parameter_set
+from .dct._reduction import ModelReduction, reduction
+from .hybrid import SimulationError
+from .jobs._calibrate_cli import register as register_calibrate
+from .jobs._compare_friction_cli import register as register_compare_friction
+from .jobs._montecarlo_cli import register as register_montecarlo
+from .jobs._optimise import profile_scenario
+from .jobs._optimise_cli import register as register_optimise
 
 
 def _print_summary(metrics: dict) -> None:
-    from .analysis._report import strict_json
-
     clean, _ = strict_json({k: v for k, v in metrics.items() if not isinstance(v, (list, dict))})
     print(json.dumps(clean, indent=2))
 
@@ -43,13 +68,6 @@ def _solve_status(metrics: dict, out: str) -> int:
 
 
 def _run(args) -> int:
-    from ._output import OutputError, check_output
-    from ._overrides import parse_assignment, toml_overrides, with_overrides
-    from ._simulate import SCENARIOS
-    from .analysis._report import run_and_write
-    from .dct._friction import friction_laws
-    from .dct._params import parameter_set
-
     if args.scenario not in SCENARIOS:
         return _error(f"--scenario: allowed names {sorted(SCENARIOS)}, got {args.scenario!r}")
     if args.out is None:
@@ -73,8 +91,7 @@ def _run(args) -> int:
             origins[name] = f"--set {item}"
         # Every value applied, then validated together (their order does not matter).
         base = parameter_set(set_name or "default")
-        from .jobs._optimise import profile_scenario  # knot profiles in the file: ProfileSchedule
-
+        # Knot profiles in the file make the schedule a ProfileSchedule.
         scenario = profile_scenario(SCENARIOS[args.scenario](), overrides)
         params, scenario = with_overrides(base, scenario, overrides, origins)
         friction = friction_laws(args.friction)
@@ -106,8 +123,6 @@ def _run(args) -> int:
 def _model_reduction(args, params):
     """The `ModelReduction` of --model, --rigid and --reduce-above-hz (None: the full model);
     ValueError naming the option."""
-    from .dct._reduction import ModelReduction, reduction
-
     try:
         base = reduction(args.model) if args.model else ModelReduction()
     except ValueError as e:
@@ -123,12 +138,6 @@ def _model_reduction(args, params):
 
 def _print_profile(result, scenario, params, friction=None, model=None) -> None:
     """The run's step profile, with the time of a second (compiled) forward solve."""
-    import time
-
-    import jax
-
-    from ._simulate import simulate
-
     start = time.perf_counter()
     jax.block_until_ready(
         simulate(scenario, params, check=False, friction=friction, reduction=model)
@@ -137,8 +146,6 @@ def _print_profile(result, scenario, params, friction=None, model=None) -> None:
 
 
 def _parameter_set(args):
-    from .dct._params import parameter_set
-
     try:
         return parameter_set(args.params or "default")
     except ValueError as e:
@@ -147,8 +154,6 @@ def _parameter_set(args):
 
 
 def _modes(args) -> int:
-    from .analysis._modes import damping_ratios, natural_frequencies
-
     if args.state not in (1, 2, 3, 4):
         print(f"error: --state: allowed values 1, 2, 3, 4, got {args.state}", file=sys.stderr)
         return 2
@@ -183,8 +188,6 @@ def _modes(args) -> int:
 
 
 def _params(args) -> int:
-    from ._parameter import parameter_table
-
     params = _parameter_set(args)
     if params is None:
         return 2
@@ -196,12 +199,6 @@ def _params(args) -> int:
 
 
 def _demo(args) -> int:
-    from ._output import OutputContainer, OutputError, check_output, check_writable_folder
-    from ._simulate import SCENARIOS
-    from .analysis._report import run_and_write
-    from .analysis._reproduce import owned_entries
-    from .dct._params import Params
-
     names = ("cruise", "clutch-shift")
     try:
         check_writable_folder(args.out)
@@ -226,9 +223,6 @@ def _demo(args) -> int:
 
 
 def _reproduce(args) -> int:
-    from .analysis._report import OutputError
-    from .analysis._reproduce import PARAMETER_SET_FOLDERS, reproduce
-
     try:
         results = reproduce(args.out)
     except OutputError as e:
@@ -321,29 +315,38 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("demo", help="the main job: run the scenarios, write figures and metrics")
     p.add_argument("--out", default="out")
     p.set_defaults(func=_demo)
-    from .jobs._calibrate_cli import register as register_calibrate
 
     register_calibrate(sub, _error)
-    from .jobs._montecarlo_cli import register as register_montecarlo
 
     register_montecarlo(sub, _error, PARAMS_HELP)
-    from .jobs._optimise_cli import register as register_optimise
 
     register_optimise(sub, _error)
-    from .jobs._compare_friction_cli import register as register_compare_friction
 
     register_compare_friction(sub, _error)
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse has printed its message; return its status
         return e.code if isinstance(e.code, int) else 2
-    from .hybrid._solve import SimulationError
-
+    command = ["dctjax", *(sys.argv[1:] if argv is None else argv)]
     try:
-        return args.func(args)
+        with warnings.catch_warnings(), recorded_command(command):
+            warnings.showwarning = _show_warning
+            return args.func(args)
     except SimulationError as e:  # a run that did not finish: say why, no traceback
         print(f"error: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(
+            "interrupted: earlier outputs are left as they were (an interrupted montecarlo "
+            "resumes when the same command is run again)",
+            file=sys.stderr,
+        )
+        return 130
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning on the command line: one line on stderr, no source location."""
+    print(f"warning: {message}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -314,27 +314,28 @@ def _key_lines(text: str) -> dict[str, int]:
     return lines
 
 
-def toml_overrides(path: str) -> tuple[dict[str, Any], dict[str, str]]:
+def toml_overrides(path: str, option: str = "--config") -> tuple[dict[str, Any], dict[str, str]]:
     """Read a TOML file of overrides: `(flattened values, where each came from)`.
 
     The second dict maps each dotted name to `"PATH, line N"` (or `"PATH"`), for the errors of
     `with_overrides`. A file that cannot be read or is not valid TOML raises `ValueError`
-    naming the file (and, for a syntax error, the line and column tomllib reports).
+    naming the file and the command-line `option` it was given with (and, for a syntax error,
+    the line and column tomllib reports).
     """
     try:
         with open(path, "rb") as f:
             raw = f.read()
     except OSError as e:
-        raise ValueError(f"--config {path}: cannot read the file: {e.strerror or e}") from None
+        raise ValueError(f"{option} {path}: cannot read the file: {e.strerror or e}") from None
     try:
         text = raw.decode("utf-8")
         data = tomllib.loads(text)
     except UnicodeDecodeError as e:
         raise ValueError(
-            f"--config {path}: not a UTF-8 text file ({e.reason} at byte {e.start})"
+            f"{option} {path}: not a UTF-8 text file ({e.reason} at byte {e.start})"
         ) from None
     except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"--config {path}: TOML syntax error: {e}") from None
+        raise ValueError(f"{option} {path}: TOML syntax error: {e}") from None
     values = flatten(data)
     lines = _key_lines(text)
     origins = {}

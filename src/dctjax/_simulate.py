@@ -336,13 +336,26 @@ def _non_finite_quantities(result) -> list[str]:
     return out
 
 
-def status_text(result) -> str:
-    """ "ok", or what stopped the run, when, and what to change (`Status` messages)."""
+def _describe(status: int, config_given: bool = False) -> str:
+    """`Status.describe`, with the setting to change named as the user sets it: the scenario's
+    `max_phases` (`--set max_phases=N`) unless a `SolverConfig` was given."""
+    if status == Status.OUT_OF_PHASES and not config_given:
+        return (
+            "all phases used before the end time (raise the scenario's max_phases, e.g. "
+            "--set max_phases=N on the command line: events + output points / save_window + 1)"
+        )
+    return Status.describe(status)
+
+
+def status_text(result, config_given: bool = False) -> str:
+    """ "ok", or what stopped the run, when, and what to change (`Status` messages; the
+    phase budget named `max_phases`, the scenario's setting, unless `config_given`: then
+    `SolverConfig.n_phases`)."""
     h = result.hybrid
     s = int(h.status)
     if s == Status.OK:
         return "ok"
-    text = f"{Status.describe(s)}; stopped at t = {float(h.t_final):.6f} s"
+    text = f"{_describe(s, config_given)}; stopped at t = {float(h.t_final):.6f} s"
     if s == Status.OUT_OF_PHASES:
         text += f" after all {len(np.asarray(h.num_steps))} phases"
     elif s == Status.NON_FINITE:
@@ -514,18 +527,32 @@ def simulate(
     if isinstance(reduction, str):
         reduction = named_reduction(reduction)
     rigid = () if reduction is None else reduction.shafts(params)
+    config_given = config is not None
     config = default_config(scenario, friction) if config is None else config
     # The name is static but changes nothing in the computation: drop it, so that studies of
     # the same structure share one compiled function. A weakly typed leaf (`jnp.asarray(0.01)`
     # set by `eqx.tree_at`) would be another compile of the same function: make it strong.
+    name = scenario.name  # for the message of a failed run
     params, scenario = _strongly_typed((params, dataclasses.replace(scenario, name="")))
     laws = friction_laws(friction)
     result = _simulate(params, scenario, config, None if laws.is_exact else laws, rigid)
     status = result.hybrid.status
     if check and not isinstance(status, jax.core.Tracer) and int(status) != Status.OK:
-        raise SimulationError(
-            f"simulation of {scenario.name!r} failed: {status_text(result)}",
-            int(status),
-            float(result.hybrid.t_final),
-        )
+        raise _failure(name, result, config_given)
     return result
+
+
+def _failure(name: str, result: Result, config_given: bool) -> SimulationError:
+    """The `SimulationError` of a run whose (concrete) status is not OK. Under `jax.grad` the
+    status is concrete but the stop time and the state are traced: the message then says
+    what stopped the run without them (rather than failing on a tracer)."""
+    status = int(result.hybrid.status)
+    try:
+        text, t = status_text(result, config_given), float(result.hybrid.t_final)
+    except jax.errors.ConcretizationTypeError:
+        text = (
+            f"{_describe(status, config_given)} (the stop time and state are traced under "
+            "this JAX transformation: rerun it without jax.grad for them)"
+        )
+        t = float("nan")
+    return SimulationError(f"simulation of {name!r} failed: {text}", status, t)

@@ -14,6 +14,7 @@ import os
 
 import numpy as np
 
+from .. import _simulate as simulation  # by module: a test may stand in for `simulate`
 from .._output import (  # noqa: F401  (re-exported: the shared output module's names)
     MARKER,
     OutputError,
@@ -29,7 +30,6 @@ from .._output import (  # noqa: F401  (re-exported: the shared output module's 
 )
 from .._simulate import (
     default_config,
-    simulate,
     status_text,  # noqa: F401  (re-exported: the status line of a run)
 )
 from ..components import _synchroniser as sy
@@ -157,7 +157,7 @@ def run_and_write(
         tmp = folder.path
         # check=False: a run that stops early is written with its status (what it did, and
         # where and why it stopped), not lost; the CLI then exits 1.
-        result = simulate(
+        result = simulation.simulate(
             scenario, params, config, check=False, friction=friction, reduction=reduction
         )
         cols = signals(result, params, scenario)

@@ -318,7 +318,7 @@ class Experiment(eqx.Module):
 
 def read_scenario(path: str, params: Params | None = None) -> tuple[Params, Scenario, tuple, dict]:
     """`(params, scenario, fit_window, overrides)` of a scenario TOML (module docstring)."""
-    values, origins = toml_overrides(path)
+    values, origins = toml_overrides(path, "--experiment")
     base = values.pop("scenario", None)
     origin = origins.pop("scenario", path)
     if not isinstance(base, str) or base not in SCENARIOS:
