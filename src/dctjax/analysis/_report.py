@@ -160,24 +160,29 @@ def run_and_write(
         result = simulation.simulate(
             scenario, params, config, check=False, friction=friction, reduction=reduction
         )
-        cols = signals(result, params, scenario)
-        metrics = scenario_metrics(result, params, scenario)
-        metrics["rigid_shafts"] = list(result.rigid_shafts)
-        metrics["status"] = status_text(result)
-        metrics["events"] = events(result)
-        metrics["energy_account_J"] = energy_account(result)
-        write_csv(os.path.join(tmp, "signals.csv"), cols)
-        marks = [(e["t"], e["name"]) for e in metrics["events"]]
-        files = plot_common(tmp, cols, params, marks)
-        if scenario.name != "cruise":
-            files += plot_shift(tmp, cols, params, scenario, metrics)
-        if scenario.state == 1 and "sync_outcome" in metrics:
-            metrics["sync_stage_starts"] = {
-                e["name"].removeprefix("S2 "): e["t"]
-                for e in reversed(metrics["events"])
-                if e["name"].removeprefix("S2 ") in sy.STAGE_NAMES
-            }
-            files += plot_synchroniser(tmp, cols, params, scenario, metrics)
+        cols, files = None, []
+        if np.isfinite(np.asarray(result.kinetic)).any():
+            cols = signals(result, params, scenario)
+            metrics = scenario_metrics(result, params, scenario)
+            metrics["rigid_shafts"] = list(result.rigid_shafts)
+            metrics["status"] = status_text(result)
+            metrics["events"] = events(result)
+            metrics["energy_account_J"] = energy_account(result)
+            write_csv(os.path.join(tmp, "signals.csv"), cols)
+            marks = [(e["t"], e["name"]) for e in metrics["events"]]
+            files = plot_common(tmp, cols, params, marks)
+            if scenario.name != "cruise":
+                files += plot_shift(tmp, cols, params, scenario, metrics)
+            if scenario.state == 1 and "sync_outcome" in metrics:
+                metrics["sync_stage_starts"] = {
+                    e["name"].removeprefix("S2 "): e["t"]
+                    for e in reversed(metrics["events"])
+                    if e["name"].removeprefix("S2 ") in sy.STAGE_NAMES
+                }
+                files += plot_synchroniser(tmp, cols, params, scenario, metrics)
+        else:  # stopped before its first output point: no signal, only the status
+            metrics = {"status": status_text(result), "events": events(result)}
+            metrics["rigid_shafts"] = list(result.rigid_shafts)
         metrics["figures"] = [os.path.join(shown_as, os.path.basename(f)) for f in files]
         metrics["provenance"] = provenance(scenario, params, config, overrides)
         metrics["friction"] = friction_laws(friction).describe()
