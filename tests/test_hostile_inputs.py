@@ -824,6 +824,7 @@ def _interrupt(*args, **kwargs):
         (["montecarlo", "--n", "4", "--chunk", "4", "--no-progress", "--out", "o"], "montecarlo"),
         (["calibrate", "--experiment", EXP, "--fit", "K9", "--out", "o"], "calibrate"),
         (["compare-friction", "--scenarios", "cruise", "--out", "o"], "compare-friction"),
+        (["reproduce", "--out", "o"], "reproduce"),
     ],
     ids=lambda v: v if isinstance(v, str) else v[0],
 )
