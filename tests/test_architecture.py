@@ -154,3 +154,53 @@ def test_components_follow_the_abstract_final_pattern():
                 assert base.__name__.startswith("Abstract") or base.__name__ in EXTENDED_CONCRETE, (
                     f"{name} subclasses the concrete {base.__name__}"
                 )
+
+
+OUTPUT_WRITERS = {
+    "analysis._report",
+    "analysis._reproduce",
+    "jobs._calibrate",
+    "jobs._calibrate_data",
+    "jobs._compare_friction",
+    "jobs._montecarlo",
+}
+"""Modules that write a job's output folder or files: each goes through the shared output
+module (`_output`)."""
+
+FOLDER_MACHINERY = ("mkdtemp", "mkstemp", "os.rename", "os.replace", "shutil.rmtree", "csv.writer")
+"""What an output folder or a CSV writer is built from; only `_output` may use it."""
+
+
+def test_jobs_write_through_the_shared_output_module():
+    graph = _graph()
+    for module in OUTPUT_WRITERS:
+        assert "_output" in graph[module], f"{module} does not import _output"
+    for path in SRC.rglob("*.py"):
+        name = _module_name(path)
+        if name == "_output":
+            continue
+        text = path.read_text()
+        used = [m for m in FOLDER_MACHINERY if m in text]
+        assert not used, f"{name} builds its own output folder or writer: {used}"
+
+
+NO_LOCAL_IMPORTS = ("_cli", "jobs._montecarlo", "jobs._calibrate", "jobs._calibrate_data")
+OPTIONAL_EXTRAS = {"asammdf", "pyarrow", "pyarrow.parquet", "cmaes"}
+
+
+def test_no_import_inside_a_function_but_the_optional_extras():
+    for path in SRC.rglob("*.py"):
+        name = _module_name(path)
+        if not name.startswith(NO_LOCAL_IMPORTS):
+            continue
+        for fn in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            for node in ast.walk(fn):
+                if isinstance(node, ast.Import):
+                    mods = {a.name for a in node.names}
+                elif isinstance(node, ast.ImportFrom):
+                    mods = {node.module or ""} if node.level == 0 else {"." + (node.module or "")}
+                else:
+                    continue
+                assert mods <= OPTIONAL_EXTRAS, f"{name}.{fn.name} imports {mods}"

@@ -70,7 +70,11 @@ def stage_time(result, stage: int, after=0.0):
 
     Differentiable: event times are traced (implicit function theorem on the stage guard).
     """
-    h = result.hybrid
+    return _stage_time(result.hybrid, stage, after)
+
+
+def _stage_time(h, stage: int, after):
+    """`stage_time` on the run's `HybridSolution` `h`."""
     hit = (h.event_kind == EVENT_SYSTEM) & (h.event_stage == stage) & (h.event_times >= after)
     return jnp.min(jnp.where(hit, h.event_times, NEVER))
 
@@ -304,41 +308,63 @@ def scenario_metrics(result, params, scenario) -> dict:
     return m
 
 
-def synchroniser_metrics(result, scenario) -> dict:
-    """Stage durations, lock impulse, sleeve back-travel and the outcome of the S2 engagement."""
-    s = scenario.schedule
-    t_sync = float(s.t_sync)
-    t = {k: float(stage_time(result, k, after=t_sync)) for k in range(1, 6)}
-    nan = float("nan")
+def synchroniser_quantities(hybrid, t_sync, actuators, final_stage) -> dict[str, jax.Array]:
+    """The synchroniser metrics of one run as jnp scalars: the one definition that
+    `synchroniser_metrics` (one run, to floats) and the Monte-Carlo batch (traced, under
+    `vmap`) both use. `hybrid`: the run's `HybridSolution` (its events); `t_sync` (s): the
+    solenoid command; `actuators` (na,) and `final_stage`: the held actuator values and the
+    stage at the end of the run. Durations in s, the impulse in N m s, the back-travel in mm,
+    speeds in rad/s, NaN where undefined (no lock: no engagement time); `contact_flank` +1,
+    -1 or 0 (tooth gap); `outcome` the index of the `EngagementOutcome` (`outcome_index`)."""
+    t = {k: _stage_time(hybrid, k, t_sync) for k in range(1, 6)}
+    nan = jnp.nan
 
     def span(a, b):
-        return b - a if a < NEVER and b < NEVER else nan
+        return jnp.where((a < NEVER) & (b < NEVER), b - a, nan)
 
-    last = int(np.flatnonzero(np.asarray(result.valid))[-1])
-    acts = np.asarray(result.actuators[last])
+    acts = actuators
     locked = t[sy.LOCKED] < NEVER
     chamfer = t[sy.INDEXING] < NEVER
-    stages = np.asarray(result.hybrid.stages)
-    final_stage = int(stages[last])
-    interlock = float(acts[INTERLOCK_SLIP]) if locked else nan
-    outcome = engagement_outcome(locked, t[sy.RING_UNBLOCK] < NEVER, final_stage, interlock)
-    flank = float(acts[CONTACT_FLANK])
+    interlock = jnp.where(locked, acts[INTERLOCK_SLIP], nan)
     return {
-        "sync_outcome": outcome.value,
-        "sync_outcome_reason": outcome.message,
         "first_free_fly_s": span(t_sync, t[sy.SPEED_SYNC]),
         "speed_sync_s": span(t[sy.SPEED_SYNC], t[sy.RING_UNBLOCK]),
         "ring_unblock_s": span(t[sy.RING_UNBLOCK], t[sy.SECOND_FREE_FLY]),
-        "free_fly_s": span(t[sy.SECOND_FREE_FLY], t[sy.INDEXING] if chamfer else t[sy.LOCKED]),
-        "indexing_s": span(t[sy.INDEXING], t[sy.LOCKED]) if chamfer else (0.0 if locked else nan),
+        "free_fly_s": span(t[sy.SECOND_FREE_FLY], jnp.where(chamfer, t[sy.INDEXING], t[sy.LOCKED])),
+        "indexing_s": jnp.where(
+            chamfer, span(t[sy.INDEXING], t[sy.LOCKED]), jnp.where(locked, 0.0, nan)
+        ),
         "sync_engagement_s": span(t_sync, t[sy.LOCKED]),
-        "sync_lock_s": t[sy.LOCKED] if locked else nan,
-        "sync_lock_impulse_Nms": float(acts[IMPULSE]) if locked else nan,
-        "sleeve_max_backtravel_mm": float(acts[BACK]) * 1e3,
-        "contact_flank": {1.0: "positive", -1.0: "negative"}.get(flank, "none (tooth gap)"),
-        "indexing_relative_speed_radps": float(acts[CONTACT_SLIP]) if (locked or chamfer) else nan,
+        "sync_lock_s": jnp.where(locked, t[sy.LOCKED], nan),
+        "sync_lock_impulse_Nms": jnp.where(locked, acts[IMPULSE], nan),
+        "sleeve_max_backtravel_mm": acts[BACK] * 1e3,
+        "contact_flank": acts[CONTACT_FLANK],
+        "indexing_relative_speed_radps": jnp.where(locked | chamfer, acts[CONTACT_SLIP], nan),
         "interlock_relative_speed_radps": interlock,
+        "outcome": outcome_index(locked, t[sy.RING_UNBLOCK] < NEVER, final_stage, interlock),
     }
+
+
+FLANK_NAMES = {1.0: "positive", -1.0: "negative"}
+"""`contact_flank` values and their names (any other: "none (tooth gap)")."""
+
+
+def synchroniser_metrics(result, scenario) -> dict:
+    """Stage durations, lock impulse, sleeve back-travel and the outcome of the S2 engagement
+    (`synchroniser_quantities` of the run, as floats and names)."""
+    last = int(np.flatnonzero(np.asarray(result.valid))[-1])
+    q = synchroniser_quantities(
+        result.hybrid,
+        float(scenario.schedule.t_sync),
+        jnp.asarray(result.actuators[last]),
+        jnp.asarray(result.hybrid.stages[last]),
+    )
+    outcome = OUTCOMES[int(q.pop("outcome"))]
+    flank = float(q.pop("contact_flank"))
+    m = {"sync_outcome": outcome.value, "sync_outcome_reason": outcome.message}
+    m |= {k: float(v) for k, v in q.items()}
+    m["contact_flank"] = FLANK_NAMES.get(flank, "none (tooth gap)")
+    return m
 
 
 PARTIAL_CLASH_SPEED = 0.1
@@ -375,22 +401,41 @@ _OUTCOME_MESSAGES = {
 }
 
 
+OUTCOMES = tuple(EngagementOutcome)
+"""The outcomes in the order of `outcome_index`."""
+
+
+def outcome_index(locked, unblocked, final_stage, interlock_speed) -> jax.Array:
+    """The outcome rule, traceable: the index in `OUTCOMES` of how an engagement ended, from
+    `locked` (S2 reached stage 5), `unblocked` (it went through ring unblocking), the stage at
+    the end and the relative speed (rad/s) at interlock."""
+    code = {o: OUTCOMES.index(o) for o in OUTCOMES}
+    return jnp.where(
+        locked & ~jnp.asarray(unblocked),
+        code[EngagementOutcome.CLASH],
+        jnp.where(
+            locked,
+            jnp.where(
+                jnp.abs(interlock_speed) > PARTIAL_CLASH_SPEED,
+                code[EngagementOutcome.PARTIAL_CLASH],
+                code[EngagementOutcome.CLEAN],
+            ),
+            jnp.where(
+                final_stage == sy.SPEED_SYNC,
+                code[EngagementOutcome.BLOCK_OUT],
+                code[EngagementOutcome.NOT_ENGAGED],
+            ),
+        ),
+    )
+
+
 def engagement_outcome(
     locked: bool, unblocked: bool, final_stage: int, interlock_speed: float
 ) -> EngagementOutcome:
-    """Classify an engagement: `locked` (S2 reached stage 5), `unblocked` (it went through ring
-    unblocking), the stage at the end and the relative speed (rad/s) at interlock."""
-    if locked and not unblocked:
-        return EngagementOutcome.CLASH
-    if locked:
-        return (
-            EngagementOutcome.PARTIAL_CLASH
-            if abs(interlock_speed) > PARTIAL_CLASH_SPEED
-            else EngagementOutcome.CLEAN
-        )
-    if final_stage == sy.SPEED_SYNC:
-        return EngagementOutcome.BLOCK_OUT
-    return EngagementOutcome.NOT_ENGAGED
+    """Classify an engagement (`outcome_index`, as an `EngagementOutcome`)."""
+    return OUTCOMES[
+        int(outcome_index(jnp.asarray(locked), unblocked, final_stage, interlock_speed))
+    ]
 
 
 def post_sync_vibration(result, params, scenario) -> float:

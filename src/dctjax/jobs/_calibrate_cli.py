@@ -1,10 +1,13 @@
-"""`dctjax calibrate`: the command line of `_calibrate` (argument parsing only; the heavy
-imports wait until the command runs, so `dctjax --help` stays fast)."""
+"""`dctjax calibrate`: the command line of `_calibrate` (its arguments, their errors and the
+printed summary)."""
 
 from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
+
+from ..dct._params import parameter_set
+from . import _calibrate as cal
 
 HELP = """Fit parameters to measured experiments (Levenberg-Marquardt, forward-mode Jacobian)
 and write calibration.json (estimates, standard errors, correlations, verdicts, provenance),
@@ -45,16 +48,13 @@ def _noise(items) -> dict[str, float]:
 
 
 def run(args, error: Callable[..., int]) -> int:
-    from ..dct._params import parameter_set
-    from ._calibrate import CalibrationError, calibrate, summary
-
     try:
         experiments = [split_experiment(e) for e in args.experiment]
         channels = (
             [c.strip() for c in args.channels.split(",") if c.strip()] if args.channels else None
         )
         params = parameter_set(args.params or "default")
-        report = calibrate(
+        report = cal.calibrate(
             experiments,
             args.fit,
             args.tie or [],
@@ -66,13 +66,13 @@ def run(args, error: Callable[..., int]) -> int:
             max_steps=args.max_steps,
             figures=not args.no_figures,
         )
-    except CalibrationError as e:
+    except cal.CalibrationError as e:
         return error(e, 1)
     except ValueError as e:  # bad input or output folder (OutputError): nothing written
         return error(e)
     except OSError as e:
         return error(f"writing {args.out} failed: {e}", 1)
-    print(summary(report))
+    print(cal.summary(report))
     print(f"wrote {args.out}/calibration.json and {args.out}/calibrated.toml")
     if not report["converged"]:
         return error(

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._output import write_csv as write_columns
 from .._overrides import _Names, toml_overrides, with_overrides
 from .._simulate import SCENARIOS, Scenario, output_grid
 from ..analysis._metrics import output_torque
@@ -239,12 +240,11 @@ def read_measurement(path: str, channels: Sequence[str] | None = None) -> dict[s
 
 
 def write_csv(path: str, ts: np.ndarray, channels: dict[str, np.ndarray]) -> None:
-    """Write channels in `read_csv`'s format (time in s, channels in their `CHANNELS` unit)."""
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["time [s]"] + [f"{c} [{CHANNELS[c]}]" for c in channels])
-        for i in range(ts.size):
-            w.writerow([f"{ts[i]:.9g}"] + [f"{channels[c][i]:.9g}" for c in channels])
+    """Write channels in `read_csv`'s format (time in s, channels in their `CHANNELS` unit),
+    atomically (the shared CSV writer)."""
+    cols = {"time": np.asarray(ts, float)} | {c: np.asarray(v, float) for c, v in channels.items()}
+    header = ["time [s]"] + [f"{c} [{CHANNELS[c]}]" for c in channels]
+    write_columns(path, cols, digits=9, header=header)
 
 
 NOISE_FLOOR = 1e-9

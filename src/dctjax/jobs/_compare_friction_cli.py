@@ -1,9 +1,14 @@
-"""`dctjax compare-friction`: the command line of `_compare_friction` (argument parsing only;
-the heavy imports wait until the command runs, so `dctjax --help` stays fast)."""
+"""`dctjax compare-friction`: the command line of `_compare_friction` (its arguments, their
+errors and the printed table)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+
+from .._output import check_output
+from .._simulate import SCENARIOS
+from ..hybrid import Smoothed
+from . import _compare_friction as cf
 
 HELP = (
     "run the paper's four studies and the clutch shift under the exact and the smoothed "
@@ -19,35 +24,25 @@ def _floats(text: str, name: str) -> tuple[float, ...]:
 
 
 def run(args, error: Callable[..., int]) -> int:
-    from .._output import OutputFolder
-    from .._simulate import SCENARIOS
-    from ..hybrid._friction import Smoothed
-    from ._compare_friction import (
-        JOB,
-        SCENARIO_NAMES,
-        STATIC_WIDTH,
-        friction_bias,
-        write_friction_bias,
-    )
 
     try:
         scales = _floats(args.scales, "--scales")
-        width = STATIC_WIDTH if args.static_width is None else float(args.static_width)
+        width = cf.STATIC_WIDTH if args.static_width is None else float(args.static_width)
         width = None if width == 0 else width
         for v in scales:
             try:
                 Smoothed(v, width)
             except ValueError as e:
                 raise ValueError(f"--scales/--static-width: {e}") from None
-        names = tuple(args.scenarios.split(",")) if args.scenarios else SCENARIO_NAMES
+        names = tuple(args.scenarios.split(",")) if args.scenarios else cf.SCENARIO_NAMES
         for n in names:
             if n not in SCENARIOS:
                 raise ValueError(f"--scenarios: allowed names {sorted(SCENARIOS)}, got {n!r}")
-        OutputFolder(args.out, JOB).discard()  # an unwritable --out is found before the solves
+        check_output(args.out, cf.JOB)  # an unwritable --out is found before the solves
     except (ValueError, OSError) as e:
         return error(e)
-    report = friction_bias(scales, names, static_width=width)
-    paths = write_friction_bias(report, args.out)
+    report = cf.friction_bias(scales, names, static_width=width)
+    paths = cf.write_friction_bias(report, args.out)
     with open(paths[1]) as f:
         print(f.read())
     failed = [n for n, runs in report["runs"].items() for r in runs.values() if r["status"] != 0]

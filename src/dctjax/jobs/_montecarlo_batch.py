@@ -17,23 +17,17 @@ import numpy as np
 
 from .._overrides import _Names
 from .._simulate import SCENARIOS, STUDIES, simulate
-from ..analysis._metrics import PARTIAL_CLASH_SPEED, EngagementOutcome, stage_time
+from ..analysis._metrics import stage_time, synchroniser_quantities
 from ..components import _synchroniser as sy
 from ..dct._params import Params
 from ..dct._powertrain import (
-    BACK,
     CL2,
-    CONTACT_FLANK,
-    CONTACT_SLIP,
-    IMPULSE,
-    INTERLOCK_SLIP,
     initial_state,
     make_powertrain,
 )
 from ..hybrid import (
     BATCH_CONFIG,
     EVENT_LOCK,
-    EVENT_SYSTEM,
     NEVER,
     STATUS_OK,
     SolverConfig,
@@ -41,7 +35,7 @@ from ..hybrid import (
     simulate_hybrid,
 )
 from ._montecarlo_sampling import Input
-from ._montecarlo_summary import ENGAGEMENT_LIMIT, OUTCOMES
+from ._montecarlo_summary import ENGAGEMENT_LIMIT
 
 ENGAGEMENT_MARGIN = 0.2
 """s: the "engagement" horizon ends this long after the solenoid command `t_sync`. An estimate:
@@ -89,66 +83,15 @@ def apply_inputs(params, scenario, keys: tuple[tuple[str, tuple[str, ...]], ...]
 
 def engagement_metrics(hybrid, schedule, full: bool = False) -> dict[str, jax.Array]:
     """`METRICS` (and `SHIFT_METRICS` if `full`) of one run (its `HybridSolution`) as jnp
-    scalars: the definitions of `_metrics.synchroniser_metrics` written with `jnp.where`, so
-    that they trace under `vmap`. The held actuator values and the stage are those of the
-    final state (`y_final`, `mode_final`; the same as the last valid output row, as they
-    change only at events). NaN where undefined (no lock: no engagement time)."""
-    t_sync = schedule.t_sync
+    scalars, traceable under `vmap`: `_metrics.synchroniser_quantities` (the definitions and
+    the outcome rule of `synchroniser_metrics`) on the final state's held actuator values and
+    stage (`y_final`, `mode_final`; the same as the last valid output row, as they change only
+    at events), with the solver's status and step count. NaN where undefined (no lock: no
+    engagement time)."""
     h = hybrid
-
-    def first(stage):
-        hit = (h.event_kind == EVENT_SYSTEM) & (h.event_stage == stage) & (h.event_times >= t_sync)
-        return jnp.min(jnp.where(hit, h.event_times, NEVER))
-
-    t = {k: first(k) for k in range(1, 6)}
-    nan = jnp.nan
-
-    def span(a, b):
-        return jnp.where((a < NEVER) & (b < NEVER), b - a, nan)
-
-    acts = h.y_final.actuators
-    locked = t[sy.LOCKED] < NEVER
-    chamfer = t[sy.INDEXING] < NEVER
-    unblocked = t[sy.RING_UNBLOCK] < NEVER
-    final_stage = h.mode_final.stage
-    interlock = jnp.where(locked, acts[INTERLOCK_SLIP], nan)
-    code = {o: OUTCOMES.index(o) for o in OUTCOMES}
-    outcome = jnp.where(
-        locked & ~unblocked,
-        code[EngagementOutcome.CLASH],
-        jnp.where(
-            locked,
-            jnp.where(
-                jnp.abs(interlock) > PARTIAL_CLASH_SPEED,
-                code[EngagementOutcome.PARTIAL_CLASH],
-                code[EngagementOutcome.CLEAN],
-            ),
-            jnp.where(
-                final_stage == sy.SPEED_SYNC,
-                code[EngagementOutcome.BLOCK_OUT],
-                code[EngagementOutcome.NOT_ENGAGED],
-            ),
-        ),
-    )
-    m = {
-        "first_free_fly_s": span(t_sync, t[sy.SPEED_SYNC]),
-        "speed_sync_s": span(t[sy.SPEED_SYNC], t[sy.RING_UNBLOCK]),
-        "ring_unblock_s": span(t[sy.RING_UNBLOCK], t[sy.SECOND_FREE_FLY]),
-        "free_fly_s": span(t[sy.SECOND_FREE_FLY], jnp.where(chamfer, t[sy.INDEXING], t[sy.LOCKED])),
-        "indexing_s": jnp.where(
-            chamfer, span(t[sy.INDEXING], t[sy.LOCKED]), jnp.where(locked, 0.0, nan)
-        ),
-        "sync_engagement_s": span(t_sync, t[sy.LOCKED]),
-        "sync_lock_s": jnp.where(locked, t[sy.LOCKED], nan),
-        "sync_lock_impulse_Nms": jnp.where(locked, acts[IMPULSE], nan),
-        "sleeve_max_backtravel_mm": acts[BACK] * 1e3,
-        "contact_flank": acts[CONTACT_FLANK],
-        "indexing_relative_speed_radps": jnp.where(locked | chamfer, acts[CONTACT_SLIP], nan),
-        "interlock_relative_speed_radps": interlock,
-        "outcome": outcome,
-        "status": h.status,
-        "solver_steps": jnp.sum(h.num_steps),
-    }
+    m = synchroniser_quantities(h, schedule.t_sync, h.y_final.actuators, h.mode_final.stage)
+    m["status"] = h.status
+    m["solver_steps"] = jnp.sum(h.num_steps)
     if full:
         hit = (
             (h.event_coupling == CL2)
@@ -156,8 +99,8 @@ def engagement_metrics(hybrid, schedule, full: bool = False) -> dict[str, jax.Ar
             & (h.event_times >= schedule.t_torque)
         )
         t_lock = jnp.min(jnp.where(hit, h.event_times, NEVER))
-        m["cl2_lock_s"] = jnp.where(t_lock < NEVER, t_lock, nan)
-        m["shift_duration_s"] = jnp.where(t_lock < NEVER, t_lock - schedule.t_prep, nan)
+        m["cl2_lock_s"] = jnp.where(t_lock < NEVER, t_lock, jnp.nan)
+        m["shift_duration_s"] = jnp.where(t_lock < NEVER, t_lock - schedule.t_prep, jnp.nan)
     return {k: jnp.asarray(v, jnp.float64) for k, v in m.items()}
 
 

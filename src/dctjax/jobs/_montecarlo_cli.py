@@ -1,10 +1,14 @@
-"""`dctjax montecarlo`: the command line of `_montecarlo` (argument parsing only; the heavy
-imports wait until the command runs, so `dctjax --help` stays fast)."""
+"""`dctjax montecarlo`: the command line of `_montecarlo` (its arguments, their errors and the
+printed summary)."""
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable
+
+from .._output import OutputError
+from ..dct._params import parameter_set
+from . import _montecarlo as mc
 
 HELP = (
     "Monte-Carlo of a synchroniser study over the chamfer alignment: per-sample table, "
@@ -13,14 +17,10 @@ HELP = (
 
 
 def run(args, error: Callable[..., int]) -> int:
-    from .._output import OutputError
-    from ..dct._params import parameter_set
-    from ._montecarlo import monte_carlo, parse_vary
-
     try:
-        vary = parse_vary(args.vary or [])
+        vary = mc.parse_vary(args.vary or [])
         params = parameter_set(args.params or "default")
-        result = monte_carlo(
+        result = mc.monte_carlo(
             args.study,
             args.n,
             vary=vary,
