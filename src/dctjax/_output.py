@@ -240,6 +240,7 @@ class OutputFolder:
     def __init__(self, out: str, job: str, option: str = "--out"):
         self.out = out
         self.job = job
+        self.option = option
         self.target, parent, base = check_output(out, job, option)
         try:
             self.path = tempfile.mkdtemp(prefix=f".{base}.partial-", dir=parent)
@@ -255,7 +256,7 @@ class OutputFolder:
         write_marker(self.path, self.job)
         previous = None
         if os.path.isdir(self.target) and os.listdir(self.target):
-            check_output(self.out, self.job)
+            check_output(self.out, self.job, self.option)
         if os.path.isdir(self.target):
             previous = tempfile.mkdtemp(
                 prefix=f".{os.path.basename(self.target)}.previous-",
