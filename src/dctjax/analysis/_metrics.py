@@ -360,10 +360,9 @@ def synchroniser_metrics(result, scenario) -> dict:
         jnp.asarray(result.hybrid.stages[last]),
     )
     outcome = OUTCOMES[int(q.pop("outcome"))]
-    flank = float(q.pop("contact_flank"))
     m = {"sync_outcome": outcome.value, "sync_outcome_reason": outcome.message}
-    m |= {k: float(v) for k, v in q.items()}
-    m["contact_flank"] = FLANK_NAMES.get(flank, "none (tooth gap)")
+    for k, v in q.items():
+        m[k] = FLANK_NAMES.get(float(v), "none (tooth gap)") if k == "contact_flank" else float(v)
     return m
 
 
