@@ -222,23 +222,18 @@ def test_stalled_phase_is_no_progress(params, short):
         simulate(short, params, config)
 
 
-def test_cli_reports_a_failed_run_without_traceback(monkeypatch, capsys, tmp_path):
-    from dctjax import _cli, _simulate
+def test_cli_reports_a_failed_run_without_traceback(capsys, tmp_path):
+    """A real run that does not finish (one phase for a cruise that needs several): exit
+    status 1, one line naming the scenario, what stopped it and where, no traceback."""
+    from dctjax import _cli
 
-    def failing(*args, **kwargs):
-        raise SimulationError(
-            "simulation of 'cruise' failed: "
-            + Status[Status.non_finite]
-            + "; stopped at t = 0.010000 s",
-            Status.non_finite,
-            0.01,
-        )
-
-    monkeypatch.setattr(_simulate, "simulate", failing)
-    code = _cli.main(["simulate", "--scenario", "cruise", "--out", str(tmp_path)])
+    code = _cli.main(
+        ["simulate", "--scenario", "cruise", "--set", "max_phases=1", "--out", str(tmp_path / "o")]
+    )
     err = capsys.readouterr().err
     assert code == 1
-    assert err.startswith("error: simulation of 'cruise' failed") and "t = 0.010000 s" in err
+    assert "simulation of 'cruise' failed" in err or "the solve did not finish" in err, err
+    assert "max_phases" in err and "stopped at t = " in err, err
     assert "Traceback" not in err
 
 

@@ -14,6 +14,7 @@ import os
 
 import numpy as np
 
+from .. import _simulate as simulation  # by module: a test may stand in for `simulate`
 from .._output import (  # noqa: F401  (re-exported: the shared output module's names)
     MARKER,
     OutputError,
@@ -29,7 +30,6 @@ from .._output import (  # noqa: F401  (re-exported: the shared output module's 
 )
 from .._simulate import (
     default_config,
-    simulate,
     status_text,  # noqa: F401  (re-exported: the status line of a run)
 )
 from ..components import _synchroniser as sy
@@ -157,27 +157,32 @@ def run_and_write(
         tmp = folder.path
         # check=False: a run that stops early is written with its status (what it did, and
         # where and why it stopped), not lost; the CLI then exits 1.
-        result = simulate(
+        result = simulation.simulate(
             scenario, params, config, check=False, friction=friction, reduction=reduction
         )
-        cols = signals(result, params, scenario)
-        metrics = scenario_metrics(result, params, scenario)
-        metrics["rigid_shafts"] = list(result.rigid_shafts)
-        metrics["status"] = status_text(result)
-        metrics["events"] = events(result)
-        metrics["energy_account_J"] = energy_account(result)
-        write_csv(os.path.join(tmp, "signals.csv"), cols)
-        marks = [(e["t"], e["name"]) for e in metrics["events"]]
-        files = plot_common(tmp, cols, params, marks)
-        if scenario.name != "cruise":
-            files += plot_shift(tmp, cols, params, scenario, metrics)
-        if scenario.state == 1 and "sync_outcome" in metrics:
-            metrics["sync_stage_starts"] = {
-                e["name"].removeprefix("S2 "): e["t"]
-                for e in reversed(metrics["events"])
-                if e["name"].removeprefix("S2 ") in sy.STAGE_NAMES
-            }
-            files += plot_synchroniser(tmp, cols, params, scenario, metrics)
+        cols, files = None, []
+        if np.isfinite(np.asarray(result.kinetic)).any():
+            cols = signals(result, params, scenario)
+            metrics = scenario_metrics(result, params, scenario)
+            metrics["rigid_shafts"] = list(result.rigid_shafts)
+            metrics["status"] = status_text(result)
+            metrics["events"] = events(result)
+            metrics["energy_account_J"] = energy_account(result)
+            write_csv(os.path.join(tmp, "signals.csv"), cols)
+            marks = [(e["t"], e["name"]) for e in metrics["events"]]
+            files = plot_common(tmp, cols, params, marks)
+            if scenario.name != "cruise":
+                files += plot_shift(tmp, cols, params, scenario, metrics)
+            if scenario.state == 1 and "sync_outcome" in metrics:
+                metrics["sync_stage_starts"] = {
+                    e["name"].removeprefix("S2 "): e["t"]
+                    for e in reversed(metrics["events"])
+                    if e["name"].removeprefix("S2 ") in sy.STAGE_NAMES
+                }
+                files += plot_synchroniser(tmp, cols, params, scenario, metrics)
+        else:  # stopped before its first output point: no signal, only the status
+            metrics = {"status": status_text(result), "events": events(result)}
+            metrics["rigid_shafts"] = list(result.rigid_shafts)
         metrics["figures"] = [os.path.join(shown_as, os.path.basename(f)) for f in files]
         metrics["provenance"] = provenance(scenario, params, config, overrides)
         metrics["friction"] = friction_laws(friction).describe()
