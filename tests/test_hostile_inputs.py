@@ -881,8 +881,8 @@ def test_simulation_error_names_the_scenario():
 
 def test_the_phase_budget_is_named_as_the_user_sets_it():
 
-    assert "max_phases" in simulate_module._describe(int(Status.OUT_OF_PHASES))
-    assert "n_phases" in simulate_module._describe(int(Status.OUT_OF_PHASES), config_given=True)
+    assert "max_phases" in simulate_module._describe(Status.out_of_phases)
+    assert "n_phases" in simulate_module._describe(Status.out_of_phases, config_given=True)
 
 
 @pytest.mark.slow  # a reverse-mode compile of the solve: minutes on two cores

@@ -21,7 +21,7 @@ import pytest
 from dctjax._cli import main
 from dctjax._output import MARKER, DamagedFileError, OutputError, work_path
 from dctjax._simulate import synchroniser_study
-from dctjax.hybrid._solve import BATCH_CONFIG
+from dctjax.hybrid import BATCH_CONFIG
 from dctjax.jobs import _montecarlo as mc
 
 N, CHUNK = 16, 8

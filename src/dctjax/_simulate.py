@@ -20,8 +20,7 @@ from .dct._profile import StepProfile, step_profile
 from .dct._reduction import ModelReduction
 from .dct._reduction import reduction as named_reduction
 from .dct._topology import COORDINATES, LOCKS, SOURCES, coordinate_index
-from .hybrid._network import elastic_energy, kinetic_energy
-from .hybrid._solve import (
+from .hybrid import (
     NEVER,
     SOLVER_PRESETS,
     HybridSolution,
@@ -30,8 +29,10 @@ from .hybrid._solve import (
     SimulationError,
     SolverConfig,
     Status,
+    elastic_energy,
     evaluate,
     fresh_memory,
+    kinetic_energy,
     simulate_hybrid,
     solver_result_message,
     work_names,
@@ -336,15 +337,15 @@ def _non_finite_quantities(result) -> list[str]:
     return out
 
 
-def _describe(status: int, config_given: bool = False) -> str:
-    """`Status.describe`, with the setting to change named as the user sets it: the scenario's
+def _describe(status: Status, config_given: bool = False) -> str:
+    """The message of `status`, with the setting to change named as the user sets it: the scenario's
     `max_phases` (`--set max_phases=N`) unless a `SolverConfig` was given."""
-    if status == Status.OUT_OF_PHASES and not config_given:
+    if status == Status.out_of_phases and not config_given:
         return (
             "all phases used before the end time (raise the scenario's max_phases, e.g. "
             "--set max_phases=N on the command line: events + output points / save_window + 1)"
         )
-    return Status.describe(status)
+    return Status[status]
 
 
 def status_text(result, config_given: bool = False) -> str:
@@ -352,20 +353,20 @@ def status_text(result, config_given: bool = False) -> str:
     phase budget named `max_phases`, the scenario's setting, unless `config_given`: then
     `SolverConfig.n_phases`)."""
     h = result.hybrid
-    s = int(h.status)
-    if s == Status.OK:
+    s = h.status
+    if s == Status.ok:
         return "ok"
     text = f"{_describe(s, config_given)}; stopped at t = {float(h.t_final):.6f} s"
-    if s == Status.OUT_OF_PHASES:
+    if s == Status.out_of_phases:
         text += f" after all {len(np.asarray(h.num_steps))} phases"
-    elif s == Status.NON_FINITE:
+    elif s == Status.non_finite:
         bad = _non_finite_quantities(result)
         text += (
             f" (non-finite: {', '.join(bad[:5])})"
             if bad
             else " (the state there is finite; the next step's state or derivative was not)"
         )
-    elif s == Status.SOLVER_FAILED:
+    elif s == Status.solver_failed:
         codes = np.asarray(h.solver_results)
         failed = sorted({solver_result_message(c) for c in codes if c not in (0, 1, 2)})
         if failed:
@@ -508,7 +509,7 @@ def simulate(
 
     A parameter or scenario value that is non-finite or outside its declared range raises at
     once (an `equinox` runtime error naming the field), also under `jit`. With `check` (the
-    default) a run whose status is not `Status.OK` raises `SimulationError` (message, time);
+    default) a run whose status is not `Status.ok` raises `SimulationError` (message, time);
     `check=False` returns it with its status, e.g. for batch jobs that sort failures out
     themselves. Under `jit`, `vmap` or `grad` the status is traced and not checked here: read
     `result.hybrid.status` there.
@@ -537,7 +538,7 @@ def simulate(
     laws = friction_laws(friction)
     result = _simulate(params, scenario, config, None if laws.is_exact else laws, rigid)
     status = result.hybrid.status
-    if check and not isinstance(status, jax.core.Tracer) and int(status) != Status.OK:
+    if check and not status.is_traced() and status != Status.ok:
         raise _failure(name, result, config_given)
     return result
 
@@ -546,7 +547,7 @@ def _failure(name: str, result: Result, config_given: bool) -> SimulationError:
     """The `SimulationError` of a run whose (concrete) status is not OK. Under `jax.grad` the
     status is concrete but the stop time and the state are traced: the message then says
     what stopped the run without them (rather than failing on a tracer)."""
-    status = int(result.hybrid.status)
+    status = result.hybrid.status
     try:
         text, t = status_text(result, config_given), float(result.hybrid.t_final)
     except jax.errors.ConcretizationTypeError:

@@ -29,8 +29,7 @@ from .._output import (
 from .._simulate import SCENARIOS, STUDIES, simulate
 from ..analysis._metrics import scenario_metrics
 from ..dct._params import Params
-from ..hybrid import SOLVER_PRESETS, SolverConfig
-from ..hybrid._friction import Smoothed
+from ..hybrid import SOLVER_PRESETS, Smoothed, SolverConfig, status_code
 
 JOB = "compare-friction"
 """The job's name in its output folder's marker."""
@@ -101,7 +100,7 @@ def _config(base: SolverConfig, scenario) -> SolverConfig:
 def _run(scenario, params, config, friction):
     t = time.perf_counter()
     r = simulate(scenario, params, config, check=False, friction=friction)
-    status = int(r.hybrid.status)
+    status = int(status_code(r.hybrid.status))
     seconds = time.perf_counter() - t
     m = scenario_metrics(r, params, scenario) if status == 0 else {}
     return {

@@ -27,12 +27,13 @@ from ..dct._powertrain import (
 )
 from ..hybrid import (
     BATCH_CONFIG,
-    EVENT_LOCK,
     NEVER,
-    STATUS_OK,
+    EventKind,
     SolverConfig,
+    Status,
     fresh_memory,
     simulate_hybrid,
+    status_code,
 )
 from ._montecarlo_sampling import Input
 from ._montecarlo_summary import ENGAGEMENT_LIMIT
@@ -90,12 +91,12 @@ def engagement_metrics(hybrid, schedule, full: bool = False) -> dict[str, jax.Ar
     engagement time)."""
     h = hybrid
     m = synchroniser_quantities(h, schedule.t_sync, h.y_final.actuators, h.mode_final.stage)
-    m["status"] = h.status
+    m["status"] = status_code(h.status)
     m["solver_steps"] = jnp.sum(h.num_steps)
     if full:
         hit = (
             (h.event_coupling == CL2)
-            & (h.event_kind == EVENT_LOCK)
+            & (h.event_kind == EventKind.LOCK)
             & (h.event_times >= schedule.t_torque)
         )
         t_lock = jnp.min(jnp.where(hit, h.event_times, NEVER))
@@ -182,7 +183,7 @@ def prefix_start(params, study, inputs: Sequence[Input] = (), values=None) -> St
         [float(_get(params if i.where == "params" else sc, i.path)) for i in inputs]
     )
     ref, status, events = run(nominal)
-    if int(status) != STATUS_OK or bool(events):
+    if bool(status != Status.ok) or bool(events):
         return None
     if values is not None:
         for j in range(len(inputs)):
