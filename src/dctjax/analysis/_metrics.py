@@ -14,7 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..components import _synchroniser as sy
-from ..dct._powertrain import BACK, CL1, CL2, CONTACT_FLANK, CONTACT_SLIP, IMPULSE, INTERLOCK_SLIP
+from ..components._engagement import BACK, CONTACT_FLANK, CONTACT_SLIP, IMPULSE, INTERLOCK_SLIP
+from ..dct._powertrain import CL1, CL2, S2_STATES
 from ..hybrid import NEVER, EventKind
 from ._modes import shuffle_frequency
 
@@ -313,8 +314,8 @@ def synchroniser_quantities(hybrid, t_sync, actuators, final_stage) -> dict[str,
     """The synchroniser metrics of one run as jnp scalars: the one definition that
     `synchroniser_metrics` (one run, to floats) and the Monte-Carlo batch (traced, under
     `vmap`) both use. `hybrid`: the run's `HybridSolution` (its events); `t_sync` (s): the
-    solenoid command; `actuators` (na,) and `final_stage`: the held actuator values and the
-    stage at the end of the run. Durations in s, the impulse in N m s, the back-travel in mm,
+    solenoid command; `actuators` (S2's states, `_engagement` slots) and `final_stage`: the held values
+    and the stage at the end of the run. Durations in s, the impulse in N m s, the back-travel in mm,
     speeds in rad/s, NaN where undefined (no lock: no engagement time); `contact_flank` +1,
     -1 or 0 (tooth gap); `outcome` the index of the `EngagementOutcome` (`outcome_index`)."""
     t = {k: _stage_time(hybrid, k, t_sync) for k in range(1, 6)}
@@ -323,7 +324,7 @@ def synchroniser_quantities(hybrid, t_sync, actuators, final_stage) -> dict[str,
     def span(a, b):
         return jnp.where((a < NEVER) & (b < NEVER), b - a, nan)
 
-    acts = actuators
+    acts = actuators  # S2's states (`_engagement` slots)
     locked = t[sy.LOCKED] < NEVER
     chamfer = t[sy.INDEXING] < NEVER
     interlock = jnp.where(locked, acts[INTERLOCK_SLIP], nan)
@@ -357,7 +358,7 @@ def synchroniser_metrics(result, scenario) -> dict:
     q = synchroniser_quantities(
         result.hybrid,
         float(scenario.schedule.t_sync),
-        jnp.asarray(result.actuators[last]),
+        jnp.asarray(result.actuators[last])[S2_STATES],
         jnp.asarray(result.hybrid.stages[last]),
     )
     outcome = OUTCOMES[int(q.pop("outcome"))]
