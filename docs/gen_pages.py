@@ -13,10 +13,12 @@
 """
 
 import json
+import re
 import sys
 import types
 from pathlib import Path
 
+import griffe
 import mkdocs_gen_files
 
 import dctjax
@@ -62,17 +64,17 @@ def layer_of(name: str) -> tuple[str, str]:
     return OTHER
 
 
-def summary_line(name: str) -> str:
-    """The first line of the docstring of `dctjax.<name>`'s value, if it has one of its own."""
-    obj = getattr(dctjax, name)
-    if not (isinstance(obj, type) or callable(obj)):
-        return ""
-    doc = (obj.__doc__ or "").strip().splitlines()
-    return doc[0].rstrip() if doc else ""
+def summary_line(package: griffe.Module, name: str) -> str:
+    """The first sentence of the docstring of `dctjax.<name>` (read as mkdocstrings reads it,
+    so constants with a docstring below them have one too), or ""."""
+    docstring = package[name].docstring
+    paragraph = " ".join((docstring.value if docstring else "").split("\n\n")[0].split())
+    return re.split(r"(?<=\.)\s+(?=[A-Z])", paragraph)[0]
 
 
 def reference_pages() -> dict[str, str]:
     """reference/index.md, one page per layer, and the SUMMARY.md of the section."""
+    package = griffe.load("dctjax", search_paths=[str(ROOT / "src")])
     grouped: dict[tuple[str, str], list[str]] = {}
     for name in public_names():
         grouped.setdefault(layer_of(name), []).append(name)
@@ -95,7 +97,7 @@ def reference_pages() -> dict[str, str]:
         index += [f"## [{title}]({slug}.md)", "", "| name | summary |", "| --- | --- |"]
         for name in names:
             body += [f"::: dctjax.{name}", ""]
-            line = summary_line(name).replace("|", "\\|")
+            line = summary_line(package, name).replace("|", "\\|")
             index.append(f"| [`{name}`]({slug}.md#dctjax.{name}) | {line} |")
         index.append("")
         pages[f"reference/{slug}.md"] = "\n".join(body)
