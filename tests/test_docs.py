@@ -179,5 +179,17 @@ def test_parameter_page_lists_every_parameter(site):
 
 
 def test_every_notebook_is_a_tutorial(site):
-    for notebook in (ROOT / "notebooks").glob("*.ipynb"):
+    notebooks = sorted((ROOT / "notebooks").glob("*.ipynb"))
+    assert notebooks
+    for notebook in notebooks:
         assert (site / "tutorials" / notebook.stem / "index.html").is_file(), notebook.name
+
+
+def test_pages_speak_of_the_project():
+    """The README and the hand-written pages describe the project, not how it is organised."""
+    pages = [README, *sorted((ROOT / "docs").rglob("*.md"))]
+    word = re.compile(r"\b(issues? #?\d+|sessions?|the lead)\b", re.I)
+    found = [
+        f"{p.relative_to(ROOT)}: {m.group(0)}" for p in pages for m in word.finditer(p.read_text())
+    ]
+    assert not found, found
