@@ -550,7 +550,11 @@ def _failure(name: str, result: Result, config_given: bool) -> SimulationError:
     status = result.hybrid.status
     try:
         text, t = status_text(result, config_given), float(result.hybrid.t_final)
-    except jax.errors.ConcretizationTypeError:
+    except (
+        jax.errors.ConcretizationTypeError,
+        jax.errors.TracerArrayConversionError,
+        jax.errors.TracerIntegerConversionError,
+    ):
         text = (
             f"{_describe(status, config_given)} (the stop time and state are traced under "
             "this JAX transformation: rerun it without jax.grad for them)"
