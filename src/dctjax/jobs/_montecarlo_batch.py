@@ -20,11 +20,7 @@ from .._simulate import SCENARIOS, STUDIES, simulate
 from ..analysis._metrics import stage_time, synchroniser_quantities
 from ..components import _synchroniser as sy
 from ..dct._params import Params
-from ..dct._powertrain import (
-    CL2,
-    initial_state,
-    make_powertrain,
-)
+from ..dct._powertrain import CL2, S2_STATES, initial_state, make_powertrain
 from ..hybrid import (
     BATCH_CONFIG,
     NEVER,
@@ -90,7 +86,9 @@ def engagement_metrics(hybrid, schedule, full: bool = False) -> dict[str, jax.Ar
     at events), with the solver's status and step count. NaN where undefined (no lock: no
     engagement time)."""
     h = hybrid
-    m = synchroniser_quantities(h, schedule.t_sync, h.y_final.actuators, h.mode_final.stage)
+    m = synchroniser_quantities(
+        h, schedule.t_sync, h.y_final.actuators[S2_STATES], h.mode_final.stage
+    )
     m["status"] = status_code(h.status)
     m["solver_steps"] = jnp.sum(h.num_steps)
     if full:
