@@ -33,6 +33,13 @@ Which folder holds what, for an output `--out PARENT/NAME`:
                            kept while the run is unfinished, removed once its output is in place
 =========================  ==================================================================
 
+A resumable job uses it so: `work = WorkFolder(out, job, manifest, option)` before any solve
+(the option it names in errors: `--out`, or `--resume` for a job continued by that option);
+each finished piece written into `work.piece(...)` (`save_npz`, `write_json`); on a rerun the
+pieces read back with `load_npz` / `read_json`, a `DamagedFileError` meaning "compute this
+piece again" (or, for a piece that cannot be recomputed, refuse with that message); and
+`work.finish(write)` once every piece is present.
+
 The readers here (`read_json`, `load_npz`) run no code from data: JSON is parsed strictly and
 `.npz` files are read with `allow_pickle=False`. A file that cannot be read raises
 `DamagedFileError` naming it, for the job to recompute the piece or refuse the run.
