@@ -3,6 +3,8 @@ and the S2 synchroniser whose stages (`_synchroniser`) are the system's stage ev
 
 from __future__ import annotations
 
+import typing
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,12 +14,30 @@ from ..components._clutch import (
     pressure_for_static_torque,
 )
 from ..components._control import AbstractController, ShiftSchedule
-from ..components._engagement import ENGAGEMENT_STATES, SynchroniserEngagement
+from ..components._engagement import (
+    CONTACT_FLANK,
+    ENGAGEMENT_STATES,
+    FLANK,
+    SYNC_DIR,
+    VALVE,
+    SynchroniserEngagement,
+    X,
+)
 from ..components._engine import EngineTable, engine_table, engine_torque
 from ..components._vehicle import road_load
-from ..hybrid._friction import Smoothing, law_arrays
-from ..hybrid._network import Network, free_forces, quasi_static_angles
-from ..hybrid._solve import AbstractSystem, Memory, Mode, State, evaluate, work_names
+from ..hybrid import (
+    AbstractSystem,
+    Memory,
+    Mode,
+    Network,
+    Smoothing,
+    State,
+    evaluate,
+    free_forces,
+    law_arrays,
+    quasi_static_angles,
+    work_names,
+)
 from ._friction import FrictionLaws
 from ._params import Params
 from ._topology import (
@@ -35,11 +55,9 @@ S2 synchroniser's states (`_engagement.ENGAGEMENT_STATES`: sleeve, solenoid and 
 at its stage events). S2's slip psi' = theta8A'/gamma2 - theta9' is gear 2 minus the hub."""
 P1, P2, THR = range(3)
 S2_FIRST_ACTUATOR = 3
-# S2's states in the powertrain's actuator vector: the component's slots (`_engagement`) moved
-# to its first actuator.
-X, V, VALVE, PSI0, FLANK, IMPULSE, BACK, SYNC_DIR, CONTACT_FLANK, CONTACT_SLIP, INTERLOCK_SLIP = (
-    S2_FIRST_ACTUATOR + ACTUATORS[S2_FIRST_ACTUATOR:].index(name) for name in ENGAGEMENT_STATES
-)
+S2_STATES = slice(S2_FIRST_ACTUATOR, S2_FIRST_ACTUATOR + len(ENGAGEMENT_STATES))
+"""S2's states in the actuator vector: index the slice with the component's slots
+(`_engagement.X`, `IMPULSE`, ...); `DctPowertrain.synchroniser.slot` gives one's index here."""
 
 CL1, CL2, S2 = (LOCKS.index(c) for c in ("CL1", "CL2", "S2"))
 T_I = SOURCES.index("T_I")
@@ -57,6 +75,7 @@ def actuator_index(name: str) -> int:
 ENGINE, WHEEL1, WHEEL2 = (COORDINATE_INDEX[c] for c in ("theta1", "theta13", "theta15"))
 
 
+@typing.final
 class DctPowertrain(AbstractSystem):
     """Figure 1 with eq. 21 road load, Figure 2 engine map, eq. 22 clutches and Figure 5 control.
 
@@ -97,12 +116,6 @@ class DctPowertrain(AbstractSystem):
         if self.friction is None or not self.friction.cone.is_smoothed:
             return 0.0
         return self.friction.cone.detection * self.friction.cone.speed_scale
-
-    def source_torques(self, t, y: State, mode: Mode, memory: Memory):
-        return self.forces(t, y, mode, memory)[0]
-
-    def capacities(self, t, y: State, mode: Mode, memory: Memory):
-        return self.forces(t, y, mode, memory)[1]
 
     def forces(self, t, y: State, mode: Mode, memory: Memory):
         # S2's parts (sleeve force, cone and chamfer torques) feed both its chamfer drive T_I
@@ -212,6 +225,7 @@ def initial_state(system: DctPowertrain, state: int, engine_speed, t0, memory: M
     cmd = system.commands(t0, memory)
     x0 = 0.0 if state == 1 else s.full_travel
     acts = jnp.zeros(len(ACTUATORS))
+    s2 = system.synchroniser
     acts = (
         acts.at[P1]
         .set(cmd[0])
@@ -219,15 +233,15 @@ def initial_state(system: DctPowertrain, state: int, engine_speed, t0, memory: M
         .set(cmd[1])
         .at[THR]
         .set(cmd[2])
-        .at[X]
+        .at[s2.slot(X)]
         .set(x0)
-        .at[VALVE]
+        .at[s2.slot(VALVE)]
         .set(cmd[3])
-        .at[FLANK]
+        .at[s2.slot(FLANK)]
         .set(1.0)
-        .at[SYNC_DIR]
+        .at[s2.slot(SYNC_DIR)]
         .set(1.0)
-        .at[CONTACT_FLANK]
+        .at[s2.slot(CONTACT_FLANK)]
         .set(0.0)
     )
     y = State(jnp.zeros(net.size), omega, acts, jnp.zeros(len(work_names(net))))
