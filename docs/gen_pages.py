@@ -29,7 +29,11 @@ ROOT = Path(__file__).resolve().parent.parent
 # listed under the first layer, from the top, among the modules that hold it, since the layers
 # below import (and may re-export) the names of the layers above.
 LAYERS = (
-    ("parameters", "Parameters and overrides", ("_parameter", "_overrides", "_validate")),
+    (
+        "parameters",
+        "Parameters, overrides and outputs",
+        ("_parameter", "_overrides", "_validate", "_output"),
+    ),
     ("engine", "Engine: networks, solver, friction laws", ("hybrid",)),
     ("components", "Components", ("components",)),
     ("dct", "The DCT model and the rigs", ("dct", "rigs")),
