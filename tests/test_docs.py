@@ -113,7 +113,7 @@ calls); each such block is a slow test."""
 @pytest.mark.parametrize(
     "code",
     [
-        pytest.param(code, id=f"{page}-line{line}")
+        pytest.param(code, id=f"{Path(page).stem}-line{line}")
         for page in RUNNABLE_PAGES
         for lang, code, line in blocks(ROOT / page)
         if lang == "python"
