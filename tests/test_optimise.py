@@ -28,7 +28,6 @@ from dctjax.hybrid._solve import NEVER
 from dctjax.jobs._optimise import (
     Optimiser,
     Problem,
-    _two_loop,
     knot_grids,
     load_study,
     optimise,
@@ -39,6 +38,7 @@ from dctjax.jobs._optimise import (
     study_from_dict,
     study_toml,
 )
+from dctjax.jobs._optimise_algorithm import _two_loop
 
 # --- study validation (no solve) -----------------------------------------------------------
 
@@ -101,7 +101,7 @@ def test_the_studies_readme_lists_every_key_with_its_default():
     once, with its default."""
     import pathlib
 
-    from dctjax.jobs._optimise import _TABLES, Study
+    from dctjax.jobs._optimise_study import _TABLES, Study
 
     text = (pathlib.Path(__file__).resolve().parents[1] / "optimise" / "README.md").read_text()
     rows = {}
@@ -325,7 +325,8 @@ def test_a_failed_check_in_the_compiled_gradient_is_a_clear_error():
     names the step and the check's message (the CLI prints it and exits 1)."""
     from types import SimpleNamespace
 
-    from dctjax.jobs._optimise import Study, _runtime_reason
+    from dctjax.jobs._optimise import Study
+    from dctjax.jobs._optimise_algorithm import _runtime_reason
 
     message = (
         "INTERNAL: CpuCallback error calling callback: Traceback (most recent call last):\n"

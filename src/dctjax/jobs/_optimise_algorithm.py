@@ -1,0 +1,479 @@
+"""The optimisation loop of `dctjax optimise`: projected L-BFGS (`LbfgsState`, the two-loop
+direction and a backtracking line search on the projected path) or projected Adam (optax) on
+the augmented Lagrangian of a `Problem`, the progress rule that stops it, and its checkpoint
+(JSON and a NumPy .npz read without pickle)."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import os
+import re
+import time
+import zipfile
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ._optimise_problem import Problem, clash
+from ._optimise_study import Study, study_dict
+
+# --- the optimisation loop -----------------------------------------------------------------
+
+CHECKPOINT = "checkpoint.json"
+CHECKPOINT_ARRAYS = "checkpoint.npz"
+
+
+def _projected_gradient(u, g, project) -> float:
+    """Norm of the projected-gradient step u - P(u - g) (zero at a KKT point of the feasible
+    set of the linear constraints, `Problem.project`)."""
+    return float(np.linalg.norm(u - project(u - g)))
+
+
+def _runtime_reason(error: Exception) -> str:
+    """The message of the run-time check that failed inside a compiled function (the
+    paragraph after an equinox error's name), else the error's first line."""
+    text = str(error)
+    m = re.search(r"EquinoxRuntimeError: (.*?)(?:\n\s*\n|$)", text, re.DOTALL)
+    if m:
+        return " ".join(m.group(1).split())
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return lines[0] if lines else type(error).__name__
+
+
+def _two_loop(g, pairs) -> np.ndarray:
+    """-H g: the L-BFGS direction from the curvature `pairs` [(s, y), ...], oldest first, with
+    the initial matrix (s'y / y'y) I of the newest pair (Nocedal and Wright, 2006, alg. 7.4)."""
+    q = np.array(g, float)
+    alphas = []
+    for s, y in reversed(pairs):
+        rho = 1.0 / float(np.dot(y, s))
+        a = rho * float(np.dot(s, q))
+        q -= a * y
+        alphas.append((rho, a, s, y))
+    s, y = pairs[-1]
+    q *= float(np.dot(s, y)) / float(np.dot(y, y))
+    for rho, a, s, y in reversed(alphas):
+        q += (a - rho * float(np.dot(y, q))) * s
+    return -q
+
+
+class LbfgsState(eqx.Module):
+    """The state of projected L-BFGS between steps: the kept curvature pairs `pairs` ((s, y),
+    oldest first, each (n,) in design units), the point and gradient of the last accepted
+    step (`u_prev`, `g_prev`, (n,) or None before the first) and whether the pair they make
+    with the next gradient may be kept (`pair_valid`: False across a multiplier update)."""
+
+    pairs: tuple = ()
+    u_prev: np.ndarray | None = None
+    g_prev: np.ndarray | None = None
+    pair_valid: bool = False
+
+
+def _lbfgs_step(problem, u, al, grad, mult, state: LbfgsState):
+    """One projected L-BFGS step from u (Lagrangian `al`, gradient `grad`): the direction
+    from the kept pairs (steepest descent scaled to `initial_step` if none), trials
+    P(u + a d) for a = 1, 1/2, ... accepted on sufficient decrease (Armijo, on the decrease
+    the projected step predicts), each a forward run; if none is accepted the pairs are
+    dropped and the steepest descent is tried. Returns (new u, new `LbfgsState`, line-search
+    record); the new u is u itself when no trial decreased the Lagrangian."""
+    opt = problem.study.optimiser
+    pairs = list(state.pairs)
+
+    def steepest():
+        return -grad * (opt.initial_step / max(float(np.max(np.abs(grad))), 1e-300))
+
+    d = _two_loop(grad, pairs) if pairs else steepest()
+    forwards = 0
+    for attempt in ("quasi-newton", "steepest") if pairs else ("steepest",):
+        if attempt == "steepest" and pairs:
+            pairs, d = [], steepest()
+        a = 1.0
+        for _ in range(opt.backtracks + 1):
+            trial = problem.project(u + a * d)
+            predicted = float(np.dot(grad, trial - u))
+            if not predicted < 0.0:
+                break  # not a descent direction once projected: no smaller step helps
+            try:
+                value = float(problem.lagrangian(trial, mult, opt.penalty)[0])
+            except jax.errors.JaxRuntimeError:
+                value = np.nan  # a run-time check failed at the trial: reject it
+            forwards += 1
+            if np.isfinite(value) and value <= float(al) + opt.armijo * predicted:
+                new = LbfgsState(tuple(pairs), u, grad, True)
+                return trial, new, {"forward_evaluations": forwards, "step": a, "kind": attempt}
+            a *= 0.5
+    return u, LbfgsState(), {"forward_evaluations": forwards, "step": 0.0, "kind": "none"}
+
+
+def _add_pair(state: LbfgsState, u, grad, memory) -> LbfgsState:
+    """The state with the pair (u - u_prev, grad - g_prev) kept if its curvature is positive
+    (s'y > 1e-10 |s| |y|, so that H stays positive definite)."""
+    if not state.pair_valid or state.u_prev is None:
+        return state
+    s, y = np.asarray(u) - state.u_prev, np.asarray(grad) - state.g_prev
+    pairs = state.pairs
+    if float(np.dot(s, y)) > 1e-10 * float(np.linalg.norm(s) * np.linalg.norm(y)):
+        pairs = (pairs + ((s, y),))[-memory:]
+    return dataclasses.replace(state, pairs=pairs)
+
+
+CHECKPOINT_FORMAT = "dctjax-optimise-checkpoint/1"
+"""The `format` of checkpoint.json: a checkpoint of another format is refused."""
+
+
+def _checkpoint_arrays(ck: dict) -> dict[str, np.ndarray]:
+    """The float arrays of a checkpoint by name (for checkpoint.npz)."""
+    st = ck["state"]
+    arrays = {"u": ck["u"], "u0": ck["u0"]}
+    arrays.update({f"multiplier.{k}": v for k, v in ck["multipliers"].items()})
+    if isinstance(st, LbfgsState):
+        n = np.size(ck["u"])
+        arrays["lbfgs.s"] = np.array([p[0] for p in st.pairs]).reshape(-1, n)
+        arrays["lbfgs.y"] = np.array([p[1] for p in st.pairs]).reshape(-1, n)
+        if st.u_prev is not None:
+            arrays["lbfgs.u_prev"], arrays["lbfgs.g_prev"] = st.u_prev, st.g_prev
+    else:
+        for i, leaf in enumerate(jax.tree_util.tree_leaves(st)):
+            arrays[f"adam.{i}"] = leaf
+    return {k: np.asarray(v) for k, v in arrays.items()}
+
+
+def _save_checkpoint(folder: str, ck: dict) -> None:
+    """Write the checkpoint as data that runs no code when read: checkpoint.npz (the arrays,
+    NumPy's format without pickled objects) and checkpoint.json (the step, history and study,
+    and the SHA-256 of the .npz, so that a pair from two different runs is refused); each
+    atomically, the .npz first."""
+    from ..analysis._report import replace_file, strict_json
+
+    arrays = _checkpoint_arrays(ck)
+    npz = os.path.join(folder, CHECKPOINT_ARRAYS)
+    replace_file(npz, lambda p: np.savez(p, **arrays))  # p ends in .npz: no name added
+    with open(npz, "rb") as f:
+        digest = hashlib.sha256(f.read()).hexdigest()
+    st = ck["state"]
+    meta = {
+        "format": CHECKPOINT_FORMAT,
+        "method": "lbfgs" if isinstance(st, LbfgsState) else "adam",
+        "pair_valid": bool(st.pair_valid) if isinstance(st, LbfgsState) else None,
+        "step": int(ck["step"]),
+        "seconds": float(ck["seconds"]),
+        "study": ck["study"],
+        "arrays_sha256": digest,
+        "history": strict_json(ck["history"])[0],
+    }
+    text = json.dumps(meta, allow_nan=False)
+
+    def write(p):
+        with open(p, "w", encoding="utf-8") as f:
+            f.write(text)
+
+    replace_file(os.path.join(folder, CHECKPOINT), write)
+
+
+def read_checkpoint(folder: str, study: Study) -> tuple[dict, dict[str, np.ndarray]]:
+    """(checkpoint.json's content, checkpoint.npz's arrays) of the checkpoint in `folder`,
+    checked against `study` (format, study, the .npz the .json was written with, numeric
+    arrays); a `ValueError` naming the file and `--resume` for a missing, damaged, truncated
+    or foreign one. Nothing in it is executed: JSON, and arrays read with
+    `allow_pickle=False`. Needs no compiled problem, so a bad folder is refused at once."""
+    path = os.path.join(folder, CHECKPOINT)
+    npz = os.path.join(folder, CHECKPOINT_ARRAYS)
+    if not os.path.isfile(path):
+        raise ValueError(
+            f"--resume {folder}: no {CHECKPOINT} there (not an optimisation "
+            "folder, or its run stopped before the first step)"
+        )
+
+    def refuse(file, why):
+        return ValueError(f"--resume {folder}: {file} is not a checkpoint of this study: {why}")
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            meta = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise refuse(path, f"unreadable ({type(e).__name__}: {e})") from None
+    keys = {"format", "method", "pair_valid", "step", "seconds", "study", "arrays_sha256"}
+    if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
+        raise refuse(path, f"its format is not {CHECKPOINT_FORMAT!r}")
+    if not keys | {"history"} <= set(meta):
+        raise refuse(path, f"it lacks {sorted(keys | {'history'} - set(meta))}")
+    history, step = meta["history"], meta["step"]
+    if not (
+        isinstance(history, list)
+        and all(isinstance(h, dict) for h in history)
+        and isinstance(step, int)
+        and isinstance(meta["seconds"], (int, float))
+        and 0 <= step <= len(history)
+    ):
+        raise refuse(path, "its step, seconds or history are not those of a run")
+    if meta["study"] != json.loads(json.dumps(study_dict(study))):
+        raise refuse(path, "it is of another study (a different configuration)")
+    if meta["method"] != study.optimiser.method:
+        raise refuse(path, f"it is of method {meta['method']!r}")
+    try:
+        with open(npz, "rb") as f:
+            raw = f.read()
+    except OSError as e:
+        raise refuse(npz, f"unreadable ({e.strerror or e})") from None
+    if hashlib.sha256(raw).hexdigest() != meta["arrays_sha256"]:
+        raise refuse(npz, f"it is not the one {CHECKPOINT} was written with")
+    try:
+        with np.load(io.BytesIO(raw), allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
+        raise refuse(npz, f"unreadable ({type(e).__name__}: {e})") from None
+    if any(v.dtype.kind not in "fiub" for v in arrays.values()):
+        raise refuse(npz, "it holds arrays that are not numbers")
+    return meta, arrays
+
+
+def _load_checkpoint(folder: str, problem: Problem, adam_skeleton) -> dict:
+    """The checkpoint in `folder` (`read_checkpoint`), checked against `problem` (its start
+    and the shape of every array, the method's state among them) and restored onto the
+    skeleton the study defines (`adam_skeleton`: the Adam state of the start)."""
+    meta, arrays = read_checkpoint(folder, problem.study)
+    npz = os.path.join(folder, CHECKPOINT_ARRAYS)
+
+    def refuse(why):
+        return ValueError(f"--resume {folder}: {npz} is not a checkpoint of this study: {why}")
+
+    n = problem.u0.shape
+    expected = {"u": n, "u0": n}
+    expected.update(
+        {f"multiplier.{k}": np.shape(v) for k, v in problem.initial_multipliers().items()}
+    )
+    if meta["method"] == "adam":
+        leaves = jax.tree_util.tree_leaves(adam_skeleton)
+        expected.update({f"adam.{i}": np.shape(x) for i, x in enumerate(leaves)})
+    else:
+        m = arrays.get("lbfgs.s", np.zeros((0,))).shape[:1]
+        expected.update({"lbfgs.s": m + n, "lbfgs.y": m + n})
+        if "lbfgs.u_prev" in arrays:
+            expected.update({"lbfgs.u_prev": n, "lbfgs.g_prev": n})
+    got = {k: v.shape for k, v in arrays.items()}
+    if got != expected:
+        raise refuse(f"its arrays are {got}, the study's {expected}")
+    if not np.array_equal(arrays["u0"], problem.u0):
+        raise refuse("it starts from another point (a different configuration or start)")
+    if meta["method"] == "adam":
+        treedef = jax.tree_util.tree_structure(adam_skeleton)
+        state = jax.tree_util.tree_unflatten(
+            treedef, [jnp.asarray(arrays[f"adam.{i}"]) for i in range(len(leaves))]
+        )
+    else:
+        pairs = tuple(zip(arrays["lbfgs.s"], arrays["lbfgs.y"], strict=True))
+        state = LbfgsState(
+            pairs, arrays.get("lbfgs.u_prev"), arrays.get("lbfgs.g_prev"), bool(meta["pair_valid"])
+        )
+    return {
+        "u": arrays["u"],
+        "state": state,
+        "multipliers": {k: arrays[f"multiplier.{k}"] for k in problem.initial_multipliers()},
+        "history": meta["history"],
+        "step": int(meta["step"]),
+        "seconds": float(meta["seconds"]),
+    }
+
+
+def _record(k, f, al, terms, g, gnorm, pgnorm, mult, u, problem, seconds, lanes):
+    return {
+        "step": k,
+        "objective": float(f),
+        "lagrangian": float(al),
+        "terms": {t: float(v) for t, v in terms.items()},
+        "constraints": {c: float(np.max(np.asarray(v))) for c, v in g.items()},
+        "multipliers": {c: float(np.max(np.asarray(v))) for c, v in mult.items()},
+        "violation": problem.violation(g),
+        "gradient_norm": gnorm,
+        "projected_gradient_norm": pgnorm,
+        "clash": clash(lanes),
+        "t_lock_s": float(np.max(np.asarray(lanes["t_lock"]))),
+        "x": (np.asarray(u) * problem.design.scales()).tolist(),
+        "seconds": seconds,
+        "forward_evaluations": 0,
+    }
+
+
+def stalled(history: list[dict], window: int, progress: float, feasibility_tol: float) -> bool:
+    """The progress rule: whether the best feasible objective of the last `window` steps is
+    less than `progress` (relative) below the best feasible one before them, with the latest
+    step feasible (a normalised violation at most `feasibility_tol` and no clash).
+
+    A stationarity test for a piecewise-smooth objective: where the lock-up or a stick-slip
+    starts, the gradient does not vanish at the best point (it jumps across the kink), so a
+    test on the gradient's norm does not fire; the progress of the objective over a window of
+    steps does not depend on the gradient being continuous. It needs `window` steps before
+    the window, so it cannot fire before step 2 `window`."""
+
+    def ok(h):
+        return h["violation"] <= feasibility_tol and not h["clash"]
+
+    if len(history) < 2 * window or not ok(history[-1]):
+        return False
+    before = [h["objective"] for h in history[:-window] if ok(h)]
+    recent = [h["objective"] for h in history[-window:] if ok(h)]
+    if not before:
+        return False
+    best = min(before)
+    return min(recent) > best - progress * abs(best)
+
+
+def optimise(
+    problem: Problem,
+    steps: int | None = None,
+    folder: str | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> dict:
+    """Minimise the augmented Lagrangian of `problem` over the feasible set of its linear
+    constraints (`Problem.project`) by `Optimiser.method`: projected L-BFGS with a
+    backtracking line search (`_lbfgs_step`) or projected Adam; returns the run's record
+    (history, best point, stop reason). With `folder`, a checkpoint (design vector, the
+    method's state, multipliers, history) is written there atomically after every step, and
+    `resume` continues from it exactly. `stop_after` (steps) ends the call early as an
+    interruption would (for tests of the resume).
+
+    A step is one value-and-gradient; an L-BFGS step adds the forward runs of its line
+    search (`forward_evaluations` in its record). If no trial decreases the Lagrangian, not
+    even along the steepest descent, the multipliers are updated at once while a constraint
+    is violated, and the run stops ("line search failed") once every constraint holds."""
+    opt = problem.study.optimiser
+    steps = opt.max_steps if steps is None else steps
+    adam = optax.adam(opt.learning_rate)
+
+    def fresh_state():
+        if opt.method == "adam":
+            return adam.init(jnp.asarray(problem.u0))
+        return LbfgsState()
+
+    if resume:
+        ck = _load_checkpoint(folder, problem, adam.init(jnp.asarray(problem.u0)))
+        u, state, mult, history = ck["u"], ck["state"], ck["multipliers"], ck["history"]
+        k0, elapsed = ck["step"], ck["seconds"]
+    else:
+        u, state = problem.u0.copy(), fresh_state()
+        mult, history, k0, elapsed = problem.initial_multipliers(), [], 0, 0.0
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=steps, initial=min(k0, steps), desc="optimise", unit="step")
+    t_start = time.perf_counter() - elapsed
+    reason = "step cap"
+    k = k0
+    done = 0
+    while True:
+        try:
+            (al, (f, terms, g, lanes)), grad = problem.value_and_grad(u, mult, opt.penalty)
+        except jax.errors.JaxRuntimeError as e:
+            raise FloatingPointError(
+                f"optimise: the value and gradient at step {k} failed inside the compiled "
+                f"solve ({_runtime_reason(e)}); "
+                + (
+                    f"the checkpoint keeps the {k} steps before it"
+                    if folder is not None and k > 0
+                    else "no step was taken"
+                )
+            ) from None
+        grad = np.asarray(grad)
+        if not (np.isfinite(float(al)) and np.all(np.isfinite(grad))):
+            raise FloatingPointError(f"optimise: Lagrangian or gradient not finite at step {k}")
+        if opt.method == "lbfgs":
+            state = _add_pair(state, u, grad, opt.memory)
+        pg = _projected_gradient(np.asarray(u), grad, problem.project)
+        rec = _record(
+            k,
+            f,
+            al,
+            terms,
+            g,
+            float(np.linalg.norm(grad)),
+            pg,
+            mult,
+            u,
+            problem,
+            time.perf_counter() - t_start,
+            lanes,
+        )
+        if len(history) > k:  # resumed exactly at a recorded step
+            history = history[:k]
+        history.append(rec)
+        if bar is not None:
+            bar.set_postfix(cost=f"{rec['objective']:.4f}", violation=f"{rec['violation']:.2e}")
+        prev = history[-2]["lagrangian"] if len(history) > 1 else None
+        converged = (
+            prev is not None
+            and abs(prev - rec["lagrangian"]) <= opt.rtol * abs(prev)
+            and pg <= opt.gtol
+            and rec["violation"] <= opt.feasibility_tol
+            and not rec["clash"]
+        )
+        if converged:
+            reason = "converged"
+            break
+        if stalled(history, opt.window, opt.progress, opt.feasibility_tol):
+            reason = "no progress"
+            break
+        if k >= steps:
+            break
+        update_now = False
+        if opt.method == "adam":
+            updates, state = adam.update(jnp.asarray(grad), state, jnp.asarray(u))
+            u = problem.project(np.asarray(optax.apply_updates(jnp.asarray(u), updates)))
+        else:
+            u, state, search = _lbfgs_step(problem, np.asarray(u), al, grad, mult, state)
+            rec["line_search"] = search
+            rec["forward_evaluations"] = search["forward_evaluations"]
+            if search["kind"] == "none":
+                if rec["violation"] <= opt.feasibility_tol:
+                    reason = "line search failed"
+                    break
+                update_now = True
+        k += 1
+        if update_now or k % opt.multiplier_interval == 0:
+            mult = problem.update_multipliers(mult, g, opt.penalty)
+            if opt.method == "lbfgs":
+                # The Lagrangian changed: a pair across the update would mix two functions.
+                state = dataclasses.replace(state, pair_valid=False)
+        if bar is not None:
+            bar.update(1)
+        if folder is not None:
+            _save_checkpoint(
+                folder,
+                {
+                    "u": u,
+                    "state": jax.device_get(state),
+                    "multipliers": mult,
+                    "history": history,
+                    "step": k,
+                    "seconds": time.perf_counter() - t_start,
+                    "u0": problem.u0,
+                    "study": json.loads(json.dumps(study_dict(problem.study))),
+                },
+            )
+        done += 1
+        if stop_after is not None and done >= stop_after:
+            reason = "interrupted"
+            break
+    if bar is not None:
+        bar.close()
+    feasible = [h for h in history if h["violation"] <= opt.feasibility_tol and not h["clash"]]
+    best = min(feasible or history, key=lambda h: h["objective"])
+    return {
+        "history": history,
+        "best": best,
+        "stop_reason": reason,
+        "feasible_best": bool(feasible),
+        "steps": history[-1]["step"],
+        "method": opt.method,
+        "forward_evaluations": sum(h["forward_evaluations"] for h in history),
+        "seconds": time.perf_counter() - t_start,
+        "multipliers": {c: np.asarray(v).tolist() for c, v in mult.items()},
+    }

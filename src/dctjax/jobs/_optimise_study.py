@@ -1,0 +1,404 @@
+"""The optimisation study's settings: the tables of a study TOML file as `Parameters` values
+(`DesignSpace`, `Objective`, `Constraints`, `Optimiser`, `Robust`, `Solver`), the `Study`
+that holds them, and its reading (`load_study`, `study_from_dict`, errors naming the key)
+and writing (`study_dict`, `study_toml`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from typing import Any
+
+import equinox as eqx
+
+from .._parameter import Parameters, setting
+from .._simulate import SCENARIOS
+
+# --- settings ------------------------------------------------------------------------------
+
+
+class DesignSpace(Parameters):
+    """What the optimiser may change.
+
+    `knots` knot times a profile over [`window_start`, `window_start + window_length`] (s),
+    placed by `placement` (`knot_grids`: "schedule" or "even"); the CL1 and CL2 pressures at
+    every knot but the first are free, the throttle knots if `throttle`, `t_sync` within
+    [`t_sync_min`, `t_sync_max`] (s) if `t_sync`. A window start of 0 means the study's shift
+    preparation `t_prep`.
+    """
+
+    knots: int = setting(
+        8,
+        "-",
+        "estimate: about 8 a profile, ~60 ms apart (with "
+        "placement 'schedule' at least the window's ends and the ramp "
+        "schedule's breakpoints in it)",
+        (2, 64, True),
+        kind=int,
+    )
+    window_start: float = setting(
+        0.0, "s", "0: the study's t_prep (the start of the shift preparation)", (0.0, 60.0, True)
+    )
+    window_length: float = setting(
+        0.5,
+        "s",
+        "estimate: the baseline shift lasts 0.46 s (preparation to CL2 lock-up)",
+        (0.01, 10.0, True),
+    )
+    placement: str = eqx.field(static=True, default="schedule")
+    throttle: bool = eqx.field(static=True, default=True)
+    t_sync: bool = eqx.field(static=True, default=True)
+    t_sync_min: float = setting(
+        0.0,
+        "s",
+        "0: the end of the start's torque-reference "
+        "window (its first synchroniser or clutch command), so the "
+        "reference level holds no synchroniser transient",
+        (0.0, 60.0, True),
+    )
+    t_sync_max: float = setting(
+        1.2,
+        "s",
+        "estimate: no later than the torque phase of the paper's schedule (1.1 s)",
+        (0.0, 60.0, True),
+    )
+
+
+class Objective(Parameters):
+    """Weights (-) of the objective's terms, each divided by its start value."""
+
+    rms_jerk: float = setting(
+        1.0, "-", "estimate: the shift-quality target, RMS jerk", (0.0, 1e6, True)
+    )
+    vdv: float = setting(0.0, "-", "estimate: off (the jerk term covers comfort)", (0.0, 1e6, True))
+    torque_hole_area: float = setting(
+        1.0, "-", "estimate: the shift-quality target, torque-hole area", (0.0, 1e6, True)
+    )
+    torque_hole_depth: float = setting(0.0, "-", "estimate: off", (0.0, 1e6, True))
+    shuffle: float = setting(0.0, "-", "estimate: off (its window is reported)", (0.0, 1e6, True))
+
+
+class Constraints(Parameters):
+    """Limits of the design; a non-positive `shift_duration` means the start's duration."""
+
+    shift_duration: float = setting(
+        0.0,
+        "s",
+        "0: no longer than the starting schedule's (CL2 lock-up after the nominal t_prep)",
+        (0.0, 10.0, True),
+    )
+    cl2_energy_allowance: float = setting(
+        0.05,
+        "-",
+        "estimate: thermal load, CL2 friction energy at most +5 % of the start",
+        (0.0, 10.0, True),
+    )
+    pressure_rate_limit: float = setting(
+        500.0,
+        "bar/s",
+        "estimate: slew rate of a wet-clutch proportional valve, ~10 bar in 20 ms",
+        (1.0, 1e6, True),
+    )
+    sync_margin: float = setting(
+        0.02,
+        "s",
+        "estimate: S2 locked 20 ms (a few 632 Hz cycles of its ringing) before CL1 starts to open",
+        (0.0, 1.0, True),
+    )
+    cl1_fall: float = setting(
+        0.5,
+        "bar",
+        "estimate: CL1 has started to open when its command is this far below max_pressure",
+        (0.01, 10.0, True),
+    )
+    shuffle_delay: float = setting(
+        0.1,
+        "s",
+        "estimate: the shuffle window starts this long after the latest allowed lock-up",
+        (0.0, 10.0, True),
+    )
+
+
+METHODS = ("lbfgs", "adam")
+"""The optimisers of `Optimiser.method`: projected L-BFGS with a backtracking (Armijo) line
+search on forward runs, or projected Adam (optax) at `learning_rate`."""
+METHOD_NAMES = {"lbfgs": "L-BFGS", "adam": "Adam"}
+"""Each method's name as written in reports and figures."""
+
+
+class Optimiser(Parameters):
+    """The method on the augmented Lagrangian (`METHODS`), its settings, and the stopping
+    rule."""
+
+    method: str = eqx.field(static=True, default="lbfgs")
+    learning_rate: float = setting(
+        0.01,
+        "-",
+        "estimate: (adam) 1 % of each design scale a step (0.1 bar, 1 ms of t_sync, 0.01 throttle)",
+        (1e-6, 1.0, True),
+    )
+    memory: int = setting(
+        10,
+        "-",
+        "estimate: (lbfgs) curvature pairs kept, about half the ~22 design variables",
+        (1, 1000, True),
+        kind=int,
+    )
+    initial_step: float = setting(
+        0.1,
+        "-",
+        "estimate: (lbfgs) the largest change of a steepest-descent trial, in design "
+        "units (1 bar, 10 ms of t_sync, 0.1 throttle)",
+        (1e-6, 10.0, True),
+    )
+    backtracks: int = setting(
+        10,
+        "-",
+        "estimate: (lbfgs) step halvings of the line search before it restarts from "
+        "steepest descent (down to 1e-3 of the trial)",
+        (1, 60, True),
+        kind=int,
+    )
+    armijo: float = setting(
+        1e-4,
+        "-",
+        "Nocedal and Wright, Numerical Optimization (2006), sec. 3.1: the sufficient-"
+        "decrease constant c1",
+        (1e-8, 0.5, True),
+    )
+    max_steps: int = setting(
+        60,
+        "-",
+        "estimate: a budget of 60 gradient steps (~4 min on 2 cores)",
+        (0, 100000, True),
+        kind=int,
+    )
+    penalty: float = setting(
+        10.0, "-", "estimate: PHR penalty on the normalised constraints", (1e-6, 1e6, True)
+    )
+    multiplier_interval: int = setting(
+        5, "-", "estimate: steps between multiplier updates", (1, 100000, True), kind=int
+    )
+    rtol: float = setting(
+        1e-4,
+        "-",
+        "estimate: stop when the Lagrangian changes less than this (relative) over a step",
+        (0.0, 1.0, True),
+    )
+    gtol: float = setting(
+        1e-3, "-", "estimate: ... and the projected gradient's norm is below this", (0.0, 1e6, True)
+    )
+    feasibility_tol: float = setting(
+        1e-3, "-", "estimate: ... and every normalised constraint is below this", (0.0, 1e6, True)
+    )
+    window: int = setting(
+        10,
+        "-",
+        "estimate: (progress rule) the steps over which the progress is measured, about the "
+        "L-BFGS memory",
+        (1, 100000, True),
+        kind=int,
+    )
+    progress: float = setting(
+        0.01,
+        "-",
+        "estimate: (progress rule) stop when the best feasible objective fell less than this "
+        "(relative) over the last `window` steps (1 %, ~0.1 % a step)",
+        (0.0, 1.0, True),
+    )
+
+
+class Robust(Parameters):
+    """Chamfer alignments (evenly over one tooth pitch from the study's own) and their
+    aggregate."""
+
+    alignments: int = setting(1, "-", "1: the study's alignment only", (1, 4096, True), kind=int)
+    quantile: float = setting(0.9, "-", "estimate: a high quantile of each term", (0.0, 1.0, True))
+    quantile_weight: float = setting(0.0, "-", "0: the mean alone", (0.0, 1e6, True))
+
+
+class Solver(Parameters):
+    """The study's horizon and output grid for the optimisation."""
+
+    horizon: float = setting(
+        1.8,
+        "s",
+        "the studies' own horizon: 0.39 s past the baseline "
+        "lock-up (1.41 s), past the latest lock-up the duration "
+        "constraint allows",
+        (0.01, 60.0, True),
+    )
+    output_interval: float = setting(5e-4, "s", "the studies' grid", (1e-5, 1.0, True))
+    fixed_step: float = setting(
+        0.0,
+        "s",
+        "0: adaptive steps; else constant steps (SolverConfig.fixed_step)",
+        (0.0, 1.4e-4, True),
+    )
+    rtol: float = setting(
+        1e-8,
+        "-",
+        "SolverConfig.rtol's default: the local error tolerance of the optimisation's solves",
+        (1e-14, 1e-3, True),
+    )
+    controller: str = eqx.field(static=True, default="pi")
+
+
+CONTROLLERS = ("pi", "integral")
+"""The step-size controllers of `Solver.controller`: `SolverConfig`'s default PI one, or
+diffrax's integral one (`INTEGRAL_CONTROLLER`)."""
+PLACEMENTS = ("schedule", "even")
+CHOICES = {"placement": PLACEMENTS, "method": METHODS, "controller": CONTROLLERS}
+"""The settings that take a word, and the words allowed."""
+STUDY_CHOICES = tuple(sorted(set(SCENARIOS) - {"cruise"}))
+
+
+class Study(eqx.Module):
+    """A whole optimisation study, as read from its TOML file (`load_study`)."""
+
+    study: str = eqx.field(static=True, default="baseline")
+    parameter_set: str = eqx.field(static=True, default="default")
+    design: DesignSpace = DesignSpace()
+    objective: Objective = Objective()
+    constraints: Constraints = Constraints()
+    optimiser: Optimiser = Optimiser()
+    robust: Robust = Robust()
+    solver: Solver = Solver()
+
+
+_TABLES = {
+    "design": DesignSpace,
+    "objective": Objective,
+    "constraints": Constraints,
+    "optimiser": Optimiser,
+    "robust": Robust,
+    "solver": Solver,
+}
+
+
+def _fields(cls) -> dict[str, dataclasses.Field]:
+    return {f.name: f for f in dataclasses.fields(cls)}
+
+
+def _allowed(f: dataclasses.Field) -> str:
+    from .._parameter import describe_bounds
+
+    if "bounds" in f.metadata:
+        kind = "an integer" if f.metadata.get("kind") is int else "a number"
+        return f"{kind} in {describe_bounds(f.metadata['bounds'])} {f.metadata['unit']}".strip()
+    return "true or false"
+
+
+def study_from_dict(data: dict, origin: str = "study") -> Study:
+    """A `Study` from nested tables (TOML); `ValueError` naming the key, the value and what
+    is allowed for an unknown key or a bad value."""
+    from ..dct._params import PARAMETER_SETS
+
+    top = {k: v for k, v in data.items() if not isinstance(v, dict)}
+    for k in top:
+        if k not in ("study", "parameter_set"):
+            raise ValueError(
+                f"{origin}: unknown key {k!r}; allowed top-level keys: study, "
+                f"parameter_set, and the tables [{'], ['.join(_TABLES)}]"
+            )
+    study = top.get("study", "baseline")
+    if study not in STUDY_CHOICES:
+        raise ValueError(f"{origin}: study: allowed {', '.join(STUDY_CHOICES)}, got {study!r}")
+    pset = top.get("parameter_set", "default")
+    if pset not in PARAMETER_SETS:
+        raise ValueError(
+            f"{origin}: parameter_set: allowed {', '.join(sorted(PARAMETER_SETS))}, got {pset!r}"
+        )
+    built = {}
+    for table, values in data.items():
+        if not isinstance(values, dict):
+            continue
+        if table not in _TABLES:
+            raise ValueError(
+                f"{origin}: unknown table [{table}]; allowed: [{'], ['.join(_TABLES)}]"
+            )
+        cls = _TABLES[table]
+        fields = _fields(cls)
+        kwargs = {}
+        for key, value in values.items():
+            if key not in fields:
+                raise ValueError(
+                    f"{origin}: [{table}] unknown key {key!r}; allowed: {', '.join(fields)}"
+                )
+            f = fields[key]
+            if key in CHOICES:
+                if value not in CHOICES[key]:
+                    raise ValueError(
+                        f"{origin}: [{table}] {key}: allowed "
+                        f"{', '.join(map(repr, CHOICES[key]))}, got {value!r}"
+                    )
+            elif "bounds" not in f.metadata:
+                if not isinstance(value, bool):
+                    raise ValueError(
+                        f"{origin}: [{table}] {key}: allowed true or false, got {value!r}"
+                    )
+            elif (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or (f.metadata.get("kind") is int and not isinstance(value, int))
+            ):
+                raise ValueError(f"{origin}: [{table}] {key}: allowed {_allowed(f)}, got {value!r}")
+            kwargs[key] = value
+        try:
+            built[table] = cls(**kwargs)
+        except ValueError as e:
+            key = str(e).split(":")[0].split(".")[-1]
+            f = fields.get(key)
+            raise ValueError(
+                f"{origin}: [{table}] {key}: allowed "
+                f"{_allowed(f) if f else ''}, got {kwargs.get(key)!r}"
+            ) from None
+    s = Study(study=study, parameter_set=pset, **built)
+    if not any(getattr(s.objective, k) > 0 for k in TERMS):
+        raise ValueError(
+            f"{origin}: [objective] every weight is 0 ({', '.join(TERMS)}): nothing to "
+            "optimise; give at least one a positive weight"
+        )
+    d = s.design
+    if d.t_sync_min > 0 and d.t_sync_min > d.t_sync_max:
+        raise ValueError(
+            f"{origin}: [design] t_sync_min = {d.t_sync_min:g} s must be <= "
+            f"t_sync_max = {d.t_sync_max:g} s"
+        )
+    return s
+
+
+def load_study(path: str) -> Study:
+    """Read a study TOML file (`study_from_dict`); errors name the file."""
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except OSError as e:
+        raise ValueError(f"--config {path}: cannot read the file: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"--config {path}: TOML syntax error: {e}") from None
+    return study_from_dict(data, path)
+
+
+def study_dict(study: Study) -> dict:
+    """The study as nested tables (the inverse of `study_from_dict`)."""
+    out: dict[str, Any] = {"study": study.study, "parameter_set": study.parameter_set}
+    for table in _TABLES:
+        m = getattr(study, table)
+        out[table] = {f.name: getattr(m, f.name) for f in dataclasses.fields(m)}
+    return out
+
+
+TERMS = ("rms_jerk", "vdv", "torque_hole_area", "torque_hole_depth", "shuffle")
+"""The objective's terms (the fields of `Objective`)."""
+
+
+def study_toml(study: Study) -> str:
+    """The study as a TOML text `load_study` reads back."""
+    d = study_dict(study)
+    lines = [f'study = "{d["study"]}"', f'parameter_set = "{d["parameter_set"]}"']
+    for table in _TABLES:
+        lines.append(f"\n[{table}]")
+        for k, v in d[table].items():
+            lines.append(f"{k} = {str(v).lower() if isinstance(v, bool) else repr(v)}")
+    return "\n".join(lines) + "\n"
