@@ -54,8 +54,10 @@ import numpy as np
 from .._simulate import Scenario, simulate
 from ..analysis._metrics import (
     output_torque,
+    scenario_metrics,
     vehicle_jerk,
 )
+from ..analysis._report import provenance, replace_file, write_json
 from ..components import _synchroniser as sy
 from ..components._control import (
     PROFILES,
@@ -143,8 +145,6 @@ def exact_metrics(
 ):
     """(`scenario_metrics`, Result) of one run of the study with `schedule` at the
     study's solver settings (exact friction law, adaptive steps)."""
-    from ..analysis._metrics import scenario_metrics
-
     sc = dataclasses.replace(problem.scenario, schedule=schedule)
     if t_end is not None:
         sc = dataclasses.replace(sc, t_end=t_end)
@@ -177,8 +177,6 @@ def verify(
     alignments the optimisation did not use (midway between n even points of a pitch, offset
     from the study's), forward with the exact friction law; mean, max and the fraction of
     clean / partial-clash outcomes of each metric in `VERIFY_KEYS`."""
-    from ..analysis._metrics import scenario_metrics
-
     pitch = float(sy.pitch(problem.params.synchroniser))
     a0 = float(problem.scenario.chamfer_alignment)
     alignments = a0 + pitch * (np.arange(n) + 0.5) / n + 0.1234 * pitch / n
@@ -347,8 +345,6 @@ def optimise_shift(
     the study's step cap; `verify_alignments` > 0 re-simulates start and best over that many
     unseen alignments on the horizon + 0.5 s; `problem`, the study's compiled `Problem` if one
     is at hand. Returns the record written to optimise.json."""
-    from ..analysis._report import provenance, replace_file, write_json
-
     if isinstance(study, str) and study.endswith(".toml"):
         study = load_study(study)
     elif isinstance(study, str):

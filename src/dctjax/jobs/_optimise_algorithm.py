@@ -19,7 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from tqdm.auto import tqdm
 
+from ..analysis._report import replace_file, strict_json
 from ._optimise_problem import Problem, clash
 from ._optimise_study import Study, study_dict
 
@@ -149,8 +151,6 @@ def _save_checkpoint(folder: str, ck: dict) -> None:
     NumPy's format without pickled objects) and checkpoint.json (the step, history and study,
     and the SHA-256 of the .npz, so that a pair from two different runs is refused); each
     atomically, the .npz first."""
-    from ..analysis._report import replace_file, strict_json
-
     arrays = _checkpoint_arrays(ck)
     npz = os.path.join(folder, CHECKPOINT_ARRAYS)
     replace_file(npz, lambda p: np.savez(p, **arrays))  # p ends in .npz: no name added
@@ -324,6 +324,13 @@ def stalled(history: list[dict], window: int, progress: float, feasibility_tol: 
     return min(recent) > best - progress * abs(best)
 
 
+FAILED_SEARCHES = 3
+"""Line searches in a row without a decrease after which a run stops, feasible or not
+(estimate: each failure at an infeasible point raises the multipliers; where three raises
+make no step possible, the point is a kink of the Lagrangian, measured on the robust study
+2026-12-24, not a matter of weight)."""
+
+
 def optimise(
     problem: Problem,
     steps: int | None = None,
@@ -343,7 +350,8 @@ def optimise(
     A step is one value-and-gradient; an L-BFGS step adds the forward runs of its line
     search (`forward_evaluations` in its record). If no trial decreases the Lagrangian, not
     even along the steepest descent, the multipliers are updated at once while a constraint
-    is violated, and the run stops ("line search failed") once every constraint holds."""
+    is violated, and the run stops ("line search failed") once every constraint holds, or
+    after `FAILED_SEARCHES` failed line searches in a row."""
     opt = problem.study.optimiser
     steps = opt.max_steps if steps is None else steps
     adam = optax.adam(opt.learning_rate)
@@ -362,8 +370,6 @@ def optimise(
         mult, history, k0, elapsed = problem.initial_multipliers(), [], 0, 0.0
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=steps, initial=min(k0, steps), desc="optimise", unit="step")
     t_start = time.perf_counter() - elapsed
     reason = "step cap"
@@ -432,7 +438,8 @@ def optimise(
             rec["line_search"] = search
             rec["forward_evaluations"] = search["forward_evaluations"]
             if search["kind"] == "none":
-                if rec["violation"] <= opt.feasibility_tol:
+                failed = [h.get("line_search", {}).get("kind") for h in history[-FAILED_SEARCHES:]]
+                if rec["violation"] <= opt.feasibility_tol or failed == ["none"] * FAILED_SEARCHES:
                     reason = "line search failed"
                     break
                 update_now = True

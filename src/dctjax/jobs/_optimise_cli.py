@@ -4,6 +4,7 @@ wait until the command runs, so `dctjax --help` stays fast)."""
 from __future__ import annotations
 
 import argparse
+import os
 from collections.abc import Callable
 
 HELP = """Optimise the CL1, CL2 and throttle command profiles (knots) and the synchroniser timing
@@ -42,8 +43,6 @@ def run(args, error: Callable[..., int]) -> int:
         if args.config:
             study = load_study(args.config)
         elif args.resume:
-            import os
-
             study = load_study(os.path.join(args.resume, "study.toml"))
         else:
             study = study_from_dict({})

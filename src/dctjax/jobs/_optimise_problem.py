@@ -29,10 +29,13 @@ from ..components._control import (
     PROFILES,
     ProfileSchedule,
     ShiftSchedule,
+    _clutch2_base,
+    _throttle_base,
+    clutch1_command,
     knot_profile,
     profile_commands,
 )
-from ..dct._params import Params
+from ..dct._params import Params, parameter_set
 from ..dct._powertrain import make_powertrain
 from ..hybrid import INTEGRAL_CONTROLLER, NEVER, SolverConfig, Status
 from ._optimise_study import TERMS, Study
@@ -109,8 +112,6 @@ def project_schedule(
     before the window) and clipped to the allowed ranges, as a `ProfileSchedule` with the same
     other fields. `slip_pressure` (bar) is CL1's preparation level
     (`_powertrain.preparation_pressure`)."""
-    from ..components._control import _clutch2_base, _throttle_base, clutch1_command
-
     commands = {
         "cl1": lambda t: clutch1_command(schedule, t, slip_pressure),
         "cl2": lambda t: _clutch2_base(schedule, t),
@@ -391,8 +392,6 @@ class Problem:
         config: SolverConfig | None = None,
         alignments=None,
     ):
-        from ..dct._params import parameter_set
-
         self.study = study
         self.params = parameter_set(study.parameter_set) if params is None else params
         base = SCENARIOS[study.study]()

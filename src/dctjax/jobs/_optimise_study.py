@@ -11,8 +11,9 @@ from typing import Any
 
 import equinox as eqx
 
-from .._parameter import Parameters, setting
+from .._parameter import Parameters, describe_bounds, setting
 from .._simulate import SCENARIOS
+from ..dct._params import PARAMETER_SETS
 
 # --- settings ------------------------------------------------------------------------------
 
@@ -281,8 +282,6 @@ def _fields(cls) -> dict[str, dataclasses.Field]:
 
 
 def _allowed(f: dataclasses.Field) -> str:
-    from .._parameter import describe_bounds
-
     if "bounds" in f.metadata:
         kind = "an integer" if f.metadata.get("kind") is int else "a number"
         return f"{kind} in {describe_bounds(f.metadata['bounds'])} {f.metadata['unit']}".strip()
@@ -292,8 +291,6 @@ def _allowed(f: dataclasses.Field) -> str:
 def study_from_dict(data: dict, origin: str = "study") -> Study:
     """A `Study` from nested tables (TOML); `ValueError` naming the key, the value and what
     is allowed for an unknown key or a bad value."""
-    from ..dct._params import PARAMETER_SETS
-
     top = {k: v for k, v in data.items() if not isinstance(v, dict)}
     for k in top:
         if k not in ("study", "parameter_set"):
