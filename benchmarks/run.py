@@ -64,13 +64,14 @@ from dctjax._simulate import (
 from dctjax.analysis._report import replace_file
 from dctjax.dct._params import Params
 from dctjax.dct._powertrain import initial_state, make_powertrain
-from dctjax.hybrid._solve import (
+from dctjax.hybrid import (
     INTEGRAL_CONTROLLER,
     SolverConfig,
-    _guard,
-    _transition,
-    _vector_field,
+    event_guard,
+    event_transition,
     fresh_memory,
+    status_code,
+    vector_field,
 )
 
 # Monte-Carlo batches: phases of at most 64 output points (32 ms) or 500 steps, so lanes stay
@@ -142,12 +143,12 @@ def scipy_hybrid(params, scenario, rtol, atol, max_step=np.inf):
         md, mm = unravel_mm(m)
         return (system, eqx.tree_at(lambda q: q.stage, md, md.stage.astype(jnp.int32)), mm, 1e-7)
 
-    rhs = jax.jit(lambda t, x, m: ravel_pytree(_vector_field(t, unravel(x), args_of(m)))[0])
-    guard = jax.jit(lambda t, x, m: _guard(t, unravel(x), args_of(m)))
+    rhs = jax.jit(lambda t, x, m: ravel_pytree(vector_field(t, unravel(x), args_of(m)))[0])
+    guard = jax.jit(lambda t, x, m: event_guard(t, unravel(x), args_of(m)))
 
     def _step(t, x, m):
         _, md, mm, _ = args_of(m)
-        y, md, mm, *_ = _transition(system, t, unravel(x), md, mm, jnp.asarray(True), 1e-7)
+        y, md, mm, *_ = event_transition(system, t, unravel(x), md, mm, jnp.asarray(True), 1e-7)
         return ravel_pytree(y)[0], ravel_pytree((md, mm))[0]
 
     transition = jax.jit(_step)
@@ -418,7 +419,7 @@ def monte_carlo_section(res, params, quick, out):
     def one(a, cfg=single_config):
         sc = eqx.tree_at(lambda s: s.chamfer_alignment, engagement, a)
         r = simulate(sc, params, cfg)
-        return r.omega[-1, 0], r.actuators[-1, 8], r.hybrid.status
+        return r.omega[-1, 0], r.actuators[-1, 8], status_code(r.hybrid.status)
 
     single = jax.jit(one)
     jax.block_until_ready(single(0.1 * pitch))
@@ -474,7 +475,7 @@ def work_precision_section(res, params, quick, out):
                 "time_s": _time(f, params, scenario, cfg),
                 "steps": int(np.sum(np.asarray(rr.hybrid.num_steps))),
                 "max_speed_error_radps": err,
-                "status": int(rr.hybrid.status),
+                "status": int(status_code(rr.hybrid.status)),
             }
         )
     res["work_precision"] = wp

@@ -7,13 +7,38 @@ import argparse
 import json
 import os
 import sys
+import time
+import warnings
 
+import jax
 import numpy as np
+
+from ._output import (
+    OutputContainer,
+    OutputError,
+    check_output,
+    check_writable_folder,
+    recorded_command,
+    strict_json,
+)
+from ._overrides import parse_assignment, toml_overrides, with_overrides
+from ._parameter import parameter_table
+from ._simulate import SCENARIOS, simulate
+from .analysis._modes import damping_ratios, natural_frequencies
+from .analysis._report import run_and_write
+from .analysis._reproduce import PARAMETER_SET_FOLDERS, owned_entries, reproduce
+from .dct._friction import friction_laws
+from .dct._params import Params, parameter_set
+from .dct._reduction import ModelReduction, reduction
+from .hybrid import SimulationError
+from .jobs._calibrate_cli import register as register_calibrate
+from .jobs._compare_friction_cli import register as register_compare_friction
+from .jobs._montecarlo_cli import register as register_montecarlo
+from .jobs._optimise import profile_scenario
+from .jobs._optimise_cli import register as register_optimise
 
 
 def _print_summary(metrics: dict) -> None:
-    from .analysis._report import strict_json
-
     clean, _ = strict_json({k: v for k, v in metrics.items() if not isinstance(v, (list, dict))})
     print(json.dumps(clean, indent=2))
 
@@ -28,6 +53,13 @@ def _solve_status(metrics: dict, out: str) -> int:
     """0 for a finished solve; otherwise say so on stderr and return 1."""
     if metrics["status"] == "ok":
         return 0
+    if not metrics.get("written", True):
+        return _error(
+            f"the solve did not finish: {metrics['status']}. {out} keeps its earlier "
+            "output (a run that did not finish does not replace it; give a new --out to "
+            "keep this run's record).",
+            1,
+        )
     return _error(
         f"the solve did not finish: {metrics['status']}. {out} holds the run up to "
         'there (metrics.json "status").',
@@ -36,12 +68,6 @@ def _solve_status(metrics: dict, out: str) -> int:
 
 
 def _run(args) -> int:
-    from ._overrides import parse_assignment, toml_overrides, with_overrides
-    from ._simulate import SCENARIOS
-    from .analysis._report import OutputError, OutputFolder, run_and_write
-    from .dct._friction import friction_laws
-    from .dct._params import parameter_set
-
     if args.scenario not in SCENARIOS:
         return _error(f"--scenario: allowed names {sorted(SCENARIOS)}, got {args.scenario!r}")
     if args.out is None:
@@ -65,13 +91,12 @@ def _run(args) -> int:
             origins[name] = f"--set {item}"
         # Every value applied, then validated together (their order does not matter).
         base = parameter_set(set_name or "default")
-        from .jobs._optimise import profile_scenario  # knot profiles in the file: ProfileSchedule
-
+        # Knot profiles in the file make the schedule a ProfileSchedule.
         scenario = profile_scenario(SCENARIOS[args.scenario](), overrides)
         params, scenario = with_overrides(base, scenario, overrides, origins)
         friction = friction_laws(args.friction)
         model = _model_reduction(args, params)
-        OutputFolder(args.out).discard()  # an unwritable --out is found before the solve
+        check_output(args.out, "simulate")  # an unwritable --out is found before the solve
     except ValueError as e:
         return _error(e)
     keep: dict | None = {} if args.profile else None
@@ -98,8 +123,6 @@ def _run(args) -> int:
 def _model_reduction(args, params):
     """The `ModelReduction` of --model, --rigid and --reduce-above-hz (None: the full model);
     ValueError naming the option."""
-    from .dct._reduction import ModelReduction, reduction
-
     try:
         base = reduction(args.model) if args.model else ModelReduction()
     except ValueError as e:
@@ -115,12 +138,6 @@ def _model_reduction(args, params):
 
 def _print_profile(result, scenario, params, friction=None, model=None) -> None:
     """The run's step profile, with the time of a second (compiled) forward solve."""
-    import time
-
-    import jax
-
-    from ._simulate import simulate
-
     start = time.perf_counter()
     jax.block_until_ready(
         simulate(scenario, params, check=False, friction=friction, reduction=model)
@@ -129,8 +146,6 @@ def _print_profile(result, scenario, params, friction=None, model=None) -> None:
 
 
 def _parameter_set(args):
-    from .dct._params import parameter_set
-
     try:
         return parameter_set(args.params or "default")
     except ValueError as e:
@@ -139,8 +154,6 @@ def _parameter_set(args):
 
 
 def _modes(args) -> int:
-    from .analysis._modes import damping_ratios, natural_frequencies
-
     if args.state not in (1, 2, 3, 4):
         print(f"error: --state: allowed values 1, 2, 3, 4, got {args.state}", file=sys.stderr)
         return 2
@@ -175,8 +188,6 @@ def _modes(args) -> int:
 
 
 def _params(args) -> int:
-    from ._parameter import parameter_table
-
     params = _parameter_set(args)
     if params is None:
         return 2
@@ -188,15 +199,12 @@ def _params(args) -> int:
 
 
 def _demo(args) -> int:
-    from ._simulate import SCENARIOS
-    from .analysis._report import OutputError, OutputFolder, check_writable_folder, run_and_write
-    from .dct._params import Params
-
     names = ("cruise", "clutch-shift")
     try:
         check_writable_folder(args.out)
         for name in names:
-            OutputFolder(os.path.join(args.out, name)).discard()
+            check_output(os.path.join(args.out, name), "simulate")
+        OutputContainer(args.out, "reproduce", owned_entries()).discard()
     except OutputError as e:
         return _error(e)
     status = 0
@@ -215,9 +223,6 @@ def _demo(args) -> int:
 
 
 def _reproduce(args) -> int:
-    from .analysis._report import OutputError
-    from .analysis._reproduce import PARAMETER_SET_FOLDERS, reproduce
-
     try:
         results = reproduce(args.out)
     except OutputError as e:
@@ -236,60 +241,6 @@ def _reproduce(args) -> int:
         folder = os.path.join(args.out, PARAMETER_SET_FOLDERS[k], name)
         _solve_status(results[k][0][name], folder)
     return int(bool(failed))
-
-
-def _montecarlo(args) -> int:
-    from .analysis._report import OutputError
-    from .dct._params import parameter_set
-    from .jobs._montecarlo import monte_carlo, parse_vary
-
-    try:
-        vary = parse_vary(args.vary or [])
-        params = parameter_set(args.params or "default")
-        result = monte_carlo(
-            args.study,
-            args.n,
-            vary=vary,
-            seed=args.seed,
-            chunk_size=args.chunk,
-            sampler=args.sampler,
-            horizon=args.horizon,
-            params=params,
-            out=args.out,
-            progress=not args.no_progress,
-            warm_start=not args.cold_start,
-        )
-    except OutputError as e:
-        return _error(e)
-    except ValueError as e:
-        return _error(e)
-    except OSError as e:
-        return _error(f"writing {args.out} failed: {e}", 1)
-    if not result.complete:
-        print(f"this process finished its chunks; {args.out} waits for the others")
-        return 0
-    s = result.summary
-    eng = s["metrics"].get("sync_engagement_s", {})
-    print(
-        json.dumps(
-            {
-                "n": s["n"],
-                "solver_ok": s["solver_ok"],
-                "non_finite_metric_values": s["non_finite"]["total"],
-                "samples_with_non_finite_metrics": s["non_finite"]["samples"],
-                "sync_engagement_s": eng,
-                "probabilities": {k: round(v["p"], 6) for k, v in s["probabilities"].items()},
-            },
-            indent=2,
-        )
-    )
-    if s["solver_ok"] < s["n"]:
-        return _error(
-            f"{s['n'] - s['solver_ok']} of {s['n']} solves did not finish "
-            f"(column status in {args.out}/samples.csv)",
-            1,
-        )
-    return 0
 
 
 PARAMS_HELP = (
@@ -353,41 +304,6 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("reproduce", help="the paper's four studies and a comparison table")
     p.add_argument("--out", default="out")
     p.set_defaults(func=_reproduce)
-    p = sub.add_parser(
-        "montecarlo",
-        help="Monte-Carlo of a synchroniser study over the "
-        "chamfer alignment: per-sample table, summary.json, figures",
-    )
-    p.add_argument("--study", default="baseline", help="one of the paper's studies")
-    p.add_argument("--n", type=int, default=1024, help="number of samples")
-    p.add_argument(
-        "--out",
-        required=True,
-        help="output folder; a folder with the same run's manifest resumes it",
-    )
-    p.add_argument(
-        "--vary",
-        action="append",
-        metavar="NAME=DIST",
-        help="also sample a parameter: normal(mean,std) or uniform(a,b) (repeatable)",
-    )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--chunk", type=int, default=256, help="samples per compiled batch")
-    p.add_argument("--sampler", default="sobol", help="sobol, kronecker or random")
-    p.add_argument(
-        "--horizon",
-        default="engagement",
-        help="engagement (to 0.2 s after the "
-        "solenoid command) or full (the whole study with the shift)",
-    )
-    p.add_argument("--params", help=PARAMS_HELP)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--cold-start",
-        action="store_true",
-        help="run every sample from t = 0, not from the shared state at the solenoid command",
-    )
-    p.set_defaults(func=_montecarlo)
     p = sub.add_parser("modes", help="natural frequencies of a powertrain state")
     p.add_argument("--state", type=int, required=True)
     p.add_argument("--json", action="store_true")
@@ -399,26 +315,38 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("demo", help="the main job: run the scenarios, write figures and metrics")
     p.add_argument("--out", default="out")
     p.set_defaults(func=_demo)
-    from .jobs._calibrate_cli import register as register_calibrate
 
     register_calibrate(sub, _error)
-    from .jobs._optimise_cli import register as register_optimise
+
+    register_montecarlo(sub, _error, PARAMS_HELP)
 
     register_optimise(sub, _error)
-    from .jobs._compare_friction_cli import register as register_compare_friction
 
     register_compare_friction(sub, _error)
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse has printed its message; return its status
         return e.code if isinstance(e.code, int) else 2
-    from .hybrid._solve import SimulationError
-
+    command = ["dctjax", *(sys.argv[1:] if argv is None else argv)]
     try:
-        return args.func(args)
+        with warnings.catch_warnings(), recorded_command(command):
+            warnings.showwarning = _show_warning
+            return args.func(args)
     except SimulationError as e:  # a run that did not finish: say why, no traceback
         print(f"error: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(
+            "interrupted: earlier outputs are left as they were (an interrupted montecarlo "
+            "resumes when the same command is run again)",
+            file=sys.stderr,
+        )
+        return 130
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning on the command line: one line on stderr, no source location."""
+    print(f"warning: {message}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -154,7 +154,7 @@ def exact_metrics(
         sc, problem.params, SolverConfig(n_phases=problem.config.n_phases + 100), check=False
     )
     m = scenario_metrics(r, problem.params, sc)
-    m["status"] = Status.describe(int(r.hybrid.status)) if int(r.hybrid.status) else "ok"
+    m["status"] = Status[r.hybrid.status]
     return m, r
 
 
@@ -193,7 +193,7 @@ def verify(
             )
             r = simulate(s, problem.params, config, check=False)
             m = scenario_metrics(r, problem.params, s)
-            m["ok"] = int(r.hybrid.status) == Status.OK
+            m["ok"] = bool(r.hybrid.status == Status.ok)
             rows.append(m)
         summary = {}
         for k in VERIFY_KEYS:

@@ -37,7 +37,14 @@ from ..components._control import (
 )
 from ..dct._params import Params, parameter_set
 from ..dct._powertrain import make_powertrain
-from ..hybrid import INTEGRAL_CONTROLLER, NEVER, SolverConfig, Status
+from ..hybrid import (
+    INTEGRAL_CONTROLLER,
+    NEVER,
+    SolverConfig,
+    Status,
+    status_code,
+    status_message,
+)
 from ._optimise_study import TERMS, Study
 
 # --- the start and its projection onto the knots -------------------------------------------
@@ -287,7 +294,7 @@ def run_metrics(
         "cl2_energy": energy[last],
         "cl2_slip_budget": jnp.interp(windows.budget_end, ts, slip),
         "cl2_energy_budget": jnp.interp(windows.budget_end, ts, energy),
-        "status": result.hybrid.status,
+        "status": status_code(result.hybrid.status),
         "ring_unblocked": stage_time(result, sy.RING_UNBLOCK, after=0.0) < NEVER,
     }
 
@@ -513,10 +520,10 @@ class Problem:
         m = self._lanes_jit(jnp.asarray(self.u0), windows)
         m = {k: np.asarray(v) for k, v in m.items()}
         status = np.asarray(m["status"])
-        if np.any(status != Status.OK):
+        if np.any(status != status_code(Status.ok)):
             raise ValueError(
                 f"the start's run did not finish (status "
-                f"{Status.describe(int(status[status != Status.OK][0]))})"
+                f"{status_message(status[status != status_code(Status.ok)][0])})"
             )
         if not np.all(m["t_lock"] < NEVER):
             raise ValueError(
@@ -658,5 +665,6 @@ def clash(lanes) -> bool:
     status = np.asarray(lanes["status"])
     locked = np.asarray(lanes["t_s2_lock"]) < NEVER
     return bool(
-        np.any(status != Status.OK) or np.any(locked & ~np.asarray(lanes["ring_unblocked"]))
+        np.any(status != status_code(Status.ok))
+        or np.any(locked & ~np.asarray(lanes["ring_unblocked"]))
     )
