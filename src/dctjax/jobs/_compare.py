@@ -69,22 +69,25 @@ def run_cmaes(
     seed: int = 0,
     population: int | None = None,
     progress: bool = True,
+    seconds: float | None = None,
+    sigma: float = CMA_SIGMA,
 ) -> dict:
     """CMA-ES from the problem's start within its box, for `simulations` forward runs (each
-    candidate costs `alignments` of them); returns the best feasible objective after each
-    simulation count."""
+    candidate costs `alignments` of them) or until `seconds` (s, wall clock from the call)
+    have passed; returns the best feasible objective after each simulation count (`curve`)
+    and the wall-clock second at which each was reached (`times`)."""
     from cmaes import CMA
 
     lanes = int(problem.alignments.size)
     bounds = np.stack([problem.lower, problem.upper], axis=1)
     opt = CMA(
         mean=np.clip(problem.u0, problem.lower, problem.upper),
-        sigma=CMA_SIGMA,
+        sigma=sigma,
         bounds=bounds,
         seed=seed,
         population_size=population,
     )
-    used, best, curve, best_x = 0, np.inf, [], problem.u0.copy()
+    used, best, curve, times, best_x = 0, np.inf, [], [], problem.u0.copy()
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -94,7 +97,9 @@ def run_cmaes(
     while used + lanes <= simulations:
         told = []
         for _ in range(opt.population_size):
-            if used + lanes > simulations:
+            if used + lanes > simulations or (
+                seconds is not None and time.perf_counter() - t0 >= seconds
+            ):
                 break
             x = opt.ask()
             cost, f, v, clashed = penalised(problem, x)
@@ -102,6 +107,7 @@ def run_cmaes(
             if v <= problem.study.optimiser.feasibility_tol and not clashed and f < best:
                 best, best_x = f, x.copy()
             curve.append((used, best))
+            times.append(time.perf_counter() - t0)
             told.append((x, cost))
             if bar is not None:
                 bar.update(lanes)
@@ -113,6 +119,7 @@ def run_cmaes(
         bar.close()
     return {
         "curve": curve,
+        "times": times,
         "best_objective": best,
         "best_x": best_x.tolist(),
         "simulations": used,

@@ -338,6 +338,7 @@ def optimise(
     resume: bool = False,
     progress: bool = True,
     stop_after: int | None = None,
+    seconds: float | None = None,
 ) -> dict:
     """Minimise the augmented Lagrangian of `problem` over the feasible set of its linear
     constraints (`Problem.project`) by `Optimiser.method`: projected L-BFGS with a
@@ -345,13 +346,15 @@ def optimise(
     (history, best point, stop reason). With `folder`, a checkpoint (design vector, the
     method's state, multipliers, history) is written there atomically after every step, and
     `resume` continues from it exactly. `stop_after` (steps) ends the call early as an
-    interruption would (for tests of the resume).
+    interruption would (for tests of the resume). `seconds`: a wall-clock budget (s, from the
+    call), checked after each step ("time budget").
 
     A step is one value-and-gradient; an L-BFGS step adds the forward runs of its line
     search (`forward_evaluations` in its record). If no trial decreases the Lagrangian, not
     even along the steepest descent, the multipliers are updated at once while a constraint
     is violated, and the run stops ("line search failed") once every constraint holds, or
     after `FAILED_SEARCHES` failed line searches in a row."""
+    t_call = time.perf_counter()
     opt = problem.study.optimiser
     steps = opt.max_steps if steps is None else steps
     adam = optax.adam(opt.learning_rate)
@@ -428,6 +431,9 @@ def optimise(
             reason = "no progress"
             break
         if k >= steps:
+            break
+        if seconds is not None and time.perf_counter() - t_call >= seconds:
+            reason = "time budget"
             break
         update_now = False
         if opt.method == "adam":

@@ -1,0 +1,135 @@
+"""The anytime comparison: best feasible objective against wall-clock seconds, compiles
+included, for `dctjax optimise` (the study's default method) and CMA-ES (`cmaes`, several
+seeds, the same start, box, constraints and objective: `dctjax.jobs._compare`), run
+alternately by this one script on each study.
+
+    python -m optimise.anytime --out out/anytime                      # 20 min a run
+    python -m optimise.anytime --out out/anytime --minutes 2 --studies baseline --seeds 1
+
+Each run builds its own `Problem` (so each pays its compiles, counted in its curve), the
+gradient run stopped by its own rules or by the budget, CMA-ES by the budget. Writes
+`comparison.json` (every curve, and at each whole minute of the budget dctjax's best, CMA-ES's
+median and best over the seeds) and `comparison.png` in `--out`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+
+import dctjax
+from dctjax.jobs._compare import CMA_SIGMA, run_cmaes
+from dctjax.jobs._optimise import Problem, optimise
+
+STUDIES = {"baseline": "baseline.toml", "robust": "robust.toml"}
+
+
+def best_at(curve: list[tuple[float, float]], t: float) -> float:
+    """The best objective of a (seconds, best so far) curve at time t (inf before its first
+    point)."""
+    best = [b for s, b in curve if s <= t]
+    return min(best) if best else float("inf")
+
+
+def gradient_run(study, seconds: float) -> dict:
+    t0 = time.perf_counter()
+    problem = Problem(study)
+    setup = time.perf_counter() - t0
+    record = optimise(problem, steps=10**6, progress=False, seconds=max(seconds - setup, 0.0))
+    tol = study.optimiser.feasibility_tol
+    curve, best = [], float("inf")
+    for h in record["history"]:
+        if h["violation"] <= tol and not h["clash"]:
+            best = min(best, h["objective"])
+        curve.append((setup + h["seconds"], best))
+    return {"curve": curve, "stop_reason": record["stop_reason"], "setup_seconds": setup}
+
+
+def cmaes_run(study, seconds: float, seed: int, population, sigma: float) -> dict:
+    t0 = time.perf_counter()
+    problem = Problem(study)
+    setup = time.perf_counter() - t0
+    run = run_cmaes(
+        problem,
+        10**9,
+        seed=seed,
+        population=population,
+        progress=False,
+        seconds=max(seconds - setup, 0.0),
+        sigma=sigma,
+    )
+    curve = [(setup + t, b) for t, (_, b) in zip(run["times"], run["curve"], strict=True)]
+    return {"curve": curve, "simulations": run["simulations"], "setup_seconds": setup}
+
+
+def plot(path: str, results: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(results), figsize=(6 * len(results), 4), squeeze=False)
+    for ax, (name, r) in zip(axes[0], results.items(), strict=True):
+        t = np.asarray(r["grid_s"]) / 60
+        ax.step(t, r["dctjax"], where="post", label="dctjax optimise", color="C0")
+        ax.step(t, r["cmaes_median"], where="post", label="CMA-ES median", color="C1")
+        ax.step(t, r["cmaes_best"], where="post", label="CMA-ES best seed", color="C1", ls=":")
+        ax.set(title=name, xlabel="wall clock (min, compiles included)")
+        ax.set_ylabel("best feasible objective")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True)
+    p.add_argument("--studies", default="baseline,robust")
+    p.add_argument("--minutes", type=float, default=20.0)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--population", type=int, default=None, help="CMA-ES population")
+    p.add_argument("--sigma", type=float, default=CMA_SIGMA, help="CMA-ES initial step")
+    a = p.parse_args(argv)
+    names = a.studies.split(",")
+    bad = [n for n in names if n not in STUDIES]
+    if bad or a.minutes <= 0 or a.seeds < 1:
+        p.error(f"--studies from {sorted(STUDIES)}, --minutes > 0, --seeds >= 1 (got {a})")
+    os.makedirs(a.out, exist_ok=True)
+    seconds = 60.0 * a.minutes
+    here = os.path.dirname(os.path.abspath(__file__))
+    results = {}
+    for name in names:
+        study = dctjax.load_study(os.path.join(here, STUDIES[name]))
+        runs = {"dctjax": None, "cmaes": []}
+        # Alternately, so that a change of the machine's load falls on both methods.
+        runs["dctjax"] = gradient_run(study, seconds)
+        for seed in range(a.seeds):
+            runs["cmaes"].append(cmaes_run(study, seconds, seed, a.population, a.sigma))
+        grid = np.arange(60.0, seconds + 1e-9, 60.0)
+        ours = [best_at(runs["dctjax"]["curve"], t) for t in grid]
+        theirs = np.array([[best_at(r["curve"], t) for t in grid] for r in runs["cmaes"]])
+        results[name] = {
+            "runs": runs,
+            "grid_s": grid.tolist(),
+            "dctjax": ours,
+            "cmaes_median": np.median(theirs, axis=0).tolist(),
+            "cmaes_best": theirs.min(axis=0).tolist(),
+        }
+        median, lowest = np.median(theirs, axis=0), theirs.min(axis=0)
+        for t, o, m, b in zip(grid, ours, median, lowest, strict=True):
+            print(f"{name} {t / 60:4.0f} min: dctjax {o:.4f}  CMA-ES median {m:.4f} best {b:.4f}")
+    meta = {"minutes": a.minutes, "seeds": a.seeds, "population": a.population}
+    meta["sigma"] = a.sigma
+    with open(os.path.join(a.out, "comparison.json"), "w") as f:
+        json.dump({"settings": meta, "studies": results}, f, indent=1, default=float)
+    plot(os.path.join(a.out, "comparison.png"), results)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
