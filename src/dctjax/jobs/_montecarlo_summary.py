@@ -34,9 +34,9 @@ METRICS = (
     "solver_steps",
 )
 """Per-sample columns (`synchroniser_metrics`'s definitions and units); `contact_flank` is +1,
--1 or 0 (`FLANKS`), `outcome` an index into `OUTCOMES`, `status` the `STATUS_*` code. The table
-adds `sample` (index) and the inputs before them and `warm_start` (1 where the sample started
-from the shared state at `t_sync`) after them."""
+-1 or 0 (`FLANKS`), `outcome` an index into `OUTCOMES`, `status` the `Status` code
+(`status_code`). The table adds `sample` (index) and the inputs before them and `warm_start`
+(1 where the sample started from the shared state at `t_sync`) after them."""
 
 SHIFT_METRICS = ("cl2_lock_s", "shift_duration_s")
 """Extra columns of the "full" horizon (s): CL2 lock-up after the torque phase starts, and
