@@ -163,6 +163,8 @@ OUTPUT_WRITERS = {
     "jobs._calibrate_data",
     "jobs._compare_friction",
     "jobs._montecarlo",
+    "jobs._optimise",
+    "jobs._optimise_algorithm",
 }
 """Modules that write a job's output folder or files: each goes through the shared output
 module (`_output`)."""

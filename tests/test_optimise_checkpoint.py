@@ -4,6 +4,7 @@ and the refusal of an objective with every weight zero; none of them compiles a 
 import hashlib
 import json
 import os
+import pathlib
 import pickle
 import zipfile
 
@@ -11,6 +12,8 @@ import numpy as np
 import pytest
 
 from dctjax._cli import main
+from dctjax._output import WorkFolder
+from dctjax.jobs._optimise import JOB
 from dctjax.jobs._optimise_algorithm import (
     CHECKPOINT,
     CHECKPOINT_ARRAYS,
@@ -59,6 +62,15 @@ def _checkpoint(folder, n=5):
     return ck
 
 
+def _unfinished_run(out):
+    """The work folder of an unfinished run of the output `out` (the marker, the manifest,
+    study.toml and a checkpoint, as an interrupted `dctjax optimise --out out` leaves it)."""
+    work = WorkFolder(str(out), JOB, {"study": study_dict(STUDY)})
+    folder = pathlib.Path(work.path)
+    _checkpoint(folder)
+    return folder
+
+
 def test_checkpoint_is_json_and_npz_and_reads_back_exactly(tmp_path):
     ck = _checkpoint(tmp_path)
     meta, arrays = read_checkpoint(str(tmp_path), STUDY)
@@ -81,8 +93,7 @@ def test_a_pickle_payload_in_the_folder_runs_nothing_on_resume(tmp_path, capsys,
     name, under another name, or as an object array inside a .npz whose hash checkpoint.json
     is made to match), `--resume` runs nothing of it and, where it replaced a checkpoint file,
     refuses the folder with exit 2 naming the file and the option."""
-    folder = tmp_path / "run"
-    _checkpoint(folder)
+    folder = _unfinished_run(tmp_path / "run")
     marker = tmp_path / "payload-ran"
     payload = pickle.dumps(_Payload(marker))
     if target == "inner npy":
@@ -100,7 +111,7 @@ def test_a_pickle_payload_in_the_folder_runs_nothing_on_resume(tmp_path, capsys,
         # a stray file is never read: the checkpoint itself still reads
         read_checkpoint(str(folder), STUDY)
     else:
-        code = main(["optimise", "--resume", str(folder), "--no-progress"])
+        code = main(["optimise", "--resume", str(tmp_path / "run"), "--no-progress"])
         err = capsys.readouterr().err
         assert code == 2, err
         assert named in err and "--resume" in err and "Traceback" not in err
@@ -123,8 +134,7 @@ def test_a_pickle_payload_in_the_folder_runs_nothing_on_resume(tmp_path, capsys,
 def test_a_damaged_or_foreign_checkpoint_is_exit_2_naming_the_file(
     tmp_path, capsys, damage, named, message
 ):
-    folder = tmp_path / "run"
-    _checkpoint(folder)
+    folder = _unfinished_run(tmp_path / "run")
     js, npz = folder / CHECKPOINT, folder / CHECKPOINT_ARRAYS
     if damage == "truncate json":
         js.write_text(js.read_text()[:40])
@@ -143,7 +153,7 @@ def test_a_damaged_or_foreign_checkpoint_is_exit_2_naming_the_file(
     else:
         js.unlink()
     before = {p.name: p.read_bytes() for p in folder.iterdir()}
-    assert main(["optimise", "--resume", str(folder), "--no-progress"]) == 2
+    assert main(["optimise", "--resume", str(tmp_path / "run"), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert named in err and "--resume" in err and message in err, err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1

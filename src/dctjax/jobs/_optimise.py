@@ -50,14 +50,24 @@ import time
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+from matplotlib.figure import Figure
 
+from .._output import (
+    OutputError,
+    WorkFolder,
+    check_output,
+    read_marker,
+    work_path,
+    write_json,
+    write_text,
+)
 from .._simulate import Scenario, simulate
 from ..analysis._metrics import (
     output_torque,
     scenario_metrics,
     vehicle_jerk,
 )
-from ..analysis._report import provenance, replace_file, write_json
+from ..analysis._report import provenance
 from ..components import _synchroniser as sy
 from ..components._control import (
     PROFILES,
@@ -86,6 +96,8 @@ from ._optimise_study import Study, load_study, study_dict, study_from_dict, stu
 # --- re-simulation, outputs and the product ------------------------------------------------
 
 STUDY_FILE = "study.toml"
+JOB = "optimise"
+"""The job's name in the output marker (`_output.MARKER`)."""
 
 
 def profile_scenario(scenario: Scenario, overrides: dict) -> Scenario:
@@ -250,14 +262,12 @@ def metrics_table(columns: dict[str, dict]) -> str:
 
 
 def plot_history(path: str, record: dict) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Objective and Lagrangian, constraints and multipliers against the step (PNG)."""
     h = record["history"]
     steps = [r["step"] for r in h]
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    # The object interface, no pyplot: no backend is selected and no global state kept.
+    fig = Figure(figsize=(15, 4))
+    ax = fig.subplots(1, 3)
     ax[0].plot(steps, [r["objective"] for r in h], "o-", label="objective")
     ax[0].plot(steps, [r["lagrangian"] for r in h], ".--", label="augmented Lagrangian")
     ax[0].set(xlabel="step", ylabel="(start = sum of weights)", title="cost")
@@ -272,17 +282,12 @@ def plot_history(path: str, record: dict) -> None:
     ax[2].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def plot_overlay(path: str, params: Params, runs: dict) -> None:
-    """Pressures, throttle, speeds, output torque and jerk of each labelled Result."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(3, 2, figsize=(14, 11))
+    """Pressures, throttle, speeds, output torque and jerk of each labelled Result (PNG)."""
+    fig = Figure(figsize=(14, 11))
+    ax = fig.subplots(3, 2)
     ax = ax.ravel()
     for (label, r), style in zip(runs.items(), ("-", "--", ":"), strict=False):
         t = np.asarray(r.ts)
@@ -306,27 +311,75 @@ def plot_overlay(path: str, params: Params, runs: dict) -> None:
         a.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
-def _prepare_folder(out: str, resume: bool, study: Study) -> None:
+def _work_folder(out: str, study: Study | None, resume: bool) -> tuple[WorkFolder, Study]:
+    """The run's work folder (`_output.WorkFolder`, `PARENT/.NAME.work` for `out` =
+    PARENT/NAME) and its study, checked before anything is compiled or written: `out` must
+    be new, empty or an earlier dctjax optimise output (`check_output`); a new run (`--out`)
+    is refused while an unfinished run of `out` has a work folder, a resumed one
+    (`--resume`) needs that work folder, its study (the saved one when `study` is None)
+    and a checkpoint that reads (`read_checkpoint`). A new run's work folder is created
+    with the manifest (the study) and study.toml."""
+    option = "--resume" if resume else "--out"
+    check_output(out, JOB, option)
+    path = work_path(out)
     if resume:
-        read_checkpoint(out, study)  # refused before anything is compiled
-        return
-    if os.path.lexists(out) and not os.path.isdir(out):
-        raise ValueError(f"--out {out}: exists and is not a folder")
-    if os.path.isdir(out) and os.listdir(out):
-        if os.path.isfile(os.path.join(out, CHECKPOINT)):
-            raise ValueError(
-                f"--out {out}: holds an optimisation; continue it with --resume "
-                f"{out}, or choose a new folder"
+        marker = read_marker(path) if os.path.isdir(path) else None
+        if not os.path.lexists(path):
+            complete = read_marker(os.path.realpath(out)) is not None
+            raise OutputError(
+                f"--resume {out}: no unfinished optimisation of it (no work folder {path}"
+                + ("; its run completed" if complete else "")
+                + ")"
             )
-        raise ValueError(f"--out {out}: exists and is not empty; choose a new or empty folder")
-    os.makedirs(out, exist_ok=True)
+        if study is None:
+            ours = marker is not None and marker["job"] == JOB and marker["state"] == "work"
+            study = load_study(os.path.join(path, STUDY_FILE)) if ours else Study()
+    elif os.path.lexists(path):
+        raise OutputError(
+            f"--out {out}: an unfinished optimisation of it is in {path}; continue it with "
+            f"--resume {out}, or remove {path}"
+        )
+    study = Study() if study is None else study
+    work = WorkFolder(out, JOB, {"study": study_dict(study)}, option)
+    if resume:
+        read_checkpoint(work.path, study, f"--resume {out}")
+    else:
+        try:
+            write_text(work.piece(STUDY_FILE), study_toml(study))
+        except BaseException:
+            work.remove()
+            raise
+    return work, study
+
+
+def _write_output(folder: str, record: dict, problem: Problem, best, runs, figures: bool):
+    """Fill the output folder `folder` (the `OutputFolder` of the completed run)."""
+    study = problem.study
+    write_json(os.path.join(folder, "optimise.json"), record)
+    write_text(os.path.join(folder, STUDY_FILE), study_toml(study))
+    for name, sched, note in (
+        ("best_schedule.toml", best, "best schedule found"),
+        ("start_schedule.toml", problem.start, "the paper's schedule projected onto the knots"),
+    ):
+        write_text(os.path.join(folder, name), schedule_toml(study, problem.scenario, sched, note))
+    metrics = record["metrics"]
+    table = metrics_table(
+        {
+            "paper schedule": metrics["paper_schedule"],
+            "projected start": metrics["projected_start"],
+            "best": metrics["best"],
+        }
+    )
+    write_text(os.path.join(folder, "metrics.md"), table)
+    if figures:
+        plot_history(os.path.join(folder, "history.png"), record)
+        plot_overlay(os.path.join(folder, "overlay.png"), problem.params, runs)
 
 
 def optimise_shift(
-    study: Study | str | dict = "baseline",
+    study: Study | str | dict | None = None,
     out: str | None = None,
     *,
     resume: bool = False,
@@ -339,38 +392,39 @@ def optimise_shift(
     problem: Problem | None = None,
 ) -> dict:
     """Optimise the shift of `study` (a `Study`, a study TOML path, nested tables, or the
-    name of a study, with the defaults) and, with `out`, write `optimise.json`,
-    `best_schedule.toml`, `start_schedule.toml`, `metrics.md` and the figures there (a
-    checkpoint after every step; `resume=True` continues the run in `out`). `steps` overrides
-    the study's step cap; `verify_alignments` > 0 re-simulates start and best over that many
-    unseen alignments on the horizon + 0.5 s; `problem`, the study's compiled `Problem` if one
-    is at hand. Returns the record written to optimise.json."""
+    name of a study, with the defaults; None: the baseline study, or with `resume` the
+    study the run started with) and, with `out`, write the folder `out` through
+    `_output`: while the run goes, its checkpoint (after every step) and study.toml are in
+    the work folder `PARENT/.NAME.work`; once it completes, `out` appears with the marker,
+    `optimise.json`, `study.toml`, `best_schedule.toml`, `start_schedule.toml`,
+    `metrics.md`, `manifest.json` and the figures, replacing only an earlier dctjax
+    optimise output, and the work folder is removed. `resume=True` continues the run of
+    `out` from its work folder. `steps` overrides the study's step cap; `verify_alignments`
+    > 0 re-simulates start and best over that many unseen alignments on the horizon +
+    0.5 s; `problem`, the study's compiled `Problem` if one is at hand. Returns the record
+    written to optimise.json (an interrupted run, `stop_after`, writes no output)."""
     if isinstance(study, str) and study.endswith(".toml"):
         study = load_study(study)
     elif isinstance(study, str):
         study = study_from_dict({"study": study})
     elif isinstance(study, dict):
         study = study_from_dict(study)
+    work = None
     if out is not None:
-        if resume:
-            saved = os.path.join(out, STUDY_FILE)
-            if os.path.isfile(saved):
-                on_disk = load_study(saved)
-                if study_dict(on_disk) != study_dict(study) and study != Study():
-                    raise ValueError(
-                        f"--resume {out}: the study differs from the one the run "
-                        f"started with ({saved})"
-                    )
-                study = on_disk
-        _prepare_folder(out, resume, study)
-        if not resume:
-            replace_file(
-                os.path.join(out, STUDY_FILE), lambda p: open(p, "w").write(study_toml(study))
-            )
-    t0 = time.perf_counter()
-    problem = Problem(study, params) if problem is None else problem
-    setup_s = time.perf_counter() - t0
-    record = optimise(problem, steps, out, resume, progress, stop_after)
+        work, study = _work_folder(out, study, resume)
+    elif study is None:
+        study = Study()
+    try:
+        t0 = time.perf_counter()
+        problem = Problem(study, params) if problem is None else problem
+        setup_s = time.perf_counter() - t0
+        folder = None if work is None else work.path
+        record = optimise(problem, steps, folder, resume, progress, stop_after)
+    except BaseException:
+        # A run that failed before its first checkpoint has nothing to resume.
+        if work is not None and not os.path.isfile(os.path.join(work.path, CHECKPOINT)):
+            work.remove()
+        raise
     record["setup_seconds"] = setup_s
     if record["stop_reason"] == "interrupted":
         return record
@@ -398,25 +452,9 @@ def optimise_shift(
         record["verification"] = verify(
             problem, {"projected_start": problem.start, "best": best}, verify_alignments
         )
-    if out is not None:
-        write_json(os.path.join(out, "optimise.json"), record)
-        for name, sched, note in (
-            ("best_schedule.toml", best, "best schedule found"),
-            ("start_schedule.toml", problem.start, "the paper's schedule projected onto the knots"),
-        ):
-            text = schedule_toml(study, problem.scenario, sched, note)
-            replace_file(os.path.join(out, name), lambda p, t=text: open(p, "w").write(t))
-        table = metrics_table(
-            {"paper schedule": m_ramp, "projected start": m_start, "best": m_best}
-        )
-        replace_file(os.path.join(out, "metrics.md"), lambda p: open(p, "w").write(table))
-        if figures:
-            plot_history(os.path.join(out, "history.png"), record)
-            plot_overlay(
-                os.path.join(out, "overlay.png"),
-                problem.params,
-                {"paper": r_ramp, "start": r_start, "best": r_best},
-            )
+    if work is not None:
+        runs = {"paper": r_ramp, "start": r_start, "best": r_best}
+        work.finish(lambda folder: _write_output(folder, record, problem, best, runs, figures))
     return record
 
 

@@ -21,7 +21,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from ..analysis._report import replace_file, strict_json
+from .._output import replace_file, strict_json
 from ._optimise_problem import Problem, clash
 from ._optimise_study import Study, study_dict
 
@@ -176,22 +176,26 @@ def _save_checkpoint(folder: str, ck: dict) -> None:
     replace_file(os.path.join(folder, CHECKPOINT), write)
 
 
-def read_checkpoint(folder: str, study: Study) -> tuple[dict, dict[str, np.ndarray]]:
+def read_checkpoint(
+    folder: str, study: Study, label: str | None = None
+) -> tuple[dict, dict[str, np.ndarray]]:
     """(checkpoint.json's content, checkpoint.npz's arrays) of the checkpoint in `folder`,
     checked against `study` (format, study, the .npz the .json was written with, numeric
     arrays); a `ValueError` naming the file and `--resume` for a missing, damaged, truncated
     or foreign one. Nothing in it is executed: JSON, and arrays read with
-    `allow_pickle=False`. Needs no compiled problem, so a bad folder is refused at once."""
+    `allow_pickle=False`. Needs no compiled problem, so a bad folder is refused at once.
+    `label` begins the messages (default `--resume FOLDER`)."""
+    label = f"--resume {folder}" if label is None else label
     path = os.path.join(folder, CHECKPOINT)
     npz = os.path.join(folder, CHECKPOINT_ARRAYS)
     if not os.path.isfile(path):
         raise ValueError(
-            f"--resume {folder}: no {CHECKPOINT} there (not an optimisation "
-            "folder, or its run stopped before the first step)"
+            f"{label}: no {CHECKPOINT} in {folder} (its run stopped before the first "
+            "step); remove the folder to start again"
         )
 
     def refuse(file, why):
-        return ValueError(f"--resume {folder}: {file} is not a checkpoint of this study: {why}")
+        return ValueError(f"{label}: {file} is not a checkpoint of this study: {why}")
 
     try:
         with open(path, encoding="utf-8") as f:

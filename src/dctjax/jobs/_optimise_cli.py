@@ -4,15 +4,16 @@ wait until the command runs, so `dctjax --help` stays fast)."""
 from __future__ import annotations
 
 import argparse
-import os
 from collections.abc import Callable
 
 HELP = """Optimise the CL1, CL2 and throttle command profiles (knots) and the synchroniser timing
 t_sync of a study (synchroniser + shift): projected L-BFGS (or Adam, optax) on an augmented
-Lagrangian, gradients through the hybrid solve. Writes into --out, after every step, a checkpoint that
---resume continues exactly; at the end optimise.json (history of objective, terms, constraints,
-multipliers, gradient norms, seconds; provenance), best_schedule.toml (runs with
-`dctjax simulate --scenario STUDY --config best_schedule.toml`), start_schedule.toml,
+Lagrangian, gradients through the hybrid solve. While it runs, a checkpoint written after every
+step lives in the hidden work folder .NAME.work beside --out (PARENT/NAME), which --resume
+continues exactly; once the run completes, --out appears (replacing only an earlier dctjax optimise
+output) with optimise.json (history of objective, terms, constraints, multipliers, gradient norms,
+seconds; provenance), best_schedule.toml (runs with
+`dctjax simulate --scenario STUDY --config best_schedule.toml`), start_schedule.toml, study.toml,
 metrics.md (paper schedule, projected start, best) and history.png, overlay.png.
 
 Example:
@@ -25,7 +26,7 @@ A study TOML holds `study = "baseline"` (or another study, or "clutch-shift"),
 
 
 def run(args, error: Callable[..., int]) -> int:
-    from ._optimise import load_study, optimise_shift, study_from_dict
+    from ._optimise import load_study, optimise_shift
 
     out = args.out or args.resume
     if out is None:
@@ -40,12 +41,8 @@ def run(args, error: Callable[..., int]) -> int:
     if args.verify < 0:
         return error(f"--verify: allowed an integer >= 0, got {args.verify}")
     try:
-        if args.config:
-            study = load_study(args.config)
-        elif args.resume:
-            study = load_study(os.path.join(args.resume, "study.toml"))
-        else:
-            study = study_from_dict({})
+        # A resumed run without --config takes the study saved in its work folder.
+        study = load_study(args.config) if args.config else None
         record = optimise_shift(
             study,
             out,
@@ -82,8 +79,12 @@ def register(sub, error: Callable[..., int]) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--config", help="study TOML (default: the baseline study, defaults)")
-    p.add_argument("--out", help="output folder (new or empty)")
-    p.add_argument("--resume", metavar="DIR", help="continue the run whose checkpoint is in DIR")
+    p.add_argument("--out", help="output folder (new, empty, or an earlier dctjax optimise output)")
+    p.add_argument(
+        "--resume",
+        metavar="DIR",
+        help="continue the unfinished run of the output DIR (its work folder .DIR.work)",
+    )
     p.add_argument("--steps", type=int, help="step cap (overrides [optimiser] max_steps)")
     p.add_argument(
         "--verify",
