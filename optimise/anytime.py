@@ -15,13 +15,13 @@ median and best over the seeds) and `comparison.png` in `--out`.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
 import numpy as np
 
 import dctjax
+from dctjax._output import write_json
 from dctjax.jobs._compare import CMA_SIGMA, run_cmaes
 from dctjax.jobs._optimise import Problem, optimise
 
@@ -125,8 +125,7 @@ def main(argv=None) -> int:
             print(f"{name} {t / 60:4.0f} min: dctjax {o:.4f}  CMA-ES median {m:.4f} best {b:.4f}")
     meta = {"minutes": a.minutes, "seeds": a.seeds, "population": a.population}
     meta["sigma"] = a.sigma
-    with open(os.path.join(a.out, "comparison.json"), "w") as f:
-        json.dump({"settings": meta, "studies": results}, f, indent=1, default=float)
+    write_json(os.path.join(a.out, "comparison.json"), {"settings": meta, "studies": results})
     plot(os.path.join(a.out, "comparison.png"), results)
     return 0
 

@@ -13,10 +13,10 @@ gradient cost ratio, the simulations each needed to reach CMA-ES's final cost) a
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 import dctjax
+from dctjax._output import write_json
 
 
 def main(argv=None) -> int:
@@ -51,8 +51,8 @@ def main(argv=None) -> int:
         from dctjax.jobs._compare import compare, plot_comparison
 
         c = compare(problem, record, budget_factor=a.cmaes)
-        with open(os.path.join(a.out, "comparison.json"), "w") as f:
-            json.dump(c, f, indent=1, default=float)
+        # Into the completed output, atomically and as strict JSON (an infinite cost as null).
+        write_json(os.path.join(a.out, "comparison.json"), c)
         plot_comparison(os.path.join(a.out, "comparison.png"), c)
         print(
             f"gradient: {c['gradient_final_objective']:.4f} after "
