@@ -117,6 +117,10 @@ def test_resume_without_a_work_folder_is_refused_and_writes_nothing(tmp_path, ca
     assert ("its run completed" in err) == earlier
     assert _tree(tmp_path) == before
     assert os.listdir(tmp_path) == (["run"] if earlier else [])
+    # nor is a missing parent created
+    assert main(["optimise", "--resume", str(tmp_path / "nowhere" / "run")]) == 2
+    assert "no unfinished optimisation" in _one_line_error(capsys)
+    assert os.listdir(tmp_path) == (["run"] if earlier else [])
 
 
 def test_a_new_run_over_an_unfinished_one_is_refused(tmp_path, capsys):

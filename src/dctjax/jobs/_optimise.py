@@ -322,12 +322,13 @@ def _work_folder(out: str, study: Study | None, resume: bool) -> tuple[WorkFolde
     and a checkpoint that reads (`read_checkpoint`). A new run's work folder is created
     with the manifest (the study) and study.toml."""
     option = "--resume" if resume else "--out"
-    check_output(out, JOB, option)
     path = work_path(out)
+    if not (resume and not os.path.lexists(out)):
+        check_output(out, JOB, option)  # (a missing `out` to resume: no parent is created)
     if resume:
         marker = read_marker(path) if os.path.isdir(path) else None
         if not os.path.lexists(path):
-            complete = read_marker(os.path.realpath(out)) is not None
+            complete = os.path.isdir(out) and read_marker(os.path.realpath(out)) is not None
             raise OutputError(
                 f"--resume {out}: no unfinished optimisation of it (no work folder {path}"
                 + ("; its run completed" if complete else "")
