@@ -82,7 +82,7 @@ CLI_SET_CASES = [
     (["vehicle.mass=-1200"], ["Vehicle.mass"]),
     (["state=2.9"], ["Scenario.state", "integer", "2.9"]),
     (["state=true"], ["Scenario.state", "integer", "boolean"]),
-    (["state=3"], ["Scenario.state", "[1, 2]"]),
+    (["state=3"], ["Scenario.state", "1, 2, 4"]),
     (["K9=true"], ["Driveline.K9", "True", "boolean"]),
     (["K9=[1, 2]"], ["Driveline.K9", "[1, 2]", "list"]),
     (["K9={a = 1}"], ["Driveline.K9", "table"]),

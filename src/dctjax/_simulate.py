@@ -12,7 +12,7 @@ import numpy as np
 from ._custom_types import Scalar
 from ._parameter import Parameters, check_declared, parameter, setting
 from ._validate import checked
-from .components._control import ShiftSchedule, cruise_schedule
+from .components._control import AbstractController, ShiftSchedule, cruise_schedule
 from .dct._friction import FrictionLaws, friction_laws
 from .dct._params import Params
 from .dct._powertrain import ACTUATORS, actuator_index, initial_state, make_powertrain
@@ -71,7 +71,12 @@ class Scenario(Parameters):
 
     name: str = eqx.field(static=True, default="custom")
     state: int = setting(
-        1, "-", "paper: State 1 (S2 open) or State 2 (S2 engaged)", (1, 2, True), kind=int
+        1,
+        "-",
+        "paper: State 1 (S2 open), 2 (S2 engaged) or 4 (4th gear); 0: at rest, clutches open "
+        "(a launch, FROM_REST)",
+        (0, 4, True),
+        kind=int,
     )
     t_end: float = setting(
         1.0,
@@ -100,15 +105,21 @@ class Scenario(Parameters):
         "of ring unblocking (wrapped to one 9 deg pitch; _synchroniser)",
         (-np.pi, np.pi, True),
     )
-    schedule: ShiftSchedule = eqx.field(default_factory=ShiftSchedule)
+    schedule: AbstractController = eqx.field(default_factory=ShiftSchedule)
 
     def __check_init__(self):
         check_declared(self)  # types and ranges first: the checks below assume them
         if not isinstance(self.name, str):
             raise ValueError(f"Scenario.name: expected a string, got {self.name!r}")
-        if not isinstance(self.schedule, ShiftSchedule):
+        if self.state == 3:
             raise ValueError(
-                f"Scenario.schedule: expected a ShiftSchedule, got {type(self.schedule).__name__}"
+                "Scenario.state: allowed values 0 (at rest), 1, 2, 4 (State 3 is a shift's "
+                "transient, not a steady start), got 3"
+            )
+        if not isinstance(self.schedule, AbstractController):
+            raise ValueError(
+                "Scenario.schedule: expected a controller (a ShiftSchedule or a closed-loop "
+                f"controller), got {type(self.schedule).__name__}"
             )
         if self.output_interval > self.t_end:
             raise ValueError(

@@ -41,6 +41,50 @@ class AbstractController(Parameters):
         shift-preparation pressure `cl1_slip_pressure` (bar)."""
 
 
+class Feedback(eqx.Module):
+    """What a closed-loop controller measures at time t.
+
+    - `engine_speed`: rad/s, the engine (theta1').
+    - `slip`: (3,) rad/s, the slip of each coupling (CL1, CL2, S2; drum minus plates for the
+      clutches, so positive while the engine turns faster than the clutch's gear input).
+    - `lock_time`: (3,) s, the lock-up event times of the event memory (a large value before
+      they happen).
+    """
+
+    engine_speed: Scalar
+    slip: jax.Array
+    lock_time: jax.Array
+
+
+class AbstractClosedLoopController(AbstractController):
+    """A controller with feedback and states of its own (integrators, rate limiters).
+
+    The powertrain gives it the measured `Feedback` and its states (`controller_states`,
+    appended to the powertrain's actuator vector after the synchroniser's); an open-loop
+    controller (a plain `AbstractController`) gets neither, so its program is unchanged.
+    `commands` is the feedforward alone (zero feedback), for figures of what the controller
+    would command without its loops.
+    """
+
+    @property
+    @abc.abstractmethod
+    def controller_states(self) -> tuple[str, ...]:
+        """Names of its states (static), in the order of its state vector."""
+
+    @abc.abstractmethod
+    def closed_loop_commands(self, t, feedback: Feedback, states) -> jax.Array:
+        """(p_CL1 bar, p_CL2 bar, throttle -, S2 solenoid -) commands (4,) at time `t` (s)
+        given `feedback` and its `states` (n,)."""
+
+    @abc.abstractmethod
+    def state_rates(self, t, feedback: Feedback, states) -> jax.Array:
+        """Time derivatives (n,) of its states."""
+
+    @abc.abstractmethod
+    def initial_states(self, t, feedback: Feedback) -> jax.Array:
+        """Its states (n,) at the start time `t` (s) of a run."""
+
+
 class ShiftSchedule(AbstractController):
     """Pressure (bar) and throttle (fraction) commands of a 3rd-to-4th clutch-to-clutch upshift.
 

@@ -11,13 +11,18 @@ from ..components import _synchroniser as sy
 from ..components._clutch import (
     pressure_for_static_torque,
 )
-from ..components._control import AbstractController, ShiftSchedule
+from ..components._control import (
+    AbstractClosedLoopController,
+    AbstractController,
+    Feedback,
+    ShiftSchedule,
+)
 from ..components._engagement import ENGAGEMENT_STATES, SynchroniserEngagement
 from ..components._engine import EngineTable, engine_table, engine_torque
 from ..components._vehicle import road_load
+from ..hybrid import AbstractSystem, Memory, Mode, State, evaluate, work_names
 from ..hybrid._friction import Smoothing, law_arrays
 from ..hybrid._network import Network, free_forces, quasi_static_angles
-from ..hybrid._solve import AbstractSystem, Memory, Mode, State, evaluate, work_names
 from ._friction import FrictionLaws
 from ._params import Params
 from ._topology import (
@@ -139,12 +144,34 @@ class DctPowertrain(AbstractSystem):
     def stage_transition(self, t, y: State, mode: Mode, memory: Memory):
         return self.synchroniser.transition(self, t, y, mode, memory)
 
-    def commands(self, t, memory: Memory):
-        """(p_CL1, p_CL2, throttle, S2 solenoid) commands at time t, given the event memory."""
-        return self.schedule.commands(t, memory.lock_time[CL2], self.cl1_slip_pressure)
+    @property
+    def closed_loop(self) -> bool:
+        """Whether the controller measures the powertrain and has states (static)."""
+        return isinstance(self.schedule, AbstractClosedLoopController)
+
+    @property
+    def n_actuators(self) -> int:
+        """Length of the actuator vector: `ACTUATORS`, then a closed-loop controller's states."""
+        extra = len(self.schedule.controller_states) if self.closed_loop else 0
+        return len(ACTUATORS) + extra
+
+    def feedback(self, y: State, memory: Memory) -> Feedback:
+        """What a closed-loop controller measures in state `y`: engine speed, the couplings'
+        slips, the lock-up times."""
+        return Feedback(y.omega[ENGINE], self.network.coupling_weights @ y.omega, memory.lock_time)
+
+    def commands(self, t, memory: Memory, y: State | None = None):
+        """(p_CL1, p_CL2, throttle, S2 solenoid) commands at time t, given the event memory
+        and, for a closed-loop controller, the state `y` (its feedback and its own states)."""
+        if not self.closed_loop:
+            return self.schedule.commands(t, memory.lock_time[CL2], self.cl1_slip_pressure)
+        if y is None:
+            raise ValueError("DctPowertrain.commands: a closed-loop controller needs the state y")
+        states = y.actuators[len(ACTUATORS) :]
+        return self.schedule.closed_loop_commands(t, self.feedback(y, memory), states)
 
     def actuator_rates(self, t, y: State, mode: Mode, memory: Memory):
-        cmd = self.commands(t, memory)
+        cmd = self.commands(t, memory, y)
         a = y.actuators
         clutches_and_throttle = jnp.stack(
             [
@@ -154,7 +181,11 @@ class DctPowertrain(AbstractSystem):
             ]
         )
         s2 = self.synchroniser.rates(self.network, y, mode, cmd[3])
-        return jnp.concatenate([clutches_and_throttle, s2])
+        if not self.closed_loop:
+            return jnp.concatenate([clutches_and_throttle, s2])
+        states = a[len(ACTUATORS) :]
+        own = self.schedule.state_rates(t, self.feedback(y, memory), states)
+        return jnp.concatenate([clutches_and_throttle, s2, own])
 
 
 def preparation_pressure(params: Params, schedule: ShiftSchedule, engine_speed) -> jax.Array:
@@ -167,7 +198,7 @@ def preparation_pressure(params: Params, schedule: ShiftSchedule, engine_speed) 
 
 def make_powertrain(
     params: Params,
-    schedule: ShiftSchedule,
+    schedule: AbstractController,
     chamfer_alignment,
     engine_speed,
     friction: FrictionLaws | None = None,
@@ -182,36 +213,61 @@ def make_powertrain(
         params,
         schedule,
         jnp.asarray(chamfer_alignment, jnp.float64),
-        preparation_pressure(params, schedule, engine_speed),
+        # Only the Figure 5 schedule has a shift preparation level.
+        (
+            preparation_pressure(params, schedule, engine_speed)
+            if isinstance(schedule, ShiftSchedule)
+            else jnp.asarray(jnp.nan)
+        ),
         engine_table(params.engine),
         friction,
     )
 
 
+FROM_REST = 0
+"""The start of a launch: the vehicle at rest, CL1, CL2 and S2 open (not one of the paper's
+States 1-4, which all drive in a gear), the engine turning (`initial_state`)."""
+
+
 def initial_state(system: DctPowertrain, state: int, engine_speed, t0, memory: Memory):
-    """Steady start in powertrain `state` (1 or 2) at `engine_speed` (rad/s).
+    """Steady start in powertrain `state` (1, 2 or 4; or `FROM_REST`) at `engine_speed` (rad/s).
 
     Speeds are the rigid-body speeds of the gear (free-wheeling lines at their viscous balance,
     the open cone's drag included), actuators at their commanded values, and shaft twists at
     quasi-static equilibrium under the torques acting at t0 (no start-up transient). In State 1
-    the S2 sleeve is in neutral (stage 0) with the solenoid closed; in State 2 it is
-    fully engaged (stage 5).
+    the S2 sleeve is in neutral (stage 0) with the solenoid closed; in States 2 and 4 it is
+    fully engaged (stage 5). `FROM_REST`: the engine side (theta1-theta3) turns at
+    `engine_speed`, everything behind the open clutches stands still, S2 in neutral, and the
+    shafts start untwisted (a free engine and a free vehicle have no quasi-static twist to
+    start from; the engine torque at t0 sets off a small transient of the engine-side shafts).
+    A closed-loop controller's states start at its `initial_states` for the feedback there.
     """
     s = system.params.synchroniser
-    locks = jnp.asarray(STATE_LOCKS[state], jnp.float64)
-    omega = rigid_speeds(
-        system.params.driveline,
-        engine_speed,
-        STATE_LOCKS[state],
-        cone_drag=sy.cone_drag_coefficient(s),
-    )
     net = system.network
+    if state == FROM_REST:
+        lock_flags = (0.0, 0.0, 0.0)
+        omega = jnp.zeros(net.size).at[:3].set(engine_speed)
+    else:
+        lock_flags = STATE_LOCKS[state]
+        omega = rigid_speeds(
+            system.params.driveline,
+            engine_speed,
+            lock_flags,
+            cone_drag=sy.cone_drag_coefficient(s),
+        )
+    locks = jnp.asarray(lock_flags, jnp.float64)
     slip = net.coupling_weights @ omega
-    stage = sy.FREE_FLY if state == 1 else sy.LOCKED
+    neutral = state in (1, FROM_REST)
+    stage = sy.FREE_FLY if neutral else sy.LOCKED
     mode = Mode(locks, jnp.where(slip >= 0, 1.0, -1.0), jnp.asarray(stage))
-    cmd = system.commands(t0, memory)
-    x0 = 0.0 if state == 1 else s.full_travel
-    acts = jnp.zeros(len(ACTUATORS))
+    acts = jnp.zeros(system.n_actuators)
+    if system.closed_loop:
+        probe = State(jnp.zeros(net.size), omega, acts, jnp.zeros(len(work_names(net))))
+        own = system.schedule.initial_states(t0, system.feedback(probe, memory))
+        acts = acts.at[len(ACTUATORS) :].set(own)
+    probe = State(jnp.zeros(net.size), omega, acts, jnp.zeros(len(work_names(net))))
+    cmd = system.commands(t0, memory, probe)
+    x0 = 0.0 if neutral else s.full_travel
     acts = (
         acts.at[P1]
         .set(cmd[0])
@@ -231,9 +287,11 @@ def initial_state(system: DctPowertrain, state: int, engine_speed, t0, memory: M
         .set(0.0)
     )
     y = State(jnp.zeros(net.size), omega, acts, jnp.zeros(len(work_names(net))))
+    if state == FROM_REST:
+        return y, mode
     ev = evaluate(system, t0, y, mode, memory)
     friction = mode.directions * ev.dynamic_capacity
     force = free_forces(net, jnp.zeros(net.size), omega, ev.source_torques, friction, locks)
-    locked = tuple(int(i) for i in np.flatnonzero(np.array(STATE_LOCKS[state])))
+    locked = tuple(int(i) for i in np.flatnonzero(np.array(lock_flags)))
     theta = quasi_static_angles(net, locked, force)
     return State(theta, omega, y.actuators, y.work), mode
