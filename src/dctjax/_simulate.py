@@ -13,9 +13,16 @@ from ._custom_types import Scalar
 from ._parameter import Parameters, check_declared, parameter, setting
 from ._validate import checked
 from .components._control import AbstractController, ShiftSchedule, cruise_schedule
+from .components._shift_control import ClutchToClutchShift, LaunchControl, ShiftType
 from .dct._friction import FrictionLaws, friction_laws
 from .dct._params import Params
-from .dct._powertrain import ACTUATORS, actuator_index, initial_state, make_powertrain
+from .dct._powertrain import (
+    ACTUATORS,
+    FROM_REST,
+    actuator_index,
+    initial_state,
+    make_powertrain,
+)
 from .dct._profile import StepProfile, step_profile
 from .dct._reduction import ModelReduction
 from .dct._reduction import reduction as named_reduction
@@ -214,6 +221,142 @@ def clutch_shift_scenario() -> Scenario:
     return Scenario(name="clutch-shift", state=2, t_end=1.0, schedule=schedule)
 
 
+# --- manoeuvres on the paper's 3/4 model -----------------------------------------------------
+
+
+def _shift(shift: ShiftType, engine_speed: float, t_end: float, **calibration) -> Scenario:
+    """A closed-loop clutch-to-clutch shift of type `shift` from a steady drive in its old gear
+    (State 2 for an upshift: 3rd with S2 engaged; State 4 for a downshift) at `engine_speed`
+    (rad/s), to `t_end` (s); `calibration`: the `ClutchToClutchShift` values of the shift."""
+    return Scenario(
+        name=shift.name.lower(),
+        state=shift.initial_state,
+        t_end=t_end,
+        output_interval=1e-3,
+        max_phases=64,
+        engine_speed=engine_speed,
+        schedule=ClutchToClutchShift(shift_type=shift, **calibration),
+    )
+
+
+def upshift_power_on_scenario() -> Scenario:
+    """Power-on 3->4 upshift under closed-loop control from 300 rad/s at 20 % throttle: torque
+    phase 50 ms, inertia phase 0.3 s on CL2 with the throttle cut to 10 % (the paper's
+    Figure 5 shift, closed loop)."""
+    return _shift(
+        ShiftType.POWER_ON_UPSHIFT,
+        300.0,
+        0.8,
+        throttle=0.2,
+        intervention=-0.1,
+        inertia_pressure=1.8,
+        inertia_duration=0.3,
+    )
+
+
+def downshift_power_on_scenario() -> Scenario:
+    """Power-on 4->3 downshift (a kick-down) from 200 rad/s in 4th at 60 % throttle with a blip
+    to 90 %: inertia phase 0.7 s on CL2 (the engine flares to the 3rd-gear speed, limited by the
+    engine side's 0.8 kg m^2), then the torque handover to CL1."""
+    return _shift(
+        ShiftType.POWER_ON_DOWNSHIFT,
+        200.0,
+        1.2,
+        throttle=0.6,
+        intervention=0.3,
+        inertia_pressure=4.5,
+        oc_torque_pressure=5.0,
+        inertia_duration=0.7,
+    )
+
+
+def upshift_coast_scenario() -> Scenario:
+    """Coast 3->4 upshift at zero throttle from 150 rad/s: inertia phase first, CL1 slipping
+    under control while the engine falls by its drag torque (the Figure 2 map's zero-throttle
+    row, ~13 N m here, against 0.8 kg m^2: about 16 rad/s^2, so the 38 rad/s gear gap takes
+    2.4 s at the least and the smootherstep target, whose peak rate is 15/8 of its mean, 4.5 s
+    with a margin for the loop), then the torque handover to CL2."""
+    return _shift(
+        ShiftType.COAST_UPSHIFT,
+        150.0,
+        5.0,
+        throttle=0.0,
+        inertia_pressure=1.44,
+        oc_torque_pressure=1.6,
+        inertia_duration=4.5,
+    )
+
+
+def downshift_coast_scenario() -> Scenario:
+    """Coast 4->3 downshift at zero throttle from 200 rad/s in 4th: torque phase (CL1 takes
+    the drag torque), then inertia phase 0.5 s on CL1, which drags the engine up to the
+    3rd-gear speed helped by a 10 % throttle blip."""
+    return _shift(
+        ShiftType.COAST_DOWNSHIFT,
+        200.0,
+        1.0,
+        throttle=0.0,
+        intervention=0.1,
+        inertia_pressure=0.55,
+        oc_torque_pressure=1.6,
+        inertia_duration=0.5,
+    )
+
+
+def _tip(name: str, throttle: float, step: float) -> Scenario:
+    """A throttle step `step` from `throttle` at 0.1 s in 3rd gear (State 1) from 300 rad/s,
+    open loop (the ramp schedule's tip-in step), to 1.0 s."""
+    schedule = dataclasses.replace(
+        cruise_schedule(throttle), tip_in_time=0.1, tip_in_step=step, tip_in_duration=0.02
+    )
+    return Scenario(name=name, state=1, t_end=1.0, schedule=schedule)
+
+
+def tip_in_scenario() -> Scenario:
+    """Tip-in in 3rd: 10 % to 60 % throttle at 0.1 s, 300 rad/s."""
+    return _tip("tip-in-3rd", 0.1, 0.5)
+
+
+def tip_out_scenario() -> Scenario:
+    """Tip-out in 3rd: 40 % to zero throttle at 0.1 s (the engine's drag torque then brakes),
+    300 rad/s."""
+    return _tip("tip-out-3rd", 0.4, -0.4)
+
+
+def launch_scenario(throttle: float = 1.0) -> Scenario:
+    """Launch from rest in 3rd gear on the paper's model (the only CL1 gear of the paper's
+    3/4 model, not a production launch gear) under `LaunchControl` at `throttle` (1.0 or 0.5):
+    the engine starts at 100 rad/s (~idle), rises to 200 rad/s and holds while CL1 slips, and
+    the slip reduction starts when the car has reached ~4 m/s (measured: 3.3 s at full
+    throttle, 4.3 s at half), so that CL1 locks up above 20 km/h with the engine above idle."""
+    if throttle not in (1.0, 0.5):
+        raise ValueError(f"launch_scenario: throttle must be 1.0 or 0.5, got {throttle!r}")
+    t_slip, t_end = (3.3, 4.8) if throttle == 1.0 else (4.3, 5.7)
+    return Scenario(
+        name="launch-3rd" if throttle == 1.0 else "launch-3rd-half-throttle",
+        state=FROM_REST,
+        t_end=t_end,
+        output_interval=5e-3,
+        max_phases=128,
+        engine_speed=100.0,
+        schedule=LaunchControl(throttle=throttle, t_slip_reduction=t_slip, slip_reduction_time=1.0),
+    )
+
+
+SHIFT_SCENARIOS = (
+    "upshift-power-on",
+    "downshift-power-on",
+    "upshift-coast",
+    "downshift-coast",
+    "tip-in-3rd",
+    "tip-out-3rd",
+    "launch-3rd",
+    "launch-3rd-half-throttle",
+)
+"""The manoeuvres on the paper's 3/4 model: the four shift types under closed-loop control,
+tip-in and tip-out in 3rd, and a launch from rest in 3rd at full and half throttle (labelled
+"paper model, 3rd gear": the paper's model has no 1st gear)."""
+
 SCENARIOS = {
     "cruise": cruise_scenario,
     "clutch-shift": clutch_shift_scenario,
@@ -221,6 +364,14 @@ SCENARIOS = {
     "negative-flank": negative_flank_scenario,
     "high-speed": high_speed_scenario,
     "late-sync": late_sync_scenario,
+    "upshift-power-on": upshift_power_on_scenario,
+    "downshift-power-on": downshift_power_on_scenario,
+    "upshift-coast": upshift_coast_scenario,
+    "downshift-coast": downshift_coast_scenario,
+    "tip-in-3rd": tip_in_scenario,
+    "tip-out-3rd": tip_out_scenario,
+    "launch-3rd": launch_scenario,
+    "launch-3rd-half-throttle": lambda: launch_scenario(0.5),
 }
 STUDIES = ("baseline", "negative-flank", "high-speed", "late-sync")
 """The paper's four studies (Figures 6-10), all with the same compiled structure."""

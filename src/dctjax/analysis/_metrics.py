@@ -14,6 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..components import _synchroniser as sy
+from ..components._control import Feedback
+from ..components._shift_control import ClutchToClutchShift, LaunchControl
 from ..dct._powertrain import BACK, CL1, CL2, CONTACT_FLANK, CONTACT_SLIP, IMPULSE, INTERLOCK_SLIP
 from ..hybrid._solve import EVENT_BREAK, EVENT_LOCK, EVENT_SLIP, EVENT_SYNC, EVENT_SYSTEM, NEVER
 from ._modes import shuffle_frequency
@@ -226,7 +228,10 @@ def _shuffle(ts, signal, start, end):
 
 
 def scenario_metrics(result, params, scenario) -> dict:
-    """The metrics written to metrics.json (floats)."""
+    """The metrics written to metrics.json (floats); a manoeuvre's (a closed-loop controller,
+    a throttle step) are `manoeuvre_metrics`."""
+    if is_manoeuvre(scenario):
+        return manoeuvre_metrics(result, params, scenario)
     ts = np.asarray(result.ts)
     last = int(np.flatnonzero(np.isfinite(np.asarray(result.kinetic)))[-1])
     work = dict(zip(result.work_names, np.asarray(result.work[last]), strict=True))
@@ -405,3 +410,188 @@ def post_sync_vibration(result, params, scenario) -> float:
         return float("nan")
     x = tq[sel] - np.polyval(np.polyfit(ts[sel], tq[sel], 1), ts[sel])
     return float(np.sqrt(np.mean(x**2)))
+
+
+# --- comfort metrics of any manoeuvre -----------------------------------------------------
+
+SETTLING_BAND = 0.1
+"""Fraction of the shuffle amplitude within which the output torque counts as settled
+(`settling_time`; estimate: a 10 % band, as for a step response)."""
+
+SHUFFLE_WINDOW = 0.5
+"""s: the shuffle after a manoeuvre is measured over this long after its end (estimate: three
+periods of the 6.1 Hz 3rd-gear shuffle, four of the 7.4 Hz 4th-gear one)."""
+
+
+def response_time(result, params, t_command, level_before, level_after, fraction=0.5):
+    """s from `t_command` until the output torque first passes `fraction` of the way from
+    `level_before` to `level_after` (N m), interpolated between output points
+    (differentiable in the torques at the crossing); NaN if it never does."""
+    ts = result.ts
+    goal = level_before + fraction * (level_after - level_before)
+    x = (output_torque(result, params) - goal) * jnp.sign(level_after - level_before)
+    passed = (x >= 0) & (ts >= t_command)
+    i = jnp.argmax(passed)
+    i0 = jnp.maximum(i - 1, 0)
+    x0, x1 = x[i0], x[i]
+    frac = jnp.where(x1 != x0, -x0 / jnp.where(x1 != x0, x1 - x0, 1.0), 0.0)
+    t = ts[i0] + jnp.clip(frac, 0.0, 1.0) * (ts[i] - ts[i0])
+    return jnp.where(jnp.any(passed), t - t_command, jnp.nan)
+
+
+def jerk_measures(result, params, start, end):
+    """(peak |jerk| m/s^3, RMS jerk m/s^3, VDV m/s^1.75 of the vehicle acceleration) over
+    [start, end] s."""
+    w = _window(result.ts, start, end)
+    dt = result.ts[1] - result.ts[0]
+    jerk = vehicle_jerk(result, params)
+    acc = vehicle_acceleration(result, params)
+    peak = jnp.max(jnp.abs(jerk) * w)
+    rms = jnp.sqrt(jnp.sum(w * jerk**2) / jnp.sum(w))
+    vdv = (jnp.sum(w * acc**4) * dt) ** 0.25
+    return peak, rms, vdv
+
+
+def engine_flare(result, sense, start, end):
+    """rad/s: how far the engine runs beyond both clutches' speeds over [start, end] s: above
+    both for `sense` +1 (power on: a flare), below both for -1 (coast: a sag); 0 if never."""
+    s1 = result.coupling("slip", "CL1")
+    s2 = result.coupling("slip", "CL2")
+    beyond = jnp.maximum(jnp.minimum(sense * s1, sense * s2), 0.0)
+    return jnp.max(beyond * _window(result.ts, start, end))
+
+
+def shuffle_measures(result, params, start, end):
+    """(amplitude N m, settling time s) of the output torque after a manoeuvre, over [start,
+    end] s: the amplitude is half the peak-to-peak of the output torque about its mean over
+    the last third of the window; the settling time is when it last leaves a band of
+    `SETTLING_BAND` times the amplitude about that mean, from `start` (0 if it never does)."""
+    ts = result.ts
+    w = _window(ts, start, end)
+    tail = _window(ts, start + 2.0 * (end - start) / 3.0, end)
+    tq = output_torque(result, params)
+    final = jnp.sum(tail * tq) / jnp.sum(tail)
+    dev = (tq - final) * w
+    amplitude = 0.5 * (
+        jnp.max(jnp.where(w > 0, tq, -jnp.inf)) - jnp.min(jnp.where(w > 0, tq, jnp.inf))
+    )
+    outside = (jnp.abs(dev) > SETTLING_BAND * amplitude) & (w > 0)
+    settle = jnp.max(jnp.where(outside, ts, start)) - start
+    return amplitude, settle
+
+
+def clutch_energies(result):
+    """(CL1, CL2) friction energy (J) dissipated over the run."""
+    names = list(result.work_names)
+    last = result.work[jnp.argmax(jnp.where(jnp.isfinite(result.kinetic), result.ts, -1.0))]
+    return last[names.index("dissipated_CL1")], last[names.index("dissipated_CL2")]
+
+
+def slip_tracking_error(result, controller: ClutchToClutchShift, end):
+    """(max |error|, RMS error) rad/s of the controlled clutch's slip against the controller's
+    target (`ClutchToClutchShift.target_slip`) over its inertia phase, to `end` s (the lock-up,
+    or the start of the torque phase of an inertia-first shift)."""
+    st = controller.shift_type
+    ts = result.ts
+    if st.torque_first:
+        start, stop = controller.t_handover, end
+    else:
+        start, stop = controller.t_start + controller.release_ramp, controller.t_handover
+    never = jnp.full(3, NEVER)
+    slips = jnp.nan_to_num(result.slip)
+    target = jax.vmap(lambda t, s: controller.target_slip(t, Feedback(0.0, s, never)))(ts, slips)
+    w = _window(ts, start, stop)
+    err = (slips[:, st.controlled] - target) * w
+    return jnp.max(jnp.abs(err)), jnp.sqrt(jnp.sum(err**2) / jnp.sum(w))
+
+
+def is_manoeuvre(scenario) -> bool:
+    """Whether `scenario` is a manoeuvre (a closed-loop shift, a launch, a throttle step) rather
+    than the paper's Figure 5 shift or a cruise."""
+    s = scenario.schedule
+    if isinstance(s, (ClutchToClutchShift, LaunchControl)):
+        return True
+    return float(getattr(s, "tip_in_step", 0.0)) != 0.0
+
+
+def manoeuvre_window(result, scenario):
+    """(start s, end s, sense) of a manoeuvre: the start of the shift (`t_start`), the
+    launch (0) or the throttle step (`tip_in_time`); its end, the on-coming clutch's lock-up
+    event (CL1's for a launch) or, for a throttle step, the start plus `SHUFFLE_WINDOW`; the
+    sense of the power flow (+1 power on, -1 coast)."""
+    s = scenario.schedule
+    if isinstance(s, ClutchToClutchShift):
+        st = s.shift_type
+        end = event_time(result, st.on_coming, EVENT_LOCK, after=s.t_start)
+        return s.t_start, end, 1.0 if st.power_on else -1.0
+    if isinstance(s, LaunchControl):
+        return jnp.zeros(()), event_time(result, CL1, EVENT_LOCK, after=0.0), 1.0
+    return s.tip_in_time, s.tip_in_time + SHUFFLE_WINDOW, jnp.sign(s.tip_in_step + 1e-300)
+
+
+def manoeuvre_metrics(result, params, scenario) -> dict:
+    """The named comfort metrics of a manoeuvre (floats; each from a differentiable jnp
+    function above): response time (to half the torque change), shift duration (start to
+    lock-up), peak and RMS jerk and VDV (start to `SHUFFLE_WINDOW` after the end), torque hole
+    depth and area below the level before the start (start to end), friction energy per
+    clutch, engine flare, shuffle amplitude and settling time (after the end)."""
+    ts = np.asarray(result.ts)
+    last = int(np.flatnonzero(np.isfinite(np.asarray(result.kinetic)))[-1])
+    t_last = float(ts[last])
+    start, end, sense = (float(x) for x in manoeuvre_window(result, scenario))
+    done = end < NEVER
+    stop = min(end, t_last) if done else t_last
+    before = torque_level(result, params, (max(0.0, start - 0.05), start))
+    after_end = min(stop + SHUFFLE_WINDOW, t_last)
+    after = torque_level(result, params, (max(stop, after_end - 0.1), after_end))
+    peak, rms, vdv = jerk_measures(result, params, start, after_end)
+    depth, area = _hole(result, params, before, start, stop)
+    e1, e2 = clutch_energies(result)
+    amp, settle = shuffle_measures(result, params, stop, after_end)
+    work = float(result.work[last, list(result.work_names).index("work_T_E")])
+    engine = np.asarray(result.speed("theta1"))
+    m = {
+        "manoeuvre": scenario.name,
+        "model": "paper model (3rd/4th gears)",
+        "start_s": start,
+        "end_s": end if done else float("nan"),
+        "shift_duration_s": end - start if done else float("nan"),
+        "response_time_s": float(response_time(result, params, start, before, after)),
+        "torque_before_Nm": float(before),
+        "torque_after_Nm": float(after),
+        "peak_jerk_mps3": float(peak),
+        "rms_jerk_mps3": float(rms),
+        "vdv_mps175": float(vdv),
+        "torque_hole_Nm": float(depth),
+        "torque_hole_area_Nms": float(area),
+        "clutch1_energy_J": float(e1),
+        "clutch2_energy_J": float(e2),
+        "engine_flare_radps": float(engine_flare(result, sense, start, stop)),
+        "shuffle_amplitude_Nm": float(amp),
+        "settling_time_s": float(settle),
+        "engine_speed_min_radps": float(np.nanmin(engine)),
+        "vehicle_speed_final_mps": float(
+            params.vehicle.wheel_radius
+            * 0.5
+            * (result.speed("theta13")[last] + result.speed("theta15")[last])
+        ),
+        "engine_work_J": work,
+        "energy_residual_rel": float(abs(result.energy_residual[last]) / abs(work)),
+        "solver_steps": int(np.sum(np.asarray(result.hybrid.num_steps))),
+    }
+    if isinstance(scenario.schedule, ClutchToClutchShift):
+        worst, rms_err = slip_tracking_error(result, scenario.schedule, stop)
+        m["slip_tracking_error_max_radps"] = float(worst)
+        m["slip_tracking_error_rms_radps"] = float(rms_err)
+        m["shift_type"] = scenario.schedule.shift_type.message
+    if isinstance(scenario.schedule, LaunchControl):
+        m["model"] = "paper model, 3rd gear (launch in the paper's only CL1 gear)"
+    return m
+    if isinstance(scenario.schedule, ClutchToClutchShift):
+        worst, rms_err = slip_tracking_error(result, scenario.schedule, stop)
+        m["slip_tracking_error_max_radps"] = float(worst)
+        m["slip_tracking_error_rms_radps"] = float(rms_err)
+        m["shift_type"] = scenario.schedule.shift_type.message
+    if isinstance(scenario.schedule, LaunchControl):
+        m["model"] = "paper model, 3rd gear (launch in the paper's only CL1 gear)"
+    return m

@@ -341,7 +341,7 @@ def run_and_write(
     under "non_finite_keys"). A solve that stops early is still written, with its status.
     """
     from .._simulate import default_config, simulate
-    from ._metrics import scenario_metrics
+    from ._metrics import is_manoeuvre, scenario_metrics
 
     config = default_config(scenario, friction) if config is None else config
     with OutputFolder(out) as folder:
@@ -360,7 +360,7 @@ def run_and_write(
         write_csv(os.path.join(tmp, "signals.csv"), cols)
         marks = [(e["t"], e["name"]) for e in metrics["events"]]
         files = plot_common(tmp, cols, params, marks)
-        if scenario.name != "cruise":
+        if scenario.name != "cruise" and not is_manoeuvre(scenario):
             files += plot_shift(tmp, cols, params, scenario, metrics)
         if scenario.state == 1 and "sync_outcome" in metrics:
             metrics["sync_stage_starts"] = {

@@ -6,6 +6,14 @@ peak; low confidence). Interpolation is a tensor-product monotone cubic Hermite 
 Fritsch-Carlson): C1 in speed and throttle, no overshoot between table points, so gradients with
 respect to speed, throttle and every table value exist and are continuous. Outside the table the
 end values are held, as parameters.md advises.
+
+Drag (motoring) torque: the map's zero-throttle row is parameters.md s.2's closed-throttle
+torque T_0 = -(10 + 0.025 w) N m (about 1.2 bar friction mean effective pressure for 2 L), the
+torque of an engine driven by the vehicle with the fuel cut. So coast needs no new engine
+model: `motoring_torque` reads that row, and the map, which the paper's throttle-off inertia
+phase already uses, stays as it was (its studies bit-identical). Below the table's 80 rad/s
+(idle) the map holds its end values, as an idle controller that keeps the engine running
+would; a stall is not modelled, the manoeuvres check the engine speed stays above idle.
 """
 
 from __future__ import annotations
@@ -145,3 +153,10 @@ def engine_torque(engine: EngineMap | EngineTable, speed, throttle) -> Scalar:
     table = engine if isinstance(engine, EngineTable) else engine_table(engine)
     along_speed = _hermite(table.speeds, table.torque, table.torque_speed_slopes, speed)  # (nt,)
     return pchip(table.throttles, along_speed, throttle)
+
+
+def motoring_torque(engine: EngineMap | EngineTable, speed) -> Scalar:
+    """Drag (motoring) torque (N m, negative) at `speed` (rad/s) with the fuel cut: the map
+    at zero throttle (parameters.md s.2, T_0 = -(10 + 0.025 w); see the module docstring).
+    `engine.throttles` must start at 0 (the default map's do)."""
+    return engine_torque(engine, speed, 0.0)

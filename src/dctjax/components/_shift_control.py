@@ -205,8 +205,10 @@ class ClutchToClutchShift(AbstractShiftController):
     gear's speed (in the sense of the power flow, so that the on-coming clutch takes torque in
     the right sense); then the torque phase: the on-coming clutch ramps from the kiss point to
     `oc_torque_pressure` while the off-going one ramps out, and the lock-up ramp follows its
-    lock event. The engine torque intervention `intervention` (throttle fraction, added to
-    `throttle`) acts over the inertia phase with ramps of `intervention_ramp`.
+    lock event. The lock-up ramp starts at the on-coming clutch's lock-up event or
+    `lockup_timeout` after the last phase's planned end, whichever comes first. The engine
+    torque intervention `intervention` (throttle fraction, added to `throttle`) acts over the
+    inertia phase (to its planned end or the lock-up event) with ramps of `intervention_ramp`.
     """
 
     shift_type: ShiftType = eqx.field(static=True, default=ShiftType.POWER_ON_UPSHIFT)
@@ -240,19 +242,21 @@ class ClutchToClutchShift(AbstractShiftController):
     slip_overshoot: Scalar = parameter(
         3.0,
         "rad/s",
-        "estimate: inertia-first shifts aim this far beyond the new gear's speed, so that the "
-        "on-coming clutch meets a slip of the sense of the power flow",
+        "estimate: the inertia phase aims this far beyond the new gear's speed: the on-coming "
+        "clutch of an inertia-first shift meets a slip of the sense of the power flow, that of "
+        "a torque-first one crosses synchronism with a definite slope",
         NONNEGATIVE,
     )
     kp: Scalar = parameter(
-        0.05,
+        0.2,
         "bar s/rad",
-        "estimate: slip loop proportional gain; plant ~120 rad/s^2 per bar "
-        "(49 N m/bar over I1 + I2 + I3 = 0.8 kg m^2); cf. manoeuvres.md KP 2 counts (8HP, AT)",
+        "estimate: slip loop proportional gain, crossover ~12 rad/s on a plant of ~61 rad/s^2 "
+        "per bar (49 N m/bar over I1 + I2 + I3 = 0.8 kg m^2); cf. manoeuvres.md KP 2 counts "
+        "(8HP, AT)",
         NONNEGATIVE,
     )
     ki: Scalar = parameter(
-        1.0,
+        2.0,
         "bar/rad",
         "estimate: slip loop integral gain; cf. manoeuvres.md KI 27 counts (AT)",
         NONNEGATIVE,
@@ -275,6 +279,14 @@ class ClutchToClutchShift(AbstractShiftController):
     )
     intervention_ramp: Scalar = parameter(0.010, "s", _P4 + " (throttle to zero in ~10 ms; low)")
     lockup_ramp: Scalar = parameter(0.020, "s", _P4 + " (CL2 to p_max in ~20 ms; low)")
+    lockup_timeout: Scalar = parameter(
+        0.05,
+        "s",
+        "estimate: the lock-up ramp starts this long after the shift's last phase ends if no "
+        "lock-up event came first (a clutch that reaches synchronism with too little capacity "
+        "to hold would otherwise slip on)",
+        NONNEGATIVE,
+    )
     edge: Scalar = parameter(
         0.002, "s", "estimate: rise time that replaces a step (the off-going exhaust)"
     )
@@ -310,24 +322,29 @@ class ClutchToClutchShift(AbstractShiftController):
 
     def target_slip(self, t, feedback: Feedback) -> Scalar:
         """Slip (rad/s) the controlled clutch should have at `t`: a smootherstep from the old
-        gear's speed to the new gear's over the inertia phase."""
+        gear's speed to `slip_overshoot` beyond the new gear's (in the sense of the power flow)
+        over the inertia phase."""
         st = self.shift_type
         og, oc = st.off_going, st.on_coming
         # Slip of the on-coming minus the off-going clutch: the difference of the two gears'
         # input speeds, set by the vehicle speed alone.
         gap = feedback.slip[oc] - feedback.slip[og]
-        if st.torque_first:
-            return gap * (1.0 - _ramp(t, self.t_handover, self.inertia_duration))
         sense = 1.0 if st.power_on else -1.0
+        if st.torque_first:
+            # Through synchronism to `slip_overshoot` beyond it, so that the slip crosses zero
+            # with a definite slope and the lock-up time is well defined.
+            r = _ramp(t, self.t_handover, self.inertia_duration)
+            return gap * (1.0 - r) - sense * self.slip_overshoot * r
         return (-gap + sense * self.slip_overshoot) * _ramp(t, self.t_start, self.inertia_duration)
 
     def target_slip_rate(self, t, feedback: Feedback) -> Scalar:
         """d(target_slip)/dt (rad/s^2) at `t`, the gear gap taken as constant."""
         st = self.shift_type
         gap = feedback.slip[st.on_coming] - feedback.slip[st.off_going]
-        if st.torque_first:
-            return -gap * _ramp_rate(t, self.t_handover, self.inertia_duration)
         sense = 1.0 if st.power_on else -1.0
+        if st.torque_first:
+            rate = _ramp_rate(t, self.t_handover, self.inertia_duration)
+            return -(gap + sense * self.slip_overshoot) * rate
         return (-gap + sense * self.slip_overshoot) * _ramp_rate(
             t, self.t_start, self.inertia_duration
         )
@@ -351,6 +368,7 @@ class ClutchToClutchShift(AbstractShiftController):
             )
             w = _ramp(t, th, self.inertia_ramp)
             window = (th, t_lock)
+            phase_end = th + self.inertia_duration
         else:
             p_og = (
                 pmax
@@ -360,16 +378,20 @@ class ClutchToClutchShift(AbstractShiftController):
             p_oc = kiss + (self.oc_torque_pressure - kiss) * _ramp(t, th, tq)
             w = _ramp(t, t0, self.release_ramp) * (1.0 - _ramp(t, th, tq))
             window = (t0, th)
+            phase_end = th + tq
         e = feedback.slip[ctl] - self.target_slip(t, feedback)
         # Feedforward of the target's acceleration (the engine inertia's torque) plus PI.
         rate = self.target_slip_rate(t, feedback)
         loop = g * w * (self.kp * e + self.ki * states[0] - self.acceleration_feedforward * rate)
         p = jnp.stack([p_og, p_oc]) if og == CL1 else jnp.stack([p_oc, p_og])
         p = p.at[ctl].add(loop)
-        # Lock-up: from the on-coming clutch's lock event to p_max (never below its level).
-        lockup = p[oc] + (pmax - p[oc]) * _ramp(t, t_lock, self.lockup_ramp)
-        p = p.at[oc].set(jnp.where(t >= t_lock, jnp.maximum(p[oc], lockup), p[oc]))
+        # Lock-up: from the on-coming clutch's lock event (or the timeout after the last
+        # phase) to p_max, never below its level.
+        t_up = jnp.minimum(t_lock, phase_end + self.lockup_timeout)
+        lockup = p[oc] + (pmax - p[oc]) * _ramp(t, t_up, self.lockup_ramp)
+        p = p.at[oc].set(jnp.where(t >= t_up, jnp.maximum(p[oc], lockup), p[oc]))
         start, end = window
+        end = jnp.minimum(end, phase_end)
         r = self.intervention_ramp
         throttle = self.throttle + self.intervention * (_ramp(t, start, r) - _ramp(t, end, r))
         return p, g, w, e, throttle, jnp.zeros(())
@@ -380,7 +402,8 @@ class LaunchControl(AbstractShiftController):
 
     The engine speed target rises from the speed at the start (a held state) to `hold_speed`
     over `rise_time`, holds, and from `t_slip_reduction` falls to CL1's plate speed (measured)
-    over `slip_reduction_time`; CL1's pressure is `feedforward_pressure` plus PI on the engine
+    over `slip_reduction_time`; CL1's pressure is a feedforward (from the kiss point to
+    `feedforward_pressure` over `rise_time`) plus PI on the engine
     speed error, and from CL1's lock-up event ramps to p_max. The throttle rises from 0 to
     `throttle` over `throttle_rise`. CL2 stays open, S2 in neutral.
     """
@@ -397,6 +420,7 @@ class LaunchControl(AbstractShiftController):
         1.5, "s", "estimate: start of the slip reduction", NONNEGATIVE
     )
     slip_reduction_time: Scalar = parameter(1.0, "s", "estimate: slip reduction to lock-up")
+    kiss_pressure: Scalar = parameter(1.17, "bar", _P4 + " (hold p_kiss; derived s.3)", NONNEGATIVE)
     feedforward_pressure: Scalar = parameter(
         3.5,
         "bar",
@@ -404,12 +428,15 @@ class LaunchControl(AbstractShiftController):
         NONNEGATIVE,
     )
     kp: Scalar = parameter(
-        0.05,
+        0.5,
         "bar s/rad",
-        "estimate: engine-speed loop gain (plant ~120 rad/s^2 per bar)",
+        "estimate: engine-speed loop gain, crossover ~30 rad/s on a plant of ~61 rad/s^2 per "
+        "bar (49 N m/bar over I1 + I2 + I3 = 0.8 kg m^2)",
         NONNEGATIVE,
     )
-    ki: Scalar = parameter(0.5, "bar/rad", "estimate: engine-speed loop integral gain", NONNEGATIVE)
+    ki: Scalar = parameter(
+        5.0, "bar/rad", "estimate: integral corner at ki/kp = 10 rad/s", NONNEGATIVE
+    )
     anti_windup_time: Scalar = parameter(
         0.02, "s", "estimate: back-calculation tracking time, ~the loop's lag"
     )
@@ -439,7 +466,9 @@ class LaunchControl(AbstractShiftController):
     def desired(self, t, feedback: Feedback, states):
         pmax = self.max_pressure
         e = feedback.engine_speed - self.target_speed(t, feedback, states[3])
-        p1 = self.feedforward_pressure + self.kp * e + self.ki * states[0]
+        kiss = self.kiss_pressure
+        ff = kiss + (self.feedforward_pressure - kiss) * _ramp(t, 0.0, self.rise_time)
+        p1 = ff + self.kp * e + self.ki * states[0]
         t_lock = feedback.lock_time[CL1]
         lockup = p1 + (pmax - p1) * _ramp(t, t_lock, self.lockup_ramp)
         p1 = jnp.where(t >= t_lock, jnp.maximum(p1, lockup), p1)
