@@ -14,8 +14,6 @@ import pytest
 import dctjax
 from dctjax._simulate import SCENARIOS, SHIFT_SCENARIOS, Scenario, simulate
 from dctjax.analysis._metrics import (
-    EVENT_BREAK,
-    EVENT_LOCK,
     event_time,
     manoeuvre_metrics,
     output_torque,
@@ -26,6 +24,7 @@ from dctjax.components._engine import EngineMap, engine_torque, motoring_torque
 from dctjax.components._shift_control import ClutchToClutchShift, ShiftType, shift_type
 from dctjax.components._synchroniser import LOCKED
 from dctjax.dct._powertrain import ACTUATORS, make_powertrain
+from dctjax.hybrid import EventKind
 
 CL1, CL2, S2 = 0, 1, 2
 IDLE = 80.0  # rad/s, parameters.md s.2: the engine's idle, below which it counts as stalled
@@ -123,7 +122,7 @@ def _phase_order(sc, p, r):
     ts = np.asarray(r.ts)
     oc_torque = np.abs(np.asarray(r.coupling_torques[:, st.on_coming]))
     t0 = float(sc.schedule.t_start)
-    t_lock = _first(_events(r), st.on_coming, EVENT_LOCK)
+    t_lock = _first(_events(r), st.on_coming, EventKind.LOCK)
     after = (ts > t_lock + 0.1) & (ts < t_lock + 0.2)
     final_torque = np.mean(oc_torque[after])
     slip_oc = np.asarray(r.slip[:, st.on_coming])
@@ -142,8 +141,8 @@ def _check_sequence(name, params):
     print({k: v for k, v in m.items() if isinstance(v, float)})
     og, oc = st.off_going, st.on_coming
     # The off-going clutch is the one that slips first; the on-coming one locks after it.
-    t_break = _first(ev, og, EVENT_BREAK)
-    t_lock = _first(ev, oc, EVENT_LOCK)
+    t_break = _first(ev, og, EventKind.BREAK)
+    t_lock = _first(ev, oc, EventKind.LOCK)
     assert float(sc.schedule.t_start) < t_break < t_lock < float(sc.t_end)
     # S2 stays engaged (no clash, no disengagement) and the engine does not stall.
     assert np.all(np.asarray(r.hybrid.stages) == LOCKED)
@@ -161,7 +160,7 @@ def _check_sequence(name, params):
     # feedback (kp = ki = 0), its pressure command differs, the other clutch's is the same
     # (until the first lock-up, whose time the loop moves).
     _, _, r_open, _ = run(name, params, kp=0.0, ki=0.0)
-    t_end = min(t_lock, _first(_events(r_open), oc, EVENT_LOCK))
+    t_end = min(t_lock, _first(_events(r_open), oc, EventKind.LOCK))
     window = np.asarray(r.ts) < t_end
     ctl, other = st.controlled, 1 - st.controlled
     first = len(ACTUATORS)
@@ -315,7 +314,7 @@ def test_grad_wrt_gains_and_feedforward_matches_central_differences(params):
         ctl = eqx.tree_at(lambda c: tuple(getattr(c, n) for n in names), sc0.schedule, tuple(x))
         sc = eqx.tree_at(lambda s: s.schedule, sc0, ctl)
         r = simulate(sc, params, config)
-        t_lock = event_time(r, CL2, EVENT_LOCK, after=0.05)
+        t_lock = event_time(r, CL2, EventKind.LOCK, after=0.05)
         w = ((r.ts >= 0.05) & (r.ts <= 0.7)).astype(r.ts.dtype)
         jerk = dctjax.analysis._metrics.vehicle_jerk(r, params)
         rms = jnp.sqrt(jnp.sum(w * jerk**2) / jnp.sum(w))
