@@ -333,6 +333,9 @@ def main(argv: list[str] | None = None) -> int:
     from .jobs._compare_friction_cli import register as register_compare_friction
 
     register_compare_friction(sub, _error)
+    from .jobs._manoeuvres_cli import register as register_manoeuvres
+
+    register_manoeuvres(sub, _error)
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse has printed its message; return its status

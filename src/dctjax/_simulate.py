@@ -225,12 +225,14 @@ def clutch_shift_scenario() -> Scenario:
 # --- manoeuvres on the paper's 3/4 model -----------------------------------------------------
 
 
-def _shift(shift: ShiftType, engine_speed: float, t_end: float, **calibration) -> Scenario:
-    """A closed-loop clutch-to-clutch shift of type `shift` from a steady drive in its old gear
+def _shift(
+    name: str, shift: ShiftType, engine_speed: float, t_end: float, **calibration
+) -> Scenario:
+    """`name`: a closed-loop clutch-to-clutch shift of type `shift` from a steady drive in its old gear
     (State 2 for an upshift: 3rd with S2 engaged; State 4 for a downshift) at `engine_speed`
     (rad/s), to `t_end` (s); `calibration`: the `ClutchToClutchShift` values of the shift."""
     return Scenario(
-        name=shift.name.lower(),
+        name=name,
         state=shift.initial_state,
         t_end=t_end,
         output_interval=1e-3,
@@ -245,6 +247,7 @@ def upshift_power_on_scenario() -> Scenario:
     phase 50 ms, inertia phase 0.3 s on CL2 with the throttle cut to 10 % (the paper's
     Figure 5 shift, closed loop)."""
     return _shift(
+        "upshift-power-on",
         ShiftType.POWER_ON_UPSHIFT,
         300.0,
         0.8,
@@ -260,6 +263,7 @@ def downshift_power_on_scenario() -> Scenario:
     to 90 %: inertia phase 0.7 s on CL2 (the engine flares to the 3rd-gear speed, limited by the
     engine side's 0.8 kg m^2), then the torque handover to CL1."""
     return _shift(
+        "downshift-power-on",
         ShiftType.POWER_ON_DOWNSHIFT,
         200.0,
         1.2,
@@ -278,6 +282,7 @@ def upshift_coast_scenario() -> Scenario:
     2.4 s at the least and the smootherstep target, whose peak rate is 15/8 of its mean, 4.5 s
     with a margin for the loop), then the torque handover to CL2."""
     return _shift(
+        "upshift-coast",
         ShiftType.COAST_UPSHIFT,
         150.0,
         5.0,
@@ -293,6 +298,7 @@ def downshift_coast_scenario() -> Scenario:
     the drag torque), then inertia phase 0.5 s on CL1, which drags the engine up to the
     3rd-gear speed helped by a 10 % throttle blip."""
     return _shift(
+        "downshift-coast",
         ShiftType.COAST_DOWNSHIFT,
         200.0,
         1.0,

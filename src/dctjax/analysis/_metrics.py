@@ -424,6 +424,12 @@ SHUFFLE_WINDOW = 0.5
 periods of the 6.1 Hz 3rd-gear shuffle, four of the 7.4 Hz 4th-gear one)."""
 
 
+AFTER_WINDOW = 0.3
+"""s: the torque level after a manoeuvre is the mean output torque over the last this long of
+the `SHUFFLE_WINDOW` after its end (estimate: about two periods of the 6.1 Hz 3rd-gear shuffle,
+so that the ringing averages out)."""
+
+
 def response_time(result, params, t_command, level_before, level_after, fraction=0.5):
     """s from `t_command` until the output torque first passes `fraction` of the way from
     `level_before` to `level_after` (N m), interpolated between output points
@@ -497,7 +503,8 @@ def slip_tracking_error(result, controller: ClutchToClutchShift, end):
     if st.torque_first:
         start, stop = controller.t_handover, end
     else:
-        start, stop = controller.t_start + controller.release_ramp, controller.t_handover
+        start = controller.t_start + controller.release_ramp
+        stop = jnp.minimum(controller.t_handover, end)
     never = jnp.full(3, NEVER)
     slips = jnp.nan_to_num(result.slip)
     target = jax.vmap(lambda t, s: controller.target_slip(t, Feedback(0.0, s, never)))(ts, slips)
@@ -540,11 +547,12 @@ def manoeuvre_metrics(result, params, scenario) -> dict:
     last = int(np.flatnonzero(np.isfinite(np.asarray(result.kinetic)))[-1])
     t_last = float(ts[last])
     start, end, sense = (float(x) for x in manoeuvre_window(result, scenario))
+    step = not isinstance(scenario.schedule, (ClutchToClutchShift, LaunchControl))
     done = end < NEVER
     stop = min(end, t_last) if done else t_last
     before = torque_level(result, params, (max(0.0, start - 0.05), start))
     after_end = min(stop + SHUFFLE_WINDOW, t_last)
-    after = torque_level(result, params, (max(stop, after_end - 0.1), after_end))
+    after = torque_level(result, params, (max(stop, after_end - AFTER_WINDOW), after_end))
     peak, rms, vdv = jerk_measures(result, params, start, after_end)
     depth, area = _hole(result, params, before, start, stop)
     e1, e2 = clutch_energies(result)
@@ -556,7 +564,7 @@ def manoeuvre_metrics(result, params, scenario) -> dict:
         "model": "paper model (3rd/4th gears)",
         "start_s": start,
         "end_s": end if done else float("nan"),
-        "shift_duration_s": end - start if done else float("nan"),
+        "shift_duration_s": end - start if done and not step else float("nan"),
         "response_time_s": float(response_time(result, params, start, before, after)),
         "torque_before_Nm": float(before),
         "torque_after_Nm": float(after),

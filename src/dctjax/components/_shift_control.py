@@ -248,17 +248,19 @@ class ClutchToClutchShift(AbstractShiftController):
         NONNEGATIVE,
     )
     kp: Scalar = parameter(
-        0.2,
+        0.4,
         "bar s/rad",
-        "estimate: slip loop proportional gain, crossover ~12 rad/s on a plant of ~61 rad/s^2 "
-        "per bar (49 N m/bar over I1 + I2 + I3 = 0.8 kg m^2); cf. manoeuvres.md KP 2 counts "
-        "(8HP, AT)",
+        "estimate: slip loop proportional gain, crossover ~24 rad/s on a plant of ~61 rad/s^2 "
+        "per bar (49 N m/bar over I1 + I2 + I3 = 0.8 kg m^2), below the 6-7 Hz shuffle; "
+        "picked from kp 0.2, 0.4, 0.5, 0.8 on the power-on upshift at +-20 % friction "
+        "(0.8 rings at 1.2 x friction); cf. manoeuvres.md KP 2 counts (8HP, AT)",
         NONNEGATIVE,
     )
     ki: Scalar = parameter(
-        2.0,
+        6.0,
         "bar/rad",
-        "estimate: slip loop integral gain; cf. manoeuvres.md KI 27 counts (AT)",
+        "estimate: slip loop integral gain (integral corner ki/kp = 15 rad/s); cf. "
+        "manoeuvres.md KI 27 counts (AT)",
         NONNEGATIVE,
     )
     anti_windup_time: Scalar = parameter(
