@@ -4,6 +4,7 @@ manoeuvre, closed loop against open loop under +-20 % clutch friction, launch fr
 gradients with respect to the controller's gains and feedforward levels."""
 
 import dataclasses
+import json
 
 import equinox as eqx
 import jax
@@ -12,6 +13,7 @@ import numpy as np
 import pytest
 
 import dctjax
+from dctjax._cli import main
 from dctjax._simulate import SCENARIOS, SHIFT_SCENARIOS, Scenario, simulate
 from dctjax.analysis._metrics import (
     event_time,
@@ -372,3 +374,27 @@ def test_tracking_error_is_small_at_nominal_friction(params):
     print("tracking error", worst, rms)
     assert worst < 5.0
     assert float(jnp.max(jnp.abs(output_torque(r, p)))) < 5e3
+
+
+# --- the manoeuvres job ------------------------------------------------------------------------
+
+
+def test_manoeuvres_cli_refuses_an_unknown_manoeuvre(tmp_path, capsys):
+    assert main(["manoeuvres", "--out", str(tmp_path / "m"), "--only", "wheelie"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--only: allowed names" in err[0] and "wheelie" in err[0]
+    assert not (tmp_path / "m").exists()
+
+
+def test_manoeuvres_cli_writes_table_and_figures(tmp_path, params):
+    """`dctjax manoeuvres --only tip-in-3rd,tip-out-3rd` (the compile the tip tests share)
+    writes the table, the JSON with each manoeuvre's metrics and a figure each."""
+    out = tmp_path / "m"
+    assert main(["manoeuvres", "--out", str(out), "--only", "tip-in-3rd,tip-out-3rd"]) == 0
+    record = json.loads((out / "metrics.json").read_text())
+    assert set(record) >= {"tip-in-3rd", "tip-out-3rd", "provenance"}
+    assert record["tip-out-3rd"]["torque_after_Nm"] < 0.0
+    table = (out / "metrics.md").read_text()
+    assert "| tip-in-3rd |" in table and "| tip-out-3rd |" in table
+    for name in ("tip-in-3rd", "tip-out-3rd"):
+        assert (out / f"{name}.png").stat().st_size > 10_000
