@@ -181,8 +181,9 @@ class AbstractShiftController(AbstractClosedLoopController):
         return jnp.zeros(len(self.controller_states))
 
     def commands(self, t, t_lock, cl1_slip_pressure) -> jax.Array:
-        """The feedforward alone (no feedback, no rate limit): what an open-loop controller
-        would command at `t` given the on-coming clutch's lock-up time `t_lock`."""
+        """The feedforward levels alone at `t` given the lock-up time `t_lock` (s): no
+        feedback, no rate limit, and no acceleration feedforward (it scales with the measured
+        gear gap, here zero); for figures of the planned profiles."""
         slip = jnp.zeros(3)
         locks = jnp.full(3, t_lock)
         fb = Feedback(jnp.zeros(()), slip, locks)
