@@ -1,9 +1,12 @@
-"""`dctjax manoeuvres`: the command line of `_manoeuvres` (argument parsing only; the heavy
-imports wait until the command runs, so `dctjax --help` stays fast)."""
+"""`dctjax manoeuvres`: the command line of `_manoeuvres` (argument parsing and the run)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+
+from .._output import OutputFolder
+from .._simulate import SHIFT_SCENARIOS
+from ._manoeuvres import JOB, check_names, table_markdown, write_manoeuvres
 
 HELP = (
     "run every manoeuvre of the paper's 3/4 model (the four shift types under closed-loop "
@@ -12,10 +15,6 @@ HELP = (
 
 
 def run(args, error: Callable[..., int]) -> int:
-    from .._output import OutputFolder
-    from .._simulate import SHIFT_SCENARIOS
-    from ._manoeuvres import JOB, check_names, table_markdown, write_manoeuvres
-
     try:
         names = check_names(args.only.split(",")) if args.only else SHIFT_SCENARIOS
         OutputFolder(args.out, JOB).discard()  # an unwritable --out is found before the solves
