@@ -185,21 +185,14 @@ def test_jobs_write_through_the_shared_output_module():
         assert not used, f"{name} builds its own output folder or writer: {used}"
 
 
-NO_LOCAL_IMPORTS = (
-    "_cli",
-    "jobs._montecarlo",
-    "jobs._calibrate",
-    "jobs._calibrate_data",
-    "jobs._manoeuvres",
-)
 OPTIONAL_EXTRAS = {"asammdf", "pyarrow", "pyarrow.parquet", "cmaes"}
+"""The optional extras (`pip install 'dctjax[mdf|parquet|cmaes]'`): imported where they are
+used, so that the package imports without them."""
 
 
 def test_no_import_inside_a_function_but_the_optional_extras():
     for path in SRC.rglob("*.py"):
         name = _module_name(path)
-        if not name.startswith(NO_LOCAL_IMPORTS):
-            continue
         for fn in ast.walk(ast.parse(path.read_text())):
             if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 continue
@@ -211,3 +204,35 @@ def test_no_import_inside_a_function_but_the_optional_extras():
                 else:
                     continue
                 assert mods <= OPTIONAL_EXTRAS, f"{name}.{fn.name} imports {mods}"
+
+
+MAX_LINES = 800
+"""The longest a source module may be: past it, a module holds more than one concern."""
+
+
+def test_no_source_module_is_longer_than_the_limit():
+    long = {
+        _module_name(p): n
+        for p in SRC.rglob("*.py")
+        if (n := len(p.read_text().splitlines())) > MAX_LINES
+    }
+    assert not long, long
+
+
+def test_no_private_name_is_imported_from_another_package():
+    """`from ..pkg._module import _name` takes a private name out of its package; importing a
+    private *module* (`from ..components import _synchroniser as sy`) is how the package's
+    layers use each other."""
+    bad = []
+    for path in SRC.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level >= 2:
+                folder = path.parent
+                for _ in range(node.level - 1):
+                    folder = folder.parent
+                target = folder.joinpath(*(node.module or "").split("."))
+                for alias in node.names:
+                    private = alias.name.startswith("_") and not alias.name.startswith("__")
+                    if private and not (target / f"{alias.name}.py").exists():
+                        bad.append(f"{_module_name(path)}:{node.lineno} {alias.name}")
+    assert not bad, bad

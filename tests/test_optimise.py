@@ -19,10 +19,10 @@ from dctjax import ProfileSchedule, ShiftSchedule
 from dctjax._cli import main
 from dctjax._overrides import toml_overrides, with_overrides
 from dctjax.components._control import (
-    _clutch2_base,
-    _throttle_base,
     clutch1_command,
+    clutch2_base_command,
     profile_commands,
+    throttle_base_command,
 )
 from dctjax.hybrid import NEVER
 from dctjax.jobs._optimise import (
@@ -214,7 +214,11 @@ def test_projection_of_the_paper_schedule_is_exact_at_the_breakpoint_knots():
     ref = np.asarray(
         jax.vmap(
             lambda t: jnp.stack(
-                [clutch1_command(ramp, t, slip), _clutch2_base(ramp, t), _throttle_base(ramp, t)]
+                [
+                    clutch1_command(ramp, t, slip),
+                    clutch2_base_command(ramp, t),
+                    throttle_base_command(ramp, t),
+                ]
             )
         )(ts)
     )
@@ -232,7 +236,7 @@ def test_even_placement_cannot_carry_the_paper_schedule():
         np.abs(
             np.asarray(
                 jax.vmap(lambda t: profile_commands(prof, t, NEVER)[1])(ts)
-                - jax.vmap(lambda t: _clutch2_base(ramp, t))(ts)
+                - jax.vmap(lambda t: clutch2_base_command(ramp, t))(ts)
             )
         )
     )

@@ -145,7 +145,7 @@ def flatten(overrides: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-class _Names:
+class OverrideNames:
     """Resolves an override's name to a leaf of `params` or `scenario`."""
 
     def __init__(self, params, scenario):
@@ -248,7 +248,7 @@ def with_overrides(
     `origins` (optional) maps a name of `overrides` (after flattening tables) to where it came
     from (`"run.toml, line 3"`, `"--set"`); errors are prefixed with it.
     """
-    names = _Names(params, scenario)
+    names = OverrideNames(params, scenario)
     origins = {} if origins is None else origins
     changes: dict[tuple[str, tuple[str, ...]], dict[str, tuple[Any, str, str]]] = {}
     for name, value in flatten(overrides).items():

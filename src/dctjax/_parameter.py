@@ -37,7 +37,7 @@ COEFFICIENT = (0.0, 1.0, False)
 discharge coefficient: actual over Bernoulli flow)."""
 
 
-def _to_float64(x: Any) -> Any:
+def to_float64(x: Any) -> Any:
     # Booleans, strings and anything that is not numeric are left as they are, so that
     # `check_declared` rejects them with the field's name (a bare conversion would turn True
     # into 1.0 silently, or raise a TypeError that names nothing).
@@ -76,7 +76,7 @@ def parameter(
         default = tuple(tuple(r) if isinstance(r, list) else r for r in default)
     return eqx.field(
         default=default,
-        converter=_to_float64,
+        converter=to_float64,
         metadata=dict(unit=unit, source=source, bounds=bounds, shape=shape, doc=doc),
     )
 

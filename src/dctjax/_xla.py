@@ -24,6 +24,13 @@ import mmap
 import os
 import pathlib
 
+import jaxlib
+
+try:  # private: whether a backend has started (so XLA_FLAGS is read already)
+    from jax._src import xla_bridge
+except ImportError:  # a JAX without the private module
+    xla_bridge = None
+
 CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
 """The option `configure` adds (XLA's CPU backend; GPU compiles ignore it)."""
 
@@ -48,8 +55,6 @@ def _option_name(flag: str) -> str:
 def jaxlib_knows(option: str) -> bool:
     """Whether `option` (an XLA flag name) appears in the installed jaxlib's shared libraries,
     where XLA's flag table is defined."""
-    import jaxlib
-
     needle = option.encode()
     folder = pathlib.Path(jaxlib.__file__).parent
     libraries = sorted(p for ext in ("so", "dylib", "pyd", "dll") for p in folder.glob(f"*.{ext}"))
@@ -64,9 +69,7 @@ def jaxlib_knows(option: str) -> bool:
 
 
 def _backend_started() -> bool:
-    try:
-        from jax._src import xla_bridge
-    except ImportError:  # a JAX without the private module: assume it started, add nothing
+    if xla_bridge is None:  # a JAX without the private module: assume it started, add nothing
         return True
     started = getattr(xla_bridge, "backends_are_initialized", None)
     return True if started is None else bool(started())

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._custom_types import Array, Float
-from ..dct._topology import COORDINATE_INDEX, STATE_LOCKS, _driveline_of, dct_network
+from ..dct._topology import COORDINATE_INDEX, STATE_LOCKS, dct_network, driveline_of
 from ..hybrid import Network, constrained_basis, damping_matrix, stiffness_matrix
 
 RIGID_TOLERANCE = 1e-9
@@ -41,7 +41,7 @@ def natural_frequencies(params, state: int) -> tuple[Float[Array, " dof"], Float
     if state not in STATE_LOCKS:
         raise ValueError(f"state: allowed values 1, 2, 3, 4, got {state!r}")
     locked = tuple(int(i) for i in np.flatnonzero(np.array(STATE_LOCKS[state])))
-    freq, shapes, _ = network_modes(dct_network(_driveline_of(params)), locked)
+    freq, shapes, _ = network_modes(dct_network(driveline_of(params)), locked)
     return freq, shapes
 
 
@@ -98,7 +98,7 @@ def damping_ratios(params, state: int) -> np.ndarray:
     if state not in STATE_LOCKS:
         raise ValueError(f"state: allowed values 1, 2, 3, 4, got {state!r}")
     locked = tuple(int(i) for i in np.flatnonzero(np.array(STATE_LOCKS[state])))
-    return network_damping_ratios(dct_network(_driveline_of(params)), locked)
+    return network_damping_ratios(dct_network(driveline_of(params)), locked)
 
 
 def shuffle_frequency(params, state: int) -> float:

@@ -8,33 +8,35 @@ import os
 
 import jax
 import numpy as np
+from matplotlib.figure import Figure
 
+from ..components._control import clutch1_command, clutch2_command, throttle_command
+from ..components._engine import engine_torque
+from ..dct._powertrain import preparation_pressure
 from ..dct._topology import COORDINATE_LABELS
 
 
-def _pyplot():
-    import matplotlib
+def subplots(*args, figsize=None, **kwargs):
+    """(figure, axes) as `matplotlib.pyplot.subplots`, on a `Figure` of its own: no pyplot
+    state and no backend, so plotting works without a display and leaves a user's pyplot
+    (an interactive backend, open figures) as it was."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*args, **kwargs)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    return plt
-
-
-def _save(fig, out: str, name: str) -> str:
+def save_figure(fig, out: str, name: str) -> str:
+    """Write `fig` as `out/name` (PNG, 120 dpi) and return the path."""
     path = os.path.join(out, name)
     fig.savefig(path, dpi=120, bbox_inches="tight")
-    _pyplot().close(fig)
     return path
 
 
 def plot_common(out: str, cols: dict[str, np.ndarray], params, marks=()) -> list[str]:
     """Speeds of the main elements, shaft torques and the energy account (PNG files)."""
-    plt = _pyplot()
     t = cols["time"]
     d = params.driveline
     g1, g2, g3 = float(d.gamma1), float(d.gamma2), float(d.gamma3)
-    fig, ax = plt.subplots(figsize=(9, 5))
+    fig, ax = subplots(figsize=(9, 5))
     for name in ("theta1", "theta3", "theta4", "theta7", "theta8A"):
         ax.plot(t, cols[f"{name}_dot"], label=COORDINATE_LABELS[name])
     wheel = cols["theta13_dot"]
@@ -46,9 +48,9 @@ def plot_common(out: str, cols: dict[str, np.ndarray], params, marks=()) -> list
     ax.set(xlabel="time (s)", ylabel="speed (rad/s)", title="Speeds of the main elements")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    files = [_save(fig, out, "speeds.png")]
+    files = [save_figure(fig, out, "speeds.png")]
 
-    fig, ax = plt.subplots(figsize=(9, 5))
+    fig, ax = subplots(figsize=(9, 5))
     for name, label in (
         ("K2", "K2 flywheel-drum"),
         ("K3", "K3 input shaft 1"),
@@ -60,9 +62,9 @@ def plot_common(out: str, cols: dict[str, np.ndarray], params, marks=()) -> list
     ax.set(xlabel="time (s)", ylabel="torque (N m)", title="Shaft torques")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    files.append(_save(fig, out, "shaft_torques.png"))
+    files.append(save_figure(fig, out, "shaft_torques.png"))
 
-    fig, (a1, a2) = plt.subplots(
+    fig, (a1, a2) = subplots(
         2, 1, figsize=(9, 7), sharex=True, gridspec_kw={"height_ratios": [3, 1]}
     )
     a1.plot(t, cols["work_T_E"], label="engine work")
@@ -77,14 +79,11 @@ def plot_common(out: str, cols: dict[str, np.ndarray], params, marks=()) -> list
     a2.plot(t, cols["energy_residual"], color="k")
     a2.set(xlabel="time (s)", ylabel="residual (J)")
     a2.grid(alpha=0.3)
-    files.append(_save(fig, out, "energy.png"))
+    files.append(save_figure(fig, out, "energy.png"))
     return files
 
 
 def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[str]:
-    plt = _pyplot()
-    from ..components._control import clutch1_command, clutch2_command, throttle_command
-    from ..dct._powertrain import preparation_pressure
 
     t = cols["time"]
     s = scenario.schedule
@@ -112,7 +111,7 @@ def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[st
         )
     )
     cmd1, cmd2, cmd_th = (np.asarray(c) for c in commands(t))
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    fig, (a1, a2) = subplots(2, 1, figsize=(9, 6), sharex=True)
     a1.plot(t, cmd1, "C0--", lw=0.8, label="CL1 command")
     a1.plot(t, cmd2, "C1--", lw=0.8, label="CL2 command")
     a1.plot(t, cols["p_CL1"], "C0", label="CL1 pressure")
@@ -126,9 +125,9 @@ def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[st
     for ax in (a1, a2):
         mark(ax)
         ax.grid(alpha=0.3)
-    files = [_save(fig, out, "fig5_control.png")]
+    files = [save_figure(fig, out, "fig5_control.png")]
 
-    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 10), sharex=True)
+    fig, (a1, a2, a3) = subplots(3, 1, figsize=(9, 10), sharex=True)
     g2 = float(params.driveline.gamma2)
     a1.plot(t, cols["theta1_dot"], label="engine")
     a1.plot(t, cols["theta3_dot"], label="clutch drum")
@@ -151,7 +150,7 @@ def plot_shift(out: str, cols: dict, params, scenario, metrics: dict) -> list[st
     for ax in (a1, a2, a3):
         mark(ax)
         ax.grid(alpha=0.3)
-    files.append(_save(fig, out, "fig6a_speeds.png"))
+    files.append(save_figure(fig, out, "fig6a_speeds.png"))
     return files
 
 
@@ -196,13 +195,12 @@ def sync_window(metrics: dict, t_sync: float) -> tuple[float, float]:
 def plot_synchroniser(out: str, cols: dict, params, scenario, metrics: dict) -> list[str]:
     """Figure 6(b) (synchroniser speeds and slip, stages a-f), the sleeve displacement (one
     curve of Figure 8) and Figure 4(b) (chamber pressures)."""
-    plt = _pyplot()
     t = cols["time"]
     t_sync = float(scenario.schedule.t_sync)
     lo, hi = sync_window(metrics, t_sync)
     sel = (t >= lo) & (t <= hi)
     g2 = float(params.driveline.gamma2)
-    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
+    fig, (a1, a2, a3) = subplots(3, 1, figsize=(9, 9), sharex=True)
     a1.plot(t[sel], cols["theta7_dot"][sel], label="CL2")
     a1.plot(t[sel], cols["theta8A_dot"][sel], label="gear 2")
     a1.plot(t[sel], cols["theta9_dot"][sel] * g2, label="sleeve 2 (S2 hub) x gamma2")
@@ -219,9 +217,9 @@ def plot_synchroniser(out: str, cols: dict, params, scenario, metrics: dict) -> 
     for ax in (a1, a2, a3):
         _stage_marks(ax, metrics, t_sync)
         ax.grid(alpha=0.3)
-    files = [_save(fig, out, "fig6b_synchroniser.png")]
+    files = [save_figure(fig, out, "fig6b_synchroniser.png")]
 
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, ax = subplots(figsize=(9, 4))
     ax.plot(t[sel], 1e3 * cols["sleeve_x"][sel], "k")
     ax.set(
         xlabel="time (s)",
@@ -231,23 +229,22 @@ def plot_synchroniser(out: str, cols: dict, params, scenario, metrics: dict) -> 
     )
     _stage_marks(ax, metrics, t_sync)
     ax.grid(alpha=0.3)
-    files.append(_save(fig, out, "fig8_sleeve.png"))
+    files.append(save_figure(fig, out, "fig8_sleeve.png"))
 
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, ax = subplots(figsize=(9, 4))
     ax.plot(t[sel], cols["p_A"][sel], label="active chamber A")
     ax.plot(t[sel], cols["p_B"][sel], label="idle chamber B (back-pressure)")
     ax.set(xlabel="time (s)", ylabel="pressure (bar)", title="Figure 4(b): actuator pressures")
     ax.legend(fontsize=8)
     _stage_marks(ax, metrics, t_sync)
     ax.grid(alpha=0.3)
-    files.append(_save(fig, out, "fig4b_pressures.png"))
+    files.append(save_figure(fig, out, "fig4b_pressures.png"))
     return files
 
 
 def plot_flanks(out: str, runs: list[tuple[str, dict, dict, float]]) -> str:
     """Figure 8: sleeve displacement of several studies (name, cols, metrics, t_sync)."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, ax = subplots(figsize=(9, 4))
     for name, cols, metrics, t_sync in runs:
         t = cols["time"]
         lo, hi = sync_window(metrics, t_sync)
@@ -264,7 +261,7 @@ def plot_flanks(out: str, runs: list[tuple[str, dict, dict, float]]) -> str:
     )
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    return _save(fig, out, "fig8_flanks.png")
+    return save_figure(fig, out, "fig8_flanks.png")
 
 
 def _output_torque(cols: dict, params) -> np.ndarray:
@@ -284,8 +281,7 @@ def plot_study_overlay(
 ) -> str:
     """Two or more studies on the same axes, as the paper compares them: engine and gear-2
     speeds, S2 slip, CL1 slip and output torque against time. `runs` is (label, cols)."""
-    plt = _pyplot()
-    fig, axes = plt.subplots(4, 1, figsize=(9, 11), sharex=True)
+    fig, axes = subplots(4, 1, figsize=(9, 11), sharex=True)
     g2 = float(params.driveline.gamma2)
     for k, (label, cols) in enumerate(runs):
         t = cols["time"]
@@ -303,20 +299,18 @@ def plot_study_overlay(
     for ax in axes:
         ax.legend(fontsize=7, ncol=2)
         ax.grid(alpha=0.3)
-    return _save(fig, out, name)
+    return save_figure(fig, out, name)
 
 
 def plot_engine_map(out: str, params) -> str:
     """Figure 2: the engine's mean torque against speed at each throttle of the map, with the
     table points."""
-    from ..components._engine import engine_torque
 
-    plt = _pyplot()
     e = params.engine
     speeds = np.asarray(e.speeds)
     fine = np.linspace(speeds[0], speeds[-1], 300)
     curve = jax.jit(jax.vmap(lambda w, th: engine_torque(e, w, th), in_axes=(0, None)))
-    fig, ax = plt.subplots(figsize=(8, 5))
+    fig, ax = subplots(figsize=(8, 5))
     for k, th in enumerate(np.asarray(e.throttles)):
         ax.plot(fine, np.asarray(curve(fine, th)), f"C{k % 10}", label=f"{100 * th:.0f} %")
         ax.plot(speeds, np.asarray(e.torque)[k], f"C{k % 10}o", ms=3)
@@ -327,4 +321,4 @@ def plot_engine_map(out: str, params) -> str:
     )
     ax.legend(title="throttle", fontsize=8)
     ax.grid(alpha=0.3)
-    return _save(fig, out, "fig2_engine_map.png")
+    return save_figure(fig, out, "fig2_engine_map.png")

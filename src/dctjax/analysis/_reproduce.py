@@ -25,10 +25,12 @@ import numpy as np
 
 from .._output import OutputContainer, write_text
 from .._simulate import SCENARIOS, STUDIES, simulate
+from ..components import _synchroniser as sy
+from ..dct._params import parameter_set
 from ..hybrid import EVENT_KINDS
-from ._metrics import PARTIAL_CLASH_SPEED
+from ._metrics import PARTIAL_CLASH_SPEED, stage_time
 from ._plots import plot_engine_map, plot_flanks, plot_study_overlay
-from ._report import run_and_write
+from ._report import events, run_and_write
 
 PARAMETER_SET_FOLDERS = {"default": "", "paper-exact": "paper-exact"}
 """Where each parameter set's study folders go, relative to the output folder."""
@@ -558,10 +560,6 @@ def study_extras(result, metrics: dict, schedule) -> dict:
     """Metrics the statements need beyond `scenario_metrics` of a synchroniser study: CL1
     break-aways by window and gear-2 speeds (rad/s) at the start of indexing and at interlock;
     `t_sync` (s) for the figures."""
-    from ..components import _synchroniser as sy
-    from ._metrics import stage_time
-    from ._report import events
-
     t_prep, t_torque, t_sync = (
         float(schedule.t_prep),
         float(schedule.t_torque),
@@ -702,8 +700,6 @@ def comparison_markdown(results: dict[str, tuple[dict, dict]]) -> str:
 def reproduce(out: str, sets: tuple[str, ...] = ("default", "paper-exact")) -> dict:
     """Run the four studies for each parameter set in `sets`, write their outputs, the overlay
     figures and comparison.md. Returns `{set: (metrics by study, solver stats by study)}`."""
-    from ..dct._params import parameter_set
-
     with OutputContainer(out, JOB, owned_entries(sets)) as staging:  # checked before a solve
         results, cols = {}, {}
         for k in sets:

@@ -22,7 +22,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._custom_types import Scalar
-from .._parameter import NONNEGATIVE, Parameters, check_declared, check_value, parameter
+from .._parameter import (
+    NONNEGATIVE,
+    Parameters,
+    check_declared,
+    check_value,
+    parameter,
+    to_float64,
+)
 
 _P4 = "parameters.md s.4"
 
@@ -214,7 +221,7 @@ class ShiftSchedule(AbstractController):
         )
 
 
-def _ramp(t, start, duration):
+def smooth_ramp(t, start, duration):
     """0 before `start`, 1 after `start + duration`, a C2 smootherstep between.
 
     A linear ramp would put a kink into the vector field at each knot; the step-size
@@ -234,19 +241,21 @@ def clutch1_command(s: ShiftSchedule, t, slip_pressure) -> Scalar:
     """
     return (
         s.max_pressure
-        + (slip_pressure - s.max_pressure) * _ramp(t, s.t_prep, s.prep_duration)
-        + (s.cl1_release_pressure - slip_pressure) * _ramp(t, s.t_torque, s.torque_duration)
-        - s.cl1_release_pressure * _ramp(t, s.t_inertia, s.edge)
+        + (slip_pressure - s.max_pressure) * smooth_ramp(t, s.t_prep, s.prep_duration)
+        + (s.cl1_release_pressure - slip_pressure) * smooth_ramp(t, s.t_torque, s.torque_duration)
+        - s.cl1_release_pressure * smooth_ramp(t, s.t_inertia, s.edge)
     )
 
 
-def _clutch2_base(s: ShiftSchedule, t) -> Scalar:
+def clutch2_base_command(s: ShiftSchedule, t) -> Scalar:
     return (
-        s.fill_pulse_pressure * _ramp(t, s.t_fill, s.edge)
+        s.fill_pulse_pressure * smooth_ramp(t, s.t_fill, s.edge)
         + (s.cl2_kiss_pressure - s.fill_pulse_pressure)
-        * _ramp(t, s.t_fill + s.fill_pulse_duration, s.edge)
-        + (s.cl2_torque_pressure - s.cl2_kiss_pressure) * _ramp(t, s.t_torque, s.torque_duration)
-        + (s.cl2_inertia_pressure - s.cl2_torque_pressure) * _ramp(t, s.t_inertia, s.inertia_ramp)
+        * smooth_ramp(t, s.t_fill + s.fill_pulse_duration, s.edge)
+        + (s.cl2_torque_pressure - s.cl2_kiss_pressure)
+        * smooth_ramp(t, s.t_torque, s.torque_duration)
+        + (s.cl2_inertia_pressure - s.cl2_torque_pressure)
+        * smooth_ramp(t, s.t_inertia, s.inertia_ramp)
     )
 
 
@@ -255,29 +264,31 @@ def clutch2_command(s: ShiftSchedule, t, t_lock) -> Scalar:
 
     `t_lock` is the CL2 lock-up event time (s; a large value before it happens).
     """
-    base = _clutch2_base(s, t)
-    at_lock = _clutch2_base(s, t_lock)
-    lockup = at_lock + (s.max_pressure - at_lock) * _ramp(t, t_lock, s.lockup_ramp)
+    base = clutch2_base_command(s, t)
+    at_lock = clutch2_base_command(s, t_lock)
+    lockup = at_lock + (s.max_pressure - at_lock) * smooth_ramp(t, t_lock, s.lockup_ramp)
     return jnp.where(t >= t_lock, jnp.maximum(base, lockup), base)
 
 
-def _throttle_base(s: ShiftSchedule, t) -> Scalar:
-    return s.throttle + (s.inertia_throttle - s.throttle) * _ramp(t, s.t_inertia, s.throttle_cut)
+def throttle_base_command(s: ShiftSchedule, t) -> Scalar:
+    return s.throttle + (s.inertia_throttle - s.throttle) * smooth_ramp(
+        t, s.t_inertia, s.throttle_cut
+    )
 
 
 def throttle_command(s: ShiftSchedule, t, t_lock) -> Scalar:
     """Throttle command (fraction): held, cut in the inertia phase, restored after lock-up, plus
     the tip-in step (`tip_in_step` from `tip_in_time`; zero by default)."""
-    base = _throttle_base(s, t)
-    at_lock = _throttle_base(s, t_lock)
-    restored = at_lock + (s.throttle - at_lock) * _ramp(t, t_lock, s.throttle_recovery)
-    tip = s.tip_in_step * _ramp(t, s.tip_in_time, s.tip_in_duration)
+    base = throttle_base_command(s, t)
+    at_lock = throttle_base_command(s, t_lock)
+    restored = at_lock + (s.throttle - at_lock) * smooth_ramp(t, t_lock, s.throttle_recovery)
+    tip = s.tip_in_step * smooth_ramp(t, s.tip_in_time, s.tip_in_duration)
     return jnp.where(t >= t_lock, restored, base) + tip
 
 
 def synchroniser_command(s: ShiftSchedule, t) -> Scalar:
     """S2 solenoid command (0 closed, 1 open to supply): opens at `t_sync` and stays open."""
-    return _ramp(t, s.t_sync, s.edge)
+    return smooth_ramp(t, s.t_sync, s.edge)
 
 
 def cruise_schedule(throttle: float = 0.2) -> ShiftSchedule:
@@ -292,11 +303,9 @@ def cruise_schedule(throttle: float = 0.2) -> ShiftSchedule:
 def _knots(unit: str, source: str, bounds=NONNEGATIVE):
     """A required, keyword-only array `parameter` (one value a knot; shapes checked together
     by `ProfileSchedule`)."""
-    from .._parameter import _to_float64
-
     return eqx.field(
         kw_only=True,
-        converter=_to_float64,
+        converter=to_float64,
         metadata=dict(unit=unit, source=source, bounds=bounds, shape=None, doc=""),
     )
 
@@ -315,7 +324,7 @@ class ProfileSchedule(ShiftSchedule):
     Each profile `P` in `PROFILES` has its knot times `P_times` (s, (n_P,), increasing, at
     least 2) and values `P_knots` (bar for the clutches, fraction for the throttle, (n_P,)).
     At a knot the command takes its value; between two knots it moves by a C2 smootherstep
-    (`_ramp`), so the lagged pressures stay C3 and the event guards smooth, as with the ramp
+    (`smooth_ramp`), so the lagged pressures stay C3 and the event guards smooth, as with the ramp
     schedule; before the first knot and after the last it holds. Phase 4 stays an event: from
     the CL2 lock-up, CL2 rises to `max_pressure` over `lockup_ramp` (never below its profile)
     and the throttle returns to `throttle` over `throttle_recovery`, as in `clutch2_command`
@@ -371,7 +380,7 @@ class ProfileSchedule(ShiftSchedule):
 def knot_profile(times, values, t) -> Scalar:
     """The knot profile through `values` at `times` ((n,) each), at time `t` (s): a C2
     smootherstep from each knot to the next, constant outside the knots."""
-    steps = _ramp(t, times[:-1], times[1:] - times[:-1])
+    steps = smooth_ramp(t, times[:-1], times[1:] - times[:-1])
     return values[0] + jnp.sum((values[1:] - values[:-1]) * steps)
 
 
@@ -381,11 +390,11 @@ def profile_commands(s: ProfileSchedule, t, t_lock) -> jax.Array:
     p1 = knot_profile(s.cl1_times, s.cl1_knots, t)
     base = knot_profile(s.cl2_times, s.cl2_knots, t)
     at_lock = knot_profile(s.cl2_times, s.cl2_knots, t_lock)
-    lockup = at_lock + (s.max_pressure - at_lock) * _ramp(t, t_lock, s.lockup_ramp)
+    lockup = at_lock + (s.max_pressure - at_lock) * smooth_ramp(t, t_lock, s.lockup_ramp)
     p2 = jnp.where(t >= t_lock, jnp.maximum(base, lockup), base)
     thr = knot_profile(s.throttle_times, s.throttle_knots, t)
     thr_lock = knot_profile(s.throttle_times, s.throttle_knots, t_lock)
-    restored = thr_lock + (s.throttle - thr_lock) * _ramp(t, t_lock, s.throttle_recovery)
-    tip = s.tip_in_step * _ramp(t, s.tip_in_time, s.tip_in_duration)
+    restored = thr_lock + (s.throttle - thr_lock) * smooth_ramp(t, t_lock, s.throttle_recovery)
+    tip = s.tip_in_step * smooth_ramp(t, s.tip_in_time, s.tip_in_duration)
     thr = jnp.where(t >= t_lock, restored, thr) + tip
     return jnp.stack([p1, p2, thr, synchroniser_command(s, t)])

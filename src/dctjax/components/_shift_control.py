@@ -21,7 +21,7 @@ is clipped). Launch control (`LaunchControl`) holds the engine at a speed target
 holds and then falls to CL1's plate speed (slip reduction to lock-up; Magna / TU Darmstadt,
 MDPI Appl. Sci. 12(20) 10283, 2022).
 
-Phase switches are smootherstep ramps in time (as the Figure 5 schedule's, `_control._ramp`)
+Phase switches are smootherstep ramps in time (as the Figure 5 schedule's, `_control.smooth_ramp`)
 or the hybrid solve's lock-up events (the lock-up ramp to p_max starts at the on-coming
 clutch's lock time in the event memory), so the commands are continuous in time and
 differentiable with respect to every gain, level and time.
@@ -42,7 +42,7 @@ import jax.numpy as jnp
 
 from .._custom_types import Scalar
 from .._parameter import NONNEGATIVE, check_declared, check_value, parameter
-from ._control import AbstractClosedLoopController, Feedback, _ramp
+from ._control import AbstractClosedLoopController, Feedback, smooth_ramp
 
 _M = "manoeuvres.md"
 _P3 = "parameters.md s.3"
@@ -51,7 +51,7 @@ CL1, CL2 = 0, 1
 
 
 def _ramp_rate(t, start, duration):
-    """d/dt of `_ramp(t, start, duration)` (1/s)."""
+    """d/dt of `smooth_ramp(t, start, duration)` (1/s)."""
     s = jnp.clip((t - start) / duration, 0.0, 1.0)
     return 30.0 * s**2 * (1.0 - s) ** 2 / duration
 
@@ -336,9 +336,11 @@ class ClutchToClutchShift(AbstractShiftController):
         if st.torque_first:
             # Through synchronism to `slip_overshoot` beyond it, so that the slip crosses zero
             # with a definite slope and the lock-up time is well defined.
-            r = _ramp(t, self.t_handover, self.inertia_duration)
+            r = smooth_ramp(t, self.t_handover, self.inertia_duration)
             return gap * (1.0 - r) - sense * self.slip_overshoot * r
-        return (-gap + sense * self.slip_overshoot) * _ramp(t, self.t_start, self.inertia_duration)
+        return (-gap + sense * self.slip_overshoot) * smooth_ramp(
+            t, self.t_start, self.inertia_duration
+        )
 
     def target_slip_rate(self, t, feedback: Feedback) -> Scalar:
         """d(target_slip)/dt (rad/s^2) at `t`, the gear gap taken as constant."""
@@ -362,24 +364,26 @@ class ClutchToClutchShift(AbstractShiftController):
         # coast: negative): more pressure pulls a positive slip down and a negative one up.
         g = 1.0 if st.power_on else -1.0
         if st.torque_first:
-            p_og = pmax + (kiss - pmax) * _ramp(t, t0, tq) - kiss * _ramp(t, th, self.edge)
+            p_og = (
+                pmax + (kiss - pmax) * smooth_ramp(t, t0, tq) - kiss * smooth_ramp(t, th, self.edge)
+            )
             p_oc = (
                 kiss
-                + (self.oc_torque_pressure - kiss) * _ramp(t, t0, tq)
+                + (self.oc_torque_pressure - kiss) * smooth_ramp(t, t0, tq)
                 + (self.inertia_pressure - self.oc_torque_pressure)
-                * _ramp(t, th, self.inertia_ramp)
+                * smooth_ramp(t, th, self.inertia_ramp)
             )
-            w = _ramp(t, th, self.inertia_ramp)
+            w = smooth_ramp(t, th, self.inertia_ramp)
             window = (th, t_lock)
             phase_end = th + self.inertia_duration
         else:
             p_og = (
                 pmax
-                + (self.inertia_pressure - pmax) * _ramp(t, t0, self.release_ramp)
-                - self.inertia_pressure * _ramp(t, th, tq)
+                + (self.inertia_pressure - pmax) * smooth_ramp(t, t0, self.release_ramp)
+                - self.inertia_pressure * smooth_ramp(t, th, tq)
             )
-            p_oc = kiss + (self.oc_torque_pressure - kiss) * _ramp(t, th, tq)
-            w = _ramp(t, t0, self.release_ramp) * (1.0 - _ramp(t, th, tq))
+            p_oc = kiss + (self.oc_torque_pressure - kiss) * smooth_ramp(t, th, tq)
+            w = smooth_ramp(t, t0, self.release_ramp) * (1.0 - smooth_ramp(t, th, tq))
             window = (t0, th)
             phase_end = th + tq
         e = feedback.slip[ctl] - self.target_slip(t, feedback)
@@ -391,12 +395,14 @@ class ClutchToClutchShift(AbstractShiftController):
         # Lock-up: from the on-coming clutch's lock event (or the timeout after the last
         # phase) to p_max, never below its level.
         t_up = jnp.minimum(t_lock, phase_end + self.lockup_timeout)
-        lockup = p[oc] + (pmax - p[oc]) * _ramp(t, t_up, self.lockup_ramp)
+        lockup = p[oc] + (pmax - p[oc]) * smooth_ramp(t, t_up, self.lockup_ramp)
         p = p.at[oc].set(jnp.where(t >= t_up, jnp.maximum(p[oc], lockup), p[oc]))
         start, end = window
         end = jnp.minimum(end, phase_end)
         r = self.intervention_ramp
-        throttle = self.throttle + self.intervention * (_ramp(t, start, r) - _ramp(t, end, r))
+        throttle = self.throttle + self.intervention * (
+            smooth_ramp(t, start, r) - smooth_ramp(t, end, r)
+        )
         return p, g, w, e, throttle, jnp.zeros(())
 
 
@@ -461,21 +467,21 @@ class LaunchControl(AbstractShiftController):
 
     def target_speed(self, t, feedback: Feedback, start_speed) -> Scalar:
         """Engine speed target (rad/s) at `t`: rise, hold, slip reduction."""
-        rising = start_speed + (self.hold_speed - start_speed) * _ramp(t, 0.0, self.rise_time)
+        rising = start_speed + (self.hold_speed - start_speed) * smooth_ramp(t, 0.0, self.rise_time)
         plates = feedback.engine_speed - feedback.slip[CL1]
-        r = _ramp(t, self.t_slip_reduction, self.slip_reduction_time)
+        r = smooth_ramp(t, self.t_slip_reduction, self.slip_reduction_time)
         return rising + (plates - rising) * r
 
     def desired(self, t, feedback: Feedback, states):
         pmax = self.max_pressure
         e = feedback.engine_speed - self.target_speed(t, feedback, states[3])
         kiss = self.kiss_pressure
-        ff = kiss + (self.feedforward_pressure - kiss) * _ramp(t, 0.0, self.rise_time)
+        ff = kiss + (self.feedforward_pressure - kiss) * smooth_ramp(t, 0.0, self.rise_time)
         p1 = ff + self.kp * e + self.ki * states[0]
         t_lock = feedback.lock_time[CL1]
-        lockup = p1 + (pmax - p1) * _ramp(t, t_lock, self.lockup_ramp)
+        lockup = p1 + (pmax - p1) * smooth_ramp(t, t_lock, self.lockup_ramp)
         p1 = jnp.where(t >= t_lock, jnp.maximum(p1, lockup), p1)
-        throttle = self.throttle * _ramp(t, 0.0, self.throttle_rise)
+        throttle = self.throttle * smooth_ramp(t, 0.0, self.throttle_rise)
         return jnp.stack([p1, jnp.zeros(())]), 1.0, 1.0, e, throttle, jnp.zeros(())
 
     def _held_states(self, feedback: Feedback) -> jax.Array:

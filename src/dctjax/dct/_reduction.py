@@ -27,7 +27,8 @@ import numpy as np
 import scipy.linalg
 
 from ..hybrid import Network, stiffness_matrix
-from ._topology import STATE_LOCKS, _driveline_of, dct_network
+from ._driveline import Driveline
+from ._topology import STATE_LOCKS, dct_network, driveline_of
 
 MIN_CUT_HZ = 100.0
 """Hz: the lowest `reduce_above_hz` accepted, the top of the paper's band of interest (3-100 Hz):
@@ -35,7 +36,7 @@ a lower cut would remove modes the paper's figures show."""
 
 
 def _spring_names(params) -> tuple[str, ...]:
-    return dct_network(_driveline_of(params)).spring_names
+    return dct_network(driveline_of(params)).spring_names
 
 
 def reduced_modes(net: Network, locked: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -61,7 +62,7 @@ def _state_locked(state: int) -> tuple[int, ...]:
 def highest_mode(params, rigid: tuple[str, ...] = ()) -> tuple[float, int]:
     """(frequency in Hz, state) of the highest mode over the powertrain states 1-4 with the
     shafts `rigid` held rigid."""
-    net = dct_network(_driveline_of(params), tuple(rigid))
+    net = dct_network(driveline_of(params), tuple(rigid))
     best = (0.0, 1)
     for state in STATE_LOCKS:
         freq, _ = reduced_modes(net, _state_locked(state))
@@ -74,7 +75,7 @@ def shafts_above(params, cut_hz: float) -> tuple[str, ...]:
     time, the elastic shaft with the largest share of the strain energy of the highest mode.
     Returned in the network's spring order."""
     _check_cut(cut_hz)
-    d = _driveline_of(params)
+    d = driveline_of(params)
     if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(d)):
         raise ValueError(
             "reduce_above_hz: needs concrete parameter values to find the modes; under jit, "
@@ -145,8 +146,6 @@ class ModelReduction(eqx.Module):
 
 @functools.cache
 def _spring_names_default() -> tuple[str, ...]:
-    from ._driveline import Driveline
-
     return _spring_names(Driveline())
 
 

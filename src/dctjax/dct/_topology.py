@@ -172,7 +172,7 @@ def dct_network(d: Driveline, rigid: tuple[str, ...] = ()) -> Network:
     return b.build()
 
 
-def _driveline_of(params) -> Driveline:
+def driveline_of(params) -> Driveline:
     return params if isinstance(params, Driveline) else params.driveline
 
 
@@ -194,7 +194,7 @@ def powertrain_accelerations(params, theta, omega, torques, locks):
     Works under `jit`, `vmap` and `grad`. States with locked couplings expect states on the lock
     manifold (zero slip speed); the accelerations then keep the slip at zero.
     """
-    net = dct_network(_driveline_of(params))
+    net = dct_network(driveline_of(params))
     torques = jnp.asarray(torques, jnp.float64)
     # The paper's T_S2 is the whole synchroniser torque; the network's chamfer drive T_I is 0.
     source = jnp.stack([torques[0], torques[4], jnp.zeros(())])

@@ -43,7 +43,7 @@ import optimistix as optx
 from .._output import OutputFolder, provenance, write_json, write_text
 from .._overrides import with_overrides
 from .._simulate import Scenario, output_grid, simulate
-from ..analysis._plots import _pyplot, _save
+from ..analysis._plots import save_figure, subplots
 from ..dct._params import Params
 from ..hybrid import SolverConfig
 from ._calibrate_data import CHANNELS as CHANNELS
@@ -462,7 +462,6 @@ def _toml(prob: Problem, report: dict, overrides: dict[str, float]) -> str:
 def plot(prob: Problem, report: dict, residuals: np.ndarray, folder: str) -> list[str]:
     """Figures: measured vs fitted and residuals per experiment and channel (the fitted
     channels from the weighted `residuals` at the optimum, so no solve); correlations."""
-    plt = _pyplot()
     files = []
     start = 0
     for i, e in enumerate(prob.experiments):
@@ -471,7 +470,7 @@ def plot(prob: Problem, report: dict, residuals: np.ndarray, folder: str) -> lis
         start += n
         fitted = e.measured + r * np.array([prob.sigma[c] for c in e.channels])[:, None]
         nc = len(e.channels)
-        fig, axes = plt.subplots(2, nc, figsize=(5 * nc, 6), squeeze=False, sharex=True)
+        fig, axes = subplots(2, nc, figsize=(5 * nc, 6), squeeze=False, sharex=True)
         for j, c in enumerate(e.channels):
             axes[0, j].plot(e.ts, e.measured[j], ".", ms=2, label="measured")
             axes[0, j].plot(e.ts, fitted[j], "-", label="fitted")
@@ -481,16 +480,16 @@ def plot(prob: Problem, report: dict, residuals: np.ndarray, folder: str) -> lis
             axes[1, j].plot(e.ts, e.measured[j] - fitted[j], lw=0.7)
             axes[1, j].set_ylabel(f"residual [{CHANNELS[c]}]")
             axes[1, j].set_xlabel("time [s]")
-        files.append(_save(fig, folder, f"fit_{i + 1}.png"))
+        files.append(save_figure(fig, folder, f"fit_{i + 1}.png"))
     corr = np.array(report["correlation"], float)
     names = report["names"]
-    fig, ax = plt.subplots(figsize=(1 + 0.7 * len(names), 0.8 + 0.6 * len(names)))
+    fig, ax = subplots(figsize=(1 + 0.7 * len(names), 0.8 + 0.6 * len(names)))
     im = ax.imshow(np.nan_to_num(corr), vmin=-1, vmax=1, cmap="RdBu_r")
     ax.set_xticks(range(len(names)), names, rotation=60, ha="right")
     ax.set_yticks(range(len(names)), names)
     fig.colorbar(im, ax=ax, label="correlation")
     ax.set_title("Parameter correlations")
-    files.append(_save(fig, folder, "correlation.png"))
+    files.append(save_figure(fig, folder, "correlation.png"))
     return files
 
 

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._output import write_csv as write_columns
-from .._overrides import _Names, toml_overrides, with_overrides
+from .._overrides import OverrideNames, toml_overrides, with_overrides
 from .._simulate import SCENARIOS, Scenario, output_grid
 from ..analysis._metrics import output_torque
 from ..dct._params import Params
@@ -436,7 +436,7 @@ def parse_fit(text: str) -> tuple[str, Transform]:
     raise ValueError(f"--fit {text!r}: expected NAME, NAME:log or NAME:bounded:LO:HI")
 
 
-def _resolve(names: _Names, name: str):
+def _resolve(names: OverrideNames, name: str):
     leaf = names.resolve(name, None)
     meta = leaf.field.metadata
     if "kind" in meta or "unit" not in meta:
@@ -462,7 +462,7 @@ def fit_parameters(
     against `params` and `scenario`. `ValueError` for unknown or ambiguous names, a tie to a
     parameter not fitted, a parameter fitted or tied twice, or a log transform of a value
     that is not > 0, or a start outside the bounds."""
-    names = _Names(params, scenario)
+    names = OverrideNames(params, scenario)
     parsed = [parse_fit(f) if isinstance(f, str) else f for f in fits]
     seen: dict[tuple[str, tuple[str, ...]], str] = {}
     out, tied_to = [], {}

@@ -17,7 +17,9 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
+from ..analysis._plots import subplots
 from ._optimise import CONSTRAINTS, METHOD_NAMES, Problem, clash
 
 EXACT_PENALTY = 100.0
@@ -90,8 +92,6 @@ def run_cmaes(
     used, best, curve, times, best_x = 0, np.inf, [], [], problem.u0.copy()
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=simulations, desc="cma-es", unit="sim")
     t0 = time.perf_counter()
     while used + lanes <= simulations:
@@ -177,12 +177,7 @@ def compare(
 
 
 def plot_comparison(path: str, comparison: dict) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = subplots(figsize=(7, 4.5))
     g = np.asarray(comparison["gradient_curve"], dtype=float)
     c = np.asarray(comparison["cmaes"]["curve"], dtype=float)
     ax.step(
@@ -204,4 +199,3 @@ def plot_comparison(path: str, comparison: dict) -> None:
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)

@@ -28,6 +28,7 @@ from .._output import (
 )
 from .._simulate import SCENARIOS, STUDIES, simulate
 from ..analysis._metrics import scenario_metrics
+from ..analysis._plots import subplots
 from ..dct._params import Params
 from ..hybrid import SOLVER_PRESETS, Smoothed, SolverConfig, status_code
 
@@ -242,14 +243,9 @@ def _markdown(report: dict) -> str:
 
 
 def _plot(report: dict, path: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     names = list(report["runs"])
     scales = report["scales_radps"]
-    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 3.6), sharey=True)
+    fig, axes = subplots(1, len(names), figsize=(3.2 * len(names), 3.6), sharey=True)
     axes = np.atleast_1d(axes)
     for ax, name in zip(axes, names, strict=True):
         for r in (r for r in report["rows"] if r["scenario"] == name):
@@ -267,7 +263,6 @@ def _plot(report: dict, path: str) -> None:
     axes[-1].legend(fontsize=5, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def write_friction_bias(report: dict, out: str) -> list[str]:

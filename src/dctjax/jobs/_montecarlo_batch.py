@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._overrides import _Names
+from .._overrides import OverrideNames
 from .._simulate import SCENARIOS, STUDIES, simulate
 from ..analysis._metrics import stage_time, synchroniser_quantities
 from ..components import _synchroniser as sy
@@ -304,7 +304,7 @@ def expected_engagement(
 
 def _design_keys(design, params, scenario):
 
-    names = _Names(params, scenario)
+    names = OverrideNames(params, scenario)
     keys = []
     for name in design:
         leaf = names.resolve(name, None)

@@ -16,7 +16,7 @@ import equinox as eqx
 import numpy as np
 import scipy.stats
 
-from .._overrides import _Names, with_overrides
+from .._overrides import OverrideNames, with_overrides
 
 MAX_SAMPLES = 10_000_000
 """The most samples `monte_carlo` accepts (estimate: ~50 sims/s on 2 cores is 2 days; more is
@@ -139,7 +139,7 @@ def resolve_inputs(params, scenario, vary: Mapping[str, Any] | None) -> list[Inp
     """The chamfer alignment (uniform over one pitch unless `vary` names it) then each input
     of `vary` ({name: distribution or its text}), resolved like `--set` names; settings
     (static) and non-scalar parameters are refused."""
-    names = _Names(params, scenario)
+    names = OverrideNames(params, scenario)
     inputs = [
         Input(
             "scenario",

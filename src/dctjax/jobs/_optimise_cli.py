@@ -1,11 +1,12 @@
-"""`dctjax optimise`: the command line of `_optimise` (argument parsing only; the heavy imports
-wait until the command runs, so `dctjax --help` stays fast)."""
+"""`dctjax optimise`: the command line of `_optimise`."""
 
 from __future__ import annotations
 
 import argparse
 import os
 from collections.abc import Callable
+
+from ._optimise import load_study, optimise_shift, study_from_dict
 
 HELP = """Optimise the CL1, CL2 and throttle command profiles (knots) and the synchroniser timing
 t_sync of a study (synchroniser + shift): projected L-BFGS (or Adam, optax) on an augmented
@@ -25,8 +26,6 @@ A study TOML holds `study = "baseline"` (or another study, or "clutch-shift"),
 
 
 def run(args, error: Callable[..., int]) -> int:
-    from ._optimise import load_study, optimise_shift, study_from_dict
-
     out = args.out or args.resume
     if out is None:
         return error("give --out DIR (a new run) or --resume DIR (continue one)")

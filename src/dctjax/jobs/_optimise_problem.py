@@ -15,6 +15,7 @@ import numpy as np
 
 from .._simulate import SCENARIOS, simulate
 from ..analysis._metrics import (
+    HOLE_SMOOTHING,
     REFERENCE_WINDOW,
     output_torque,
     reference_window,
@@ -29,11 +30,11 @@ from ..components._control import (
     PROFILES,
     ProfileSchedule,
     ShiftSchedule,
-    _clutch2_base,
-    _throttle_base,
     clutch1_command,
+    clutch2_base_command,
     knot_profile,
     profile_commands,
+    throttle_base_command,
 )
 from ..dct._params import Params, parameter_set
 from ..dct._powertrain import make_powertrain
@@ -121,8 +122,8 @@ def project_schedule(
     (`_powertrain.preparation_pressure`)."""
     commands = {
         "cl1": lambda t: clutch1_command(schedule, t, slip_pressure),
-        "cl2": lambda t: _clutch2_base(schedule, t),
-        "throttle": lambda t: _throttle_base(schedule, t),
+        "cl2": lambda t: clutch2_base_command(schedule, t),
+        "throttle": lambda t: throttle_base_command(schedule, t),
     }
     upper = {
         "cl1": float(schedule.max_pressure),
@@ -215,8 +216,6 @@ class Design(eqx.Module):
 DEPTH_SMOOTHING = 1.0
 """N m: scale of the smooth maximum (log-sum-exp) of the hole depth (estimate: 1 % of the
 ~100 N m depths)."""
-HOLE_SMOOTHING = 0.1
-"""N m: scale of the smooth max(level - torque, 0) (as `_metrics.HOLE_SMOOTHING`)."""
 EDGE_SMOOTHING = 2e-3
 """s: width of the smooth edge of the hole window at the budget time (estimate: the 2 ms
 command edge)."""

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..components import _synchroniser as sy
-from ..components._control import _ramp
+from ..components._control import smooth_ramp
 from ..components._engagement import ENGAGEMENT_STATES, SynchroniserEngagement
 from ..hybrid import (
     AbstractSystem,
@@ -111,7 +111,7 @@ class TwoSynchroniserRig(AbstractSystem):
         return None
 
     def actuator_rates(self, t, y: State, mode: Mode, memory: Memory):
-        commands = (_ramp(t, self.t_a, EDGE), _ramp(t, self.t_b, EDGE))
+        commands = (smooth_ramp(t, self.t_a, EDGE), smooth_ramp(t, self.t_b, EDGE))
         return jnp.concatenate(
             [
                 e.rates(self.network, y, mode, c)
