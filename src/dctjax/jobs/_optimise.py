@@ -57,6 +57,7 @@ from ..analysis._metrics import (
     scenario_metrics,
     vehicle_jerk,
 )
+from ..analysis._plots import subplots
 from ..analysis._report import provenance, replace_file, write_json
 from ..components import _synchroniser as sy
 from ..components._control import (
@@ -250,14 +251,9 @@ def metrics_table(columns: dict[str, dict]) -> str:
 
 
 def plot_history(path: str, record: dict) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     h = record["history"]
     steps = [r["step"] for r in h]
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    fig, ax = subplots(1, 3, figsize=(15, 4))
     ax[0].plot(steps, [r["objective"] for r in h], "o-", label="objective")
     ax[0].plot(steps, [r["lagrangian"] for r in h], ".--", label="augmented Lagrangian")
     ax[0].set(xlabel="step", ylabel="(start = sum of weights)", title="cost")
@@ -272,17 +268,11 @@ def plot_history(path: str, record: dict) -> None:
     ax[2].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def plot_overlay(path: str, params: Params, runs: dict) -> None:
     """Pressures, throttle, speeds, output torque and jerk of each labelled Result."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(3, 2, figsize=(14, 11))
+    fig, ax = subplots(3, 2, figsize=(14, 11))
     ax = ax.ravel()
     for (label, r), style in zip(runs.items(), ("-", "--", ":"), strict=False):
         t = np.asarray(r.ts)
@@ -306,7 +296,6 @@ def plot_overlay(path: str, params: Params, runs: dict) -> None:
         a.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def _prepare_folder(out: str, resume: bool, study: Study) -> None:
