@@ -641,11 +641,3 @@ def manoeuvre_metrics(result, params, scenario) -> dict:
     if isinstance(scenario.schedule, LaunchControl):
         m["model"] = "paper model, 3rd gear (launch in the paper's only CL1 gear)"
     return m
-    if isinstance(scenario.schedule, ClutchToClutchShift):
-        worst, rms_err = slip_tracking_error(result, scenario.schedule, stop)
-        m["slip_tracking_error_max_radps"] = float(worst)
-        m["slip_tracking_error_rms_radps"] = float(rms_err)
-        m["shift_type"] = scenario.schedule.shift_type.message
-    if isinstance(scenario.schedule, LaunchControl):
-        m["model"] = "paper model, 3rd gear (launch in the paper's only CL1 gear)"
-    return m
