@@ -52,6 +52,7 @@ package version, the XLA flags and the inputs of a run).
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import contextvars
 import csv
@@ -232,7 +233,35 @@ def check_output(out: str, job: str, option: str = "--out") -> tuple[str, str, s
     return target, parent, base
 
 
-class OutputFolder:
+class _Staged(abc.ABC):
+    """A folder staged at `.path` that `commit` puts into place: as a context manager it
+    commits on a normal exit and discards on an exception (the earlier output stays)."""
+
+    path: str
+
+    @abc.abstractmethod
+    def commit(self) -> None:
+        """Put the staged folder into place."""
+
+    def discard(self) -> None:
+        """Remove the temporary folder (the previous output stays)."""
+        shutil.rmtree(self.path, ignore_errors=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, value, traceback) -> None:
+        if kind is None:
+            try:
+                self.commit()
+            except BaseException:
+                self.discard()
+                raise
+        else:
+            self.discard()
+
+
+class OutputFolder(_Staged):
     """A temporary folder beside `out` that becomes `out`, with `MARKER` of `job`, only when
     the run succeeds.
 
@@ -279,23 +308,6 @@ class OutputFolder:
             raise
         if previous is not None:
             shutil.rmtree(previous, ignore_errors=True)
-
-    def discard(self) -> None:
-        """Remove the temporary folder (the previous output stays)."""
-        shutil.rmtree(self.path, ignore_errors=True)
-
-    def __enter__(self) -> OutputFolder:
-        return self
-
-    def __exit__(self, kind, value, traceback) -> None:
-        if kind is None:
-            try:
-                self.commit()
-            except BaseException:
-                self.discard()
-                raise
-        else:
-            self.discard()
 
 
 def work_path(out: str) -> str:
@@ -419,7 +431,7 @@ class WorkFolder:
         shutil.rmtree(self.path, ignore_errors=True)
 
 
-class OutputContainer:
+class OutputContainer(_Staged):
     """A folder that a job shares with others (`reproduce` writes its studies, figures and
     table into `out`, where `simulate`'s default outputs may live too): the job owns only the
     entries `names` in it.
@@ -501,22 +513,6 @@ class OutputContainer:
                 os.replace(source, entry)
         write_marker(self.target, self.job)
         self.discard()
-
-    def discard(self) -> None:
-        shutil.rmtree(self.path, ignore_errors=True)
-
-    def __enter__(self) -> OutputContainer:
-        return self
-
-    def __exit__(self, kind, value, traceback) -> None:
-        if kind is None:
-            try:
-                self.commit()
-            except BaseException:
-                self.discard()
-                raise
-        else:
-            self.discard()
 
 
 def check_writable_folder(out: str, option: str = "--out") -> None:
