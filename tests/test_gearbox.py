@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import re
 
 import jax
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from dctjax._cli import main
 from dctjax.analysis._modes import network_damping_ratios, network_modes
 from dctjax.components._vehicle import Vehicle
 from dctjax.dct._driveline import Driveline
@@ -397,3 +399,44 @@ def test_toml_unknown_table_is_refused(tmp_path):
     path.write_text('name = "x"\n[gears.1]\nratio = 1.0\n')
     with pytest.raises(ValueError, match=r"unknown tables \['gears'\]"):
         load_gearbox(str(path))
+
+
+# -- the command line ----------------------------------------------------------------------
+
+
+def test_cli_modes_of_a_gearbox_configuration(capsys):
+    assert (
+        main(["modes", "--gearbox", "six-speed", "--engaged", "3,4", "--clutch", "CL1", "--json"])
+        == 0
+    )
+    out = json.loads(capsys.readouterr().out)
+    freq, _, _ = (
+        np.asarray(x)
+        for x in network_modes(
+            gearbox_network(six_speed_gearbox()),
+            locked_couplings(six_speed_gearbox(), ("CL1",), ("3", "4")),
+        )
+    )
+    assert out["dof"] == 16 and out["engaged"] == ["3", "4"]
+    np.testing.assert_allclose(out["frequencies_hz"], freq, rtol=1e-12)
+    # The paper's gearbox in State 2 gives the frequencies of `dctjax modes --state 2`.
+    assert main(["modes", "--gearbox", "paper", "--engaged", "4", "--clutch", "CL1", "--json"]) == 0
+    paper = json.loads(capsys.readouterr().out)
+    assert main(["modes", "--state", "2", "--json"]) == 0
+    state2 = json.loads(capsys.readouterr().out)
+    np.testing.assert_allclose(paper["frequencies_hz"], state2["frequencies_hz"], rtol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--gearbox", "six-speed", "--engaged", "1,3", "--clutch", "CL1"], "sleeve S13"),
+        (["--gearbox", "nine-speed"], "allowed names ['paper', 'six-speed']"),
+        (["--gearbox", "six-speed", "--state", "2"], "not with --gearbox"),
+        ([], "give --state N"),
+    ],
+)
+def test_cli_modes_refuses_bad_requests_in_one_line(capsys, argv, message):
+    assert main(["modes", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err

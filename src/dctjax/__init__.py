@@ -41,6 +41,9 @@ from ._simulate import cruise_scenario as cruise_scenario
 from ._simulate import default_config as default_config
 from ._simulate import simulate as simulate
 from ._simulate import synchroniser_study as synchroniser_study
+from .analysis._gearbox_runs import gearbox_modes as gearbox_modes  # noqa: E402
+from .analysis._gearbox_runs import simulate_upshift as simulate_upshift
+from .analysis._gearbox_runs import upshift_metrics as upshift_metrics
 from .analysis._metrics import engagement_time as engagement_time  # noqa: E402
 from .analysis._metrics import output_torque as output_torque
 from .analysis._metrics import scenario_metrics as scenario_metrics
@@ -70,11 +73,27 @@ from .components._vehicle import vehicle_speed as vehicle_speed
 from .dct._driveline import Driveline as Driveline  # noqa: E402
 from .dct._friction import FrictionLaws as FrictionLaws  # noqa: E402
 from .dct._friction import friction_laws as friction_laws
+from .dct._gearbox import Gear as Gear  # noqa: E402
+from .dct._gearbox import Gearbox as Gearbox
+from .dct._gearbox import InputShaft as InputShaft
+from .dct._gearbox import InterlockError as InterlockError
+from .dct._gearbox import OutputShaft as OutputShaft
+from .dct._gearbox import Sleeve as Sleeve
+from .dct._gearbox import load_gearbox as load_gearbox
+from .dct._gearbox_network import gearbox_network as gearbox_network  # noqa: E402
+from .dct._gearbox_network import lock_flags as lock_flags
+from .dct._gearbox_network import paper_gearbox as paper_gearbox
+from .dct._gearbox_shift import shift_driveline as shift_driveline  # noqa: E402
 from .dct._params import PARAMETER_SETS as PARAMETER_SETS
 from .dct._params import Params as Params  # noqa: E402
 from .dct._params import paper_exact_parameters as paper_exact_parameters
 from .dct._params import paper_parameters as paper_parameters
 from .dct._params import parameter_set as parameter_set
+from .dct._six_speed import GEARBOXES as GEARBOXES  # noqa: E402
+from .dct._six_speed import SixSpeedData as SixSpeedData
+from .dct._six_speed import named_gearbox as named_gearbox
+from .dct._six_speed import six_speed_gearbox as six_speed_gearbox
+from .dct._six_speed import six_speed_parameters as six_speed_parameters
 from .dct._topology import COORDINATE_LABELS as COORDINATE_LABELS  # noqa: E402
 from .dct._topology import COORDINATES as COORDINATES
 from .dct._topology import LOCKS as LOCKS

@@ -138,9 +138,54 @@ def _parameter_set(args):
         return None
 
 
+def _gearbox_modes(args) -> int:
+    from .analysis._gearbox_runs import gearbox_modes
+    from .dct._six_speed import named_gearbox
+
+    if args.state is not None:
+        print("error: --state: not with --gearbox (give --engaged and --clutch)", file=sys.stderr)
+        return 2
+    clutches = tuple(c for c in (args.clutch or "").split(",") if c)
+    engaged = tuple(g for g in (args.engaged or "").split(",") if g)
+    try:
+        gb = named_gearbox(args.gearbox)
+        freq, zeta, dof = gearbox_modes(gb, clutches, engaged)
+    except ValueError as e:
+        return _error(f"--gearbox {args.gearbox}: {e}")
+    freq = [float(f) for f in freq]
+    zeta = [None if not np.isfinite(z) else float(z) for z in zeta]
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "gearbox": gb.name,
+                    "clutches": list(clutches),
+                    "engaged": list(engaged),
+                    "dof": dof,
+                    "frequencies_hz": freq,
+                    "damping_ratios": zeta,
+                }
+            )
+        )
+        return 0
+    print(
+        f"gearbox {gb.name}, clutches locked {list(clutches)}, gears engaged {list(engaged)}"
+        f" (and those always engaged: {list(gb.fixed)}): {dof} degrees of freedom"
+    )
+    print(f"{'mode':>4}  {'frequency (Hz)':>14}  {'damping ratio':>13}")
+    for i, (f, z) in enumerate(zip(freq, zeta, strict=True), 1):
+        shown = "-" if z is None else f"{z:.4f}"
+        print(f"{i:>4}  {f:>14.3f}  {shown:>13}" + ("  (rigid body)" if f == 0 else ""))
+    return 0
+
+
 def _modes(args) -> int:
     from .analysis._modes import damping_ratios, natural_frequencies
 
+    if args.gearbox is not None:
+        return _gearbox_modes(args)
+    if args.state is None:
+        return _error("modes: give --state N (1-4) or --gearbox NAME with --engaged and --clutch")
     if args.state not in (1, 2, 3, 4):
         print(f"error: --state: allowed values 1, 2, 3, 4, got {args.state}", file=sys.stderr)
         return 2
@@ -389,9 +434,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.set_defaults(func=_montecarlo)
     p = sub.add_parser("modes", help="natural frequencies of a powertrain state")
-    p.add_argument("--state", type=int, required=True)
+    p.add_argument("--state", type=int)
     p.add_argument("--json", action="store_true")
     p.add_argument("--params", help=PARAMS_HELP)
+    p.add_argument(
+        "--gearbox", help="a gearbox instead of --state: paper, six-speed or a FILE.toml"
+    )
+    p.add_argument("--engaged", help="with --gearbox: the engaged gears, e.g. 3,4")
+    p.add_argument("--clutch", help="with --gearbox: the locked clutches, e.g. CL1")
     p.set_defaults(func=_modes)
     p = sub.add_parser("params", help="list every parameter with unit, allowed range and source")
     p.add_argument("--params", help=PARAMS_HELP)

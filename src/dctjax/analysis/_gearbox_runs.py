@@ -1,4 +1,4 @@
-"""Single upshifts n -> n+1 of a gearbox: the synchroniser pre-selects the new gear on the idle
+"""The modes of a gearbox in any engaged configuration, and single upshifts n -> n+1: the synchroniser pre-selects the new gear on the idle
 shaft, then the Figure 5 clutch swap hands the drive over (`dct._gearbox_shift`), with each
 shift's stages, torque and inertia phases and energy account (`_metrics.scenario_metrics`)."""
 
@@ -11,10 +11,12 @@ import numpy as np
 from .._simulate import PITCH, Result, Scenario, simulate
 from ..components._control import ShiftSchedule
 from ..dct._gearbox import Gearbox
+from ..dct._gearbox_network import gearbox_network, locked_couplings
 from ..dct._gearbox_shift import rescaled_schedule, shift_parameters
 from ..dct._params import Params
 from ..hybrid import SolverConfig
 from ._metrics import scenario_metrics
+from ._modes import network_damping_ratios, network_modes
 
 UPSHIFT_TIMES: dict[str, float] = {
     "t_sync": 0.05,
@@ -81,3 +83,13 @@ def upshift_metrics(result: Result, params: Params, scenario: Scenario, off: str
     m["shift"] = f"{off}-{on}"
     m["new_gear_engine_speed_radps"] = m.pop("engine_speed_4th_ratio_radps", float("nan"))
     return {k: (float(v) if isinstance(v, np.floating) else v) for k, v in m.items()}
+
+
+def gearbox_modes(gb: Gearbox, clutches: tuple[str, ...], engaged: tuple[str, ...]):
+    """Modes of gearbox `gb` with the clutches `clutches` locked and the gears `engaged`
+    engaged (after the interlock check, `Gearbox.check_engagement`): `(frequencies_hz (dof,),
+    damping_ratios (dof,), dof)`, ascending, rigid-body modes at 0 Hz with damping NaN."""
+    net = gearbox_network(gb)
+    locked = locked_couplings(gb, clutches, engaged)
+    freq, _, _ = network_modes(net, locked)
+    return np.asarray(freq), network_damping_ratios(net, locked), net.size - len(locked)

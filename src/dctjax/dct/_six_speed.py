@@ -17,7 +17,8 @@ from ..components._clutch import WetClutch
 from ..components._synchroniser import Synchroniser
 from ..components._vehicle import Vehicle
 from ._driveline import Driveline
-from ._gearbox import Gear, Gearbox, InputShaft, OutputShaft, Sleeve
+from ._gearbox import Gear, Gearbox, InputShaft, OutputShaft, Sleeve, load_gearbox
+from ._gearbox_network import paper_gearbox
 from ._params import Params
 
 _MW = "MathWorks Simscape dual-clutch example, DCT_Model_PARAM.m (manoeuvres.md)"
@@ -143,3 +144,19 @@ def six_speed_parameters(data: SixSpeedData | None = None) -> Params:
         clutch1=clutch,
         clutch2=clutch,
     )
+
+
+GEARBOXES = {"paper": paper_gearbox, "six-speed": six_speed_gearbox}
+"""Named gearboxes (`named_gearbox`, `dctjax modes --gearbox NAME`)."""
+
+
+def named_gearbox(name: str) -> Gearbox:
+    """The gearbox called `name` (`GEARBOXES`), or the TOML file `name` (ending in .toml,
+    `load_gearbox`); ValueError listing the names."""
+    if name.endswith(".toml"):
+        return load_gearbox(name)
+    if name not in GEARBOXES:
+        raise ValueError(
+            f"gearbox: allowed names {sorted(GEARBOXES)} or a .toml file, got {name!r}"
+        )
+    return GEARBOXES[name]()
