@@ -7,18 +7,25 @@ from __future__ import annotations
 
 import dataclasses
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
+from tests._finite_differences import richardson_fd
 
+from dctjax._simulate import Scenario, simulate
 from dctjax.analysis._gearbox_runs import UPSHIFT_TIMES, simulate_upshift, upshift_metrics
+from dctjax.analysis._metrics import shift_times, vehicle_jerk
 from dctjax.components._clutch import WetClutch, dynamic_torque
 from dctjax.components._control import ShiftSchedule
 from dctjax.dct._driveline import Driveline
 from dctjax.dct._gearbox import InterlockError
 from dctjax.dct._gearbox_network import gearbox_network, paper_gearbox
-from dctjax.dct._gearbox_shift import rescaled_schedule, shift_driveline
+from dctjax.dct._gearbox_shift import rescaled_schedule, shift_driveline, shift_parameters
 from dctjax.dct._six_speed import six_speed_gearbox, six_speed_parameters
 from dctjax.dct._topology import dct_network
+from dctjax.hybrid import SolverConfig
 
 
 def test_paper_gearbox_shift_is_the_paper_driveline():
@@ -126,3 +133,44 @@ def test_the_larger_ratio_step_has_the_longer_inertia_phase(upshifts):
     the engine-side speed drop, which the ratio step sets: 1-2 (0.58) > 3-4 (0.72) > 5-6."""
     phase = {k[0]: v[3]["inertia_phase_s"] for k, v in upshifts.items()}
     assert phase["1"] > phase["3"] > phase["5"]
+
+
+# About 3-5 min on the 2-core machine (a gradient compile and 8 forward runs): slow set.
+@pytest.mark.slow
+def test_grad_of_rms_jerk_wrt_ramp_pressures_matches_central_differences():
+    """jax.grad of the RMS vehicle jerk of the six-speed 3-4 clutch swap (the new gear engaged
+    from the start, State 2) with respect to the on-coming clutch's torque-phase and
+    inertia-phase pressures, against Richardson-extrapolated central differences, to 1e-3.
+    Constant steps (5e-5 s) as in test_shift's gradient check, so that the cost is a smooth
+    function of the pressures; h = 1e-3 of each pressure."""
+    gb, base = six_speed_gearbox(), six_speed_parameters()
+    params = shift_parameters(gb, base, "3", "4")
+    schedule = rescaled_schedule(
+        ShiftSchedule(t_prep=0.05, t_fill=0.10, t_torque=0.20), params.clutch2
+    )
+    scenario = Scenario(name="", state=2, t_end=0.6, schedule=schedule)
+    config = SolverConfig(fixed_step=5e-5, n_phases=12, max_steps=20000)
+    window = (float(schedule.t_prep), scenario.t_end)
+
+    def rms_jerk(x):
+        sc = eqx.tree_at(
+            lambda s: (s.schedule.cl2_torque_pressure, s.schedule.cl2_inertia_pressure),
+            scenario,
+            (x[0], x[1]),
+        )
+        r = simulate(sc, params, config)
+        ts = r.ts
+        w = ((ts >= window[0]) & (ts <= window[1])).astype(ts.dtype)
+        rms = jnp.sqrt(jnp.sum(w * vehicle_jerk(r, params) ** 2) / jnp.sum(w))
+        return rms, shift_times(r, sc.schedule)[2]
+
+    x0 = jnp.stack([schedule.cl2_torque_pressure, schedule.cl2_inertia_pressure])
+    cost = jax.jit(rms_jerk)
+    grad = np.asarray(jax.jit(jax.grad(lambda x: rms_jerk(x)[0]))(x0))
+    lock = float(cost(x0)[1])
+    assert 0.2 < lock < 0.55  # the shift locks up inside the horizon
+    for i in range(2):
+        fd, moved = richardson_fd(cost, x0, i, 1e-3 * float(x0[i]), -np.inf)
+        print(f"pressure {i}: grad {grad[i]:+.8e} fd {fd:+.8e} lock-up moved {moved:.1e} s")
+        assert np.isfinite(grad[i]) and abs(fd) > 0
+        assert grad[i] == pytest.approx(fd, rel=1e-3)
