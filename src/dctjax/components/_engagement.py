@@ -221,6 +221,8 @@ class SynchroniserEngagement(AbstractSynchroniser):
             force / s.sleeve_mass,
             jnp.where(stage == sy.LOCKED, (force + stop) / s.sleeve_mass, 0.0),
         )
+        neutral = sy.neutral_stop_force(s, a[X], a[V])
+        v_dot = jnp.where(stage == sy.RELEASED, (force + neutral) / s.sleeve_mass, v_dot)
         slip = self.slip(network, y)
         receding = (stage == sy.INDEXING) & (a[FLANK] * mode.directions[self.coupling] < 0)
         back = jnp.where(receding, sy.chamfer_lead(s) * jnp.abs(slip), 0.0)
@@ -246,7 +248,8 @@ class SynchroniserEngagement(AbstractSynchroniser):
     def guards(self, network, t, y: State, mode: Mode, memory: Memory):
         """(end-of-stage guard, back-of-stage guard) of the present stage, positive until it
         fires: 0 ring contact; 1 cone slip zero; 2 past the ring chamfer / pushed back onto the
-        ring; 3 sleeve meets the dog roof; 4 into the tooth gap / back over the roof apex."""
+        ring; 3 sleeve meets the dog roof; 4 into the tooth gap / back over the roof apex; 5, under
+        a release command (negative solenoid), the sleeve out of the dog teeth."""
         s = self.params
         a = self.states(y)
         x = a[X]
@@ -281,6 +284,11 @@ class SynchroniserEngagement(AbstractSynchroniser):
             [mm * (x - s.ring_contact + RESEAT_MARGIN), mm * (x - s.dog_contact + APEX_MARGIN)],
             inf,
         )
+        # Release: a locked sleeve pulled back (negative solenoid command) leaves the dog teeth
+        # when it passes their contact face. Inf while the command is not a release, so that an
+        # engagement's runs are those without release, bit for bit.
+        release = (stage == sy.LOCKED) & (a[VALVE] < 0)
+        end = jnp.where(release, mm * (x - s.dog_contact), end)
         return end, back
 
     def guard(self, network, t, y: State, mode: Mode, memory: Memory) -> jax.Array:
@@ -388,6 +396,9 @@ class SynchroniserEngagement(AbstractSynchroniser):
             locked,
             (stage == sy.INDEXING) & ~forward,
             case(sy.INDEXING, held={X: s.dog_contact, FLANK: -a[FLANK]}),
+            # 5 -> released: the dog teeth part, the coupling opens (cone drag after it).
+            stage == sy.LOCKED,
+            case(sy.RELEASED, locks=mode.locks.at[k].set(0.0), directions=dk.set(sync_dir)),
         ]
         out_y, out_mode = y, mode
         for cond, (yc, mc) in zip(cases[0::2], cases[1::2], strict=True):

@@ -79,7 +79,15 @@ STAGE_NAMES: tuple[str, ...] = (
     "second free fly",
     "indexing",
     "locked",
+    "released",
 )
+RELEASED = 6
+"""Stage after a release: the sleeve, pulled back (a negative solenoid command, the double-acting
+cylinder's other chamber), has left the dog teeth; the coupling is open with the free gear's
+cone drag (eq. 26 line 1), and the sleeve travels back to the neutral stop at x = 0. A released
+sleeve is not engaged again in the same run. The friction of loaded dog teeth, which holds a
+sleeve against the pull, is not modelled: a controller releases a gear once its shaft's clutch
+is open, when the teeth carry only the free line's drag."""
 
 
 class Synchroniser(Parameters):
@@ -234,10 +242,20 @@ def orifice_coefficient(s: Synchroniser) -> Scalar:
 
 def chamber_pressures(s: Synchroniser, x_dot, valve) -> tuple[Scalar, Scalar]:
     """Chamber pressures (p_A, p_B) in bar for sleeve speed `x_dot` (m/s) and solenoid
-    opening `valve` (0..1; the fraction of supply pressure it delivers), quasi-steady flow."""
+    opening `valve` (0..1; the fraction of supply pressure it delivers), quasi-steady flow.
+
+    A negative `valve` (-1..0, a release) supplies chamber B instead, which pulls the sleeve
+    back; chamber A then drains to tank through the orifice."""
     drop = orifice_coefficient(s) * x_dot * jnp.abs(x_dot) / BAR
     p_a = s.tank_pressure + valve * (s.supply_pressure - s.tank_pressure) - drop
     p_b = s.tank_pressure + drop
+    # `where`, not a max: for valve >= 0 the pressures and their derivatives are the
+    # engagement's as before, bit for bit.
+    release = valve < 0
+    p_a = jnp.where(release, s.tank_pressure - drop, p_a)
+    p_b = jnp.where(
+        release, s.tank_pressure - valve * (s.supply_pressure - s.tank_pressure) + drop, p_b
+    )
     return p_a, p_b
 
 
@@ -252,6 +270,14 @@ def end_stop_force(s: Synchroniser, x, v) -> Scalar:
     w = s.stop_smoothing
     pen = (x - s.full_travel) / w
     return -(s.stop_stiffness * w * jax.nn.softplus(pen) + s.stop_damping * jax.nn.sigmoid(pen) * v)
+
+
+def neutral_stop_force(s: Synchroniser, x, v) -> Scalar:
+    """Contact force (N, positive pushes forward) of the neutral stop at x = 0, the end stop's
+    mirror (same stiffness, damping and smoothing); acts only on a released sleeve."""
+    w = s.stop_smoothing
+    pen = -x / w
+    return s.stop_stiffness * w * jax.nn.softplus(pen) - s.stop_damping * jax.nn.sigmoid(pen) * v
 
 
 def wrap_alignment(s: Synchroniser, phi) -> Scalar:
