@@ -15,10 +15,11 @@ from dctjax.components import _synchroniser as sy
 from dctjax.components._control import _ramp
 from dctjax.components._engagement import ENGAGEMENT_STATES, SynchroniserEngagement, X
 from dctjax.hybrid import (
-    EVENT_NONE,
     AbstractSystem,
+    EventKind,
     Memory,
     Mode,
+    Network,
     NetworkBuilder,
     SolverConfig,
     State,
@@ -47,7 +48,7 @@ def rig_network():
 class ReleaseRig(AbstractSystem):
     """One synchroniser: solenoid opened at T_ENGAGE, reversed (a release) at T_RELEASE."""
 
-    network: eqx.Module
+    network: Network
     synchroniser: sy.Synchroniser
     alignment: jax.Array
 
@@ -57,15 +58,12 @@ class ReleaseRig(AbstractSystem):
             self.synchroniser, self.alignment, coupling=0, drive=0, first_actuator=0
         )
 
-    def forces(self, t, y, mode, memory):
+    def forces(self, t, y: State, mode: Mode, memory: Memory):
         dyn, stat, drive = self.engagement.parts(self.network, t, y, mode, memory)
         return drive[None], (dyn[None], stat[None])
 
-    def source_torques(self, t, y: State, mode: Mode, memory: Memory):
-        return self.forces(t, y, mode, memory)[0]
-
-    def capacities(self, t, y: State, mode: Mode, memory: Memory):
-        return self.forces(t, y, mode, memory)[1]
+    def smoothing(self, mode: Mode):
+        return None
 
     def actuator_rates(self, t, y: State, mode: Mode, memory: Memory):
         command = _ramp(t, T_ENGAGE, EDGE) - 2.0 * _ramp(t, T_RELEASE, EDGE)
@@ -114,13 +112,13 @@ def _stage_events(sol):
     return [
         (float(times[i]), int(np.ravel(stages[i])[0]))
         for i in order
-        if coupling[i] <= -1 and kinds[i] != EVENT_NONE
+        if coupling[i] <= -1 and kinds[i] != EventKind.NONE
     ]
 
 
 def test_release_after_lock_opens_the_coupling_and_returns_to_neutral(run):
     sol, _, _ = run
-    assert int(sol.status) == Status.OK
+    assert bool(sol.status == Status.ok)
     events = _stage_events(sol)
     stages = [s for _, s in events]
     assert sy.LOCKED in stages and stages[-1] == sy.RELEASED, events
