@@ -433,7 +433,8 @@ def test_run_out_of_phases_keeps_what_it_did(shift, params):
     t_final = float(r.hybrid.t_final)
     assert bool(r.hybrid.status == Status.out_of_phases)
     assert 0.0 < t_final < scenario.t_end
-    assert f"t = {t_final:.6f} s" in status_text(r) and "n_phases" in status_text(r)
+    assert f"t = {t_final:.6f} s" in status_text(r) and "max_phases" in status_text(r)
+    assert "n_phases" in status_text(r, config_given=True)  # the setting of a given config
     ts = np.asarray(r.ts)
     kept = ts < t_final
     assert kept.sum() > 10
