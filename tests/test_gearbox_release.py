@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from dctjax.components import _synchroniser as sy
-from dctjax.components._control import _ramp
+from dctjax.components._control import smooth_ramp
 from dctjax.components._engagement import ENGAGEMENT_STATES, SynchroniserEngagement, X
 from dctjax.hybrid import (
     AbstractSystem,
@@ -66,7 +66,7 @@ class ReleaseRig(AbstractSystem):
         return None
 
     def actuator_rates(self, t, y: State, mode: Mode, memory: Memory):
-        command = _ramp(t, T_ENGAGE, EDGE) - 2.0 * _ramp(t, T_RELEASE, EDGE)
+        command = smooth_ramp(t, T_ENGAGE, EDGE) - 2.0 * smooth_ramp(t, T_RELEASE, EDGE)
         return self.engagement.rates(self.network, y, mode, command)
 
     def stage_guard(self, t, y: State, mode: Mode, memory: Memory):
