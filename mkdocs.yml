@@ -66,6 +66,7 @@ nav:
       - Calibrate against measurements: jobs/calibrate.md
       - Monte-Carlo over the chamfer alignment: jobs/montecarlo.md
       - Shift types and manoeuvres: jobs/manoeuvres.md
+      - A whole gearbox: jobs/gearbox.md
   - How the model is built:
       - Package layout: layout.md
       - Design: design.md

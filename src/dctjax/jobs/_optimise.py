@@ -50,7 +50,6 @@ import time
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from matplotlib.figure import Figure
 
 from .._output import (
     OutputError,
@@ -67,6 +66,7 @@ from ..analysis._metrics import (
     scenario_metrics,
     vehicle_jerk,
 )
+from ..analysis._plots import subplots
 from ..analysis._report import provenance
 from ..components import _synchroniser as sy
 from ..components._control import (
@@ -265,9 +265,7 @@ def plot_history(path: str, record: dict) -> None:
     """Objective and Lagrangian, constraints and multipliers against the step (PNG)."""
     h = record["history"]
     steps = [r["step"] for r in h]
-    # The object interface, no pyplot: no backend is selected and no global state kept.
-    fig = Figure(figsize=(15, 4))
-    ax = fig.subplots(1, 3)
+    fig, ax = subplots(1, 3, figsize=(15, 4))
     ax[0].plot(steps, [r["objective"] for r in h], "o-", label="objective")
     ax[0].plot(steps, [r["lagrangian"] for r in h], ".--", label="augmented Lagrangian")
     ax[0].set(xlabel="step", ylabel="(start = sum of weights)", title="cost")
@@ -286,8 +284,7 @@ def plot_history(path: str, record: dict) -> None:
 
 def plot_overlay(path: str, params: Params, runs: dict) -> None:
     """Pressures, throttle, speeds, output torque and jerk of each labelled Result (PNG)."""
-    fig = Figure(figsize=(14, 11))
-    ax = fig.subplots(3, 2)
+    fig, ax = subplots(3, 2, figsize=(14, 11))
     ax = ax.ravel()
     for (label, r), style in zip(runs.items(), ("-", "--", ":"), strict=False):
         t = np.asarray(r.ts)
