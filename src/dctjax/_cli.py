@@ -389,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(
             "interrupted: earlier outputs are left as they were (an interrupted montecarlo "
-            "resumes when the same command is run again)",
+            "resumes when the same command is run again, an optimise with --resume DIR)",
             file=sys.stderr,
         )
         return 130
