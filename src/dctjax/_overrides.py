@@ -145,6 +145,14 @@ def flatten(overrides: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def is_setting(leaf) -> bool:
+    """Whether a resolved leaf (`OverrideNames.resolve`) is a setting, which sets the shape or
+    horizon of the solve (an integer such as `max_phases`, or a field without a unit), rather
+    than a model parameter that can be fitted or sampled."""
+    meta = leaf.field.metadata
+    return "kind" in meta or "unit" not in meta
+
+
 class OverrideNames:
     """Resolves an override's name to a leaf of `params` or `scenario`."""
 

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._output import write_csv as write_columns
-from .._overrides import OverrideNames, toml_overrides, with_overrides
+from .._overrides import OverrideNames, is_setting, toml_overrides, with_overrides
 from .._simulate import SCENARIOS, Scenario, output_grid
 from ..analysis._metrics import output_torque
 from ..dct._params import Params
@@ -438,13 +438,12 @@ def parse_fit(text: str) -> tuple[str, Transform]:
 
 def _resolve(names: OverrideNames, name: str):
     leaf = names.resolve(name, None)
-    meta = leaf.field.metadata
-    if "kind" in meta or "unit" not in meta:
+    if is_setting(leaf):
         raise ValueError(
             f"--fit {name}: {leaf.label} is a setting (it sets the shape or horizon of the "
             "solve), not a model parameter; nothing of it can be fitted"
         )
-    if meta.get("shape", None) != ():
+    if leaf.field.metadata.get("shape", None) != ():
         raise ValueError(
             f"--fit {name}: {leaf.label} is not a scalar parameter (only scalar "
             "parameters declared with a unit can be fitted)"

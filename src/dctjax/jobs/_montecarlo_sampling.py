@@ -16,7 +16,7 @@ import equinox as eqx
 import numpy as np
 import scipy.stats
 
-from .._overrides import OverrideNames, with_overrides
+from .._overrides import OverrideNames, is_setting, with_overrides
 
 MAX_SAMPLES = 10_000_000
 """The most samples `monte_carlo` accepts (estimate: ~50 sims/s on 2 cores is 2 days; more is
@@ -159,8 +159,7 @@ def resolve_inputs(params, scenario, vary: Mapping[str, Any] | None) -> list[Inp
         if not isinstance(dist, AbstractDistribution):
             raise ValueError(f"--vary {name}: expected a distribution, got {dist!r}")
         leaf = names.resolve(name, None)
-        meta = leaf.field.metadata
-        if "kind" in meta or "unit" not in meta:
+        if is_setting(leaf):
             raise ValueError(
                 f"--vary {name}: {leaf.label} is a static setting (it sets the "
                 "shape or horizon of the solve) and cannot be sampled"
@@ -169,7 +168,7 @@ def resolve_inputs(params, scenario, vary: Mapping[str, Any] | None) -> list[Inp
             raise ValueError(
                 f"--vary {name}: {leaf.label} is an array; only scalar parameters can be sampled"
             )
-        full = ".".join(leaf.path)
+        full, meta = ".".join(leaf.path), leaf.field.metadata
         inp = Input(leaf.where, leaf.path, full, meta["unit"], meta["bounds"], dist)
         if leaf.path == ("chamfer_alignment",):
             inputs[0] = inp
