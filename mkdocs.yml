@@ -65,6 +65,7 @@ nav:
       - Optimise a shift: jobs/optimise.md
       - Calibrate against measurements: jobs/calibrate.md
       - Monte-Carlo over the chamfer alignment: jobs/montecarlo.md
+      - Shift types and manoeuvres: jobs/manoeuvres.md
   - How the model is built:
       - Package layout: layout.md
       - Design: design.md

@@ -162,6 +162,7 @@ OUTPUT_WRITERS = {
     "jobs._calibrate",
     "jobs._calibrate_data",
     "jobs._compare_friction",
+    "jobs._manoeuvres",
     "jobs._montecarlo",
 }
 """Modules that write a job's output folder or files: each goes through the shared output
@@ -184,7 +185,13 @@ def test_jobs_write_through_the_shared_output_module():
         assert not used, f"{name} builds its own output folder or writer: {used}"
 
 
-NO_LOCAL_IMPORTS = ("_cli", "jobs._montecarlo", "jobs._calibrate", "jobs._calibrate_data")
+NO_LOCAL_IMPORTS = (
+    "_cli",
+    "jobs._montecarlo",
+    "jobs._calibrate",
+    "jobs._calibrate_data",
+    "jobs._manoeuvres",
+)
 OPTIONAL_EXTRAS = {"asammdf", "pyarrow", "pyarrow.parquet", "cmaes"}
 
 

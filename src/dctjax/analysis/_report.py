@@ -38,7 +38,7 @@ from ..dct._powertrain import ACTUATORS
 from ..dct._profile import event_name
 from ..dct._topology import COORDINATES, LOCKS, SOURCES, dct_network
 from ..hybrid import Network
-from ._metrics import scenario_metrics
+from ._metrics import is_manoeuvre, scenario_metrics
 from ._plots import plot_common, plot_shift, plot_synchroniser
 
 
@@ -171,7 +171,7 @@ def run_and_write(
             write_csv(os.path.join(tmp, "signals.csv"), cols)
             marks = [(e["t"], e["name"]) for e in metrics["events"]]
             files = plot_common(tmp, cols, params, marks)
-            if scenario.name != "cruise":
+            if scenario.name != "cruise" and not is_manoeuvre(scenario):
                 files += plot_shift(tmp, cols, params, scenario, metrics)
             if scenario.state == 1 and "sync_outcome" in metrics:
                 metrics["sync_stage_starts"] = {
