@@ -42,7 +42,7 @@ import jax.numpy as jnp
 
 from .._custom_types import Scalar
 from .._parameter import NONNEGATIVE, check_declared, check_value, parameter
-from ._control import AbstractClosedLoopController, Feedback, smooth_ramp
+from ._control import AbstractClosedLoopController, Feedback, knot_profile, smooth_ramp
 
 _M = "manoeuvres.md"
 _P3 = "parameters.md s.3"
@@ -209,7 +209,10 @@ class ClutchToClutchShift(AbstractShiftController):
     lock event. The lock-up ramp starts at the on-coming clutch's lock-up event or
     `lockup_timeout` after the last phase's planned end, whichever comes first. The engine
     torque intervention `intervention` (throttle fraction, added to `throttle`) acts over the
-    inertia phase (to its planned end or the lock-up event) with ramps of `intervention_ramp`.
+    inertia phase (to its planned end or the lock-up event), moved by `intervention_delay` and
+    `intervention_extension`, with ramps of `intervention_ramp`. `feedforward_offsets` (n,)
+    bar shape the controlled clutch's inertia-phase feedforward (knots evenly over the planned
+    inertia phase; zeros: the flat level alone), the optimiser's design profile.
     """
 
     shift_type: ShiftType = eqx.field(static=True, default=ShiftType.POWER_ON_UPSHIFT)
@@ -281,6 +284,29 @@ class ClutchToClutchShift(AbstractShiftController):
         (-1.0, 1.0, True),
     )
     intervention_ramp: Scalar = parameter(0.010, "s", _P4 + " (throttle to zero in ~10 ms; low)")
+    intervention_delay: Scalar = parameter(
+        0.0,
+        "s",
+        "design: the intervention starts this long after the inertia phase does (negative: "
+        "before); estimate: none",
+        (-1.0, 1.0, True),
+    )
+    intervention_extension: Scalar = parameter(
+        0.0,
+        "s",
+        "design: the intervention ends this long after the inertia phase does (negative: "
+        "before); estimate: none",
+        (-1.0, 1.0, True),
+    )
+    feedforward_offsets: jax.Array = parameter(
+        (0.0, 0.0),
+        "bar",
+        "design: added to the controlled clutch's inertia-phase feedforward at knots spread "
+        "evenly over the planned inertia phase (first knot at its start, last at its end; C2 "
+        "smootherstep between them, `_control.knot_profile`); estimate: none",
+        (-10.0, 10.0, True),
+        shape=None,
+    )
     lockup_ramp: Scalar = parameter(0.020, "s", _P4 + " (CL2 to p_max in ~20 ms; low)")
     lockup_timeout: Scalar = parameter(
         0.05,
@@ -302,6 +328,12 @@ class ClutchToClutchShift(AbstractShiftController):
             )
         if isinstance(self.throttle, jax.core.Tracer):
             return
+        offsets = self.feedforward_offsets
+        if offsets.ndim != 1 or offsets.size < 2:
+            raise ValueError(
+                "ClutchToClutchShift.feedforward_offsets: expected a list of at least 2 "
+                f"values (bar), got shape {offsets.shape}"
+            )
         pmax = float(self.max_pressure)
         for name in ("kiss_pressure", "oc_torque_pressure", "inertia_pressure"):
             check_value(f"ClutchToClutchShift.{name}", getattr(self, name), (0.0, pmax, True), ())
@@ -390,15 +422,21 @@ class ClutchToClutchShift(AbstractShiftController):
         # Feedforward of the target's acceleration (the engine inertia's torque) plus PI.
         rate = self.target_slip_rate(t, feedback)
         loop = g * w * (self.kp * e + self.ki * states[0] - self.acceleration_feedforward * rate)
+        # The designed feedforward offsets over the planned inertia phase, on its weight.
+        inertia_start = th if st.torque_first else t0
+        n = self.feedforward_offsets.shape[0]
+        fraction = (t - inertia_start) / self.inertia_duration
+        offset = knot_profile(jnp.linspace(0.0, 1.0, n), self.feedforward_offsets, fraction)
         p = jnp.stack([p_og, p_oc]) if og == CL1 else jnp.stack([p_oc, p_og])
-        p = p.at[ctl].add(loop)
+        p = p.at[ctl].add(loop + w * offset)
         # Lock-up: from the on-coming clutch's lock event (or the timeout after the last
         # phase) to p_max, never below its level.
         t_up = jnp.minimum(t_lock, phase_end + self.lockup_timeout)
         lockup = p[oc] + (pmax - p[oc]) * smooth_ramp(t, t_up, self.lockup_ramp)
         p = p.at[oc].set(jnp.where(t >= t_up, jnp.maximum(p[oc], lockup), p[oc]))
         start, end = window
-        end = jnp.minimum(end, phase_end)
+        start = start + self.intervention_delay
+        end = jnp.minimum(end, phase_end) + self.intervention_extension
         r = self.intervention_ramp
         throttle = self.throttle + self.intervention * (
             smooth_ramp(t, start, r) - smooth_ramp(t, end, r)

@@ -7,6 +7,7 @@ import argparse
 from collections.abc import Callable
 
 from ._optimise import load_study, optimise_shift
+from ._optimise_manoeuvre import is_manoeuvre_run, optimise_manoeuvre
 
 HELP = """Optimise the CL1, CL2 and throttle command profiles (knots) and the synchroniser timing
 t_sync of a study (synchroniser + shift): projected L-BFGS (or Adam, optax) on an augmented
@@ -43,7 +44,13 @@ def run(args, error: Callable[..., int]) -> int:
     try:
         # A resumed run without --config takes the study saved in its work folder.
         study = load_study(args.config) if args.config else None
-        record = optimise_shift(
+        # A closed-loop manoeuvre's study designs its controller (`_optimise_manoeuvre`).
+        job = (
+            optimise_manoeuvre
+            if is_manoeuvre_run(study, out, bool(args.resume))
+            else optimise_shift
+        )
+        record = job(
             study,
             out,
             resume=bool(args.resume),

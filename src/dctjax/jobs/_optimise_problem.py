@@ -46,7 +46,7 @@ from ..hybrid import (
     status_code,
     status_message,
 )
-from ._optimise_study import TERMS, Study
+from ._optimise_study import MANOEUVRE_STUDIES, TERMS, Study
 
 # --- the start and its projection onto the knots -------------------------------------------
 
@@ -398,6 +398,11 @@ class Problem:
         config: SolverConfig | None = None,
         alignments=None,
     ):
+        if study.study in MANOEUVRE_STUDIES:
+            raise ValueError(
+                f"study {study.study!r} is a closed-loop manoeuvre: its problem is "
+                "_optimise_manoeuvre.ManoeuvreProblem (dctjax optimise picks it)"
+            )
         self.study = study
         self.params = parameter_set(study.parameter_set) if params is None else params
         base = SCENARIOS[study.study]()
@@ -660,8 +665,11 @@ class Problem:
 
 
 def clash(lanes) -> bool:
-    """Whether any lane's synchroniser locked without ring unblocking (a clash) or failed."""
+    """Whether any lane's synchroniser locked without ring unblocking (a clash) or failed;
+    lanes with their own `clash` flags (a manoeuvre's) are read by them."""
     status = np.asarray(lanes["status"])
+    if "clash" in lanes:
+        return bool(np.any(status != status_code(Status.ok)) or np.any(lanes["clash"]))
     locked = np.asarray(lanes["t_s2_lock"]) < NEVER
     return bool(
         np.any(status != status_code(Status.ok))

@@ -12,7 +12,8 @@ from typing import Any
 import equinox as eqx
 
 from .._parameter import Parameters, describe_bounds, setting
-from .._simulate import SCENARIOS
+from .._simulate import SCENARIOS, SHIFT_SCENARIOS
+from ..components._shift_control import ClutchToClutchShift
 from ..dct._params import PARAMETER_SETS
 
 # --- settings ------------------------------------------------------------------------------
@@ -63,6 +64,10 @@ class DesignSpace(Parameters):
         "estimate: no later than the torque phase of the paper's schedule (1.1 s)",
         (0.0, 60.0, True),
     )
+    gains: bool = eqx.field(static=True, default=True)
+    """(manoeuvres) the slip loop's gains kp and ki are free."""
+    intervention: bool = eqx.field(static=True, default=True)
+    """(manoeuvres) the engine torque intervention's level and timing are free."""
 
 
 class Objective(Parameters):
@@ -251,7 +256,52 @@ diffrax's integral one (`INTEGRAL_CONTROLLER`)."""
 PLACEMENTS = ("schedule", "even")
 CHOICES = {"placement": PLACEMENTS, "method": METHODS, "controller": CONTROLLERS}
 """The settings that take a word, and the words allowed."""
-STUDY_CHOICES = tuple(sorted(set(SCENARIOS) - {"cruise"}))
+MANOEUVRE_STUDIES = tuple(
+    n for n in SHIFT_SCENARIOS if isinstance(SCENARIOS[n]().schedule, ClutchToClutchShift)
+)
+"""The closed-loop shifts a study may design (`_optimise_manoeuvre`): the controller's
+feedforward, gains and torque intervention instead of the Figure 5 schedule."""
+STUDY_CHOICES = tuple(
+    sorted(set(SCENARIOS) - {"cruise"} - (set(SHIFT_SCENARIOS) - set(MANOEUVRE_STUDIES)))
+)
+SCHEDULE_ONLY_KEYS = {
+    "design": ("window_start", "window_length", "placement", "throttle", "t_sync"),
+    "constraints": ("pressure_rate_limit", "sync_margin", "cl1_fall"),
+}
+"""Keys that shape the open-loop schedule's design and have no meaning for a manoeuvre (its
+feedforward knots span the planned inertia phase, its pressure rate is the controller's own
+limit, and its synchroniser S2 stays engaged); `t_sync_min` and `t_sync_max` go with
+`t_sync`."""
+MANOEUVRE_ONLY_KEYS = {"design": ("gains", "intervention")}
+"""Keys of a manoeuvre's design that an open-loop schedule has not."""
+
+
+def _not_applying(study: str) -> dict[str, tuple[str, ...]]:
+    """The keys of each table that do not apply to the study named `study`."""
+    if study not in MANOEUVRE_STUDIES:
+        return dict(MANOEUVRE_ONLY_KEYS)
+    out = dict(SCHEDULE_ONLY_KEYS)
+    out["design"] = out["design"] + ("t_sync_min", "t_sync_max")
+    return out
+
+
+def _check_keys_apply(data: dict, study: str, origin: str) -> None:
+    """`ValueError` naming a key given in `data` that does not apply to `study`."""
+    manoeuvre = study in MANOEUVRE_STUDIES
+    refused = _not_applying(study)
+    for table, keys in refused.items():
+        given = [k for k in keys if k in data.get(table, {})]
+        if given:
+            what = (
+                f"the closed-loop manoeuvre {study!r}"
+                if manoeuvre
+                else f"the open-loop study {study!r} (the manoeuvres' only: "
+                f"{', '.join(MANOEUVRE_STUDIES)})"
+            )
+            raise ValueError(
+                f"{origin}: [{table}] {', '.join(given)}: do{'es' if len(given) == 1 else ''} "
+                f"not apply to {what}; remove {'it' if len(given) == 1 else 'them'}"
+            )
 
 
 class Study(eqx.Module):
@@ -301,6 +351,7 @@ def study_from_dict(data: dict, origin: str = "study") -> Study:
     study = top.get("study", "baseline")
     if study not in STUDY_CHOICES:
         raise ValueError(f"{origin}: study: allowed {', '.join(STUDY_CHOICES)}, got {study!r}")
+    _check_keys_apply(data, study, origin)
     pset = top.get("parameter_set", "default")
     if pset not in PARAMETER_SETS:
         raise ValueError(
@@ -394,8 +445,12 @@ def study_toml(study: Study) -> str:
     """The study as a TOML text `load_study` reads back."""
     d = study_dict(study)
     lines = [f'study = "{d["study"]}"', f'parameter_set = "{d["parameter_set"]}"']
+    # (the keys that do not apply to the study are left out, so that it reads back)
+    skip = _not_applying(study.study)
     for table in _TABLES:
         lines.append(f"\n[{table}]")
         for k, v in d[table].items():
+            if k in skip.get(table, ()):
+                continue
             lines.append(f"{k} = {str(v).lower() if isinstance(v, bool) else repr(v)}")
     return "\n".join(lines) + "\n"
