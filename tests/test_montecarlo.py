@@ -7,22 +7,28 @@ multi-process runs start their own processes and are in the slow set.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pathlib
+import re
 import socket
 import subprocess
 import sys
 import textwrap
 
+import equinox as eqx
 import numpy as np
 import pytest
 
 from dctjax._cli import main
 from dctjax._output import MARKER, DamagedFileError, OutputError, work_path
-from dctjax._simulate import synchroniser_study
+from dctjax._simulate import SCENARIOS, simulate, synchroniser_study
+from dctjax.analysis._metrics import manoeuvre_metrics
+from dctjax.dct._params import Params
 from dctjax.hybrid import BATCH_CONFIG
 from dctjax.jobs import _montecarlo as mc
+from dctjax.jobs._montecarlo_manoeuvre import METRICS, manoeuvre_monte_carlo
 
 N, CHUNK = 16, 8
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -647,3 +653,60 @@ def test_full_horizon_runs_the_shift():
     assert np.all(t["status"] == 0) and np.all(np.isfinite(t["cl2_lock_s"]))
     np.testing.assert_allclose(t["cl2_lock_s"], 1.40836, atol=1e-4)
     np.testing.assert_allclose(t["shift_duration_s"], t["cl2_lock_s"] - 0.95)
+
+
+# --- a manoeuvre -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--vary", "nope=uniform(0, 1)"], "nope"),
+        (["--vary", "friction=uniform(-1, 1)"], "--vary friction: .* outside the allowed range"),
+        (["--horizon", "full"], "--horizon and --cold-start apply to the synchroniser studies"),
+    ],
+)
+def test_manoeuvre_refuses_what_does_not_apply_exit_2(argv, message, tmp_path, capsys):
+    args = ["montecarlo", "--study", "downshift-power-on", "--n", "2", "--out", str(tmp_path / "o")]
+    assert main(args + argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert re.search(message, err), err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_manoeuvre_samples_match_manoeuvre_metrics(tmp_path):
+    """Three samples of the power-on downshift over alignment and +-20 % friction, in one
+    compiled batch: each sample's metrics equal `manoeuvre_metrics` of its own run (solver
+    accuracy), with the energy account closed, no stall, no clash; the output is written."""
+    table, summary = manoeuvre_monte_carlo(
+        "downshift-power-on",
+        3,
+        vary={"friction": "uniform(0.8, 1.2)"},
+        chunk_size=3,
+        out=str(tmp_path / "mc"),
+        progress=False,
+    )
+    assert summary["solver_ok"] == 3
+    assert summary["stalled"]["count"] == 0 and summary["clash"]["count"] == 0
+    assert (tmp_path / "mc" / "samples.csv").is_file()
+    p0 = Params()
+    for i in range(3):
+        f = float(table["friction"][i])
+        p = p0
+        for c in ("clutch1", "clutch2"):
+            cl = getattr(p, c)
+            p = eqx.tree_at(
+                lambda q, c=c: (getattr(q, c).mu_dynamic, getattr(q, c).mu_static),
+                p,
+                (cl.mu_dynamic * f, cl.mu_static * f),
+            )
+        sc = SCENARIOS["downshift-power-on"]()
+        sc = dataclasses.replace(sc, chamfer_alignment=float(table["chamfer_alignment"][i]))
+        m = manoeuvre_metrics(simulate(sc, p), p, sc)
+        assert m["energy_residual_rel"] < 1e-6
+        for k in METRICS:
+            if k == "energy_residual_rel":
+                continue  # (round-off of two runs, checked above against its bound)
+            np.testing.assert_allclose(table[k][i], m[k], rtol=1e-5, atol=1e-7, err_msg=k)

@@ -9,6 +9,7 @@ from collections.abc import Callable
 from .._output import OutputError
 from ..dct._params import parameter_set
 from . import _montecarlo as mc
+from ._montecarlo_manoeuvre import MANOEUVRE_SCENARIOS, manoeuvre_monte_carlo
 
 HELP = (
     "Monte-Carlo of a synchroniser study over the chamfer alignment: per-sample table, "
@@ -16,7 +17,49 @@ HELP = (
 )
 
 
+def run_manoeuvre(args, error: Callable[..., int]) -> int:
+    """`dctjax montecarlo --study MANOEUVRE`: the whole run of each sample, its comfort
+    metrics (`_montecarlo_manoeuvre`)."""
+    if args.horizon != "engagement" or args.cold_start:
+        return error(
+            f"--horizon and --cold-start apply to the synchroniser studies; a manoeuvre "
+            f"({args.study}) always runs whole from t = 0"
+        )
+    try:
+        vary = mc.parse_vary(args.vary or [])
+        params = parameter_set(args.params or "default")
+        _, s = manoeuvre_monte_carlo(
+            args.study,
+            args.n,
+            vary=vary,
+            seed=args.seed,
+            chunk_size=args.chunk,
+            sampler=args.sampler,
+            params=params,
+            out=args.out,
+            progress=not args.no_progress,
+        )
+    except (OutputError, ValueError) as e:
+        return error(e)
+    except OSError as e:
+        return error(f"writing {args.out} failed: {e}", 1)
+    brief = {k: s[k] for k in ("n", "solver_ok", "stalled", "clash")}
+    brief["metrics"] = {
+        k: {q: v.get(q) for q in ("mean", "q05", "q95", "max")} for k, v in s["metrics"].items()
+    }
+    print(json.dumps(brief, indent=2))
+    if s["solver_ok"] < s["n"]:
+        return error(
+            f"{s['n'] - s['solver_ok']} of {s['n']} solves did not finish "
+            f"(column status in {args.out}/samples.csv)",
+            1,
+        )
+    return 0
+
+
 def run(args, error: Callable[..., int]) -> int:
+    if args.study in MANOEUVRE_SCENARIOS:
+        return run_manoeuvre(args, error)
     try:
         vary = mc.parse_vary(args.vary or [])
         params = parameter_set(args.params or "default")
@@ -67,7 +110,13 @@ def run(args, error: Callable[..., int]) -> int:
 def register(sub, error: Callable[..., int], params_help: str) -> None:
     """Add the `montecarlo` subcommand to the subparsers `sub` of `dctjax`."""
     p = sub.add_parser("montecarlo", help=HELP, description=HELP)
-    p.add_argument("--study", default="baseline", help="one of the paper's studies")
+    p.add_argument(
+        "--study",
+        default="baseline",
+        help="one of the paper's studies, or a manoeuvre ("
+        + ", ".join(MANOEUVRE_SCENARIOS)
+        + "; --vary friction=DIST scales both clutches' friction coefficients)",
+    )
     p.add_argument("--n", type=int, default=1024, help="number of samples")
     p.add_argument(
         "--out",

@@ -421,6 +421,7 @@ def exact_manoeuvre_metrics(
     r = simulate(sc, p, check=False)
     m = manoeuvre_metrics(r, p, sc)
     m["status"] = Status[r.hybrid.status]
+    m["ok"] = bool(r.hybrid.status == Status.ok)
     valid = np.asarray(r.valid)
     m["clash"] = bool(np.any(np.asarray(r.coupling("locks", "S2"))[valid] != 1.0))
     return m, r
@@ -471,7 +472,7 @@ def verify_manoeuvre(problem: ManoeuvreProblem, controllers: dict, n: int) -> di
                 }
             s["stalls"] = sum(r["engine_speed_min_radps"] <= IDLE for r in rows)
             s["clashes"] = sum(r["clash"] for r in rows)
-            s["solver_ok"] = sum(r["status"] == Status.ok for r in rows)
+            s["solver_ok"] = sum(r["ok"] for r in rows)
             summary[group] = s
         out[label] = summary
     return out
