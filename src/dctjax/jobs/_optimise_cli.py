@@ -23,7 +23,9 @@ Example:
   dctjax optimise --config optimise/baseline.toml --out out/optimise-baseline
   dctjax optimise --resume out/optimise-baseline        # after an interruption
 
-A study TOML holds `study = "baseline"` (or another study, or "clutch-shift"),
+A study TOML holds `study = "baseline"` (or another study, or "clutch-shift", or a
+closed-loop manoeuvre such as "downshift-power-on", whose controller calibration is designed
+instead: optimise/downshift.toml),
 `parameter_set`, and the tables [design] [objective] [constraints] [optimiser] [robust]
 [solver] (every key, its unit and allowed range: optimise/README.md)."""
 
