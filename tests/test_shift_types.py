@@ -263,14 +263,12 @@ def test_closed_loop_holds_the_coast_downshift_duration_under_friction_change(pa
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="in the coast upshift the planned handover sets the duration in both loops (the "
-    "engine falls by its ~13 N m drag alone, 4.5 s inertia phase): measured 0.025 s closed "
-    "loop against 0.009 s open loop; the loop buys tracking and a smaller shuffle instead "
-    "(test_closed_loop_tracks_the_coast_upshift_under_friction_change)",
-)
 def test_closed_loop_holds_the_coast_upshift_duration_under_friction_change(params):
+    """Measured 2026-12-24: durations 4.2560 / 4.2567 / 4.2571 s closed loop at friction x0.8 /
+    x1 / x1.2, 5.6136 / 5.6255 / 5.6309 s open loop: changes 0.0006 s against 0.0119 s. With
+    the target's peak rate below the engine's drag deceleration (inertia phase 5.5 s) the
+    loop never saturates at CL1's kiss point, and the lock-up, where the engine crosses the
+    4th-gear speed, follows the target; over 4.5 s it did not (0.025 s against 0.009 s)."""
     _robustness("upshift-coast", params)
 
 

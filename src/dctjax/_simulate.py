@@ -279,17 +279,22 @@ def upshift_coast_scenario() -> Scenario:
     """Coast 3->4 upshift at zero throttle from 150 rad/s: inertia phase first, CL1 slipping
     under control while the engine falls by its drag torque (the Figure 2 map's zero-throttle
     row, ~13 N m here, against 0.8 kg m^2: about 16 rad/s^2, so the 38 rad/s gear gap takes
-    2.4 s at the least and the smootherstep target, whose peak rate is 15/8 of its mean, 4.5 s
-    with a margin for the loop), then the torque handover to CL2."""
+    2.4 s at the least), then the torque handover to CL2. The smootherstep target's peak
+    rate is 15/8 of its mean: over 5.5 s its 41 rad/s (gap plus overshoot) peak at 14 rad/s^2,
+    below the drag's deceleration, so CL1 never has to fall below its kiss point and the loop
+    never saturates (over 4.5 s, 17 rad/s^2: the engine then falls by its drag alone where the
+    target is steepest, and the lock-up time moved by 0.025 s at +-20 % friction against 0.009
+    s open loop; over 5.5 s 0.0006 s against 0.012 s, measured 2026-12-24). The horizon holds
+    the open loop's later lock-up (5.68 s) and the shuffle after it."""
     return _shift(
         "upshift-coast",
         ShiftType.COAST_UPSHIFT,
         150.0,
-        5.0,
+        6.5,
         throttle=0.0,
         inertia_pressure=1.44,
         oc_torque_pressure=1.6,
-        inertia_duration=4.5,
+        inertia_duration=5.5,
     )
 
 
