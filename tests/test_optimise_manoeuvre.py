@@ -57,6 +57,10 @@ def test_the_four_shift_types_are_the_manoeuvre_studies():
             {"study": "baseline", "design": {"gains": False}},
             r"\[design\] gains: does not apply to the open-loop study 'baseline'",
         ),
+        (
+            {"study": "late-sync", "robust": {"friction_spread": 0.2}},
+            r"\[robust\] friction_spread: does not apply to the open-loop study",
+        ),
         ({"study": "launch-3rd"}, "study: allowed"),
         ({"study": "tip-in-3rd"}, "study: allowed"),
         ({"study": "downshift-power-on", "design": {"gains": 1}}, "gains: allowed true or false"),

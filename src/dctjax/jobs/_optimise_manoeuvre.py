@@ -24,6 +24,12 @@ clutches here); no stall (the engine's lowest speed above `IDLE`). A clash (S2, 
 throughout, leaving its lock) or a failed solve makes a step infeasible (`clash`). The box
 of the design is held exactly by projection (clipping); the controller's own rate limit
 bounds the pressure rate. The loop is `_optimise_algorithm.optimise`, unchanged.
+
+Lanes (one `vmap`): each of `Robust.alignments` chamfer alignments at nominal friction or,
+with `Robust.friction_spread` s > 0, at both clutches' friction coefficients times 1 - s, 1
+and 1 + s; the terms are their mean (plus the quantile term), the constraints the worst lane
+(the energies against the start's worst lane). An alignment enters only a manoeuvre that
+moves S2; friction enters every one.
 """
 
 from __future__ import annotations
@@ -247,7 +253,12 @@ class ManoeuvreProblem:
             k = study.robust.alignments
             pitch = float(sy.pitch(self.params.synchroniser))
             alignments = a0 + pitch * np.arange(k) / k
-        self.alignments = jnp.asarray(alignments, jnp.float64)
+        # Lanes: every alignment at every friction factor of both clutches.
+        spread = study.robust.friction_spread
+        factors = [1.0] if spread == 0 else [1.0 - spread, 1.0, 1.0 + spread]
+        a, f = np.meshgrid(np.asarray(alignments, float), factors, indexing="ij")
+        self.alignments = jnp.asarray(a.ravel(), jnp.float64)
+        self.friction = jnp.asarray(f.ravel(), jnp.float64)
         self.config = self._config()
         self._lanes_jit = jax.jit(self._lanes)
         self.duration_budget = self._duration_budget()
@@ -315,12 +326,13 @@ class ManoeuvreProblem:
     def _lanes(self, u, windows):
         ctl = self.design.schedule(u)
 
-        def one(a):
+        def one(a, f):
             sc = eqx.tree_at(lambda s: (s.schedule, s.chamfer_alignment), self.scenario, (ctl, a))
-            r = simulate(sc, self.params, self.config)
-            return manoeuvre_run_metrics(r, self.params, ctl, windows)
+            p = _with_friction(self.params, f)
+            r = simulate(sc, p, self.config)
+            return manoeuvre_run_metrics(r, p, ctl, windows)
 
-        return jax.vmap(one)(self.alignments)
+        return jax.vmap(one)(self.alignments, self.friction)
 
     def _aggregate(self, lanes):
         r = self.study.robust
@@ -417,7 +429,7 @@ def exact_manoeuvre_metrics(
     sc = dataclasses.replace(problem.scenario, schedule=controller)
     if alignment is not None:
         sc = eqx.tree_at(lambda s: s.chamfer_alignment, sc, jnp.asarray(alignment))
-    p = _with_friction(problem.params, friction) if friction != 1.0 else problem.params
+    p = _with_friction(problem.params, friction)
     r = simulate(sc, p, check=False)
     m = manoeuvre_metrics(r, p, sc)
     m["status"] = Status[r.hybrid.status]

@@ -221,6 +221,13 @@ class Robust(Parameters):
     alignments: int = setting(1, "-", "1: the study's alignment only", (1, 4096, True), kind=int)
     quantile: float = setting(0.9, "-", "estimate: a high quantile of each term", (0.0, 1.0, True))
     quantile_weight: float = setting(0.0, "-", "0: the mean alone", (0.0, 1e6, True))
+    friction_spread: float = setting(
+        0.0,
+        "-",
+        "(manoeuvres) 0: nominal friction only; else lanes also at both clutches' friction "
+        "coefficients times 1 - spread and 1 + spread (estimate: 0.2, the closed-loop checks)",
+        (0.0, 0.5, True),
+    )
 
 
 class Solver(Parameters):
@@ -272,7 +279,7 @@ SCHEDULE_ONLY_KEYS = {
 feedforward knots span the planned inertia phase, its pressure rate is the controller's own
 limit, and its synchroniser S2 stays engaged); `t_sync_min` and `t_sync_max` go with
 `t_sync`."""
-MANOEUVRE_ONLY_KEYS = {"design": ("gains", "intervention")}
+MANOEUVRE_ONLY_KEYS = {"design": ("gains", "intervention"), "robust": ("friction_spread",)}
 """Keys of a manoeuvre's design that an open-loop schedule has not."""
 
 
