@@ -5,6 +5,7 @@ run that lowers the objective."""
 
 import dataclasses
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -132,10 +133,12 @@ def test_feedforward_offsets_act_in_the_inertia_phase_only():
     c0 = SCENARIOS["downshift-power-on"]().schedule
     c1 = dataclasses.replace(c0, feedforward_offsets=np.array([0.5, 0.5, 0.5]))
     ctl = c0.shift_type.controlled
+    fb = Feedback(jnp.asarray(200.0), jnp.array([-40.0, 5.0, 0.0]), jnp.full(3, 1e9))
+    # (one compile for both calibrations, same structure: eager ops cost seconds here)
+    desired = eqx.filter_jit(lambda c, t: c.desired(t, fb, jnp.zeros(3))[0])
     for t, expected in ((0.02, 0.0), (0.3, 0.5), (0.6, 0.5), (0.9, 0.0)):
-        fb = Feedback(jnp.asarray(200.0), jnp.array([-40.0, 5.0, 0.0]), jnp.full(3, 1e9))
-        zero = c0.desired(t, fb, jnp.zeros(3))[0]
-        moved = c1.desired(t, fb, jnp.zeros(3))[0]
+        zero = desired(c0, jnp.asarray(t))
+        moved = desired(c1, jnp.asarray(t))
         assert float(moved[ctl] - zero[ctl]) == pytest.approx(expected, abs=1e-12)
         assert float(moved[1 - ctl]) == float(zero[1 - ctl])
 

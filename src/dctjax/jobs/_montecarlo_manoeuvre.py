@@ -51,6 +51,7 @@ from ._montecarlo_sampling import (
     resolve_inputs,
 )
 from ._montecarlo_summary import CONFIDENCE, wilson_interval
+from ._optimise_manoeuvre import with_clutch_friction
 
 MANOEUVRE_SCENARIOS = SHIFT_SCENARIOS
 """The manoeuvres `dctjax montecarlo --study` accepts besides the paper's studies."""
@@ -120,22 +121,11 @@ def manoeuvre_lane_metrics(result, params: Params, scenario) -> dict[str, jax.Ar
     }
 
 
-def _with_friction(params: Params, factor) -> Params:
-    for c in ("clutch1", "clutch2"):
-        clutch = getattr(params, c)
-        params = eqx.tree_at(
-            lambda q, c=c: (getattr(q, c).mu_dynamic, getattr(q, c).mu_static),
-            params,
-            (clutch.mu_dynamic * factor, clutch.mu_static * factor),
-        )
-    return params
-
-
 @eqx.filter_jit
 def _batch(params, scenario, keys, values, friction):
     def one(v, f):
         p, sc = apply_inputs(params, scenario, keys, v)
-        p = _with_friction(p, f)
+        p = with_clutch_friction(p, f)
         r = simulate(sc, p, check=False)
         return manoeuvre_lane_metrics(r, p, sc)
 

@@ -328,7 +328,7 @@ class ManoeuvreProblem:
 
         def one(a, f):
             sc = eqx.tree_at(lambda s: (s.schedule, s.chamfer_alignment), self.scenario, (ctl, a))
-            p = _with_friction(self.params, f)
+            p = with_clutch_friction(self.params, f)
             r = simulate(sc, p, self.config)
             return manoeuvre_run_metrics(r, p, ctl, windows)
 
@@ -409,8 +409,9 @@ class ManoeuvreProblem:
 # --- re-simulation, verification, outputs ---------------------------------------------------
 
 
-def _with_friction(params: Params, factor: float) -> Params:
-    """`params` with both clutches' friction coefficients times `factor`."""
+def with_clutch_friction(params: Params, factor) -> Params:
+    """`params` with both clutches' static and dynamic friction coefficients times `factor`
+    (-; a float or a traced scalar)."""
     for c in ("clutch1", "clutch2"):
         clutch = getattr(params, c)
         params = eqx.tree_at(
@@ -429,7 +430,7 @@ def exact_manoeuvre_metrics(
     sc = dataclasses.replace(problem.scenario, schedule=controller)
     if alignment is not None:
         sc = eqx.tree_at(lambda s: s.chamfer_alignment, sc, jnp.asarray(alignment))
-    p = _with_friction(problem.params, friction)
+    p = with_clutch_friction(problem.params, friction)
     r = simulate(sc, p, check=False)
     m = manoeuvre_metrics(r, p, sc)
     m["status"] = Status[r.hybrid.status]
