@@ -305,13 +305,18 @@ def scenario_metrics(result, params, scenario) -> dict:
         m["post_sync_vibration_rms_Nm"] = post_sync_vibration(result, params, scenario)
     if locked:
         sel = (ts >= t_lock + 0.1) & (ts <= t_lock + 0.1 + period)
-        eng = float(np.mean(np.asarray(result.speed("theta1"))[sel]))
-        wheel = float(
-            np.mean(np.asarray(result.speed("theta13") + result.speed("theta15"))[sel] / 2)
-        )
-        d = params.driveline
-        m["engine_speed_after_lockup_radps"] = eng
-        m["engine_speed_4th_ratio_radps"] = wheel * float(d.gamma2 * d.gamma4)
+        if sel.any():
+            eng = float(np.mean(np.asarray(result.speed("theta1"))[sel]))
+            wheel = float(
+                np.mean(np.asarray(result.speed("theta13") + result.speed("theta15"))[sel] / 2)
+            )
+            d = params.driveline
+            m["engine_speed_after_lockup_radps"] = eng
+            m["engine_speed_4th_ratio_radps"] = wheel * float(d.gamma2 * d.gamma4)
+        else:
+            # The horizon ends less than 0.1 s after lock-up: no settled window to average.
+            m["engine_speed_after_lockup_radps"] = float("nan")
+            m["engine_speed_4th_ratio_radps"] = float("nan")
     return m
 
 
