@@ -38,7 +38,13 @@ from dctjax.jobs._optimise import (
     study_from_dict,
     study_toml,
 )
-from dctjax.jobs._optimise_algorithm import _two_loop
+from dctjax.jobs._optimise_algorithm import (
+    SAMPLE_RADIUS,
+    LbfgsState,
+    _lbfgs_step,
+    _two_loop,
+    min_norm_element,
+)
 
 # --- study validation (no solve) -----------------------------------------------------------
 
@@ -321,6 +327,63 @@ def test_two_loop_direction_meets_the_secant_equation_and_descends():
     eigen_pairs = [(v, a @ v) for v in vectors.T]
     g = rng.normal(size=n)
     np.testing.assert_allclose(_two_loop(g, eigen_pairs), -np.linalg.solve(a, g), rtol=1e-10)
+
+
+def test_min_norm_element_is_the_shortest_point_of_the_hull():
+    """Against a dense sampling of the simplex: no convex combination of the gradients is
+    shorter than the element returned, which is itself a convex combination (it lies in the
+    hull: each constraint x . n <= max_i g_i . n holds for random directions n)."""
+    rng = np.random.default_rng(3)
+    for m, n in [(2, 3), (3, 5), (4, 6), (4, 2)]:
+        g = rng.normal(size=(m, n)) + rng.normal(size=n)
+        v = min_norm_element(g)
+        w = rng.dirichlet(np.ones(m), size=20000)
+        assert np.linalg.norm(v) <= np.min(np.linalg.norm(w @ g, axis=1)) + 1e-12
+        for d in rng.normal(size=(50, n)):
+            assert float(v @ d) <= float(np.max(g @ d)) + 1e-12
+    # The hull of +-e1 (plus e2) is the segment through (0, 1): the kink's common descent.
+    np.testing.assert_allclose(
+        min_norm_element([[10.0, 1.0], [-10.0, 1.0]]), [0.0, 1.0], atol=1e-12
+    )
+
+
+def _kink_problem(f, grad):
+    """A stand-in `Problem` of the L-BFGS step: box-free projection, Lagrangian `f`."""
+    from types import SimpleNamespace
+
+    opt = SimpleNamespace(initial_step=0.1, backtracks=10, armijo=1e-4, penalty=10.0)
+    return SimpleNamespace(
+        study=SimpleNamespace(optimiser=opt),
+        project=lambda u: np.asarray(u, float),
+        lagrangian=lambda u, mult, penalty: (f(np.asarray(u)), None),
+        value_and_grad=lambda u, mult, penalty: ((f(np.asarray(u)), None), grad(np.asarray(u))),
+    )
+
+
+def test_line_search_crosses_a_kink_by_sampled_gradients():
+    """f = 10 |x| + y just right of the kink x = 0: the steepest descent (-10, -1) crosses the
+    kink at every trial the line search can take (1e-4 to 0.1 design units), so f rises along
+    it; the gradients sampled within SAMPLE_RADIUS on both sides span (0, 1), the common
+    descent along y (the draw seeded by step 7 falls on both sides), and the step takes it.
+    Deterministic in the step number (resume)."""
+
+    def f(u):
+        return 10.0 * abs(u[0]) + u[1]
+
+    def grad(u):
+        return np.array([10.0 * np.sign(u[0]), 1.0])
+
+    problem = _kink_problem(f, grad)
+    u = np.array([1e-4 * SAMPLE_RADIUS, 0.0])
+    new, state, search = _lbfgs_step(problem, u, f(u), grad(u), {}, LbfgsState(), 7)
+    assert search["kind"] == "sampled" and search["sampled_gradients"] == 3
+    assert f(new) < f(u) - 1e-3 and abs(new[0]) <= abs(u[0]) + SAMPLE_RADIUS
+    again = _lbfgs_step(problem, u, f(u), grad(u), {}, LbfgsState(), 7)[0]
+    np.testing.assert_array_equal(new, again)
+    # Away from the kink the steepest descent is taken and nothing is sampled.
+    u = np.array([1.0, 0.0])
+    new, _, search = _lbfgs_step(problem, u, f(u), grad(u), {}, LbfgsState(), 7)
+    assert search["kind"] == "steepest" and search["sampled_gradients"] == 0 and f(new) < f(u)
 
 
 def test_a_failed_check_in_the_compiled_gradient_is_a_clear_error():

@@ -458,9 +458,9 @@ def optimise_shift(
 
 def simulation_count(history, gradient_ratio: float | None = None) -> dict:
     """Simulations an optimisation used: each gradient step is one simulation plus its
-    measured cost ratio (gradient time / forward time), if given, and each forward run of a
-    line search one."""
-    n = len(history)
+    measured cost ratio (gradient time / forward time), if given, as is each gradient a
+    line search sampled, and each forward run of a line search one."""
+    n = len(history) + sum(h.get("line_search", {}).get("sampled_gradients", 0) for h in history)
     forwards = sum(h.get("forward_evaluations", 0) for h in history)
     return {
         "gradient_evaluations": n,

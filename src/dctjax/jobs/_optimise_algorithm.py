@@ -65,6 +65,43 @@ def _two_loop(g, pairs) -> np.ndarray:
     return -q
 
 
+def min_norm_element(gradients) -> np.ndarray:
+    """The shortest vector of the convex hull of the rows of `gradients` ((m, n), m small):
+    the gradient-sampling direction's negative (Burke, Lewis and Overton, SIAM J. Optim. 15,
+    2005), solved exactly over the hull's faces (each subset's affine least-squares point, kept
+    where its weights are non-negative)."""
+    g = np.asarray(gradients, float)
+    m = g.shape[0]
+    best, best_norm = g[int(np.argmin(np.linalg.norm(g, axis=1)))], np.inf
+    for mask in range(1, 2**m):
+        idx = [i for i in range(m) if mask >> i & 1]
+        sub = g[idx]
+        # min |sub' w|^2 subject to sum w = 1: the KKT system of the equality-constrained form.
+        k = len(idx)
+        a = np.zeros((k + 1, k + 1))
+        a[:k, :k] = sub @ sub.T
+        a[:k, k] = a[k, :k] = 1.0
+        rhs = np.zeros(k + 1)
+        rhs[k] = 1.0
+        w = np.linalg.lstsq(a, rhs, rcond=None)[0][:k]
+        if np.all(w >= -1e-12):
+            v = np.maximum(w, 0.0) / np.sum(np.maximum(w, 0.0)) @ sub
+            if np.linalg.norm(v) < best_norm:
+                best, best_norm = v, float(np.linalg.norm(v))
+    return best
+
+
+SAMPLES = 3
+"""Gradients sampled around a point where the line search failed (estimate: with the point's
+own, a hull of four gradients spans the two or three kinks that meet there, a clutch lock
+and a stick-slip, measured on the robust study 2026-12-24)."""
+
+SAMPLE_RADIUS = 1e-3
+"""Design units (0.01 bar, 0.1 ms of t_sync, 1e-3 throttle): the radius of the sampled
+neighbourhood (estimate: the line search's accepted steps near the kinks were 1e-4 to 1e-3
+design units, and 2e-5 moved the CL2 lock-up by 3.5 ms, so the kinks lie this close)."""
+
+
 class LbfgsState(eqx.Module):
     """The state of projected L-BFGS between steps: the kept curvature pairs `pairs` ((s, y),
     oldest first, each (n,) in design units), the point and gradient of the last accepted
@@ -77,28 +114,56 @@ class LbfgsState(eqx.Module):
     pair_valid: bool = False
 
 
-def _lbfgs_step(problem, u, al, grad, mult, state: LbfgsState):
-    """One projected L-BFGS step from u (Lagrangian `al`, gradient `grad`): the direction
-    from the kept pairs (steepest descent scaled to `initial_step` if none), trials
-    P(u + a d) for a = 1, 1/2, ... accepted on sufficient decrease (Armijo, on the decrease
-    the projected step predicts), each a forward run; if none is accepted the pairs are
-    dropped and the steepest descent is tried. Returns (new u, new `LbfgsState`, line-search
-    record); the new u is u itself when no trial decreased the Lagrangian."""
+def _sampled_gradient(problem, u, grad, mult, step: int):
+    """The min-norm element of the hull of `grad` and the Lagrangian's gradients at `SAMPLES`
+    points drawn uniformly in the box of half-width `SAMPLE_RADIUS` around u (projected),
+    and how many gradients that took. The draw is seeded by the step, so a resumed run draws
+    the same points."""
+    opt = problem.study.optimiser
+    rng = np.random.default_rng([0x6473, step])
+    gradients = [np.asarray(grad)]
+    for _ in range(SAMPLES):
+        x = problem.project(u + SAMPLE_RADIUS * rng.uniform(-1.0, 1.0, np.shape(u)))
+        try:
+            gx = np.asarray(problem.value_and_grad(x, mult, opt.penalty)[1])
+        except jax.errors.JaxRuntimeError:
+            continue  # a run-time check failed at the sample: leave it out
+        if np.all(np.isfinite(gx)):
+            gradients.append(gx)
+    return min_norm_element(np.stack(gradients)), len(gradients) - 1
+
+
+def _lbfgs_step(problem, u, al, grad, mult, state: LbfgsState, step: int = 0):
+    """One projected L-BFGS step from u (Lagrangian `al`, gradient `grad`) at step `step`:
+    the direction from the kept pairs (steepest descent scaled to `initial_step` if none),
+    trials P(u + a d) for a = 1, 1/2, ... accepted on sufficient decrease (Armijo, on the
+    decrease the projected step predicts), each a forward run; if none is accepted the pairs
+    are dropped and the steepest descent is tried; if that fails too, the gradient-sampling
+    direction (`_sampled_gradient`: the min-norm element of the gradients around u, which
+    points downhill across a kink where the gradient at u alone does not), with Armijo on the
+    decrease that element predicts. Returns (new u, new `LbfgsState`, line-search record);
+    the new u is u itself when no trial decreased the Lagrangian."""
     opt = problem.study.optimiser
     pairs = list(state.pairs)
 
-    def steepest():
-        return -grad * (opt.initial_step / max(float(np.max(np.abs(grad))), 1e-300))
+    def scaled(v):
+        return -v * (opt.initial_step / max(float(np.max(np.abs(v))), 1e-300))
 
-    d = _two_loop(grad, pairs) if pairs else steepest()
-    forwards = 0
-    for attempt in ("quasi-newton", "steepest") if pairs else ("steepest",):
+    d = _two_loop(grad, pairs) if pairs else scaled(grad)
+    slope = grad
+    forwards = gradients = 0
+    attempts = ("quasi-newton", "steepest", "sampled") if pairs else ("steepest", "sampled")
+    for attempt in attempts:
         if attempt == "steepest" and pairs:
-            pairs, d = [], steepest()
+            pairs, d = [], scaled(grad)
+        if attempt == "sampled":
+            pairs = []
+            slope, gradients = _sampled_gradient(problem, u, grad, mult, step)
+            d = scaled(slope)
         a = 1.0
         for _ in range(opt.backtracks + 1):
             trial = problem.project(u + a * d)
-            predicted = float(np.dot(grad, trial - u))
+            predicted = float(np.dot(slope, trial - u))
             if not predicted < 0.0:
                 break  # not a descent direction once projected: no smaller step helps
             try:
@@ -108,9 +173,27 @@ def _lbfgs_step(problem, u, al, grad, mult, state: LbfgsState):
             forwards += 1
             if np.isfinite(value) and value <= float(al) + opt.armijo * predicted:
                 new = LbfgsState(tuple(pairs), u, grad, True)
-                return trial, new, {"forward_evaluations": forwards, "step": a, "kind": attempt}
+                return (
+                    trial,
+                    new,
+                    {
+                        "forward_evaluations": forwards,
+                        "sampled_gradients": gradients,
+                        "step": a,
+                        "kind": attempt,
+                    },
+                )
             a *= 0.5
-    return u, LbfgsState(), {"forward_evaluations": forwards, "step": 0.0, "kind": "none"}
+    return (
+        u,
+        LbfgsState(),
+        {
+            "forward_evaluations": forwards,
+            "sampled_gradients": gradients,
+            "step": 0.0,
+            "kind": "none",
+        },
+    )
 
 
 def _add_pair(state: LbfgsState, u, grad, memory) -> LbfgsState:
@@ -444,7 +527,7 @@ def optimise(
             updates, state = adam.update(jnp.asarray(grad), state, jnp.asarray(u))
             u = problem.project(np.asarray(optax.apply_updates(jnp.asarray(u), updates)))
         else:
-            u, state, search = _lbfgs_step(problem, np.asarray(u), al, grad, mult, state)
+            u, state, search = _lbfgs_step(problem, np.asarray(u), al, grad, mult, state, k)
             rec["line_search"] = search
             rec["forward_evaluations"] = search["forward_evaluations"]
             if search["kind"] == "none":
