@@ -1,7 +1,8 @@
 """The optimisation loop of `dctjax optimise`: projected L-BFGS (`LbfgsState`, the two-loop
-direction and a backtracking line search on the projected path) or projected Adam (optax) on
-the augmented Lagrangian of a `Problem`, the progress rule that stops it, and its checkpoint
-(JSON and a NumPy .npz read without pickle)."""
+direction by optax, a backtracking line search on the projected path with a gradient-sampling
+fallback at kinks) or projected Adam (optax) on the augmented Lagrangian of a `Problem`, the
+progress rule that stops it, and its checkpoint (JSON and a NumPy .npz read without
+pickle)."""
 
 from __future__ import annotations
 
@@ -48,21 +49,33 @@ def _runtime_reason(error: Exception) -> str:
     return lines[0] if lines else type(error).__name__
 
 
+@jax.jit
+def _lbfgs_direction(g, s, y):
+    """P g by `optax.scale_by_lbfgs` for the pairs (s, y) ((m, n) each, oldest first): the
+    older pairs in its memory, its previous point and gradient such that its update at
+    (0, g) adds the newest pair itself (compiled once per memory length)."""
+    m = s.shape[0]
+    rho = jnp.concatenate([1.0 / jnp.sum(s[:-1] * y[:-1], axis=1), jnp.zeros(1)])
+    state = optax.ScaleByLBFGSState(
+        count=jnp.asarray(m, jnp.int32),  # memory index 0: the update fills slot m - 1
+        params=-s[-1],
+        updates=g - y[-1],
+        diff_params_memory=s.at[-1].set(0.0),
+        diff_updates_memory=y.at[-1].set(0.0),
+        weights_memory=rho,
+    )
+    return optax.scale_by_lbfgs(memory_size=m).update(g, state, jnp.zeros_like(g))[0]
+
+
 def _two_loop(g, pairs) -> np.ndarray:
     """-H g: the L-BFGS direction from the curvature `pairs` [(s, y), ...], oldest first, with
-    the initial matrix (s'y / y'y) I of the newest pair (Nocedal and Wright, 2006, alg. 7.4)."""
-    q = np.array(g, float)
-    alphas = []
-    for s, y in reversed(pairs):
-        rho = 1.0 / float(np.dot(y, s))
-        a = rho * float(np.dot(s, q))
-        q -= a * y
-        alphas.append((rho, a, s, y))
-    s, y = pairs[-1]
-    q *= float(np.dot(s, y)) / float(np.dot(y, y))
-    for rho, a, s, y in reversed(alphas):
-        q += (a - rho * float(np.dot(y, q))) * s
-    return -q
+    the initial matrix (s'y / y'y) I of the newest pair (Nocedal and Wright, 2006, alg. 7.4),
+    by `optax.scale_by_lbfgs` (`_lbfgs_direction`). Which pairs are kept (positive
+    curvature, none across a multiplier update, none after a failed search) stays this
+    module's rule: optax's state is rebuilt from them at each step."""
+    s = jnp.asarray(np.array([p[0] for p in pairs], float))
+    y = jnp.asarray(np.array([p[1] for p in pairs], float))
+    return -np.asarray(_lbfgs_direction(jnp.asarray(np.asarray(g, float)), s, y))
 
 
 def min_norm_element(gradients) -> np.ndarray:
