@@ -236,10 +236,6 @@ def small():
 
 
 @pytest.mark.slow
-# The small study's 0.6 s horizon ends before the window of `engine_speed_after_lockup_radps`
-# (0.1 s after the lock-up): numpy warns of the empty mean, the metric is NaN (null in JSON).
-@pytest.mark.filterwarnings("ignore:Mean of empty slice:RuntimeWarning")
-@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
 def test_a_run_interrupted_and_resumed_replaces_the_earlier_output(small, tmp_path):
     """Through `optimise_shift(out=...)` on the small study: interrupted after one step, the
     earlier output is byte-identical and the checkpoint is in the work folder; resumed, the
