@@ -24,6 +24,7 @@ from ._output import (
 from ._overrides import parse_assignment, toml_overrides, with_overrides
 from ._parameter import parameter_table
 from ._simulate import SCENARIOS, simulate
+from .analysis._gearbox_manoeuvres import GEARBOX_SCENARIOS
 from .analysis._gearbox_runs import gearbox_modes
 from .analysis._modes import damping_ratios, natural_frequencies
 from .analysis._report import run_and_write
@@ -71,8 +72,10 @@ def _solve_status(metrics: dict, out: str) -> int:
 
 
 def _run(args) -> int:
-    if args.scenario not in SCENARIOS:
-        return _error(f"--scenario: allowed names {sorted(SCENARIOS)}, got {args.scenario!r}")
+    gearbox = args.scenario in GEARBOX_SCENARIOS
+    if args.scenario not in SCENARIOS and not gearbox:
+        names = sorted(SCENARIOS) + sorted(GEARBOX_SCENARIOS)
+        return _error(f"--scenario: allowed names {names}, got {args.scenario!r}")
     if args.out is None:
         args.out = os.path.join("out", args.scenario)
     overrides, origins = {}, {}
@@ -93,9 +96,19 @@ def _run(args) -> int:
             overrides[name] = value
             origins[name] = f"--set {item}"
         # Every value applied, then validated together (their order does not matter).
-        base = parameter_set(set_name or "default")
+        if gearbox:
+            # A gearbox manoeuvre's parameters are its shift's on the paper's slots.
+            if set_name is not None:
+                raise ValueError(
+                    f"--params: scenario {args.scenario} runs on the six-speed gearbox's "
+                    f"parameters; a parameter set ({set_name!r}) does not apply to it"
+                )
+            scenario, base = GEARBOX_SCENARIOS[args.scenario]()
+        else:
+            base = parameter_set(set_name or "default")
+            scenario = SCENARIOS[args.scenario]()
         # Knot profiles in the file make the schedule a ProfileSchedule.
-        scenario = profile_scenario(SCENARIOS[args.scenario](), overrides)
+        scenario = profile_scenario(scenario, overrides)
         params, scenario = with_overrides(base, scenario, overrides, origins)
         friction = friction_laws(args.friction)
         model = _model_reduction(args, params)

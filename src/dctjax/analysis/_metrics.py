@@ -17,6 +17,7 @@ from ..components import _synchroniser as sy
 from ..components._control import Feedback
 from ..components._engagement import BACK, CONTACT_FLANK, CONTACT_SLIP, IMPULSE, INTERLOCK_SLIP
 from ..components._shift_control import ClutchToClutchShift, LaunchControl
+from ..dct._gearbox_shift import GEARBOX_MARK
 from ..dct._powertrain import CL1, CL2, S2_STATES
 from ..hybrid import NEVER, EventKind
 from ._modes import shuffle_frequency
@@ -606,7 +607,7 @@ def manoeuvre_metrics(result, params, scenario) -> dict:
     engine = np.asarray(result.speed("theta1"))
     m = {
         "manoeuvre": scenario.name,
-        "model": "paper model (3rd/4th gears)",
+        "model": _model(scenario),
         "start_s": start,
         "end_s": end if done else float("nan"),
         "shift_duration_s": end - start if done and not step else float("nan"),
@@ -638,6 +639,14 @@ def manoeuvre_metrics(result, params, scenario) -> dict:
         m["slip_tracking_error_max_radps"] = float(worst)
         m["slip_tracking_error_rms_radps"] = float(rms_err)
         m["shift_type"] = scenario.schedule.shift_type.message
-    if isinstance(scenario.schedule, LaunchControl):
+    if isinstance(scenario.schedule, LaunchControl) and GEARBOX_MARK not in scenario.name:
         m["model"] = "paper model, 3rd gear (launch in the paper's only CL1 gear)"
     return m
+
+
+def _model(scenario) -> str:
+    """The model a manoeuvre ran on: the paper's, or (a name `_simulate.gearbox_shift` or
+    `gearbox_launch` gave, "NAME gearbox: ...") a gearbox's shift on the paper's slots."""
+    if GEARBOX_MARK in scenario.name:
+        return scenario.name.split(":")[0] + " on the paper's 3/4 slots"
+    return "paper model (3rd/4th gears)"

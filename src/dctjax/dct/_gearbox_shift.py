@@ -20,14 +20,26 @@ events, energy account) then runs unchanged:
 What the mapping leaves out: the release of the off-going gear after the shift and the drag of
 the free gears' open cones (the full network, `_gearbox_network`, has every gear; its modes are
 what `dctjax modes` reports).
+
+Closed-loop shifts (`components._shift_control`) run on the paper's 3/4 slots: the lower gear
+(the larger ratio) in the 3rd-gear slot (CL1's place), the higher one in the 4th-gear slot
+(CL2's), whatever their shafts (`shift_slots`), so that the shift types' phase orders and
+clutch roles hold for any pair; `rescaled_controller` moves the paper calibration's levels and
+gains to a gearbox's clutch, its engine torque and gear gap. Skip shifts across the shafts
+(6->3, 5->2, 4->1) are single clutch-to-clutch shifts; on one shaft (5->3) they go through a
+gear of the other shaft between them (`skip_route`: 5->4->3).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+import jax.numpy as jnp
+
+from .._custom_types import Scalar
 from ..components._clutch import WetClutch, dynamic_torque, kiss_pressure
 from ..components._control import ShiftSchedule
+from ..components._shift_control import ClutchToClutchShift, LaunchControl
 from ._driveline import Driveline
 from ._gearbox import Gearbox
 from ._gearbox_network import _hub_inertia
@@ -168,3 +180,128 @@ def rescaled_schedule(schedule: ShiftSchedule, clutch: WetClutch) -> ShiftSchedu
         cl2_torque_pressure=same_torque_pressure(reference, clutch, schedule.cl2_torque_pressure),
         cl2_inertia_pressure=same_torque_pressure(reference, clutch, schedule.cl2_inertia_pressure),
     )
+
+
+GEARBOX_MARK = " gearbox: "
+"""What the name of a gearbox manoeuvre's scenario holds after the gearbox's name
+("six-speed gearbox: power-on downshift 4->3"), so that its metrics name the model."""
+
+
+def shift_slots(gb: Gearbox, off: str, on: str) -> tuple[str, str]:
+    """(gear in the paper's 3rd-gear slot, gear in its 4th-gear slot) of a closed-loop shift
+    between `off` and `on`: the lower gear (the larger ratio) first, so that an upshift runs
+    from the CL1 slot to the CL2 slot and a downshift back, as the shift types of
+    `components._shift_control` assume. Raises `ValueError` as `shift_driveline` does."""
+    lower, higher = (off, on) if float(gb.gear(off).ratio) > float(gb.gear(on).ratio) else (on, off)
+    if float(gb.gear(lower).ratio) == float(gb.gear(higher).ratio):
+        raise ValueError(f"shift {off}->{on}: both gears have the ratio {gb.gear(on).ratio}")
+    _check_shift(gb, lower, higher)
+    return lower, higher
+
+
+def slot_clutches(gb: Gearbox, off: str, on: str) -> tuple[str, str]:
+    """The gearbox's clutch names ("CL1", "CL2") in the CL1 and CL2 slots of the closed-loop
+    shift between `off` and `on` (`shift_slots`): for 2->3 the gearbox's CL2 takes CL1's slot."""
+    return tuple(f"CL{gb.gear(g).input_shaft}" for g in shift_slots(gb, off, on))
+
+
+def closed_loop_shift_parameters(gb: Gearbox, params: Params, off: str, on: str) -> Params:
+    """`shift_parameters` of the closed-loop shift between `off` and `on` on the slots of
+    `shift_slots` (the lower gear in the 3rd-gear slot)."""
+    return shift_parameters(gb, params, *shift_slots(gb, off, on))
+
+
+def gear_gap(gb: Gearbox, off: str, on: str, engine_speed) -> Scalar:
+    """rad/s: |engine speed in `on` - in `off`| at the vehicle speed where the engine turns at
+    `engine_speed` (rad/s) in `off`."""
+    return engine_speed * jnp.abs(gb.gear(on).ratio / gb.gear(off).ratio - 1.0)
+
+
+def torque_pressure(reference: WetClutch, clutch: WetClutch, pressure, scale=1.0):
+    """Pressure (bar) at which `clutch` slides with `scale` times the torque `reference` has
+    at `pressure` (`same_torque_pressure` for `scale` 1; the same exactness)."""
+    ratio = dynamic_torque(reference, pressure) / dynamic_torque(clutch, pressure)
+    return kiss_pressure(clutch) + (pressure - kiss_pressure(reference)) * ratio * scale
+
+
+def _gain_ratio(reference: WetClutch, clutch: WetClutch):
+    """(N m/bar of `reference`) / (N m/bar of `clutch`) above the kiss point: the factor that
+    gives a pressure gain of `reference` the same torque gain on `clutch`."""
+    p = kiss_pressure(reference) + 3.0  # in the linear range (see same_torque_pressure)
+    return dynamic_torque(reference, p) / dynamic_torque(clutch, p)
+
+
+def rescaled_controller(
+    controller: ClutchToClutchShift, clutch: WetClutch, torque_scale=1.0, gap_scale=1.0
+) -> ClutchToClutchShift:
+    """`controller`, calibrated for the paper's clutch (`WetClutch()`) on the paper's 3/4
+    model, moved to another shift: its feedforward levels (torque phase, inertia phase) to
+    the pressures at which `clutch` carries `torque_scale` times their torques (the clutch
+    torques of a shift are engine-side: `torque_scale` is the ratio of the engine torques at
+    the two shifts' start), its slip-loop gains and acceleration feedforward (bar per rad/s,
+    bar per rad, bar per rad/s^2) to the same torque per unit on `clutch`, and its inertia
+    phase lengthened by `gap_scale` (the ratio of the gear gaps, `gear_gap`), so that the
+    target slip, and the engine's acceleration with it, has the calibrated rate."""
+    reference = WetClutch()
+    gain = _gain_ratio(reference, clutch)
+    return dataclasses.replace(
+        controller,
+        oc_torque_pressure=torque_pressure(
+            reference, clutch, controller.oc_torque_pressure, torque_scale
+        ),
+        inertia_pressure=torque_pressure(
+            reference, clutch, controller.inertia_pressure, torque_scale
+        ),
+        kiss_pressure=kiss_pressure(clutch) + controller.kiss_pressure - kiss_pressure(reference),
+        kp=controller.kp * gain,
+        ki=controller.ki * gain,
+        acceleration_feedforward=controller.acceleration_feedforward * gain,
+        inertia_duration=controller.inertia_duration * gap_scale,
+    )
+
+
+def rescaled_launch(launch: LaunchControl, clutch: WetClutch) -> LaunchControl:
+    """`launch`, calibrated for the paper's clutch, with its feedforward level at the pressure
+    at which `clutch` carries the same torque and its engine-speed loop's gains at the same
+    torque per rad/s (the launch clutch's torques are engine-side, the same in any gear)."""
+    reference = WetClutch()
+    gain = _gain_ratio(reference, clutch)
+    return dataclasses.replace(
+        launch,
+        feedforward_pressure=same_torque_pressure(reference, clutch, launch.feedforward_pressure),
+        kiss_pressure=kiss_pressure(clutch) + launch.kiss_pressure - kiss_pressure(reference),
+        kp=launch.kp * gain,
+        ki=launch.ki * gain,
+    )
+
+
+def skip_route(gb: Gearbox, off: str, on: str) -> tuple[tuple[str, str], ...]:
+    """The clutch-to-clutch shifts that take the gearbox from `off` to `on`: the one shift
+    itself where the gears are on different input shafts (a skip shift across the shafts,
+    6->3), else two shifts through the gear of the other input shaft whose ratio lies between
+    theirs and nearest `on`'s (5->3: 5->4->3), so that the engine speed moves one way. Raises
+    `ValueError` naming the gears where no such gear exists, or where a step is refused
+    (`shift_driveline`'s checks)."""
+    g_off, g_on = gb.gear(off), gb.gear(on)
+    if off == on:
+        raise ValueError(f"shift {off}->{on}: the gear is already engaged")
+    if g_off.input_shaft != g_on.input_shaft:
+        shift_slots(gb, off, on)
+        return ((off, on),)
+    lo, hi = sorted((float(g_off.ratio), float(g_on.ratio)))
+    between = [
+        n
+        for n in gb.on_shaft(3 - g_on.input_shaft)
+        if lo < float(gb.gear(n).ratio) < hi and not gb.gear(n).reverse
+    ]
+    if not between:
+        raise ValueError(
+            f"shift {off}->{on}: both gears are on input shaft {g_on.input_shaft} and no gear "
+            f"of input shaft {3 - g_on.input_shaft} has a ratio between theirs ({lo:g}, "
+            f"{hi:g}) to shift through; a clutch-to-clutch shift needs the new gear on the "
+            "other shaft"
+        )
+    via = min(between, key=lambda n: abs(float(gb.gear(n).ratio) - float(g_on.ratio)))
+    shift_slots(gb, off, via)
+    shift_slots(gb, via, on)
+    return ((off, via), (via, on))

@@ -1,10 +1,12 @@
-"""`dctjax manoeuvres`: every manoeuvre of the paper's 3/4 model, its comfort metrics and a
-figure each.
+"""`dctjax manoeuvres`: every manoeuvre of the paper's 3/4 model (or of the six-speed
+gearbox), its comfort metrics and a figure each.
 
 Runs the scenarios of `SHIFT_SCENARIOS` (the four clutch-to-clutch shift types under
 closed-loop control, tip-in and tip-out in 3rd, the launch from rest in 3rd at full and half
-throttle) and writes, through the shared output module (atomically, with the package's
-marker):
+throttle), or with `gearbox` those of `GEARBOX_SCENARIOS` (the six-speed set's power-on
+downshifts, coast shifts, the 6->3 skip shift and the launch in 1st, each on the paper's 3/4
+slots with its own parameters), and writes, through the shared output module (atomically,
+with the package's marker):
 
 - `metrics.json`: for each manoeuvre its `manoeuvre_metrics` and status, with provenance;
 - `metrics.md` and `metrics.csv`: the table of the main metrics, one row a manoeuvre;
@@ -21,6 +23,7 @@ from matplotlib.figure import Figure
 
 from .._output import OutputFolder, provenance, write_csv, write_json, write_text
 from .._simulate import SCENARIOS, SHIFT_SCENARIOS, simulate, status_text
+from ..analysis._gearbox_manoeuvres import GEARBOX_SCENARIOS, gearbox_manoeuvre_metrics
 from ..analysis._metrics import manoeuvre_metrics, output_torque, vehicle_jerk
 from ..dct._params import Params
 
@@ -45,26 +48,36 @@ TABLE = (
 """The columns of the metrics table: key of `manoeuvre_metrics`, header, format."""
 
 
+MANOEUVRES = SHIFT_SCENARIOS + tuple(GEARBOX_SCENARIOS)
+"""Every manoeuvre the job knows: the paper model's, then the six-speed gearbox's."""
+
+
 def check_names(names) -> tuple[str, ...]:
-    """`names` if each is a manoeuvre of `SHIFT_SCENARIOS`; ValueError naming the allowed."""
+    """`names` if each is a manoeuvre of `MANOEUVRES`; ValueError naming the allowed."""
     names = tuple(names)
     for n in names:
-        if n not in SHIFT_SCENARIOS:
-            raise ValueError(f"--only: allowed names {list(SHIFT_SCENARIOS)}, got {n!r}")
+        if n not in MANOEUVRES:
+            raise ValueError(f"--only: allowed names {list(MANOEUVRES)}, got {n!r}")
     return names
 
 
 def run_manoeuvres(names=SHIFT_SCENARIOS, params: Params | None = None) -> dict:
-    """Simulate each manoeuvre of `names`: {name: (scenario, result, metrics)}; a run that
-    stops early is kept with its status (`metrics["status"]`)."""
+    """Simulate each manoeuvre of `names`: {name: (scenario, result, metrics, params)}; a
+    run that stops early is kept with its status (`metrics["status"]`). The paper model's
+    manoeuvres run with `params` (None: the paper's), the gearbox's with their own."""
     params = Params() if params is None else params
     runs = {}
     for name in check_names(names):
-        scenario = SCENARIOS[name]()
-        result = simulate(scenario, params, check=False)
-        metrics = manoeuvre_metrics(result, params, scenario)
+        if name in GEARBOX_SCENARIOS:
+            scenario, p = GEARBOX_SCENARIOS[name]()
+            result = simulate(scenario, p, check=False)
+            metrics = gearbox_manoeuvre_metrics(result, p, scenario)
+        else:
+            scenario, p = SCENARIOS[name](), params
+            result = simulate(scenario, p, check=False)
+            metrics = manoeuvre_metrics(result, p, scenario)
         metrics["status"] = status_text(result)
-        runs[name] = (scenario, result, metrics)
+        runs[name] = (scenario, result, metrics, p)
     return runs
 
 
@@ -74,12 +87,14 @@ def plot_manoeuvre(path: str, name: str, result, params, metrics: dict) -> None:
     fig = Figure(figsize=(9, 11))
     axes = fig.subplots(5, 1, sharex=True)
     engine = np.asarray(result.speed("theta1"))
+    # A gearbox shift names its slots' clutches as the gearbox's (2->3: its CL2 in CL1's slot).
+    slots = _slot_names(metrics)
+    for k, slot in enumerate(("CL1", "CL2")):
+        slip = np.asarray(result.coupling("slip", slot))
+        axes[0].plot(t, engine - slip, label=f"{slots[k]} plates")
+        axes[1].plot(t, np.asarray(result.actuator(f"p_{slot}")), label=slots[k])
     axes[0].plot(t, engine, label="engine")
-    axes[0].plot(t, engine - np.asarray(result.coupling("slip", "CL1")), label="CL1 plates")
-    axes[0].plot(t, engine - np.asarray(result.coupling("slip", "CL2")), label="CL2 plates")
     axes[0].set(ylabel="speed (rad/s)", title=f"{name}: {metrics.get('model', '')}")
-    axes[1].plot(t, np.asarray(result.actuator("p_CL1")), label="CL1")
-    axes[1].plot(t, np.asarray(result.actuator("p_CL2")), label="CL2")
     axes[1].set(ylabel="pressure (bar)")
     axes[2].plot(t, np.asarray(result.source_torque("T_E")), label="engine torque")
     axes[2].plot(t, 100.0 * np.asarray(result.actuator("throttle")), "--", label="throttle (%)")
@@ -97,11 +112,17 @@ def plot_manoeuvre(path: str, name: str, result, params, metrics: dict) -> None:
     fig.savefig(path, dpi=110, bbox_inches="tight")
 
 
+def _slot_names(metrics: dict) -> tuple[str, str]:
+    """The gearbox's names of the clutches in the CL1 and CL2 slots of a run ("CL1", "CL2"
+    for the paper model's)."""
+    return tuple(metrics.get("slot_clutches", "CL1, CL2").split(", "))
+
+
 def table_markdown(runs: dict) -> str:
     """The metrics table (`TABLE`) of `runs` as Markdown."""
     header = "| manoeuvre | " + " | ".join(h for _, h, _ in TABLE) + " | status |"
     lines = [header, "|" + "---|" * (len(TABLE) + 2)]
-    for name, (_, _, m) in runs.items():
+    for name, (_, _, m, _) in runs.items():
         cells = [fmt.format(m[k]) if k in m else "-" for k, _, fmt in TABLE]
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {m['status']} |")
     return "\n".join(lines) + "\n"
@@ -119,14 +140,14 @@ def write_manoeuvres(out: str, names=SHIFT_SCENARIOS, params: Params | None = No
         raise
     with folder:
         tmp = folder.path
-        for name, (_, result, metrics) in runs.items():
-            plot_manoeuvre(os.path.join(tmp, f"{name}.png"), name, result, params, metrics)
-        record = {name: m for name, (_, _, m) in runs.items()}
+        for name, (_, result, metrics, p) in runs.items():
+            plot_manoeuvre(os.path.join(tmp, f"{name}.png"), name, result, p, metrics)
+        record = {name: m for name, (_, _, m, _) in runs.items()}
         record["provenance"] = provenance(params=params, manoeuvres=list(names))
         write_json(os.path.join(tmp, "metrics.json"), record)
         write_text(os.path.join(tmp, "metrics.md"), table_markdown(runs))
         cols = {"manoeuvre": list(runs)}
         for key, _, _ in TABLE:
-            cols[key] = [m.get(key, float("nan")) for _, _, m in runs.values()]
+            cols[key] = [m.get(key, float("nan")) for _, _, m, _ in runs.values()]
         write_csv(os.path.join(tmp, "metrics.csv"), cols)
     return runs
