@@ -12,6 +12,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from dctjax._cli import main
 from dctjax.analysis._gearbox_manoeuvres import (
     GEARBOX_SCENARIOS,
     gearbox_shift,
@@ -98,7 +99,7 @@ def test_a_shift_that_does_not_fit_is_refused_before_any_solve():
         gearbox_shift("7", "6", DOWN)
 
 
-CHEAP = ("downshift-2-1", "downshift-4-3", "downshift-6-5", "coast-upshift-2-3", "launch-1st")
+CHEAP = ("downshift-2-1", "downshift-4-3", "downshift-6-5", "coast-upshift-4-5", "launch-1st")
 
 
 @pytest.fixture(scope="module")
@@ -127,6 +128,24 @@ def test_a_downshift_inertia_phase_lasts_as_the_gear_gap_asks(scenarios):
     # The paper's 4->3 at 200 rad/s (gap 68.5 rad/s) takes 0.7 s: the same rate here.
     paper_gap = 200.0 * (1.45 / 1.08 - 1)
     assert d[1] == pytest.approx(0.7 * gaps[1] / paper_gap, rel=1e-9)
+
+
+def test_the_cli_refuses_a_parameter_set_for_a_gearbox_scenario(tmp_path, capsys):
+    """A gearbox scenario runs on its shift's parameters: --params is refused (exit 2, one
+    line, nothing written); an unknown scenario's message lists the gearbox's names too; the
+    manoeuvres job knows them under --only."""
+    out = tmp_path / "o"
+    argv = ["simulate", "--scenario", "six-speed-downshift-4-3", "--params", "default"]
+    assert main([*argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--params" in err[0] and "six-speed" in err[0]
+    assert main(["simulate", "--scenario", "six-speed-downshift-7-6", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "six-speed-launch-1st" in err and "downshift-power-on" in err
+    assert main(["manoeuvres", "--out", str(out), "--only", "six-speed-downshift-1-0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "six-speed-downshift-2-1" in err
+    assert not out.exists()
 
 
 # --- slow: the runs --------------------------------------------------------------------------
@@ -171,16 +190,16 @@ def test_every_power_on_downshift(n):
     assert m["engine_speed_at_lockup_radps"] > 1.05 * float(run[2].engine_speed)
 
 
-# One compile per horizon: coast upshift 2-3 ~7 s of run, 4-5 ~2 s; coast downshifts < 1.5 s.
+# One compile per horizon (2.2, 2.3, 1.3 and 1.1 s of run), ~1 min each on the 2-core machine.
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "off,on,shift",
-    [("2", "3", COAST_UP), ("3", "2", COAST_DOWN), ("4", "5", COAST_UP), ("5", "4", COAST_DOWN)],
+    [("4", "5", COAST_UP), ("5", "6", COAST_UP), ("3", "2", COAST_DOWN), ("4", "3", COAST_DOWN)],
 )
 def test_coast_shifts_for_both_shaft_pairings(off, on, shift):
-    """2<->3 (the odd gear on CL1 on-coming or off-going) and 4<->5 (the same clutches the
-    other way round in the slots): each coast shift's sequence, with the engine's drag
-    carrying the coast upshift's inertia phase."""
+    """Coast up- and downshifts from CL2 to CL1 (4->5, 4->3) and from CL1 to CL2 (5->6,
+    3->2): each coast shift's sequence, with the engine's drag carrying the coast upshift's
+    inertia phase."""
     run = simulate_shift(off, on, shift)
     _check_shift(run, off, on, shift)
     assert run[3]["torque_before_Nm"] < 0.0  # coasting: the engine drags the car
@@ -221,5 +240,6 @@ def test_launch_in_first_reaches_20_kmh(throttle):
     assert m["status"] == "ok" and m["launch_clutch"] == "CL1"
     assert np.isfinite(m["end_s"]) and m["time_to_20kmh_s"] < scenario.t_end
     assert m["engine_speed_min_radps"] > IDLE
-    assert m["launch_clutch_energy_J"] > 0 and m["clutch2_energy_J"] == 0.0
+    # The other clutch stays open: only its drag (C2) dissipates, ~1e-23 J.
+    assert m["launch_clutch_energy_J"] > 0 and m["clutch2_energy_J"] < 1e-9
     assert m["energy_residual_rel"] < 1e-6

@@ -169,9 +169,9 @@ def gearbox_launch(
     return scenario, params
 
 
-LAUNCH_TIMES = {1.0: (1.0, 3.0), 0.5: (1.3, 3.5)}
+LAUNCH_TIMES = {1.0: (1.0, 3.5), 0.5: (1.3, 3.5)}
 """s: (start of the slip reduction, end of the run) of the launch in 1st at full and half
-throttle. Measured on the six-speed set: the car is at 6.1 and 6.4 km/h when the slip
+throttle (one horizon: one compiled function for both). Measured on the six-speed set: the car is at 6.1 and 6.4 km/h when the slip
 reduction starts, the launch clutch locks up at 1.44 and 1.75 s, and 20 km/h is reached in
 1st at 2.3 and 2.9 s."""
 
@@ -188,10 +188,10 @@ def _downshift(n: int):
 
 GEARBOX_SCENARIOS = {
     **{f"six-speed-downshift-{n}-{n - 1}": _downshift(n) for n in range(6, 1, -1)},
-    "six-speed-coast-upshift-2-3": lambda: gearbox_shift("2", "3", ShiftType.COAST_UPSHIFT),
-    "six-speed-coast-downshift-3-2": lambda: gearbox_shift("3", "2", ShiftType.COAST_DOWNSHIFT),
     "six-speed-coast-upshift-4-5": lambda: gearbox_shift("4", "5", ShiftType.COAST_UPSHIFT),
-    "six-speed-coast-downshift-5-4": lambda: gearbox_shift("5", "4", ShiftType.COAST_DOWNSHIFT),
+    "six-speed-coast-upshift-5-6": lambda: gearbox_shift("5", "6", ShiftType.COAST_UPSHIFT),
+    "six-speed-coast-downshift-3-2": lambda: gearbox_shift("3", "2", ShiftType.COAST_DOWNSHIFT),
+    "six-speed-coast-downshift-4-3": lambda: gearbox_shift("4", "3", ShiftType.COAST_DOWNSHIFT),
     "six-speed-skip-6-3": lambda: gearbox_shift(
         "6", "3", ShiftType.POWER_ON_DOWNSHIFT, t_end=DOWNSHIFT_T_END
     ),
@@ -199,7 +199,12 @@ GEARBOX_SCENARIOS = {
     "six-speed-launch-1st-half-throttle": lambda: gearbox_launch(0.5),
 }
 """The manoeuvres on the six-speed gearbox: name -> () -> (scenario, parameters) (see
-`gearbox_shift` and `gearbox_launch`; `dctjax simulate --scenario NAME`, `dctjax manoeuvres`)."""
+`gearbox_shift` and `gearbox_launch`; `dctjax simulate --scenario NAME`, `dctjax manoeuvres`).
+The coast shifts cover both shaft pairings each way (CL2 to CL1: 4->5 up, 4->3 down; CL1 to
+CL2: 5->6 up, 3->2 down). A coast upshift 2->3 from the template's 150 rad/s is not among them:
+the car is at 20 km/h in 2nd, the drag-limited inertia phase of the 52 rad/s gap lasts 4.7 s,
+and the engine braking in 2nd slows the car so far meanwhile that the engine ends at 71 rad/s
+in 3rd, below idle (measured)."""
 
 
 TARGET_SPEED = 20.0 / 3.6
