@@ -8,6 +8,7 @@ energy account; the cheap tests check the calibration's rescaling and the refusa
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -243,3 +244,23 @@ def test_launch_in_first_reaches_20_kmh(throttle):
     # The other clutch stays open: only its drag (C2) dissipates, ~1e-23 J.
     assert m["launch_clutch_energy_J"] > 0 and m["clutch2_energy_J"] < 1e-9
     assert m["energy_residual_rel"] < 1e-6
+
+
+@pytest.mark.slow
+def test_the_cli_runs_a_gearbox_scenario_and_the_manoeuvres_job(tmp_path):
+    """`dctjax simulate --scenario six-speed-downshift-4-3` and `dctjax manoeuvres --gearbox
+    --only ...` (the compile of the downshift tests): metrics with the gearbox's names, the
+    table and a figure."""
+    out = tmp_path / "s"
+    assert main(["simulate", "--scenario", "six-speed-downshift-4-3", "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["model"] == "six-speed gearbox on the paper's 3/4 slots"
+    assert m["energy_residual_rel"] < 1e-6
+    job = tmp_path / "m"
+    argv = ["manoeuvres", "--gearbox", "--out", str(job), "--only", "six-speed-downshift-4-3"]
+    assert main(argv) == 0
+    record = json.loads((job / "metrics.json").read_text())["six-speed-downshift-4-3"]
+    assert record["first_slipping_clutch"] == record["controlled_clutch"] == "CL2"
+    assert record["phase_order"] == "inertia, torque"
+    assert "| six-speed-downshift-4-3 |" in (job / "metrics.md").read_text()
+    assert (job / "six-speed-downshift-4-3.png").stat().st_size > 10_000

@@ -42,7 +42,7 @@ from ..dct._gearbox_shift import (
 from ..dct._params import Params
 from ..dct._powertrain import FROM_REST
 from ..dct._six_speed import six_speed_gearbox, six_speed_parameters
-from ..hybrid import EventKind
+from ..hybrid import NEVER, EventKind
 from ._metrics import event_time, manoeuvre_metrics
 
 # --- the scenarios ---------------------------------------------------------------------------
@@ -247,7 +247,7 @@ def shift_metrics(
     break away after the start), `phase_order` measured ("torque, inertia" or "inertia,
     torque"), `planned_phase_order` (the shift type's), `engine_speed_at_lockup_radps` and
     `new_gear_engine_speed_radps` (the engine speed the new gear's ratio gives at the wheels'
-    speed), rad/s, means over 0.05-0.25 s after the lock-up."""
+    speed), rad/s, means over 0.05-0.25 s after the lock-up (NaN where the run has none)."""
     ctl: ClutchToClutchShift = scenario.schedule
     st = ctl.shift_type
     names = slot_clutches(gb, off, on)  # the gearbox's clutch in each slot
@@ -272,21 +272,22 @@ def shift_metrics(
         off_going_clutch=names[st.off_going],
         on_coming_clutch=names[st.on_coming],
         controlled_clutch=names[st.controlled],
-        first_slipping_clutch=names[first] if np.isfinite(breaks[first]) else "none",
-        first_break_s=breaks[first],
+        first_slipping_clutch=names[first] if breaks[first] < NEVER else "none",
+        first_break_s=breaks[first] if breaks[first] < NEVER else float("nan"),
         phase_order=", ".join(phase_order(result, scenario)),
         planned_phase_order=", ".join(st.phases),
     )
-    if np.isfinite(lock):
+    m["engine_speed_at_lockup_radps"] = m["new_gear_engine_speed_radps"] = float("nan")
+    window = (ts >= lock + 0.05) & (ts <= lock + 0.25) & np.isfinite(np.asarray(result.kinetic))
+    if np.isfinite(lock) and np.any(window):
         # Means over 0.05-0.25 s after the lock-up (past its pressure ramp, about a period of
         # the post-shift shuffle, in which the engine swings about the wheels' speed).
-        window = (ts >= lock + 0.05) & (ts <= lock + 0.25)
         wheel = 0.5 * (np.asarray(result.speed("theta13")) + np.asarray(result.speed("theta15")))
         g = gb.gear(on)
         ratio = float(g.ratio) * float(gb.output_shafts[g.output_shaft - 1].final_drive_ratio)
         engine = np.asarray(result.speed("theta1"))
-        m["engine_speed_at_lockup_radps"] = float(np.nanmean(engine[window]))
-        m["new_gear_engine_speed_radps"] = float(np.nanmean(wheel[window])) * ratio
+        m["engine_speed_at_lockup_radps"] = float(np.mean(engine[window]))
+        m["new_gear_engine_speed_radps"] = float(np.mean(wheel[window])) * ratio
     return m
 
 
