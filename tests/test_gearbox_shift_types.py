@@ -91,6 +91,24 @@ def test_a_same_shaft_skip_with_no_gear_between_is_refused():
         skip_route(GB, "3", "3")
 
 
+def test_a_pair_on_one_output_shaft_is_refused_with_its_reason():
+    """The projection has one output shaft per input shaft (Figure 1): in a layout where 1st
+    and 3rd (sleeve S13) drive output shaft 2, as 4th does, 4->3 (and a skip route through
+    it) is refused, naming the shaft; the six-speed layout has no such pair."""
+    gears = tuple(
+        dataclasses.replace(g, output_shaft=2) if g.name in ("1", "3") else g for g in GB.gears
+    )
+    shared = dataclasses.replace(GB, gears=gears)
+    with pytest.raises(ValueError, match="both gears drive output shaft 2"):
+        shift_slots(shared, "4", "3")
+    with pytest.raises(ValueError, match="both gears drive output shaft 2"):
+        skip_route(shared, "5", "3")
+    for a in GB.gears:
+        for b in GB.gears:
+            if a.input_shaft != b.input_shaft:
+                assert skip_route(GB, a.name, b.name) == ((a.name, b.name),)
+
+
 def test_a_shift_that_does_not_fit_is_refused_before_any_solve():
     with pytest.raises(ValueError, match="both gears are on input shaft 1.*5->4 then 4->3"):
         gearbox_shift("5", "3", DOWN)
