@@ -4,10 +4,10 @@ through the gear between them, and the launch from rest in 1st; the named scenar
 six-speed set (`GEARBOX_SCENARIOS`, `dctjax simulate --scenario six-speed-...`).
 
 Each shift runs on the paper's 3/4 slots (`dct._gearbox_shift.shift_slots`, `gearbox_shift`)
-under the paper manoeuvre's controller, rescaled (`rescaled_controller`); the metrics are `manoeuvre_metrics`, with the slots' clutches named as the
-gearbox's (for 2->3 the gearbox's CL2 sits in CL1's slot) and the event sequence measured from
-the run: which clutch breaks away first, which one carries the slip control, and the order of
-the torque and inertia phases.
+under the paper manoeuvre's controller, rescaled (`rescaled_controller`); the metrics are
+`manoeuvre_metrics`, with the slots' clutches named as the gearbox's (for 2->3 the gearbox's
+CL2 sits in CL1's slot) and the event sequence measured from the run: which clutch breaks away
+first, which one carries the slip control, and the order of the torque and inertia phases.
 """
 
 from __future__ import annotations
@@ -134,13 +134,15 @@ def gearbox_shift(
 def gearbox_launch(
     throttle: float = 1.0, gb: Gearbox | None = None, base: Params | None = None
 ) -> tuple[Scenario, Params]:
-    """(scenario, parameters) of the launch from rest in 1st of the six-speed set (or `gb`,
-    its lowest gear, with `base`) under `LaunchControl` at `throttle` (1.0 or 0.5): the
-    engine from 100 rad/s rises to 200 rad/s and holds while the launch clutch slips; the
-    slip reduction starts at `LAUNCH_TIMES` (1.0 s, 1.3 s at half throttle, over 0.6 s), so
+    """(scenario, parameters) of the launch from rest in 1st of the six-speed set (or of `gb`
+    with `base`: in its gear of the largest ratio, in the CL1 slot, the other shaft's first
+    gear in the CL2 slot, open) under `LaunchControl` at `throttle` (1.0 or 0.5): the engine
+    from 100 rad/s rises to 200 rad/s and holds while the launch clutch slips; the slip
+    reduction starts at `LAUNCH_TIMES` (1.0 s, 1.3 s at half throttle) and lasts 0.6 s (an
+    estimate, not tuned; the start times picked from starts at 0.6, 1.0 and 1.3 s), so
     that the clutch locks up with the engine above idle, and the run goes on in 1st past
-    20 km/h. The launch clutch's levels and gains are
-    the paper launch's, moved to the gearbox's clutch (`rescaled_launch`)."""
+    20 km/h. The launch clutch's levels and gains are the paper launch's, moved to the
+    gearbox's clutch (`rescaled_launch`)."""
     if throttle not in (1.0, 0.5):
         raise ValueError(f"gearbox_launch: throttle must be 1.0 or 0.5, got {throttle!r}")
     gb = six_speed_gearbox() if gb is None else gb
@@ -171,9 +173,9 @@ def gearbox_launch(
 
 LAUNCH_TIMES = {1.0: (1.0, 3.5), 0.5: (1.3, 3.5)}
 """s: (start of the slip reduction, end of the run) of the launch in 1st at full and half
-throttle (one horizon: one compiled function for both). Measured on the six-speed set: the car is at 6.1 and 6.4 km/h when the slip
-reduction starts, the launch clutch locks up at 1.44 and 1.75 s, and 20 km/h is reached in
-1st at 2.3 and 2.9 s."""
+throttle (one horizon: one compiled function for both). Measured on the six-speed set: the
+car is at 6.1 and 6.4 km/h when the slip reduction starts, the launch clutch locks up at 1.44
+and 1.75 s, and 20 km/h is reached in 1st at 2.3 and 2.9 s."""
 
 DOWNSHIFT_T_END = 2.0
 """s: the horizon of every power-on downshift of the six-speed set (one compiled function for
