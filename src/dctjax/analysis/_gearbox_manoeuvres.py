@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
 
 from .._simulate import (
@@ -59,6 +60,11 @@ _GEARBOX_TEMPLATES = {
     ShiftType.COAST_DOWNSHIFT: downshift_coast_scenario,
     ShiftType.POWER_ON_UPSHIFT: upshift_power_on_scenario,
 }
+
+
+_engine_torque = jax.jit(engine_torque)
+"""`engine_torque` compiled once: evaluated eagerly, its ~100 operations are compiled one by
+one on first use (5 s on the 2-core machine against 0.3 s)."""
 
 
 def shift_label(shift: ShiftType) -> str:
@@ -113,8 +119,8 @@ def gearbox_shift(
     paper_gap = w0 * abs(float(paper[1]) / float(paper[0]) - 1.0)
     gap = float(gear_gap(gb, off, on, w))
     throttle = ctl.throttle + ctl.intervention
-    torque = float(engine_torque(params.engine, w, throttle))
-    torque0 = float(engine_torque(params.engine, w0, throttle))
+    torque = float(_engine_torque(params.engine, w, throttle))
+    torque0 = float(_engine_torque(params.engine, w0, throttle))
     controller = rescaled_controller(ctl, params.clutch1, torque / torque0, gap / paper_gap)
     planned = float(ctl.t_start + ctl.torque_duration + ctl.inertia_duration)
     tail = template.t_end - planned
