@@ -1,7 +1,8 @@
 """The optimisation loop of `dctjax optimise`: projected L-BFGS (`LbfgsState`, the two-loop
-direction and a backtracking line search on the projected path) or projected Adam (optax) on
-the augmented Lagrangian of a `Problem`, the progress rule that stops it, and its checkpoint
-(JSON and a NumPy .npz read without pickle)."""
+direction by optax, a backtracking line search on the projected path with a gradient-sampling
+fallback at kinks) or projected Adam (optax) on the augmented Lagrangian of a `Problem`, the
+progress rule that stops it, and its checkpoint (JSON and a NumPy .npz read without
+pickle)."""
 
 from __future__ import annotations
 
@@ -48,21 +49,70 @@ def _runtime_reason(error: Exception) -> str:
     return lines[0] if lines else type(error).__name__
 
 
+@jax.jit
+def _lbfgs_direction(g, s, y):
+    """P g by `optax.scale_by_lbfgs` for the pairs (s, y) ((m, n) each, oldest first): the
+    older pairs in its memory, its previous point and gradient such that its update at
+    (0, g) adds the newest pair itself (compiled once per memory length)."""
+    m = s.shape[0]
+    rho = jnp.concatenate([1.0 / jnp.sum(s[:-1] * y[:-1], axis=1), jnp.zeros(1)])
+    state = optax.ScaleByLBFGSState(
+        count=jnp.asarray(m, jnp.int32),  # memory index 0: the update fills slot m - 1
+        params=-s[-1],
+        updates=g - y[-1],
+        diff_params_memory=s.at[-1].set(0.0),
+        diff_updates_memory=y.at[-1].set(0.0),
+        weights_memory=rho,
+    )
+    return optax.scale_by_lbfgs(memory_size=m).update(g, state, jnp.zeros_like(g))[0]
+
+
 def _two_loop(g, pairs) -> np.ndarray:
     """-H g: the L-BFGS direction from the curvature `pairs` [(s, y), ...], oldest first, with
-    the initial matrix (s'y / y'y) I of the newest pair (Nocedal and Wright, 2006, alg. 7.4)."""
-    q = np.array(g, float)
-    alphas = []
-    for s, y in reversed(pairs):
-        rho = 1.0 / float(np.dot(y, s))
-        a = rho * float(np.dot(s, q))
-        q -= a * y
-        alphas.append((rho, a, s, y))
-    s, y = pairs[-1]
-    q *= float(np.dot(s, y)) / float(np.dot(y, y))
-    for rho, a, s, y in reversed(alphas):
-        q += (a - rho * float(np.dot(y, q))) * s
-    return -q
+    the initial matrix (s'y / y'y) I of the newest pair (Nocedal and Wright, 2006, alg. 7.4),
+    by `optax.scale_by_lbfgs` (`_lbfgs_direction`). Which pairs are kept (positive
+    curvature, none across a multiplier update, none after a failed search) stays this
+    module's rule: optax's state is rebuilt from them at each step."""
+    s = jnp.asarray(np.array([p[0] for p in pairs], float))
+    y = jnp.asarray(np.array([p[1] for p in pairs], float))
+    return -np.asarray(_lbfgs_direction(jnp.asarray(np.asarray(g, float)), s, y))
+
+
+def min_norm_element(gradients) -> np.ndarray:
+    """The shortest vector of the convex hull of the rows of `gradients` ((m, n), m small):
+    the gradient-sampling direction's negative (Burke, Lewis and Overton, SIAM J. Optim. 15,
+    2005), solved exactly over the hull's faces (each subset's affine least-squares point, kept
+    where its weights are non-negative)."""
+    g = np.asarray(gradients, float)
+    m = g.shape[0]
+    best, best_norm = g[int(np.argmin(np.linalg.norm(g, axis=1)))], np.inf
+    for mask in range(1, 2**m):
+        idx = [i for i in range(m) if mask >> i & 1]
+        sub = g[idx]
+        # min |sub' w|^2 subject to sum w = 1: the KKT system of the equality-constrained form.
+        k = len(idx)
+        a = np.zeros((k + 1, k + 1))
+        a[:k, :k] = sub @ sub.T
+        a[:k, k] = a[k, :k] = 1.0
+        rhs = np.zeros(k + 1)
+        rhs[k] = 1.0
+        w = np.linalg.lstsq(a, rhs, rcond=None)[0][:k]
+        if np.all(w >= -1e-12):
+            v = np.maximum(w, 0.0) / np.sum(np.maximum(w, 0.0)) @ sub
+            if np.linalg.norm(v) < best_norm:
+                best, best_norm = v, float(np.linalg.norm(v))
+    return best
+
+
+SAMPLES = 3
+"""Gradients sampled around a point where the line search failed (estimate: with the point's
+own, a hull of four gradients spans the two or three kinks that meet there, a clutch lock
+and a stick-slip, measured on the robust study 2026-12-24)."""
+
+SAMPLE_RADIUS = 1e-3
+"""Design units (0.01 bar, 0.1 ms of t_sync, 1e-3 throttle): the radius of the sampled
+neighbourhood (estimate: the line search's accepted steps near the kinks were 1e-4 to 1e-3
+design units, and 2e-5 moved the CL2 lock-up by 3.5 ms, so the kinks lie this close)."""
 
 
 class LbfgsState(eqx.Module):
@@ -77,28 +127,56 @@ class LbfgsState(eqx.Module):
     pair_valid: bool = False
 
 
-def _lbfgs_step(problem, u, al, grad, mult, state: LbfgsState):
-    """One projected L-BFGS step from u (Lagrangian `al`, gradient `grad`): the direction
-    from the kept pairs (steepest descent scaled to `initial_step` if none), trials
-    P(u + a d) for a = 1, 1/2, ... accepted on sufficient decrease (Armijo, on the decrease
-    the projected step predicts), each a forward run; if none is accepted the pairs are
-    dropped and the steepest descent is tried. Returns (new u, new `LbfgsState`, line-search
-    record); the new u is u itself when no trial decreased the Lagrangian."""
+def _sampled_gradient(problem, u, grad, mult, step: int):
+    """The min-norm element of the hull of `grad` and the Lagrangian's gradients at `SAMPLES`
+    points drawn uniformly in the box of half-width `SAMPLE_RADIUS` around u (projected),
+    and how many gradients that took. The draw is seeded by the step, so a resumed run draws
+    the same points."""
+    opt = problem.study.optimiser
+    rng = np.random.default_rng([0x6473, step])
+    gradients = [np.asarray(grad)]
+    for _ in range(SAMPLES):
+        x = problem.project(u + SAMPLE_RADIUS * rng.uniform(-1.0, 1.0, np.shape(u)))
+        try:
+            gx = np.asarray(problem.value_and_grad(x, mult, opt.penalty)[1])
+        except jax.errors.JaxRuntimeError:
+            continue  # a run-time check failed at the sample: leave it out
+        if np.all(np.isfinite(gx)):
+            gradients.append(gx)
+    return min_norm_element(np.stack(gradients)), len(gradients) - 1
+
+
+def _lbfgs_step(problem, u, al, grad, mult, state: LbfgsState, step: int = 0):
+    """One projected L-BFGS step from u (Lagrangian `al`, gradient `grad`) at step `step`:
+    the direction from the kept pairs (steepest descent scaled to `initial_step` if none),
+    trials P(u + a d) for a = 1, 1/2, ... accepted on sufficient decrease (Armijo, on the
+    decrease the projected step predicts), each a forward run; if none is accepted the pairs
+    are dropped and the steepest descent is tried; if that fails too, the gradient-sampling
+    direction (`_sampled_gradient`: the min-norm element of the gradients around u, which
+    points downhill across a kink where the gradient at u alone does not), with Armijo on the
+    decrease that element predicts. Returns (new u, new `LbfgsState`, line-search record);
+    the new u is u itself when no trial decreased the Lagrangian."""
     opt = problem.study.optimiser
     pairs = list(state.pairs)
 
-    def steepest():
-        return -grad * (opt.initial_step / max(float(np.max(np.abs(grad))), 1e-300))
+    def scaled(v):
+        return -v * (opt.initial_step / max(float(np.max(np.abs(v))), 1e-300))
 
-    d = _two_loop(grad, pairs) if pairs else steepest()
-    forwards = 0
-    for attempt in ("quasi-newton", "steepest") if pairs else ("steepest",):
+    d = _two_loop(grad, pairs) if pairs else scaled(grad)
+    slope = grad
+    forwards = gradients = 0
+    attempts = ("quasi-newton", "steepest", "sampled") if pairs else ("steepest", "sampled")
+    for attempt in attempts:
         if attempt == "steepest" and pairs:
-            pairs, d = [], steepest()
+            pairs, d = [], scaled(grad)
+        if attempt == "sampled":
+            pairs = []
+            slope, gradients = _sampled_gradient(problem, u, grad, mult, step)
+            d = scaled(slope)
         a = 1.0
         for _ in range(opt.backtracks + 1):
             trial = problem.project(u + a * d)
-            predicted = float(np.dot(grad, trial - u))
+            predicted = float(np.dot(slope, trial - u))
             if not predicted < 0.0:
                 break  # not a descent direction once projected: no smaller step helps
             try:
@@ -108,9 +186,27 @@ def _lbfgs_step(problem, u, al, grad, mult, state: LbfgsState):
             forwards += 1
             if np.isfinite(value) and value <= float(al) + opt.armijo * predicted:
                 new = LbfgsState(tuple(pairs), u, grad, True)
-                return trial, new, {"forward_evaluations": forwards, "step": a, "kind": attempt}
+                return (
+                    trial,
+                    new,
+                    {
+                        "forward_evaluations": forwards,
+                        "sampled_gradients": gradients,
+                        "step": a,
+                        "kind": attempt,
+                    },
+                )
             a *= 0.5
-    return u, LbfgsState(), {"forward_evaluations": forwards, "step": 0.0, "kind": "none"}
+    return (
+        u,
+        LbfgsState(),
+        {
+            "forward_evaluations": forwards,
+            "sampled_gradients": gradients,
+            "step": 0.0,
+            "kind": "none",
+        },
+    )
 
 
 def _add_pair(state: LbfgsState, u, grad, memory) -> LbfgsState:
@@ -444,7 +540,7 @@ def optimise(
             updates, state = adam.update(jnp.asarray(grad), state, jnp.asarray(u))
             u = problem.project(np.asarray(optax.apply_updates(jnp.asarray(u), updates)))
         else:
-            u, state, search = _lbfgs_step(problem, np.asarray(u), al, grad, mult, state)
+            u, state, search = _lbfgs_step(problem, np.asarray(u), al, grad, mult, state, k)
             rec["line_search"] = search
             rec["forward_evaluations"] = search["forward_evaluations"]
             if search["kind"] == "none":
