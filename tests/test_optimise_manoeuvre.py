@@ -171,12 +171,14 @@ def test_controller_toml_runs_with_simulate_config(tmp_path):
 def test_manoeuvre_gradient_matches_central_differences_and_a_short_run_improves(tmp_path):
     """The Lagrangian's gradient at the start matches central differences of its forward
     runs to 1e-3 in three design directions, and two L-BFGS steps lower the objective
-    feasibly; the output folder holds the calibrations and the table."""
+    feasibly; the output folder holds the calibrations and the table. Fixed steps (as the
+    controller's gradient test in test_shift_types): with adaptive ones the step selection
+    moves the differences (0.6 % measured in feedforward_offsets[1])."""
     study = study_from_dict(
         {
             "study": "downshift-power-on",
             "design": {"knots": 3},
-            "solver": {"horizon": 1.2, "output_interval": 1e-3},
+            "solver": {"horizon": 0.9, "output_interval": 1e-3, "fixed_step": 5e-5},
         }
     )
     problem = ManoeuvreProblem(study)
