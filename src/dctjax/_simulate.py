@@ -35,6 +35,7 @@ from .hybrid import (
     Mode,
     SimulationError,
     SolverConfig,
+    State,
     Status,
     elastic_energy,
     evaluate,
@@ -547,6 +548,28 @@ def output_grid(scenario: Scenario) -> np.ndarray:
     return np.linspace(0.0, scenario.t_end, n)
 
 
+class Start(eqx.Module):
+    """A run's start from a full state rather than a coded steady one (`Scenario.state`).
+
+    `time` (s) the start time; `state` the `State` there (true angles (14,) rad, speeds (14,)
+    rad/s, actuators, work accumulators J: these go on from their values); `mode` the lock
+    flags, slip directions and synchroniser stage; `memory` the event times known at `time`
+    (its frame speed is not used). All traced: a run from `start_of(result)` continues
+    `result`, and gradients flow through the start into the continuation (a restart at the
+    event time with the state there, both traced)."""
+
+    time: Scalar
+    state: State
+    mode: Mode
+    memory: Memory
+
+
+def start_of(result: "Result") -> Start:
+    """The `Start` that continues `result` from where it stopped (`hybrid.t_final`)."""
+    h = result.hybrid
+    return Start(h.t_final, h.y_final, h.mode_final, h.memory_final)
+
+
 @eqx.filter_jit
 def _simulate(
     params: Params,
@@ -554,6 +577,7 @@ def _simulate(
     config: SolverConfig,
     friction: FrictionLaws | None = None,
     rigid: tuple[str, ...] = (),
+    start: Start | None = None,
 ) -> Result:
     # Values set by eqx.tree_at or traced in were never seen by the constructors' checks: a
     # NaN or out-of-range value stops the run here, naming the field.
@@ -568,11 +592,16 @@ def _simulate(
     )
     net = system.network
     nc = len(net.coupling_names)
-    t0 = jnp.asarray(0.0)
-    memory0 = fresh_memory(nc, net.size)
-    y0, mode0 = initial_state(system, scenario.state, scenario.engine_speed, t0, memory0)
-    ts = jnp.asarray(output_grid(scenario))
-    sol = simulate_hybrid(system, y0, mode0, t0, scenario.t_end, ts, config)
+    if start is None:
+        t0 = jnp.asarray(0.0)
+        memory0 = fresh_memory(nc, net.size)
+        y0, mode0 = initial_state(system, scenario.state, scenario.engine_speed, t0, memory0)
+        memory0 = None
+    else:
+        # A continuation: the horizon t_end is counted from the start time.
+        t0, y0, mode0, memory0 = start.time, start.state, start.mode, start.memory
+    ts = t0 + jnp.asarray(output_grid(scenario))
+    sol = simulate_hybrid(system, y0, mode0, t0, t0 + scenario.t_end, ts, config, memory0)
     valid = ts <= sol.t_final
     # Evaluate the model on the grid; past t_final use the final state (then mask), so that no
     # NaN enters a derivative.
@@ -603,8 +632,8 @@ def _simulate(
         kin
         + ela
         - stored0
-        - jnp.sum(ys.work[:, :n_src], axis=1)
-        + jnp.sum(ys.work[:, n_src:], axis=1)
+        - jnp.sum(ys.work[:, :n_src] - y0.work[:n_src], axis=1)
+        + jnp.sum(ys.work[:, n_src:] - y0.work[n_src:], axis=1)
     )
 
     def mask(x):
@@ -664,8 +693,13 @@ def simulate(
     check: bool = True,
     friction=None,
     reduction: ModelReduction | str | None = None,
+    start: Start | None = None,
 ) -> Result:
     """Simulate a scenario (a `Scenario` or the name of one in `SCENARIOS`).
+
+    `start`: a full state to start from (`Start`, e.g. `start_of(previous_result)`) in place
+    of the scenario's coded one; the run then covers `[start.time, start.time + t_end]`, its
+    grid shifted by `start.time`, and its energy account counts from the start's state.
 
     `reduction`: shafts held rigid (a `_reduction.ModelReduction`, or the name of one in
     `REDUCTIONS`, e.g. "batch"); None, the full elastic model. A frequency cut is resolved
@@ -704,7 +738,7 @@ def simulate(
     name = scenario.name  # for the message of a failed run
     params, scenario = _strongly_typed((params, dataclasses.replace(scenario, name="")))
     laws = friction_laws(friction)
-    result = _simulate(params, scenario, config, None if laws.is_exact else laws, rigid)
+    result = _simulate(params, scenario, config, None if laws.is_exact else laws, rigid, start)
     status = result.hybrid.status
     if check and not status.is_traced() and status != Status.ok:
         raise _failure(name, result, config_given)

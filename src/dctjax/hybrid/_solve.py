@@ -136,9 +136,20 @@ class _PhaseCarry(eqx.Module):
 
 
 def simulate_hybrid(
-    system: AbstractSystem, y0: State, mode0: Mode, t0, t1, ts, config: SolverConfig | None = None
+    system: AbstractSystem,
+    y0: State,
+    mode0: Mode,
+    t0,
+    t1,
+    ts,
+    config: SolverConfig | None = None,
+    memory0: Memory | None = None,
 ) -> HybridSolution:
     """Run `system` from `(t0, y0, mode0)` to `t1`, saving on the grid `ts` (see module doc).
+
+    `memory0`: the event times (lock, break-away, stage) known at t0, e.g. the `memory_final`
+    of the run this one continues; None, no event yet. Its frame speed is not used: the frame
+    is set from `y0`.
 
     `mode0` is first made consistent with the forces at t0 (`consistent_mode`). Each phase
     then starts by settling guards at or below zero (`SolverConfig.event_sweeps`) and checks
@@ -189,7 +200,12 @@ def simulate_hybrid(
     nan_state = jax.tree.map(lambda a: jnp.full((n_grid,) + a.shape, jnp.nan), y0)
     frame = jax.lax.stop_gradient(y0.omega)
     stage_shape = jnp.shape(mode0.stage)
-    memory0 = Memory(jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.full(stage_shape, NEVER), frame)
+    if memory0 is None:
+        memory0 = Memory(
+            jnp.full(nc, NEVER), jnp.full(nc, NEVER), jnp.full(stage_shape, NEVER), frame
+        )
+    else:
+        memory0 = Memory(memory0.lock_time, memory0.break_time, memory0.stage_time, frame)
     # A lock that no longer holds (or a slip direction that does not match) at t0 would never
     # fire an event; start from the mode the forces at t0 imply.
     mode0 = consistent_mode(system, t0, y0, mode0, fresh_memory(nc, y0.omega.shape[0], stage_shape))
