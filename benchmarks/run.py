@@ -32,6 +32,8 @@
    50-point sweep of the CL2 inertia-phase pressure (cost and gradient of both laws,
    `friction_sweep.png` beside the results file). The exact law's programs are section 3's
    default ones (`friction_cost.shift_cost_programs`): compiled once when both sections run.
+7. Drive (`benchmarks/drive.py`): the 30 s wide-open-throttle drive of the six-speed set
+   through its gears, forward and compile, beside the baseline study's.
 
 Results with their date and machine, and where the gradient time goes: benchmarks/README.md.
 """
@@ -53,6 +55,7 @@ from jax.flatten_util import ravel_pytree
 from scipy.integrate import solve_ivp
 
 import dctjax  # noqa: F401  (float64)
+from benchmarks.drive import drive_section
 from benchmarks.friction_cost import shift_cost_programs
 from dctjax._simulate import (
     SCENARIOS,
@@ -505,6 +508,7 @@ SECTIONS = {
     "monte-carlo": monte_carlo_section,
     "work-precision": work_precision_section,
     "friction": friction_section,
+    "drive": drive_section,
 }
 """The sections of the module docstring, in order, each `f(res, params, quick, out)` filling
 `res` and returning its report lines (`--only` picks some: the figures of one section do not

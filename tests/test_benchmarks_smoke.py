@@ -60,16 +60,29 @@ def _check_friction(res):
     assert len(sweep["exact"]["grad"]) == len(sweep["cl2_inertia_pressure_bar"])
 
 
+def _check_drive(res):
+    d = res["drive"]
+    assert d["pieces"] > 0 and d["solver_steps"] > 0
+    assert d["energy_residual_rel"] < 1e-6
+
+
 CHECKS = {
     "forward": _check_forward,
     "gradient": _check_gradient,
     "monte-carlo": _check_monte_carlo,
     "work-precision": _check_work_precision,
     "friction": _check_friction,
+    "drive": _check_drive,
 }
 
 
-RUNS = (("forward",), ("gradient", "friction"), ("monte-carlo",), ("work-precision",))
+RUNS = (
+    ("forward",),
+    ("gradient", "friction"),
+    ("monte-carlo",),
+    ("work-precision",),
+    ("drive",),
+)
 """The smoke runs, each a process: sections that share compiled programs run together."""
 
 

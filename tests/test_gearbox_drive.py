@@ -3,12 +3,21 @@ value, and (slow) the wide-open-throttle run through every gear of the six-speed
 
 from __future__ import annotations
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from dctjax._simulate import Scenario, simulate, start_of
+from dctjax.analysis._gearbox_drive import DriveOptions, drive, drive_metrics, rms_jerk
 from dctjax.components._control import ShiftSchedule
+from dctjax.components._synchroniser import LOCKED
+from dctjax.dct._gearbox import InterlockError
+from dctjax.dct._gearbox_shift import shift_driveline
 from dctjax.dct._shift_map import ShiftMap, load_shift_map, next_gear
+from dctjax.dct._six_speed import six_speed_gearbox, six_speed_parameters
+from dctjax.hybrid import Status
 
 
 @pytest.mark.slow
@@ -117,3 +126,140 @@ def test_a_bad_shift_map_file_is_refused_naming_the_file(tmp_path, text, message
     with pytest.raises(ValueError, match=message) as e:
         load_shift_map(str(f))
     assert "bad.toml" in str(e.value)
+
+
+# --- the wide-open-throttle drive through every gear (slow) ---------------------------------
+
+
+def power_limited_time(gb, params, shift_map, v0, v1, throttle=1.0, dt=1e-3):
+    """s from `v0` to `v1` (m/s), quasi-static: m_eff(n) dv/dt = T_E(omega_e, throttle) G_n / r
+    - F_road(v), eq 21, with omega_e = v G_n / r, in gear n until the map's upshift speed,
+    then instantly in n+1. m_eff: every inertia of the two-gear projection of the shift n ->
+    n+1 reflected to the wheels through its ratio (the next gear pre-selected); the full-load
+    torque read linearly off the engine map's table. Neglects the shifts' duration (torque
+    phase, inertia phase with the throttle cut), every loss (gear and bearing dampers, clutch
+    drag, cone drag), the throttle lag and the shaft dynamics."""
+    e, veh = params.engine, params.vehicle
+    speeds = np.asarray(e.speeds)
+    full = np.array(
+        [np.interp(throttle, np.asarray(e.throttles), col) for col in np.asarray(e.torque).T]
+    )
+    r, m = float(veh.wheel_radius), float(veh.mass)
+    rho, area, cd = float(veh.air_density), float(veh.frontal_area), float(veh.drag_coefficient)
+    ct, g, vs = float(veh.rolling_resistance), float(veh.gravity), float(veh.rolling_speed_scale)
+    gears = shift_map.gears
+    t, v, k = 0.0, v0, 0
+    while v < v1:
+        while k < len(gears) - 1 and v >= float(shift_map.upshift_speed(gears[k], throttle)):
+            k += 1
+        pair = (gears[k], gears[k + 1]) if k < len(gears) - 1 else (gears[k - 1], gears[k])
+        d = shift_driveline(gb, *pair)
+        if k == len(gears) - 1:  # in the top gear: the projection's on-coming line drives
+            g_drive, g_fd = float(d.gamma2), float(d.gamma4)
+        else:
+            g_drive, g_fd = float(d.gamma1), float(d.gamma3)
+        big = g_drive * g_fd
+        f = {name: float(getattr(d, name)) for name in ("I1", "I2", "I3", "I4", "I5A", "I5B", "I6")}
+        f.update({n: float(getattr(d, n)) for n in ("I7", "I8A", "I8B", "I9", "I10A", "I10B")})
+        f.update({n: float(getattr(d, n)) for n in ("I10C", "I11", "I12", "I13", "I14", "I15")})
+        g1, g2, g3, g4 = float(d.gamma1), float(d.gamma2), float(d.gamma3), float(d.gamma4)
+        inertia = (
+            (f["I1"] + f["I2"] + f["I3"]) * big**2
+            + (f["I4"] + f["I5A"]) * (g1 * g3) ** 2
+            + (f["I5B"] + f["I6"] + f["I10A"]) * g3**2
+            + (f["I7"] + f["I8A"]) * (g2 * g4) ** 2
+            + (f["I8B"] + f["I9"] + f["I10C"]) * g4**2
+            + f["I10B"]
+            + f["I11"]
+            + f["I12"]
+            + f["I13"]
+            + f["I14"]
+            + f["I15"]
+        )
+        omega_e = v * big / r
+        drive_force = np.interp(omega_e, speeds, full) * big / r
+        road = m * g * np.sin(float(veh.grade)) + 0.5 * rho * area * cd * v * abs(v)
+        road += m * g * ct * np.tanh(v / vs)
+        v += dt * (drive_force - road) / (inertia / r**2)
+        t += dt
+    return t
+
+
+@pytest.fixture(scope="module")
+def wot():
+    """The 30 s wide-open-throttle drive of the six-speed set from 10 km/h in 1st."""
+    gb, params, m = six_speed_gearbox(), six_speed_parameters(), ShiftMap()
+    d = drive(gb, params, m, options=DriveOptions(t_end=30.0))
+    return gb, params, m, d, drive_metrics(d)
+
+
+@pytest.mark.slow
+def test_the_wot_drive_goes_through_every_gear_and_closes_its_energy_account(wot):
+    """Cost: the 30 s drive (one compile, ~40 solves of 1 s), shared with the tests below."""
+    gb, params, m, d, (shifts, run) = wot
+    assert [s["shift"] for s in shifts] == ["1-2", "2-3", "3-4", "4-5", "5-6"]
+    assert run["gear_final"] == "6"
+    for s in shifts:
+        # Every pre-selection locked the sleeve before its shift's crossing (its outcome, a
+        # clean engagement or a clash at the dog teeth, is reported, not required).
+        assert np.isfinite(s["preselect_sync_lock_s"]), s
+        assert s["preselect_sync_outcome"] in ("engaged", "partial clash"), s
+        assert np.isfinite(s["torque_phase_s"]) and np.isfinite(s["inertia_phase_s"]), s
+        assert s["torque_hole_Nm"] >= 0.0 and np.isfinite(s["peak_jerk_mps3"]), s
+    for p, after in zip(d.pieces[:-1], d.pieces[1:], strict=True):
+        assert str(p.result.hybrid.status) == str(Status.ok)
+        if after.kind == "shift":  # at the crossing the new gear's sleeve is in (stage 5)
+            assert int(np.asarray(p.result.hybrid.stages)[p.used - 1]) == LOCKED
+    # The whole run's account: each piece's residual from its own start, summed.
+    assert abs(run["energy_residual_J"]) < 1e-6 * run["engine_work_J"], run
+    # The segment boundaries keep the stored energy (one stiffness per shaft in this set).
+    assert abs(run["mapping_energy_J"]) < 1e-9 * run["engine_work_J"], run
+    # The drive's gear follows the map: each crossing at the map's full-throttle speed.
+    for s in shifts:
+        off = s["shift"].split("-")[0]
+        assert s["upshift_speed_mps"] == pytest.approx(float(m.upshift_speed(off, 1.0)))
+
+
+@pytest.mark.slow
+def test_the_0_100_time_is_near_the_power_limited_estimate(wot):
+    gb, params, m, d, (shifts, run) = wot
+    estimate = power_limited_time(gb, params, m, 10.0 / 3.6, 100.0 / 3.6)
+    assert abs(run["time_0_100_kmh_s"] - estimate) < 0.1 * estimate, (run, estimate)
+
+
+def test_a_drive_with_two_gears_on_one_shaft_is_refused_before_any_solve():
+    """A map 1 -> 3 would pre-select 3rd on the shaft that 1st drives through."""
+    gb, params = six_speed_gearbox(), six_speed_parameters()
+    bad = ShiftMap(
+        gears=("1", "3"),
+        upshift=np.asarray(ShiftMap().upshift)[:1],
+        downshift=np.asarray(ShiftMap().downshift)[:1],
+    )
+    with pytest.raises(InterlockError, match="1.*3"):
+        drive(gb, params, bad)
+
+
+@pytest.mark.slow
+def test_the_gradient_of_rms_jerk_matches_central_differences():
+    """A short drive (1 -> 2 from 45 km/h at wide-open throttle, to 2 s: the crossing, the
+    swap and the first second in 2nd; the whole 30 s drive's reverse pass is not a test's
+    cost): jax.grad of its RMS jerk with respect to the map's full-throttle 1-2 upshift speed
+    and the ramps' torque-phase and inertia-phase levels (the on-coming clutch's pressures,
+    `DriveOptions`) against central differences of the same plan, to 1e-3."""
+    gb, params, m = six_speed_gearbox(), six_speed_parameters(), ShiftMap()
+    options = DriveOptions(t_end=2.0)
+    start = 45.0 / 3.6
+    plan = drive(gb, params, m, start, options).plan
+    x0 = jnp.array(
+        [float(m.upshift[0, -1]), float(options.torque_level), float(options.inertia_level)]
+    )
+
+    def cost(x):
+        mx = eqx.tree_at(lambda s: s.upshift, m, m.upshift.at[0, -1].set(x[0]))
+        ox = eqx.tree_at(lambda o: (o.torque_level, o.inertia_level), options, (x[1], x[2]))
+        return rms_jerk(drive(gb, params, mx, start, ox, plan=plan))
+
+    grad = np.asarray(jax.grad(cost)(x0))
+    for i, h in enumerate((2e-3, 2e-3, 2e-3)):
+        fd = (float(cost(x0.at[i].add(h))) - float(cost(x0.at[i].add(-h)))) / (2 * h)
+        assert grad[i] == pytest.approx(fd, rel=1e-3), (i, grad, fd)

@@ -37,12 +37,20 @@ from ._simulate import SCENARIOS as SCENARIOS  # noqa: E402
 from ._simulate import STUDIES as STUDIES
 from ._simulate import Result as Result
 from ._simulate import Scenario as Scenario
+from ._simulate import Start as Start
 from ._simulate import baseline_scenario as baseline_scenario
 from ._simulate import clutch_shift_scenario as clutch_shift_scenario
 from ._simulate import cruise_scenario as cruise_scenario
 from ._simulate import default_config as default_config
 from ._simulate import simulate as simulate
+from ._simulate import start_of as start_of
 from ._simulate import synchroniser_study as synchroniser_study
+from .analysis._gearbox_drive import DriveOptions as DriveOptions  # noqa: E402
+from .analysis._gearbox_drive import DrivePlan as DrivePlan
+from .analysis._gearbox_drive import DriveResult as DriveResult
+from .analysis._gearbox_drive import drive as drive
+from .analysis._gearbox_drive import drive_metrics as drive_metrics
+from .analysis._gearbox_drive import rms_jerk as rms_jerk
 from .analysis._gearbox_runs import gearbox_modes as gearbox_modes  # noqa: E402
 from .analysis._gearbox_runs import simulate_upshift as simulate_upshift
 from .analysis._gearbox_runs import upshift_metrics as upshift_metrics
@@ -91,6 +99,9 @@ from .dct._params import Params as Params  # noqa: E402
 from .dct._params import paper_exact_parameters as paper_exact_parameters
 from .dct._params import paper_parameters as paper_parameters
 from .dct._params import parameter_set as parameter_set
+from .dct._shift_map import ShiftMap as ShiftMap  # noqa: E402
+from .dct._shift_map import load_shift_map as load_shift_map
+from .dct._shift_map import next_gear as next_gear
 from .dct._six_speed import GEARBOXES as GEARBOXES  # noqa: E402
 from .dct._six_speed import SixSpeedData as SixSpeedData
 from .dct._six_speed import named_gearbox as named_gearbox
@@ -123,6 +134,7 @@ from .hybrid import solver_preset as solver_preset
 from .jobs._calibrate import calibrate as calibrate  # noqa: E402
 from .jobs._compare_friction import friction_bias as friction_bias  # noqa: E402
 from .jobs._compare_friction import write_friction_bias as write_friction_bias
+from .jobs._drive_cli import write_drive as write_drive  # noqa: E402
 from .jobs._montecarlo import Normal as Normal  # noqa: E402
 from .jobs._montecarlo import Uniform as Uniform
 from .jobs._montecarlo import engagement_gradients as engagement_gradients

@@ -35,6 +35,7 @@ from .dct._six_speed import named_gearbox
 from .hybrid import SimulationError
 from .jobs._calibrate_cli import register as register_calibrate
 from .jobs._compare_friction_cli import register as register_compare_friction
+from .jobs._drive_cli import register as register_drive
 from .jobs._manoeuvres_cli import register as register_manoeuvres
 from .jobs._montecarlo_cli import register as register_montecarlo
 from .jobs._optimise import profile_scenario
@@ -374,6 +375,7 @@ def main(argv: list[str] | None = None) -> int:
 
     register_compare_friction(sub, _error)
     register_manoeuvres(sub, _error)
+    register_drive(sub, _error)
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse has printed its message; return its status
