@@ -3,12 +3,15 @@ value, and (slow) the wide-open-throttle run through every gear of the six-speed
 
 from __future__ import annotations
 
+import re
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from dctjax._cli import main
 from dctjax._simulate import Scenario, simulate, start_of
 from dctjax.analysis._gearbox_drive import DriveOptions, drive, drive_metrics, rms_jerk
 from dctjax.components._control import ShiftSchedule
@@ -263,3 +266,26 @@ def test_the_gradient_of_rms_jerk_matches_central_differences():
     for i, h in enumerate((2e-3, 2e-3, 2e-3)):
         fd = (float(cost(x0.at[i].add(h))) - float(cost(x0.at[i].add(-h)))) / (2 * h)
         assert grad[i] == pytest.approx(fd, rel=1e-3), (i, grad, fd)
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--shift-map", "MAP"], "hysteresis"),
+        (["--shift-map", "MISSING"], "cannot read the file"),
+        (["--t-end", "90"], r"--t-end: allowed range \(0, 60\]"),
+    ],
+)
+def test_the_drive_command_refuses_bad_input_with_one_line(tmp_path, capsys, args, message):
+    bad = tmp_path / "map.toml"
+    bad.write_text(_MAP.replace('"3-2" = [7.0, 20.0]', '"3-2" = [7.0, 25.0]'))
+    args = [
+        str(bad) if a == "MAP" else str(tmp_path / "none.toml") if a == "MISSING" else a
+        for a in args
+    ]
+    out = tmp_path / "out"
+    assert main(["drive", "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert re.search(message, err), err
+    assert not out.exists()
