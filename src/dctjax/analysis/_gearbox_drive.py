@@ -56,7 +56,7 @@ from ..dct._params import Params
 from ..dct._powertrain import ACTUATORS, initial_state, make_powertrain
 from ..dct._shift_map import ShiftMap
 from ..dct._topology import LOCKS, coordinate_index, dct_network
-from ..hybrid import Memory, Mode, State, elastic_energy, fresh_memory, kinetic_energy
+from ..hybrid import NEVER, Memory, Mode, State, elastic_energy, fresh_memory, kinetic_energy
 from ._gearbox_runs import upshift_metrics
 from ._metrics import (
     REFERENCE_WINDOW,
@@ -143,6 +143,7 @@ class DriveResult(eqx.Module):
     crossings: tuple
     upshift_speeds: tuple
     mapping_energy: tuple
+    gears: tuple[str, ...] = eqx.field(static=True, default=())
 
     def signal(self, fn) -> jax.Array:
         """`fn(result, params)` ((N,) per piece) over the drive's used points, concatenated."""
@@ -153,12 +154,13 @@ class DriveResult(eqx.Module):
         return self.signal(lambda r, p: r.ts)
 
     def gear(self) -> np.ndarray:
-        """(N,) the gear driving at each point (names as numbers where they are), from the
-        driving clutch's lock: the off-going gear until the on-coming clutch locks."""
+        """(N,) the gear driving at each point, numbered 1, 2, ... in the shift map's order,
+        from the on-coming clutch's lock: the off-going gear until it locks."""
         out = []
         for p in self.pieces:
             cl2 = np.asarray(p.result.coupling("locks", "CL2"))[: p.used]
-            out.append(np.where(cl2 > 0.5, float(p.on), float(p.off)))
+            off, on = self.gears.index(p.off) + 1, self.gears.index(p.on) + 1
+            out.append(np.where(cl2 > 0.5, float(on), float(off)))
         return np.concatenate(out)
 
     def vehicle_speed(self) -> jax.Array:
@@ -235,9 +237,9 @@ def grid_start(result: Result, i: int) -> Start:
     mode = Mode(h.locks[i], h.directions[i], h.stages[i].astype(h.mode_final.stage.dtype))
     m = h.memory_final
     memory = Memory(
-        jnp.where(m.lock_time <= t, m.lock_time, jnp.inf),
-        jnp.where(m.break_time <= t, m.break_time, jnp.inf),
-        jnp.where(m.stage_time <= t, m.stage_time, jnp.inf),
+        jnp.where(m.lock_time <= t, m.lock_time, NEVER),
+        jnp.where(m.break_time <= t, m.break_time, NEVER),
+        jnp.where(m.stage_time <= t, m.stage_time, NEVER),
         m.frame_speed,
     )
     return Start(t, y, mode, memory)
@@ -392,9 +394,10 @@ def drive(
         while True:
             r = simulate(sc, p, start=start, check=concrete)
             if not concrete:
-                found = not top and n_in_gear == plan.pieces[k]
+                shifts = k < len(plan.crossing)  # the segment ends with a shift
+                found = not top and shifts and n_in_gear == plan.pieces[k]
                 index = plan.crossing[k] if found else -1
-                ended = n_in_gear + 1 >= plan.pieces[k] and not found
+                ended = not shifts and n_in_gear + 1 >= plan.pieces[k]
             else:
                 found = False
                 if not top:
@@ -429,7 +432,10 @@ def drive(
         )
         r = simulate(shift_sc, p, start=grid_start(r, index), check=concrete)
         ended = concrete and float(r.ts[-1]) >= options.t_end - 1e-9
-        last = ended or (not concrete and len(plan.pieces) == k + 1)
+        # The swap's piece ended the drive: the plan then closes with a segment of no piece.
+        last = ended or (
+            not concrete and len(plan.crossing) == k + 1 and plan.pieces[k + 1 :] == (0,)
+        )
         pieces.append(
             Piece(
                 r, p, shift_sc, gears[k], gears[k + 1], r.ts.shape[0] - (0 if last else 1), "shift"
@@ -450,6 +456,7 @@ def drive(
         tuple(crossings),
         tuple(speeds),
         tuple(jumps),
+        gears,
     )
 
 
@@ -538,9 +545,7 @@ def drive_metrics(d: DriveResult) -> tuple[list[dict], dict]:
         "t_end_s": float(ts[-1]),
         "vehicle_speed_start_kmh": float(v[0] * 3.6),
         "vehicle_speed_final_kmh": float(v[-1] * 3.6),
-        "gear_final": str(
-            d.pieces[-1].on if d.gear()[-1] == float(d.pieces[-1].on) else d.pieces[-1].off
-        ),
+        "gear_final": d.gears[int(d.gear()[-1]) - 1],
         "shifts": len(shifts),
         "time_0_100_kmh_s": crossing_of(ts, v, 100.0 / 3.6),
         "rms_jerk_mps3": float(rms_jerk(d)),
