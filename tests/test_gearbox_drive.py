@@ -3,6 +3,7 @@ value, and (slow) the wide-open-throttle run through every gear of the six-speed
 
 from __future__ import annotations
 
+import dataclasses
 import re
 
 import equinox as eqx
@@ -150,38 +151,37 @@ def power_limited_time(gb, params, shift_map, v0, v1, throttle=1.0, dt=1e-3):
     r, m = float(veh.wheel_radius), float(veh.mass)
     rho, area, cd = float(veh.air_density), float(veh.frontal_area), float(veh.drag_coefficient)
     ct, g, vs = float(veh.rolling_resistance), float(veh.gravity), float(veh.rolling_speed_scale)
+    grade = float(veh.grade)
     gears = shift_map.gears
-    t, v, k = 0.0, v0, 0
-    while v < v1:
-        while k < len(gears) - 1 and v >= float(shift_map.upshift_speed(gears[k], throttle)):
-            k += 1
-        pair = (gears[k], gears[k + 1]) if k < len(gears) - 1 else (gears[k - 1], gears[k])
-        d = shift_driveline(gb, *pair)
-        if k == len(gears) - 1:  # in the top gear: the projection's on-coming line drives
-            g_drive, g_fd = float(d.gamma2), float(d.gamma4)
-        else:
-            g_drive, g_fd = float(d.gamma1), float(d.gamma3)
-        big = g_drive * g_fd
-        f = {name: float(getattr(d, name)) for name in ("I1", "I2", "I3", "I4", "I5A", "I5B", "I6")}
-        f.update({n: float(getattr(d, n)) for n in ("I7", "I8A", "I8B", "I9", "I10A", "I10B")})
-        f.update({n: float(getattr(d, n)) for n in ("I10C", "I11", "I12", "I13", "I14", "I15")})
-        g1, g2, g3, g4 = float(d.gamma1), float(d.gamma2), float(d.gamma3), float(d.gamma4)
+    top = len(gears) - 1
+    ups = [float(shift_map.upshift_speed(g, throttle)) for g in gears]
+    lines = [shift_driveline(gb, gears[n], gears[n + 1]) for n in range(top)]
+
+    def gear_line(k):
+        """(overall ratio, inertia reflected to the wheel kg m^2) in gear k."""
+        d = lines[min(k, top - 1)]
+        f = {fld.name: float(getattr(d, fld.name)) for fld in dataclasses.fields(d)}
+        g1, g2, g3, g4 = f["gamma1"], f["gamma2"], f["gamma3"], f["gamma4"]
+        big = g2 * g4 if k == top else g1 * g3  # in the top gear the on-coming line drives
         inertia = (
             (f["I1"] + f["I2"] + f["I3"]) * big**2
             + (f["I4"] + f["I5A"]) * (g1 * g3) ** 2
             + (f["I5B"] + f["I6"] + f["I10A"]) * g3**2
             + (f["I7"] + f["I8A"]) * (g2 * g4) ** 2
             + (f["I8B"] + f["I9"] + f["I10C"]) * g4**2
-            + f["I10B"]
-            + f["I11"]
-            + f["I12"]
-            + f["I13"]
-            + f["I14"]
-            + f["I15"]
+            + sum(f[n] for n in ("I10B", "I11", "I12", "I13", "I14", "I15"))
         )
+        return big, inertia
+
+    line = [gear_line(k) for k in range(top + 1)]
+    t, v, k = 0.0, v0, 0
+    while v < v1:
+        while k < top and v >= ups[k]:
+            k += 1
+        big, inertia = line[k]
         omega_e = v * big / r
         drive_force = np.interp(omega_e, speeds, full) * big / r
-        road = m * g * np.sin(float(veh.grade)) + 0.5 * rho * area * cd * v * abs(v)
+        road = m * g * np.sin(grade) + 0.5 * rho * area * cd * v * abs(v)
         road += m * g * ct * np.tanh(v / vs)
         v += dt * (drive_force - road) / (inertia / r**2)
         t += dt
@@ -249,14 +249,14 @@ def test_a_drive_with_two_gears_on_one_shaft_is_refused_before_any_solve():
 
 @pytest.mark.slow
 def test_the_gradient_of_rms_jerk_matches_central_differences():
-    """A short drive (1 -> 2 from 45 km/h at wide-open throttle, to 2 s: the crossing, the
-    swap and the first second in 2nd; the whole 30 s drive's reverse pass is not a test's
+    """A short drive (1 -> 2 from 40 km/h at wide-open throttle, to 2.5 s: the pre-selection,
+    the crossing near 1.4 s, the swap and the first second in 2nd; the whole 30 s drive's reverse pass is not a test's
     cost): jax.grad of its RMS jerk with respect to the map's full-throttle 1-2 upshift speed
     and the ramps' torque-phase and inertia-phase levels (the on-coming clutch's pressures,
     `DriveOptions`) against central differences of the same plan, to 1e-3."""
     gb, params, m = six_speed_gearbox(), six_speed_parameters(), ShiftMap()
-    options = DriveOptions(t_end=2.0)
-    start = 45.0 / 3.6
+    options = DriveOptions(t_end=2.5)
+    start = 40.0 / 3.6
     plan = drive(gb, params, m, start, options).plan
     x0 = jnp.array(
         [float(m.upshift[0, -1]), float(options.torque_level), float(options.inertia_level)]

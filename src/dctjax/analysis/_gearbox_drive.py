@@ -49,7 +49,7 @@ from .._simulate import PITCH, Result, Scenario, Start, simulate, start_of
 from ..components._clutch import WetClutch, dynamic_torque, kiss_pressure
 from ..components._control import ShiftSchedule
 from ..components._engine import EngineMap, engine_torque
-from ..components._synchroniser import FREE_FLY
+from ..components._synchroniser import FREE_FLY, LOCKED
 from ..dct._gearbox import Gearbox
 from ..dct._gearbox_shift import shift_parameters
 from ..dct._params import Params
@@ -66,6 +66,11 @@ from ._metrics import (
     vehicle_jerk,
 )
 from ._plots import subplots
+
+
+def _traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
 
 CL1, CL2, S2 = (LOCKS.index(n) for n in ("CL1", "CL2", "S2"))
 
@@ -106,6 +111,31 @@ class DriveOptions(eqx.Module):
     torque_level: float = _paper_level(_PAPER_SCHEDULE.cl2_torque_pressure)
     inertia_level: float = _paper_level(_PAPER_SCHEDULE.cl2_inertia_pressure)
     alignment: float = 0.125 * PITCH
+
+    def __check_init__(self):
+        if any(_traced(x) for x in (self.throttle, self.fill_lead, self.torque_lead)):
+            return
+        checks = (
+            ("throttle", 0.0 <= self.throttle <= 1.0, "[0, 1]"),
+            ("t_end", 0.0 < self.t_end <= 60.0, "(0, 60] s"),
+            ("piece", 0.0 < self.piece <= self.t_end, "(0, t_end] s"),
+            ("sync_delay", self.sync_delay >= 0.0, ">= 0 s"),
+            ("fill_lead", self.fill_lead >= 0.0, ">= 0 s"),
+            # The fill pulse (20 ms) and the preparation ramp (50 ms) end before the torque
+            # phase (`ShiftSchedule`'s order).
+            (
+                "torque_lead",
+                self.torque_lead >= max(self.fill_lead + 0.02, 0.05),
+                ">= fill_lead + 0.02 s and >= 0.05 s",
+            ),
+            ("torque_level", self.torque_level > 0.0, "> 0"),
+            ("inertia_level", self.inertia_level > 0.0, "> 0"),
+        )
+        for name, ok, allowed in checks:
+            if not ok:
+                raise ValueError(
+                    f"DriveOptions.{name}: allowed {allowed}, got {getattr(self, name)!r}"
+                )
 
 
 class DrivePlan(eqx.Module):
@@ -184,6 +214,7 @@ def overall_ratio(params: Params):
     return params.driveline.gamma1 * params.driveline.gamma3
 
 
+@eqx.filter_jit
 def segment_schedule(options: DriveOptions, params: Params, t_start, t_cross, shift_speed):
     """The ramp schedule of a segment that started at `t_start` (s), with the upshift crossing
     at `t_cross` (s; far in the future while driving in gear) and the engine at `shift_speed`
@@ -228,6 +259,7 @@ def first_start(params: Params, scenario: Scenario) -> Start:
     return Start(t0, y, mode, memory)
 
 
+@eqx.filter_jit
 def grid_start(result: Result, i: int) -> Start:
     """The `Start` at output point `i` of `result`: the state, mode and the event times known
     there."""
@@ -245,6 +277,7 @@ def grid_start(result: Result, i: int) -> Start:
     return Start(t, y, mode, memory)
 
 
+@eqx.filter_jit
 def crossing_time(result: Result, params: Params, i: int, speed):
     """s: when the vehicle speed reaches `speed` (m/s) between output points `i` and `i + 1`:
     the root of the cubic Hermite interpolant of speed and acceleration there (six Newton
@@ -269,6 +302,7 @@ def crossing_time(result: Result, params: Params, i: int, speed):
     return ts[i] + s * h
 
 
+@eqx.filter_jit
 def next_segment_start(end: Start, old: Params, new: Params, neutral: State):
     """The start of the next segment from the `end` of a shift (module docstring): `old` the
     shift's parameters, `new` the next shift's, `neutral` a state of the next segment whose
@@ -332,10 +366,6 @@ def next_segment_start(end: Start, old: Params, new: Params, neutral: State):
     return Start(end.time, state, mode, fresh_memory(nc, n)), jump
 
 
-def _traced(x) -> bool:
-    return isinstance(x, jax.core.Tracer)
-
-
 def drive(
     gb: Gearbox,
     params: Params,
@@ -355,7 +385,9 @@ def drive(
     `options`' traced values (a perturbation that moves a crossing past its neighbouring grid
     point still follows the plan's interval: the Hermite root extrapolates smoothly).
     Raises `ValueError` for a map whose gears are not gears of `gb`, and a shift whose
-    pre-selected state fails the interlock (`Gearbox.check_engagement`), before any solve.
+    pre-selected state fails the interlock (`Gearbox.check_engagement`), before any solve;
+    and for an upshift speed reached before the new gear's pre-selection has locked (the
+    swap would hand the drive to a free wheel).
     """
     options = DriveOptions() if options is None else options
     gears = shift_map.gears
@@ -410,6 +442,16 @@ def drive(
                         )
                     index = int(above[0]) - 1 if above.size else -1
                     found = index >= 0
+                    stage = int(np.asarray(r.hybrid.stages)[index]) if found else LOCKED
+                    if stage != LOCKED:
+                        # A clutch swap onto a gear whose sleeve is not in would hand the
+                        # drive to a free wheel: the map asks for the shift too early.
+                        raise ValueError(
+                            f"drive: gear {gears[k + 1]}'s pre-selection had not completed "
+                            f"when the vehicle reached the {gears[k]}-{gears[k + 1]} upshift "
+                            f"speed ({float(v_up):.3f} m/s at t = {float(r.ts[index]):.3f} s, "
+                            f"synchroniser stage {stage}); start slower or raise the speed"
+                        )
                 ended = not found and float(r.ts[-1]) >= options.t_end - 1e-9
             if found:
                 break
@@ -423,14 +465,14 @@ def drive(
         if top or not found:
             break
         plan_cross.append(index)
-        t_cross = crossing_time(r, p, index, v_up)
+        t_cross = crossing_time(r, p, jnp.asarray(index), v_up)
         crossings.append(t_cross)
         speeds.append(v_up)
         pieces.append(Piece(r, p, sc, gears[k], gears[k + 1], index + 1, "drive"))
         shift_sc = _scenario(
             options, segment_schedule(options, p, t_seg, t_cross, shift_speed), shift_speed
         )
-        r = simulate(shift_sc, p, start=grid_start(r, index), check=concrete)
+        r = simulate(shift_sc, p, start=grid_start(r, jnp.asarray(index)), check=concrete)
         ended = concrete and float(r.ts[-1]) >= options.t_end - 1e-9
         # The swap's piece ended the drive: the plan then closes with a segment of no piece.
         last = ended or (
