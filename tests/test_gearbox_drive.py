@@ -208,14 +208,14 @@ def test_the_wot_drive_goes_through_every_gear_and_closes_its_energy_account(wot
     assert next_gear(m, run["gear_final"], final, 1.0) == run["gear_final"]
     assert run["gear_final"] == str(len(names) + 1)
     for s in shifts:
-        # Every pre-selection locked the sleeve before its shift's crossing (its outcome, a
-        # clean engagement or a clash at the dog teeth, is reported, not required).
-        assert np.isfinite(s["preselect_sync_lock_s"]), s
-        assert s["preselect_sync_outcome"] in ("engaged", "partial clash"), s
+        # Every pre-selection locked the sleeve before its shift's crossing (the outcome of
+        # its stage machine, a clean engagement or a clash at the dog teeth, is reported, not
+        # required).
+        assert s["preselect_locked_at_crossing"], s
         assert np.isfinite(s["torque_phase_s"]) and np.isfinite(s["inertia_phase_s"]), s
         assert s["torque_hole_Nm"] >= 0.0 and np.isfinite(s["peak_jerk_mps3"]), s
     for p, after in zip(d.pieces[:-1], d.pieces[1:], strict=True):
-        assert str(p.result.hybrid.status) == str(Status.ok)
+        assert bool(p.result.hybrid.status == Status.ok), p.result.hybrid.status
         if after.kind == "shift":  # at the crossing the new gear's sleeve is in (stage 5)
             assert int(np.asarray(p.result.hybrid.stages)[p.used - 1]) == LOCKED
     # The whole run's account: each piece's residual from its own start, summed.

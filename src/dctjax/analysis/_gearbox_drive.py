@@ -544,8 +544,9 @@ def crossing_of(ts: np.ndarray, v: np.ndarray, level: float) -> float:
 def drive_metrics(d: DriveResult) -> tuple[list[dict], dict]:
     """(per-shift metrics, run metrics). Per shift: `upshift_metrics` of its swap (torque and
     inertia phases, jerk, torque hole, clutch energies over the segment) with the crossing
-    time and speed, and the pre-selection's synchroniser metrics (stages and outcome) from
-    the segment's first piece. Run: the 0-100 km/h time from the start, the final gear and
+    time and speed, the pre-selection's synchroniser metrics (`preselect_`: stages and
+    outcome) of the segment's first piece, and when its sleeve was in over the whole segment
+    (`preselect_lock_time_s`, `preselect_locked_at_crossing`). Run: the 0-100 km/h time from the start, the final gear and
     speed, the energy account (`energy_account`), RMS jerk and the solver's steps."""
     shifts = []
     first_of_segment = {}
@@ -578,6 +579,15 @@ def drive_metrics(d: DriveResult) -> tuple[list[dict], dict]:
         first = first_of_segment[(p.off, p.on)]
         sync = synchroniser_metrics(first.result, first.scenario)
         m.update({f"preselect_{key}": value for key, value in sync.items()})
+        # The stage machine's metrics above cover the segment's first piece only: a
+        # pre-selection longer than a piece reads as unfinished there. When the sleeve was
+        # in, over all the segment's pieces (first grid point in stage LOCKED):
+        m["preselect_lock_time_s"] = _lock_time(
+            [q for q in d.pieces if (q.off, q.on) == (p.off, p.on) and q.kind == "drive"]
+        )
+        m["preselect_locked_at_crossing"] = bool(
+            m["preselect_lock_time_s"] <= float(d.crossings[k])
+        )
         m["crossing_s"] = float(d.crossings[k])
         m["upshift_speed_mps"] = float(d.upshift_speeds[k])
         shifts.append({key: _plain(value) for key, value in m.items()})
@@ -597,6 +607,17 @@ def drive_metrics(d: DriveResult) -> tuple[list[dict], dict]:
     }
     run.update(energy_account(d))
     return shifts, run
+
+
+def _lock_time(pieces) -> float:
+    """s: the first output point of `pieces` (in time order) whose synchroniser stage is
+    LOCKED; NaN if none."""
+    for q in pieces:
+        stages = np.asarray(q.result.hybrid.stages)[: q.used]
+        hit = np.flatnonzero(stages == LOCKED)
+        if hit.size:
+            return float(np.asarray(q.result.ts)[hit[0]])
+    return float("nan")
 
 
 _NOT_FOR_A_DRIVE = (

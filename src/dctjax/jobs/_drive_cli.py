@@ -40,7 +40,8 @@ HELP = (
 TABLE = (
     ("shift", "shift", "{}"),
     ("crossing_s", "crossing s", "{:.3f}"),
-    ("preselect_sync_outcome", "pre-selection", "{}"),
+    ("preselect_lock_time_s", "sleeve in s", "{:.3f}"),
+    ("preselect_sync_outcome", "pre-selection (first piece)", "{}"),
     ("torque_phase_s", "torque phase s", "{:.3f}"),
     ("inertia_phase_s", "inertia phase s", "{:.3f}"),
     ("peak_jerk_mps3", "peak jerk m/s^3", "{:.1f}"),
