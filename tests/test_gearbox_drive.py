@@ -268,9 +268,16 @@ def test_the_gradient_of_rms_jerk_matches_central_differences():
         return rms_jerk(drive(gb, params, mx, start, ox, plan=plan))
 
     grad = np.asarray(jax.grad(cost)(x0))
-    for i, h in enumerate((2e-3, 2e-3, 2e-3)):
-        fd = (float(cost(x0.at[i].add(h))) - float(cost(x0.at[i].add(-h)))) / (2 * h)
-        assert grad[i] == pytest.approx(fd, rel=1e-3), (i, grad, fd)
+
+    def central(i, h):
+        return (float(cost(x0.at[i].add(h))) - float(cost(x0.at[i].add(-h)))) / (2 * h)
+
+    # Richardson's extrapolation of central differences, (4 D(h/2) - D(h)) / 3: the jerk is
+    # read on the 2 ms output grid, so the cost's curvature in the shift time is that of a
+    # sampled peak, and a plain central difference at h = 2e-3 m/s (the crossing moves by
+    # ~1 ms) was 2.4e-3 off (measured: 64.29 against the gradient's 64.44).
+    fd = np.array([(4 * central(i, 1e-3) - central(i, 2e-3)) / 3 for i in range(3)])
+    np.testing.assert_allclose(grad, fd, rtol=1e-3)
 
 
 @pytest.mark.parametrize(
