@@ -279,8 +279,8 @@ def test_the_gradient_of_rms_jerk_matches_central_differences():
     fd = np.array([(4 * central(i, 1e-3) - central(i, 2e-3)) / 3 for i in range(3)])
     # Each component to 1e-3 of the gradient's largest (measured: 1.8e-5 at most). Of each
     # component itself, the upshift speed's and the inertia level's agree to 1e-6 and 4e-5;
-    # the torque level's, 90x smaller than the others, to 1.7e-3 (absolute 1.2e-3, the
-    # differences' own noise at this step).
+    # the torque level's, 90x smaller than the others, only to 1.7e-3 (absolute 1.2e-3;
+    # whether that is the differences' noise or an error of that component is not settled).
     np.testing.assert_allclose(grad, fd, rtol=0, atol=1e-3 * np.max(np.abs(grad)))
     np.testing.assert_allclose(grad[[0, 2]], fd[[0, 2]], rtol=1e-3)
 
