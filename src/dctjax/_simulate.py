@@ -670,10 +670,10 @@ def _simulate(
 
 
 def _strongly_typed(tree):
-    """`tree` with every inexact array leaf of its own dtype but not weakly typed."""
+    """`tree` with every numeric array leaf of its own dtype but not weakly typed."""
 
     def strong(x):
-        if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.inexact):
+        if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.number):
             return jnp.asarray(x, dtype=x.dtype)
         return x
 
@@ -739,9 +739,12 @@ def simulate(
     config = default_config(scenario, friction) if config is None else config
     # The name is static but changes nothing in the computation: drop it, so that studies of
     # the same structure share one compiled function. A weakly typed leaf (`jnp.asarray(0.01)`
-    # set by `eqx.tree_at`) would be another compile of the same function: make it strong.
+    # set by `eqx.tree_at`, or a start made by a compiled function from Python numbers)
+    # would be another compile of the same function: make it strong.
     name = scenario.name  # for the message of a failed run
-    params, scenario = _strongly_typed((params, dataclasses.replace(scenario, name="")))
+    params, scenario, start = _strongly_typed(
+        (params, dataclasses.replace(scenario, name=""), start)
+    )
     laws = friction_laws(friction)
     result = _simulate(params, scenario, config, None if laws.is_exact else laws, rigid, start)
     status = result.hybrid.status
