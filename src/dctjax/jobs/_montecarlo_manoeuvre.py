@@ -101,7 +101,7 @@ def manoeuvre_lane_metrics(result, params: Params, scenario) -> dict[str, jax.Ar
     amp, _ = shuffle_measures(result, params, stop, after_end)
     engine = jnp.where(valid, result.speed("theta1"), jnp.inf)
     work = result.work[last, list(result.work_names).index("work_T_E")]
-    locks = result.coupling("locks", "S2")
+    s2_lock = result.coupling("locks", "S2")  # (time,) 1 where S2 is locked
     shift = hasattr(scenario.schedule, "shift_type")
     return {
         "shift_duration_s": jnp.where(done & shift, end - start, jnp.nan),
@@ -117,7 +117,8 @@ def manoeuvre_lane_metrics(result, params: Params, scenario) -> dict[str, jax.Ar
         "energy_residual_rel": jnp.abs(result.energy_residual[last]) / jnp.abs(work),
         "status": jnp.asarray(status_code(result.hybrid.status), jnp.float64),
         "stalled": jnp.asarray(jnp.min(engine) <= IDLE, jnp.float64),
-        "clash": jnp.asarray((locks[0] == 1.0) & jnp.any(valid & (locks != 1.0)), jnp.float64),
+        # A clash: S2, engaged at the start, lets go of its lock within the run.
+        "clash": jnp.asarray((s2_lock[0] == 1.0) & jnp.any(valid & (s2_lock != 1.0)), jnp.float64),
     }
 
 
