@@ -29,11 +29,11 @@ README = ROOT / "README.md"
 README_MAX_LINES = 120
 FENCE = re.compile(r"^```(\w*)\n(.*?)^```\s*$", re.M | re.S)
 
-CHEAP = {
-    ".venv/bin/dctjax simulate --scenario cruise --set t_end=0.2 --out out/cruise-short",
-}
-"""First lines of the README blocks that run in the default set (a cruise of 0.2 s and the
-parameter list: one small compile)."""
+CHEAP: set[str] = set()
+"""First lines of the README blocks that run in the default set: none. Even the cheapest, a
+0.2 s cruise and the parameter list, is a subprocess with its own import and compile (~40 s of
+one worker of the default set, measured with --durations on a quiet 2-core machine), and
+tests/test_simulate_cruise.py runs the same cruise in-process; the slow set runs every block."""
 
 NOT_RUN = "make demo"
 """First word pair of the one block not run (see the module docstring)."""

@@ -185,11 +185,13 @@ def _check_sequence(name, params):
     return sc, r, m
 
 
+@pytest.mark.slow
 def test_power_on_upshift_sequence(params):
     """Torque phase, then inertia phase on the on-coming CL2; CL1 breaks away first."""
     _check_sequence("upshift-power-on", params)
 
 
+@pytest.mark.slow
 def test_power_on_downshift_sequence(params):
     """Inertia phase first, on the off-going CL2 (the engine flares to the 3rd-gear speed),
     then the torque handover to CL1."""
@@ -249,10 +251,12 @@ def _robustness(name, params):
     return rows
 
 
+@pytest.mark.slow
 def test_closed_loop_holds_the_upshift_duration_under_friction_change(params):
     _robustness("upshift-power-on", params)
 
 
+@pytest.mark.slow
 def test_closed_loop_holds_the_downshift_duration_under_friction_change(params):
     _robustness("downshift-power-on", params)
 

@@ -207,6 +207,7 @@ def test_gradients_of_engagement_match_fd(params):
     assert max(abs(jac[1, 0]), abs(fd[1, 0])) <= 0.1 * abs(value[1]) / 1.0
 
 
+@pytest.mark.slow
 def test_vmap_over_16_alignments_shows_both_flanks(params):
     scenario = _engagement()
     pitch = 2 * np.pi / 40
