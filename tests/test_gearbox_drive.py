@@ -19,7 +19,7 @@ from dctjax.components._control import ShiftSchedule
 from dctjax.components._synchroniser import LOCKED
 from dctjax.dct._gearbox import InterlockError
 from dctjax.dct._gearbox_shift import shift_driveline
-from dctjax.dct._shift_map import ShiftMap, load_shift_map, next_gear
+from dctjax.dct._shift_map import ShiftMap, _speeds, load_shift_map, next_gear
 from dctjax.dct._six_speed import six_speed_gearbox, six_speed_parameters
 from dctjax.hybrid import Status
 
@@ -226,6 +226,36 @@ def test_the_wot_drive_goes_through_every_gear_and_closes_its_energy_account(wot
     for s in shifts:
         off = s["shift"].split("-")[0]
         assert s["upshift_speed_mps"] == pytest.approx(float(m.upshift_speed(off, 1.0)))
+
+
+EARLY_WOT_UPSHIFT = 450.0
+"""rad/s: the engine speed of an early full-throttle upshift line (estimate: 4300 rpm, past the
+engine map's maximum-torque region and well below its 600 rad/s maximum power, so that the 30 s
+drive reaches the top gear; the default map's 650 rad/s ends the 30 s in 4th at ~162 km/h)."""
+
+
+@pytest.mark.slow
+def test_an_early_map_drives_through_all_six_gears_to_the_top_gear():
+    """Every upshift 1-2 ... 5-6 in one 30 s wide-open-throttle drive, then the top gear's
+    run-on; the energy account closes. One drive (~5 s after the compile it shares with `wot`)."""
+    gb, params = six_speed_gearbox(), six_speed_parameters()
+    up = _speeds((250.0, 300.0, EARLY_WOT_UPSHIFT), 0)
+    down = _speeds((130.0, 150.0, 200.0), 1)  # below up x the 1-2 step 0.577 at every knot
+    m = ShiftMap(upshift=up.tolist(), downshift=down.tolist())
+    d = drive(gb, params, m, options=DriveOptions(t_end=30.0))
+    shifts, run = drive_metrics(d)
+    assert [s["shift"] for s in shifts] == ["1-2", "2-3", "3-4", "4-5", "5-6"]
+    assert run["gear_final"] == "6"
+    assert all(bool(p.result.hybrid.status == Status.ok) for p in d.pieces)
+    assert all(s["preselect_locked_at_crossing"] for s in shifts), shifts
+    # The crossings come in order, each at the map's full-throttle speed of its gear.
+    times = [float(t) for t in d.crossings]
+    assert times == sorted(times) and times[-1] < 30.0
+    for s in shifts:
+        off = s["shift"].split("-")[0]
+        assert s["upshift_speed_mps"] == pytest.approx(float(m.upshift_speed(off, 1.0)))
+    assert abs(run["energy_residual_J"]) < 1e-6 * run["engine_work_J"], run
+    assert abs(run["mapping_energy_J"]) < 1e-9 * run["engine_work_J"], run
 
 
 @pytest.mark.slow
