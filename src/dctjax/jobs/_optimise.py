@@ -376,6 +376,36 @@ def _write_output(folder: str, record: dict, problem: Problem, best, runs, figur
         plot_overlay(os.path.join(folder, "overlay.png"), problem.params, runs)
 
 
+def run_in_work_folder(
+    make_problem, study, params, problem, out, resume, steps, progress, stop_after
+):
+    """The optimisation step every optimise job shares: the work folder of `out` (None: no
+    folder; `resume` continues its checkpoint), the problem (`make_problem(study, params)`
+    unless `problem` is given), the run, and the best design decoded. A run that fails before
+    its first checkpoint removes its work folder (it has nothing to resume). Returns
+    `(study, problem, work, record, best)`, `best` None when the run was interrupted."""
+    work = None
+    if out is not None:
+        work, study = _work_folder(out, study, resume)
+    try:
+        t0 = time.perf_counter()
+        problem = make_problem(study, params) if problem is None else problem
+        setup_s = time.perf_counter() - t0
+        folder = None if work is None else work.path
+        record = optimise(problem, steps, folder, resume, progress, stop_after)
+    except BaseException:
+        if work is not None and not os.path.isfile(os.path.join(work.path, CHECKPOINT)):
+            work.remove()
+        raise
+    record["setup_seconds"] = setup_s
+    if record["stop_reason"] == "interrupted":
+        return study, problem, work, record, None
+    best = problem.design.schedule(
+        jnp.asarray(np.asarray(record["best"]["x"]) / problem.design.scales())
+    )
+    return study, problem, work, record, best
+
+
 def optimise_shift(
     study: Study | str | dict | None = None,
     out: str | None = None,
@@ -407,28 +437,14 @@ def optimise_shift(
         study = study_from_dict({"study": study})
     elif isinstance(study, dict):
         study = study_from_dict(study)
-    work = None
-    if out is not None:
-        work, study = _work_folder(out, study, resume)
-    elif study is None:
+    if out is None and study is None:
         study = Study()
-    try:
-        t0 = time.perf_counter()
-        problem = Problem(study, params) if problem is None else problem
-        setup_s = time.perf_counter() - t0
-        folder = None if work is None else work.path
-        record = optimise(problem, steps, folder, resume, progress, stop_after)
-    except BaseException:
-        # A run that failed before its first checkpoint has nothing to resume.
-        if work is not None and not os.path.isfile(os.path.join(work.path, CHECKPOINT)):
-            work.remove()
-        raise
-    record["setup_seconds"] = setup_s
-    if record["stop_reason"] == "interrupted":
-        return record
-    best = problem.design.schedule(
-        jnp.asarray(np.asarray(record["best"]["x"]) / problem.design.scales())
+    t0 = time.perf_counter()  # wall_seconds: setup, run and verification
+    study, problem, work, record, best = run_in_work_folder(
+        Problem, study, params, problem, out, resume, steps, progress, stop_after
     )
+    if best is None:
+        return record
     m_ramp, r_ramp = exact_metrics(problem, problem.ramp)
     m_start, r_start = exact_metrics(problem, problem.start)
     m_best, r_best = exact_metrics(problem, best)

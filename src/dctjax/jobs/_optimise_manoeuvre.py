@@ -62,8 +62,7 @@ from ..components import _synchroniser as sy
 from ..components._shift_control import ClutchToClutchShift
 from ..dct._params import Params, parameter_set
 from ..hybrid import NEVER, EventKind, SolverConfig, Status, status_code, status_message
-from ._optimise import STUDY_FILE, _work_folder, plot_overlay, simulation_count
-from ._optimise_algorithm import CHECKPOINT, optimise
+from ._optimise import STUDY_FILE, plot_overlay, run_in_work_folder, simulation_count
 from ._optimise_problem import DEPTH_SMOOTHING, EDGE_SMOOTHING, SLIP_SCALE, STEP_ESTIMATE
 from ._optimise_study import MANOEUVRE_STUDIES, TERMS, Study, load_study, study_dict, study_toml
 
@@ -606,25 +605,12 @@ def optimise_manoeuvre(
     +-20 % friction (`verify_manoeuvre`). Returns the record."""
     if isinstance(study, str):
         study = load_study(study)
-    work = None
-    if out is not None:
-        work, study = _work_folder(out, study, resume)
-    try:
-        t0 = time.perf_counter()
-        problem = ManoeuvreProblem(study, params) if problem is None else problem
-        setup_s = time.perf_counter() - t0
-        folder = None if work is None else work.path
-        record = optimise(problem, steps, folder, resume, progress, stop_after)
-    except BaseException:
-        if work is not None and not os.path.isfile(os.path.join(work.path, CHECKPOINT)):
-            work.remove()
-        raise
-    record["setup_seconds"] = setup_s
-    if record["stop_reason"] == "interrupted":
-        return record
-    best = problem.design.schedule(
-        jnp.asarray(np.asarray(record["best"]["x"]) / problem.design.scales())
+    t0 = time.perf_counter()  # wall_seconds: setup, run and verification
+    study, problem, work, record, best = run_in_work_folder(
+        ManoeuvreProblem, study, params, problem, out, resume, steps, progress, stop_after
     )
+    if best is None:
+        return record
     m_start, r_start = exact_manoeuvre_metrics(problem, problem.default)
     m_best, r_best = exact_manoeuvre_metrics(problem, best)
     record.update(
