@@ -4,6 +4,7 @@ differences and an interrupted run resumed."""
 
 import copy
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -129,6 +130,8 @@ def test_the_studies_readme_lists_every_key_with_its_default():
             assert shown == str(default).lower(), key
         elif isinstance(default, str):
             assert shown == default, key
+        elif isinstance(default, tuple):
+            assert json.loads(shown) == list(default), key
         else:
             assert float(shown) == pytest.approx(float(default)), key
 

@@ -259,6 +259,8 @@ def _save_checkpoint(folder: str, ck: dict) -> None:
         "pair_valid": bool(st.pair_valid) if isinstance(st, LbfgsState) else None,
         "step": int(ck["step"]),
         "seconds": float(ck["seconds"]),
+        "stage": int(ck.get("stage", 0)),
+        "stage_start": int(ck.get("stage_start", 0)),
         "study": ck["study"],
         "arrays_sha256": digest,
         "history": strict_json(ck["history"])[0],
@@ -314,6 +316,17 @@ def read_checkpoint(
         raise refuse(path, "its step, seconds or history are not those of a run")
     if meta["study"] != json.loads(json.dumps(study_dict(study))):
         raise refuse(path, "it is of another study (a different configuration)")
+    # (a checkpoint written before the continuation has no stage: its one stage, exact)
+    meta.setdefault("stage", 0)
+    meta.setdefault("stage_start", 0)
+    stages = len(study.continuation.cl2_speed_scales)
+    if not (
+        isinstance(meta["stage"], int)
+        and isinstance(meta["stage_start"], int)
+        and 0 <= meta["stage"] <= stages
+        and 0 <= meta["stage_start"] <= step
+    ):
+        raise refuse(path, "its continuation stage is not one of this study's")
     if meta["method"] != study.optimiser.method:
         raise refuse(path, f"it is of method {meta['method']!r}")
     try:
@@ -378,6 +391,8 @@ def _load_checkpoint(folder: str, problem: Problem, adam_skeleton) -> dict:
         "history": meta["history"],
         "step": int(meta["step"]),
         "seconds": float(meta["seconds"]),
+        "stage": meta["stage"],
+        "stage_start": meta["stage_start"],
     }
 
 
@@ -424,6 +439,35 @@ def stalled(history: list[dict], window: int, progress: float, feasibility_tol: 
     return min(recent) > best - progress * abs(best)
 
 
+def stage_summary(history: list[dict], scales: list[float]) -> list[dict]:
+    """One row a stage that ran: its CL2 speed scale (rad/s, None: exact), its first and
+    last step, why it ended (None: the run ended in it), its last record's objective and
+    violation, and its wall time (s, from the run's clock at its first record to the next
+    stage's: its first step holds the compile of its law's gradient)."""
+    out = []
+    for h in history:
+        stage = h.get("stage", len(scales))
+        if not out or out[-1]["stage"] != stage:
+            if out:
+                out[-1]["seconds"] = h["seconds"] - out[-1]["start_seconds"]
+            out.append(
+                {
+                    "stage": stage,
+                    "cl2_speed_scale": h.get("cl2_speed_scale"),
+                    "first_step": h["step"],
+                    "start_seconds": h["seconds"],
+                }
+            )
+        out[-1].update(
+            last_step=h["step"],
+            objective=h["objective"],
+            violation=h["violation"],
+            end=h.get("stage_end"),
+            seconds=h["seconds"] - out[-1]["start_seconds"],
+        )
+    return out
+
+
 FAILED_SEARCHES = 3
 """Line searches in a row without a decrease after which a run stops, feasible or not
 (estimate: each failure at an infeasible point raises the multipliers; where three raises
@@ -464,13 +508,26 @@ def optimise(
             return adam.init(jnp.asarray(problem.u0))
         return LbfgsState()
 
+    # The continuation's stages: one a smoothed CL2 speed scale, then the exact law (the
+    # last stage, `len(scales)`; the only one without a continuation).
+    cont = problem.study.continuation
+    scales = list(cont.cl2_speed_scales)
+    exact = len(scales)
+
+    def stage_scale(stage):
+        return scales[stage] if stage < exact else None
+
     if resume:
         ck = _load_checkpoint(folder, problem, adam.init(jnp.asarray(problem.u0)))
         u, state, mult, history = ck["u"], ck["state"], ck["multipliers"], ck["history"]
         k0, elapsed = ck["step"], ck["seconds"]
+        stage, stage_start = ck["stage"], ck["stage_start"]
     else:
         u, state = problem.u0.copy(), fresh_state()
         mult, history, k0, elapsed = problem.initial_multipliers(), [], 0, 0.0
+        stage, stage_start = 0, 0
+    if scales:
+        problem.set_cl2_speed_scale(stage_scale(stage))
     bar = None
     if progress:
         bar = tqdm(total=steps, initial=min(k0, steps), desc="optimise", unit="step")
@@ -511,12 +568,15 @@ def optimise(
             time.perf_counter() - t_start,
             lanes,
         )
+        rec["stage"], rec["cl2_speed_scale"] = stage, stage_scale(stage)
         if len(history) > k:  # resumed exactly at a recorded step
             history = history[:k]
         history.append(rec)
         if bar is not None:
             bar.set_postfix(cost=f"{rec['objective']:.4f}", violation=f"{rec['violation']:.2e}")
-        prev = history[-2]["lagrangian"] if len(history) > 1 else None
+        # Each stage is judged on its own records: its law is another function.
+        own = history[stage_start:]
+        prev = own[-2]["lagrangian"] if len(own) > 1 else None
         converged = (
             prev is not None
             and abs(prev - rec["lagrangian"]) <= opt.rtol * abs(prev)
@@ -524,31 +584,46 @@ def optimise(
             and rec["violation"] <= opt.feasibility_tol
             and not rec["clash"]
         )
+        end = None
         if converged:
-            reason = "converged"
-            break
-        if stalled(history, opt.window, opt.progress, opt.feasibility_tol):
-            reason = "no progress"
-            break
-        if k >= steps:
-            break
-        if seconds is not None and time.perf_counter() - t_call >= seconds:
+            end = "converged"
+        elif stalled(own, opt.window, opt.progress, opt.feasibility_tol):
+            end = "no progress"
+        elif k >= steps:
+            end = "step cap"
+        elif stage < exact and k - stage_start >= cont.stage_steps:
+            end = "stage steps"
+        if seconds is not None and time.perf_counter() - t_call >= seconds and end is None:
             reason = "time budget"
             break
         update_now = False
-        if opt.method == "adam":
+        if end is None and opt.method == "adam":
             updates, state = adam.update(jnp.asarray(grad), state, jnp.asarray(u))
             u = problem.project(np.asarray(optax.apply_updates(jnp.asarray(u), updates)))
-        else:
+        elif end is None:
             u, state, search = _lbfgs_step(problem, np.asarray(u), al, grad, mult, state, k)
             rec["line_search"] = search
             rec["forward_evaluations"] = search["forward_evaluations"]
             if search["kind"] == "none":
-                failed = [h.get("line_search", {}).get("kind") for h in history[-FAILED_SEARCHES:]]
+                failed = [h.get("line_search", {}).get("kind") for h in own[-FAILED_SEARCHES:]]
                 if rec["violation"] <= opt.feasibility_tol or failed == ["none"] * FAILED_SEARCHES:
-                    reason = "line search failed"
-                    break
-                update_now = True
+                    end = "line search failed"
+                else:
+                    update_now = True
+        if end is not None and stage == exact:
+            reason = end
+            break
+        if end is not None:
+            # The stage ends at u: the next law starts there. The multipliers carry over
+            # (they price constraints that stay the same; reset, the next stage would first
+            # fall back into the violations they had removed); the L-BFGS pairs do not (the
+            # curvature of the Lagrangian near the lock-up grows like 1/v, so the last
+            # stage's pairs describe another function). A step cap goes to the exact law.
+            rec["stage_end"] = end
+            stage = exact if end == "step cap" else stage + 1
+            stage_start = k + 1
+            state = fresh_state()
+            problem.set_cl2_speed_scale(stage_scale(stage))
         k += 1
         if update_now or k % opt.multiplier_interval == 0:
             mult = problem.update_multipliers(mult, g, opt.penalty)
@@ -569,6 +644,8 @@ def optimise(
                     "seconds": time.perf_counter() - t_start,
                     "u0": problem.u0,
                     "study": json.loads(json.dumps(study_dict(problem.study))),
+                    "stage": stage,
+                    "stage_start": stage_start,
                 },
             )
         done += 1
@@ -577,10 +654,16 @@ def optimise(
             break
     if bar is not None:
         bar.close()
-    feasible = [h for h in history if h["violation"] <= opt.feasibility_tol and not h["clash"]]
-    best = min(feasible or history, key=lambda h: h["objective"])
+    if scales:
+        problem.set_cl2_speed_scale(None)
+    # The result is a point under the exact law: the smoothed stages' objectives are of
+    # another model (records of earlier versions have no stage: exact).
+    pool = [h for h in history if h.get("cl2_speed_scale") is None] or history
+    feasible = [h for h in pool if h["violation"] <= opt.feasibility_tol and not h["clash"]]
+    best = min(feasible or pool, key=lambda h: h["objective"])
     return {
         "history": history,
+        "stages": stage_summary(history, scales),
         "best": best,
         "stop_reason": reason,
         "feasible_best": bool(feasible),

@@ -36,11 +36,13 @@ from ..components._control import (
     profile_commands,
     throttle_base_command,
 )
+from ..dct._friction import FrictionLaws
 from ..dct._params import Params, parameter_set
 from ..dct._powertrain import make_powertrain
 from ..hybrid import (
     INTEGRAL_CONTROLLER,
     NEVER,
+    Smoothed,
     SolverConfig,
     Status,
     status_code,
@@ -53,6 +55,18 @@ from ._optimise_study import MANOEUVRE_STUDIES, TERMS, Study
 STEP_ESTIMATE = 1.3e-4
 """s: the mean adaptive step of the studies (12.9 k steps in the 1.8 s baseline, held by the
 ~2 kHz shaft modes), for sizing the phases; a run out of phases stops with its status."""
+
+SMOOTHED_CL2_STEPS = 6.2e3
+"""rad/s: the adaptive steps a smoothed CL2 adds to a study's run, times its speed scale v
+(measured: the baseline over 1.8 s, Bosh3 at rtol 1e-8, took 11.4 k steps under the exact
+law and 11.7 k, 16.6 k, 32.0 k under `Smoothed(v, 20)` on CL2 at v = 3, 1, 0.3 rad/s: the
+stuck contact's stiffness T_st / v sets the step after the lock-up), for sizing the phases of
+a continuation's runs."""
+CREEP_SCALE = 1.0
+"""-: the CL2 slip (in units of its speed scale v) up to which a smoothed CL2 counts as
+locked in the duration constraint (measured: stuck after the lock-up, the baseline's CL2
+creeps at 0.1 v to 0.25 v under `Smoothed(v, 20)` for v = 0.3 to 3 rad/s; at 1 v its torque
+is already tanh(1) = 76 % of the static capacity)."""
 
 PROJECTION_INTERVAL = 5e-4
 """s: the grid on which the ramp schedule is sampled for its least-squares projection onto the
@@ -436,6 +450,12 @@ class Problem:
             alignments = a0 + pitch * np.arange(k) / k
         self.alignments = jnp.asarray(alignments, jnp.float64)
         self.config = self._config() if config is None else config
+        # The continuation's runs: their own phases, for the smallest speed scale (one
+        # compile serves every stage); the exact law keeps `config`.
+        scales = study.continuation.cl2_speed_scales
+        self.smoothed_config = self.config
+        if scales and config is None:
+            self.smoothed_config = self._config(min(scales))
         # The torque level's reference: the REFERENCE_WINDOW before the earliest activity any
         # design may have (the lower bound of t_sync, the preparation, the fill), so that no
         # design puts its synchroniser transient into the level.
@@ -445,6 +465,7 @@ class Problem:
         )
         self._windows_partial = (float(self.ramp.t_prep), (max(0.0, end - REFERENCE_WINDOW), end))
         self._lanes_jit = jax.jit(self._lanes)
+        self.cl2_speed_scale: float | None = None
         self.duration_budget = self._duration_budget()
         self.windows = self._windows(self.duration_budget)
         # The start's metrics on the final windows, which scale the objective and constraints.
@@ -475,12 +496,15 @@ class Problem:
             u[sl] = project_chain(u[sl], first, self.lower[sl], self.upper[sl], reach)
         return u
 
-    def _config(self) -> SolverConfig:
+    def _config(self, cl2_speed_scale: float | None = None) -> SolverConfig:
         """Short phases with a checkpoint at every step, so that `jax.grad` recomputes
         nothing (`SolverConfig` docstring), and phases for every step, event and output
-        window: steps estimated at one per `STEP_ESTIMATE` s (adaptive) or the fixed step."""
+        window: steps estimated at one per `STEP_ESTIMATE` s (adaptive) or the fixed step,
+        plus `SMOOTHED_CL2_STEPS` / `cl2_speed_scale` under a smoothed CL2."""
         fixed = self.study.solver.fixed_step or None
         steps = self.scenario.t_end / (fixed or STEP_ESTIMATE)
+        if cl2_speed_scale is not None and not fixed:
+            steps += SMOOTHED_CL2_STEPS / cl2_speed_scale
         points = round(self.scenario.t_end / self.scenario.output_interval) + 1
         n = math.ceil(1.3 * steps / 100 + self.scenario.max_phases + points / 256) + 10
         sv = self.study.solver
@@ -545,13 +569,33 @@ class Problem:
             )
         return m
 
-    def _lanes(self, u, windows: Windows):
+    def friction(self, cl2_speed_scale=None) -> FrictionLaws:
+        """The friction laws of a run: exact everywhere for `cl2_speed_scale` None, else
+        `Smoothed(cl2_speed_scale, [continuation] static_width)` on CL2 (rad/s; traced, so
+        every stage of a continuation shares one compile)."""
+        if cl2_speed_scale is None:
+            return FrictionLaws()
+        return FrictionLaws(cl2=Smoothed(cl2_speed_scale, self.study.continuation.static_width))
+
+    def set_cl2_speed_scale(self, cl2_speed_scale: float | None) -> None:
+        """The friction law of CL2 under which `value_and_grad` and `lagrangian` run from
+        now on: `Smoothed` at this speed scale (rad/s, a continuation stage) or, for None,
+        the exact law. `evaluate` and the reference stay exact."""
+        self.cl2_speed_scale = None if cl2_speed_scale is None else float(cl2_speed_scale)
+
+    def _scale(self):
+        v = self.cl2_speed_scale
+        return None if v is None else jnp.asarray(v, jnp.float64)
+
+    def _lanes(self, u, windows: Windows, cl2_speed_scale=None):
         sched = self.design.schedule(u)
         cl1_fall = self.study.constraints.cl1_fall
+        friction = self.friction(cl2_speed_scale)
 
         def one(a):
             sc = eqx.tree_at(lambda s: (s.schedule, s.chamfer_alignment), self.scenario, (sched, a))
-            r = simulate(sc, self.params, self.config)
+            config = self.config if cl2_speed_scale is None else self.smoothed_config
+            r = simulate(sc, self.params, config, friction=friction)
             return run_metrics(r, self.params, sched, windows, cl1_fall)
 
         return jax.vmap(one)(self.alignments)
@@ -566,9 +610,13 @@ class Problem:
             )
         return terms
 
-    def _evaluate(self, u, lanes=None):
-        """(terms, constraints g, lanes) at u; `lanes` if already simulated."""
-        lanes = self._lanes(u, self.windows) if lanes is None else lanes
+    def _evaluate(self, u, cl2_speed_scale=None, lanes=None):
+        """(terms, constraints g, lanes) at u under CL2's law at `cl2_speed_scale` (None:
+        exact); `lanes` if already simulated."""
+        lanes = self._lanes(u, self.windows, cl2_speed_scale) if lanes is None else lanes
+        # A smoothed CL2 has no lock: stuck, it creeps (`CREEP_SCALE`), so "locked by the
+        # budget time" is a slip there no larger than its creep.
+        creep = 0.0 if cl2_speed_scale is None else CREEP_SCALE * cl2_speed_scale
         terms = self._aggregate(lanes)
         sched = self.design.schedule(u)
         c = self.study.constraints
@@ -577,7 +625,7 @@ class Problem:
             # The duration limit as "CL2 locked by the budget time": its slip there (rad/s),
             # zero when it holds; unlike the lock-up time it does not jump where the slip
             # grazes zero.
-            "shift_duration": jnp.max(lanes["cl2_slip_budget"]),
+            "shift_duration": jnp.max(lanes["cl2_slip_budget"]) - creep,
             # The CL2 energy up to the budget time (the fixed window) against the start's.
             "cl2_energy": jnp.max(lanes["cl2_energy_budget"]) / e0 - (1.0 + c.cl2_energy_allowance),
             "pressure_rate": pressure_rates(sched) / c.pressure_rate_limit - 1.0,
@@ -607,8 +655,8 @@ class Problem:
         ref = self._aggregate({k: jnp.asarray(v) for k, v in self.reference.items()})
         return sum(w * terms[k] / ref[k] for k, w in self.weights().items() if w > 0)
 
-    def _lagrangian(self, u, multipliers, penalty, lanes=None):
-        terms, g, lanes = self._evaluate(u, lanes)
+    def _lagrangian(self, u, multipliers, penalty, cl2_speed_scale=None, lanes=None):
+        terms, g, lanes = self._evaluate(u, cl2_speed_scale, lanes)
         f = self.objective(terms)
         al = f
         for k in CONSTRAINTS:
@@ -620,16 +668,19 @@ class Problem:
         return al, (f, terms, g, lanes)
 
     def value_and_grad(self, u, multipliers, penalty):
-        """(Lagrangian, (objective, terms, constraints, lanes)), gradient with respect to u."""
+        """(Lagrangian, (objective, terms, constraints, lanes)), gradient with respect to u,
+        under CL2's current law (`set_cl2_speed_scale`: the exact law and the smoothed one
+        are two compiles, every smoothed scale shares its one)."""
         mult = {k: jnp.asarray(v) for k, v in multipliers.items()}
-        return self._vg(jnp.asarray(u), mult, jnp.asarray(penalty))
+        return self._vg(jnp.asarray(u), mult, jnp.asarray(penalty), self._scale())
 
     def lagrangian(self, u, multipliers, penalty):
         """(Lagrangian, (objective, terms, constraints, lanes)) at u, forward only (the
-        compiled run of `evaluate`, then the cheap algebra eagerly)."""
-        lanes = self._lanes_jit(jnp.asarray(u), self.windows)
+        compiled run of `evaluate`, then the cheap algebra eagerly), under CL2's current law."""
+        scale = self._scale()
+        lanes = self._lanes_jit(jnp.asarray(u), self.windows, scale)
         mult = {k: jnp.asarray(v) for k, v in multipliers.items()}
-        return self._lagrangian(jnp.asarray(u), mult, jnp.asarray(penalty), lanes)
+        return self._lagrangian(jnp.asarray(u), mult, jnp.asarray(penalty), scale, lanes)
 
     def evaluate(self, u, windows: Windows | None = None) -> dict:
         """The lanes' metrics (numpy) at u, forward only (the compiled run the reference

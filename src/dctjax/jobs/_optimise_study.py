@@ -1,5 +1,6 @@
 """The optimisation study's settings: the tables of a study TOML file as `Parameters` values
-(`DesignSpace`, `Objective`, `Constraints`, `Optimiser`, `Robust`, `Solver`), the `Study`
+(`DesignSpace`, `Objective`, `Constraints`, `Optimiser`, `Continuation`, `Robust`, `Solver`),
+the `Study`
 that holds them, and its reading (`load_study`, `study_from_dict`, errors naming the key)
 and writing (`study_dict`, `study_toml`)."""
 
@@ -214,6 +215,67 @@ class Optimiser(Parameters):
     )
 
 
+SPEED_SCALE_RANGE = (1e-3, 100.0)
+"""rad/s: the allowed speed scales of a continuation stage (the CL2 slip falls at ~400 rad/s^2
+before its lock-up, so 100 rad/s smooths a quarter-second of it and 1e-3 rad/s is already
+stiffer than the explicit solver of the studies follows)."""
+MAX_STAGES = 16
+"""The most smoothed stages a continuation may have."""
+SPEED_SCALES_ALLOWED = (
+    f"a list of at most {MAX_STAGES} strictly decreasing numbers in "
+    f"[{SPEED_SCALE_RANGE[0]:g}, {SPEED_SCALE_RANGE[1]:g}] rad/s"
+)
+
+
+class Continuation(Parameters):
+    """The continuation through the smoothed friction law of CL2 (`hybrid._friction.Smoothed`)
+    before the optimisation under the exact law.
+
+    Each speed scale v of `cl2_speed_scales` (rad/s, strictly decreasing) is one stage: the
+    optimiser runs on the study with `Smoothed(v, static_width)` on CL2 (CL1 and the S2 cone
+    stay exact) for at most `stage_steps` steps or until its stopping rule fires, from the
+    design the stage before it ended at; then the exact law takes over from there (the
+    polish) for the rest of `[optimiser] max_steps`. Empty: the exact law alone."""
+
+    cl2_speed_scales: tuple = eqx.field(
+        static=True,
+        default=(),
+        converter=lambda v: tuple(float(x) for x in v),
+        metadata=dict(
+            allowed=SPEED_SCALES_ALLOWED,
+            unit="rad/s",
+            source="empty: no continuation, the exact law throughout",
+        ),
+    )
+    stage_steps: int = setting(
+        15,
+        "-",
+        "estimate: (each smoothed stage) about the L-BFGS memory and a progress window",
+        (1, 100000, True),
+        kind=int,
+    )
+    static_width: float = setting(
+        20.0,
+        "-",
+        "the smoothed law's static width w (hybrid._friction: a stuck CL2 holds up to ~its "
+        "static capacity, as under the exact law; the 'smoothed' solver preset's 20)",
+        (1.0, 1e6, False),
+    )
+
+    def __check_init__(self):
+        super().__check_init__()
+        v = self.cl2_speed_scales
+        lo, hi = SPEED_SCALE_RANGE
+        if (
+            len(v) > MAX_STAGES
+            or not all(lo <= x <= hi for x in v)  # (also false for NaN)
+            or any(b >= a for a, b in zip(v, v[1:], strict=False))
+        ):
+            raise ValueError(
+                f"Continuation.cl2_speed_scales: allowed {SPEED_SCALES_ALLOWED}, got {list(v)!r}"
+            )
+
+
 class Robust(Parameters):
     """Chamfer alignments (evenly over one tooth pitch from the study's own) and their
     aggregate."""
@@ -274,11 +336,12 @@ STUDY_CHOICES = tuple(
 SCHEDULE_ONLY_KEYS = {
     "design": ("window_start", "window_length", "placement", "throttle", "t_sync"),
     "constraints": ("pressure_rate_limit", "sync_margin", "cl1_fall"),
+    "continuation": ("cl2_speed_scales", "stage_steps", "static_width"),
 }
 """Keys that shape the open-loop schedule's design and have no meaning for a manoeuvre (its
 feedforward knots span the planned inertia phase, its pressure rate is the controller's own
-limit, and its synchroniser S2 stays engaged); `t_sync_min` and `t_sync_max` go with
-`t_sync`."""
+limit, and its synchroniser S2 stays engaged; its continuation is not built); `t_sync_min`
+and `t_sync_max` go with `t_sync`."""
 MANOEUVRE_ONLY_KEYS = {"design": ("gains", "intervention"), "robust": ("friction_spread",)}
 """Keys of a manoeuvre's design that an open-loop schedule has not."""
 
@@ -320,6 +383,7 @@ class Study(eqx.Module):
     objective: Objective = Objective()
     constraints: Constraints = Constraints()
     optimiser: Optimiser = Optimiser()
+    continuation: Continuation = Continuation()
     robust: Robust = Robust()
     solver: Solver = Solver()
 
@@ -329,6 +393,7 @@ _TABLES = {
     "objective": Objective,
     "constraints": Constraints,
     "optimiser": Optimiser,
+    "continuation": Continuation,
     "robust": Robust,
     "solver": Solver,
 }
@@ -339,6 +404,8 @@ def _fields(cls) -> dict[str, dataclasses.Field]:
 
 
 def _allowed(f: dataclasses.Field) -> str:
+    if "allowed" in f.metadata:
+        return f.metadata["allowed"]
     if "bounds" in f.metadata:
         kind = "an integer" if f.metadata.get("kind") is int else "a number"
         return f"{kind} in {describe_bounds(f.metadata['bounds'])} {f.metadata['unit']}".strip()
@@ -386,6 +453,13 @@ def study_from_dict(data: dict, origin: str = "study") -> Study:
                     raise ValueError(
                         f"{origin}: [{table}] {key}: allowed "
                         f"{', '.join(map(repr, CHOICES[key]))}, got {value!r}"
+                    )
+            elif "allowed" in f.metadata:
+                if not isinstance(value, list) or not all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) for x in value
+                ):
+                    raise ValueError(
+                        f"{origin}: [{table}] {key}: allowed {_allowed(f)}, got {value!r}"
                     )
             elif "bounds" not in f.metadata:
                 if not isinstance(value, bool):
@@ -459,5 +533,11 @@ def study_toml(study: Study) -> str:
         for k, v in d[table].items():
             if k in skip.get(table, ()):
                 continue
-            lines.append(f"{k} = {str(v).lower() if isinstance(v, bool) else repr(v)}")
+            if isinstance(v, bool):
+                text = str(v).lower()
+            elif isinstance(v, tuple):
+                text = "[" + ", ".join(repr(x) for x in v) + "]"
+            else:
+                text = repr(v)
+            lines.append(f"{k} = {text}")
     return "\n".join(lines) + "\n"
