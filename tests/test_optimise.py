@@ -45,7 +45,9 @@ from dctjax.jobs._optimise_algorithm import (
     _lbfgs_step,
     _two_loop,
     min_norm_element,
+    read_checkpoint,
 )
+from dctjax.jobs._optimise_study import Continuation
 
 # --- study validation (no solve) -----------------------------------------------------------
 
@@ -581,3 +583,46 @@ def test_cmaes_runs_on_the_same_objective(small, monkeypatch):
     assert penalised(small, small.u0)[0] == pytest.approx(cost + _compare.EXACT_PENALTY)
     run = run_cmaes(small, 4, population=4, progress=False)
     assert run["best_objective"] == float("inf")
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("optimise-small")
+def test_a_continuation_polishes_from_the_smoothed_stage_and_checkpoints_it(small, tmp_path):
+    """One smoothed CL2 stage (3 rad/s, one step) then the exact law, on the compiled small
+    problem with Adam (no forward runs: one more compile, the smoothed gradient): the
+    smoothed law is another function of the design, whose gradient matches central
+    differences; the exact polish starts at the design the smoothed stage ended at; an
+    interruption in the smoothed stage leaves that stage in the checkpoint."""
+    other = _with_method(small, "adam")
+    other.study = eqx.tree_at(
+        lambda s: s.continuation,
+        other.study,
+        Continuation(cl2_speed_scales=(3.0,), stage_steps=1),
+    )
+    mult = {k: np.ones_like(v) for k, v in small.initial_multipliers().items()}
+    u0 = small.u0.copy()
+    i = small.design.names().index("cl2_knots[3]")
+    e = np.zeros_like(u0)
+    e[i] = 1e-4
+
+    def value(u):
+        return float(other.value_and_grad(u, mult, 10.0)[0][0])
+
+    other.set_cl2_speed_scale(3.0)
+    (al_s, _), grad = other.value_and_grad(u0, mult, 10.0)
+    fd = (value(u0 + e) - value(u0 - e)) / 2e-4
+    print(f"smoothed: grad {float(grad[i]):+.6e} fd {fd:+.6e}")
+    assert abs(float(grad[i]) - fd) <= 1e-3 * abs(fd) + 1e-6
+    other.set_cl2_speed_scale(None)
+    assert value(u0) != float(al_s)
+    record = optimise(other, steps=2, folder=str(tmp_path), progress=False)
+    h = record["history"]
+    assert [r["cl2_speed_scale"] for r in h] == [3.0, 3.0, None]
+    assert h[1]["stage_end"] == "stage steps" and h[2]["x"] == h[1]["x"]
+    assert record["best"]["cl2_speed_scale"] is None
+    assert [s["cl2_speed_scale"] for s in record["stages"]] == [3.0, None]
+    folder = tmp_path / "cut"
+    folder.mkdir()
+    optimise(other, steps=2, folder=str(folder), progress=False, stop_after=1)
+    meta, _ = read_checkpoint(str(folder), other.study)
+    assert meta["stage"] == 0 and meta["step"] == 1

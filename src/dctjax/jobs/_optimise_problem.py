@@ -464,7 +464,12 @@ class Problem:
             reference_window(self.ramp)[1],
         )
         self._windows_partial = (float(self.ramp.t_prep), (max(0.0, end - REFERENCE_WINDOW), end))
-        self._lanes_jit = jax.jit(self._lanes)
+        compiled = jax.jit(self._lanes)
+        # Always called with the law given (None: exact): a call that left the default out
+        # would be another signature, and compile again.
+        self._lanes_jit = lambda u, windows, cl2_speed_scale=None: compiled(
+            u, windows, cl2_speed_scale
+        )
         self.cl2_speed_scale: float | None = None
         self.duration_budget = self._duration_budget()
         self.windows = self._windows(self.duration_budget)
