@@ -17,6 +17,7 @@ time, as the default and the batch solver settings do. `LOCK_TIME_TOLERANCE` is 
 """
 
 import dataclasses
+import json
 import time
 
 import equinox as eqx
@@ -31,6 +32,7 @@ from dctjax._validate import checked
 from dctjax.analysis._metrics import stage_time
 from dctjax.analysis._report import status_text
 from dctjax.components import _synchroniser as sy
+from dctjax.dct._powertrain import DctPowertrain
 from dctjax.hybrid import (
     EVENT_KINDS,
     EventKind,
@@ -142,17 +144,26 @@ def test_engagement_at_the_coincident_alignment_engages(coincident):
     assert np.all(np.diff(times[kinds != 0]) >= 0)  # records in time order
 
 
+STUCK_T_END = 0.037
+"""The horizon of the cruise whose stage guard is stuck (`_stick_the_stage_guard`): one no other
+module uses, since the patched method is traced into a compile of its own (shared by the two
+tests here that run it)."""
+
+
+def _stick_the_stage_guard(monkeypatch):
+    """The stage guard forced to -1: at or below zero from the start, and no transition can
+    clear it."""
+    monkeypatch.setattr(
+        DctPowertrain, "stage_guard", lambda self, t, y, mode, memory: jnp.asarray(-1.0)
+    )
+
+
 def test_stuck_guard_is_an_error_not_a_silent_run(params, monkeypatch):
     """A guard at or below zero at a phase start that no transition can clear (here a stage
     guard forced to -1, so no sign change is ever seen): the run stops there with
     `Status.stuck_guard` and `simulate` raises, instead of running on with its events blind."""
-    from dctjax.dct._powertrain import DctPowertrain
-
-    monkeypatch.setattr(
-        DctPowertrain, "stage_guard", lambda self, t, y, mode, memory: jnp.asarray(-1.0)
-    )
-    # A horizon no other test uses: the patched method is traced into a compile of its own.
-    scenario = dataclasses.replace(cruise_scenario(), t_end=0.037)
+    _stick_the_stage_guard(monkeypatch)
+    scenario = dataclasses.replace(cruise_scenario(), t_end=STUCK_T_END)
     with pytest.raises(SimulationError, match="guard") as info:
         simulate(scenario, params)
     assert bool(info.value.status == Status.stuck_guard)
@@ -222,19 +233,25 @@ def test_stalled_phase_is_no_progress(params, short):
         simulate(short, params, config)
 
 
-def test_cli_reports_a_failed_run_without_traceback(capsys, tmp_path):
-    """A real run that does not finish (one phase for a cruise that needs several): exit
-    status 1, one line naming the scenario, what stopped it and where, no traceback."""
+def test_cli_reports_a_failed_run_without_traceback(capsys, tmp_path, monkeypatch):
+    """A real run that does not finish (the cruise with its stage guard stuck, the compile of
+    `test_stuck_guard_is_an_error_not_a_silent_run`): exit status 1, one line saying what
+    stopped it and where, no traceback; the output folder holds the run up to there."""
     from dctjax import _cli
 
+    _stick_the_stage_guard(monkeypatch)
+    out = tmp_path / "o"
     code = _cli.main(
-        ["simulate", "--scenario", "cruise", "--set", "max_phases=1", "--out", str(tmp_path / "o")]
+        ["simulate", "--scenario", "cruise", "--set", f"t_end={STUCK_T_END}", "--out", str(out)]
     )
     err = capsys.readouterr().err
     assert code == 1
-    assert "simulation of 'cruise' failed" in err or "the solve did not finish" in err, err
-    assert "max_phases" in err and "stopped at t = " in err, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    assert "guard" in err and "stopped at t = " in err and str(out) in err, err
     assert "Traceback" not in err
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["status"] != "ok" and "guard" in metrics["status"], metrics["status"]
 
 
 # -- single runs against batches --------------------------------------------------------------
