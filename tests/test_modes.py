@@ -65,6 +65,10 @@ def test_cli_modes_json_and_table(capsys):
     assert "13 degrees of freedom" in table and "rigid body" in table
 
 
+# A new Python process imports JAX and the package (~15 s on the 2-core machine); the default set
+# runs the same entry point once, from another folder (tests/test_optimise.py,
+# test_cli_help_from_another_folder).
+@pytest.mark.slow
 def test_module_entry_point_runs():
     """`python -m dctjax._cli` works as a program (the console script calls the same `main`)."""
     out = subprocess.run(
