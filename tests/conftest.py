@@ -3,7 +3,14 @@
 import pytest
 
 import dctjax  # noqa: F401  (enables float64)
-from dctjax._simulate import SCENARIOS, STUDIES, Scenario, cruise_scenario, simulate
+from dctjax._simulate import (
+    SCENARIOS,
+    STUDIES,
+    Scenario,
+    clutch_shift_scenario,
+    cruise_scenario,
+    simulate,
+)
 from dctjax.analysis._metrics import scenario_metrics
 from dctjax.analysis._reproduce import study_extras
 from dctjax.components._control import cruise_schedule
@@ -18,6 +25,13 @@ def params():
 def cruise(params):
     """The 1 s cruise in 3rd gear: (scenario, result)."""
     scenario = cruise_scenario()
+    return scenario, simulate(scenario, params)
+
+
+@pytest.fixture(scope="session")
+def clutch_shift(params):
+    """The 3rd-to-4th clutch-to-clutch shift (1 s, default solver): (scenario, result)."""
+    scenario = clutch_shift_scenario()
     return scenario, simulate(scenario, params)
 
 
@@ -66,12 +80,12 @@ def studies(params):
 
 # Parallel runs (`make test` runs pytest-xdist with `--dist loadgroup`): each module stays on one
 # worker, so its module-scoped fixtures and the functions it compiles are built once; the modules
-# that read the `studies` (or the `cruise`) fixture share a worker, so it is solved once (and tests
-# there that run a study's structure with other values reuse that compile). A module may name
+# that read the `studies` (or the `cruise`, or the `clutch_shift`) fixture share a worker, so it is
+# solved once (and tests there that run its structure with other values reuse that compile). A module may name
 # its group itself (`pytestmark = pytest.mark.xdist_group(...)`) to share a compile with another.
 # A slow test is its own group: each compiles its own programs for minutes, and a module's slow
 # tests kept on one worker would leave the other idle (a test may still name a group itself).
-SHARED_FIXTURE_GROUPS = ("studies", "cruise")
+SHARED_FIXTURE_GROUPS = ("studies", "cruise", "clutch_shift")
 
 
 def pytest_collection_modifyitems(config, items):

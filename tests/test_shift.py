@@ -21,9 +21,8 @@ from dctjax.hybrid import EventKind, SolverConfig, Status, fresh_memory, simulat
 
 
 @pytest.fixture(scope="module")
-def shift(params):
-    scenario = clutch_shift_scenario()
-    result = simulate(scenario, params)
+def shift(params, clutch_shift):
+    scenario, result = clutch_shift
     return scenario, result, scenario_metrics(result, params, scenario)
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import dctjax
-from dctjax._simulate import SCENARIOS, STUDIES, clutch_shift_scenario, simulate
+from dctjax._simulate import SCENARIOS, STUDIES, simulate
 from dctjax.analysis._metrics import scenario_metrics, shift_times, torque_hole, vehicle_jerk
 from dctjax.analysis._report import events
 from dctjax.dct._reduction import (
@@ -24,18 +24,12 @@ from dctjax.hybrid import (
     lock_velocity_reset,
 )
 
-pytestmark = pytest.mark.xdist_group("speed")
+# The clutch shift (torque phase, CL1 break-away, inertia phase, CL2 lock-up, 4th gear) is the
+# session's `clutch_shift` run, which tests/test_shift.py reads too: one worker, one compile.
 
 
-@pytest.fixture(scope="module")
-def short_shift(params):
-    """The clutch shift to 0.6 s (torque phase, CL1 break-away and CL2 lock-up inside)."""
-    scenario = dataclasses.replace(clutch_shift_scenario(), t_end=0.6)
-    return scenario, simulate(scenario, params)
-
-
-def test_step_profile_accounts_for_every_step_and_event(short_shift):
-    scenario, r = short_shift
+def test_step_profile_accounts_for_every_step_and_event(clutch_shift):
+    scenario, r = clutch_shift
     profile = r.step_profile()
     h = r.hybrid
     assert profile.steps == int(np.sum(h.num_steps)) > 0
@@ -56,8 +50,8 @@ def _event_names(r):
     return {e["name"] for e in events(r)}
 
 
-def test_step_profile_splits_a_measured_time_by_steps(short_shift):
-    _, r = short_shift
+def test_step_profile_splits_a_measured_time_by_steps(clutch_shift):
+    _, r = clutch_shift
     profile = r.step_profile(forward_s=0.25)
     est = [p.wall_ms_estimate for p in profile.phases]
     assert sum(est) == pytest.approx(250.0, rel=1e-12)
@@ -142,17 +136,17 @@ def test_bad_reduction_is_a_clear_error(kwargs, match):
 
 
 @pytest.fixture(scope="module")
-def short_shift_batch(params, short_shift):
-    """The short clutch shift with the "batch" model reduction."""
-    scenario, _ = short_shift
+def shift_batch(params, clutch_shift):
+    """The clutch shift with the "batch" model reduction."""
+    scenario, _ = clutch_shift
     return simulate(scenario, params, reduction="batch")
 
 
 def test_batch_reduction_holds_its_shafts_rigid_and_closes_the_energy(
-    params, short_shift, short_shift_batch
+    params, clutch_shift, shift_batch
 ):
-    _, full = short_shift
-    r = short_shift_batch
+    _, full = clutch_shift
+    r = shift_batch
     rigid = reduction("batch").shafts(params)
     assert r.rigid_shafts == rigid and len(rigid) >= 1
     net = dctjax.dct_network(params.driveline, rigid)
@@ -167,12 +161,12 @@ def test_batch_reduction_holds_its_shafts_rigid_and_closes_the_energy(
     assert int(np.sum(r.hybrid.num_steps)) < int(np.sum(full.hybrid.num_steps))
 
 
-def test_batch_reduction_reports_the_rigid_shafts_torque(params, short_shift, short_shift_batch):
+def test_batch_reduction_reports_the_rigid_shafts_torque(params, clutch_shift, shift_batch):
     # A rigid shaft's torque is its frozen twist's K (w . theta) plus the lock torque: on the
     # 3-100 Hz scale it is the torque the elastic shaft carries (means over 20 ms windows, in
     # the steady start, through the torque phase and in 4th gear).
-    _, full = short_shift
-    r = short_shift_batch
+    _, full = clutch_shift
+    r = shift_batch
     for spring in r.rigid_shafts:
         w = np.asarray(dctjax.dct_network(params.driveline).spring_weights)[
             dctjax.dct_network(params.driveline).spring_names.index(spring)
@@ -187,20 +181,20 @@ def test_batch_reduction_reports_the_rigid_shafts_torque(params, short_shift, sh
             assert abs(np.mean(rigid[sel]) - np.mean(elastic[sel])) < 0.01 * scale, (spring, start)
 
 
-def test_batch_reduction_keeps_the_shift_metrics(params, short_shift, short_shift_batch):
-    # On the short horizon: the phase and event times within 2 ms, the torque hole (depth and
+def test_batch_reduction_keeps_the_shift_metrics(params, clutch_shift, shift_batch):
+    # The phase and event times within 2 ms, the torque hole (depth and
     # area) and the RMS jerk of the torque phase within 2 %.
-    scenario, full = short_shift
+    scenario, full = clutch_shift
     s = scenario.schedule
-    times = [np.asarray(shift_times(r, s)) for r in (full, short_shift_batch)]
+    times = [np.asarray(shift_times(r, s)) for r in (full, shift_batch)]
     assert np.all(times[0] < 1.0) and np.max(np.abs(times[1] - times[0])) <= 2e-3
-    holes = [np.asarray(torque_hole(r, params, s)) for r in (full, short_shift_batch)]
+    holes = [np.asarray(torque_hole(r, params, s)) for r in (full, shift_batch)]
     np.testing.assert_allclose(holes[1], holes[0], rtol=0.02)
     ts = np.asarray(full.ts)
     window = (ts >= float(s.t_torque)) & (ts <= float(times[0][2]))
     jerk = [
         np.sqrt(np.mean(np.asarray(vehicle_jerk(r, params))[window] ** 2))
-        for r in (full, short_shift_batch)
+        for r in (full, shift_batch)
     ]
     assert abs(jerk[1] - jerk[0]) <= 0.02 * jerk[0]
 
@@ -254,11 +248,11 @@ def test_pid_coefficients_are_validated():
         SolverConfig(icoeff=-0.1)
 
 
-def test_default_pi_controller_rejects_fewer_steps_than_the_integral_one(params, short_shift):
+def test_default_pi_controller_rejects_fewer_steps_than_the_integral_one(params, clutch_shift):
     # At the stability limit the integral controller alternates accepts and rejects; the
     # default PI controller keeps the step steadier. The solution stays within the
     # tolerance's reach.
-    scenario, pid = short_shift
+    scenario, pid = clutch_shift
     config = SolverConfig(n_phases=scenario.max_phases, **INTEGRAL_CONTROLLER)
     integral = simulate(scenario, params, config)
     assert int(np.sum(pid.hybrid.num_rejected_steps)) < 0.7 * int(
