@@ -72,6 +72,19 @@ def shift_label(shift: ShiftType) -> str:
     return shift.name.lower().replace("power_on", "power-on").replace("_", " ")
 
 
+def _gearbox_and_parameters(
+    gb: Gearbox | None, base: Params | None, caller: str
+) -> tuple[Gearbox, Params]:
+    """(gearbox, parameters) of a manoeuvre's arguments `gb` (None: the six-speed set) and
+    `base` (None: `six_speed_parameters` for the six-speed set); ValueError naming `caller`
+    for another gearbox without its parameters (the six-speed set's would not fit it)."""
+    gb = six_speed_gearbox() if gb is None else gb
+    base = six_speed_parameters() if base is None and gb.name == "six-speed" else base
+    if base is None:
+        raise ValueError(f"{caller}: give the parameters (base) of a gearbox other than six-speed")
+    return gb, base
+
+
 def gearbox_shift(
     off: str,
     on: str,
@@ -90,12 +103,7 @@ def gearbox_shift(
     `t_end` (s; None) the template's time after the shift's planned end added to the
     rescaled shift. ValueError for a pair the shift type does not fit (an upshift type on a
     downshift) and for a pair `shift_slots` refuses."""
-    gb = six_speed_gearbox() if gb is None else gb
-    base = six_speed_parameters() if base is None and gb.name == "six-speed" else base
-    if base is None:
-        raise ValueError(
-            "gearbox_shift: give the parameters (base) of a gearbox other than six-speed"
-        )
+    gb, base = _gearbox_and_parameters(gb, base, "gearbox_shift")
     if gb.gear(off).input_shaft == gb.gear(on).input_shaft:
         route = skip_route(gb, off, on)  # refuses a pair with no gear between
         raise ValueError(
@@ -151,8 +159,7 @@ def gearbox_launch(
     gearbox's clutch (`rescaled_launch`)."""
     if throttle not in (1.0, 0.5):
         raise ValueError(f"gearbox_launch: throttle must be 1.0 or 0.5, got {throttle!r}")
-    gb = six_speed_gearbox() if gb is None else gb
-    base = six_speed_parameters() if base is None else base
+    gb, base = _gearbox_and_parameters(gb, base, "gearbox_launch")
     gears = sorted((g for g in gb.gears if not g.reverse), key=lambda g: -float(g.ratio))
     first, second = (
         gears[0].name,
@@ -311,7 +318,7 @@ def simulate_shift(
 ) -> tuple[Result, Params, Scenario, dict]:
     """Run the closed-loop shift `off` -> `on` of type `shift` (`gearbox_shift`;
     None: the six-speed set) and return (result, slot parameters, scenario, `shift_metrics`)."""
-    gb = six_speed_gearbox() if gb is None else gb
+    gb, base = _gearbox_and_parameters(gb, base, "simulate_shift")
     scenario, params = gearbox_shift(off, on, shift, engine_speed, t_end, gb, base)
     result = simulate(scenario, params, check=check)
     m = shift_metrics(result, params, scenario, gb, off, on)
@@ -334,7 +341,7 @@ def simulate_skip(
     one's new gear gives at its end (the run's last point): the post-shift shuffle of the
     first is not carried over, so the pair is a sequence of two shifts, not one continuous
     run. Raises `ValueError` (before any solve) for a pair with no route."""
-    gb = six_speed_gearbox() if gb is None else gb
+    gb, base = _gearbox_and_parameters(gb, base, "simulate_skip")
     route = skip_route(gb, off, on)
     for a, b in route:  # every step refused or accepted before the first solve
         gearbox_shift(a, b, shift, engine_speed, t_end, gb, base)
@@ -379,7 +386,7 @@ def simulate_launch(
 ) -> tuple[Result, Params, Scenario, dict]:
     """Run the launch from rest in 1st (`gearbox_launch`) and return (result, slot
     parameters, scenario, `launch_metrics`)."""
-    gb = six_speed_gearbox() if gb is None else gb
+    gb, base = _gearbox_and_parameters(gb, base, "simulate_launch")
     scenario, params = gearbox_launch(throttle, gb, base)
     result = simulate(scenario, params, check=False)
     m = launch_metrics(result, params, scenario, gb)
