@@ -16,6 +16,7 @@ import pytest
 from dctjax._cli import main
 from dctjax.analysis._gearbox_manoeuvres import (
     GEARBOX_SCENARIOS,
+    gearbox_launch,
     gearbox_shift,
     shift_label,
     simulate_launch,
@@ -24,6 +25,7 @@ from dctjax.analysis._gearbox_manoeuvres import (
 )
 from dctjax.components._clutch import WetClutch, dynamic_torque
 from dctjax.components._shift_control import ClutchToClutchShift, LaunchControl, ShiftType
+from dctjax.dct._gearbox_network import paper_gearbox
 from dctjax.dct._gearbox_shift import (
     rescaled_controller,
     rescaled_launch,
@@ -116,6 +118,16 @@ def test_a_shift_that_does_not_fit_is_refused_before_any_solve():
         gearbox_shift("3", "4", DOWN)
     with pytest.raises(ValueError, match="gear: allowed names"):
         gearbox_shift("7", "6", DOWN)
+
+
+def test_a_gearbox_other_than_the_six_speed_set_needs_its_parameters():
+    # The six-speed set's parameters do not fit another gearbox: every manoeuvre refuses them.
+    with pytest.raises(ValueError, match="gearbox_shift: give the parameters"):
+        gearbox_shift("3", "4", ShiftType.POWER_ON_UPSHIFT, gb=paper_gearbox())
+    with pytest.raises(ValueError, match="gearbox_launch: give the parameters"):
+        gearbox_launch(gb=paper_gearbox())
+    with pytest.raises(ValueError, match="simulate_launch: give the parameters"):
+        simulate_launch(gb=paper_gearbox())
 
 
 CHEAP = ("downshift-2-1", "downshift-4-3", "downshift-6-5", "coast-upshift-4-5", "launch-1st")
