@@ -83,11 +83,13 @@ from ._montecarlo_sampling import AbstractDistribution as AbstractDistribution
 from ._montecarlo_sampling import Input as Input
 from ._montecarlo_sampling import Normal as Normal
 from ._montecarlo_sampling import Uniform as Uniform
+from ._montecarlo_sampling import check_run_arguments
 from ._montecarlo_sampling import check_samples as check_samples
 from ._montecarlo_sampling import draw as draw
 from ._montecarlo_sampling import parse_distribution as parse_distribution
 from ._montecarlo_sampling import parse_vary as parse_vary
 from ._montecarlo_sampling import resolve_inputs as resolve_inputs
+from ._montecarlo_sampling import sample_inputs as sample_inputs
 from ._montecarlo_sampling import uniforms as uniforms
 from ._montecarlo_summary import ENGAGEMENT_LIMIT as ENGAGEMENT_LIMIT
 from ._montecarlo_summary import FLANKS as FLANKS
@@ -202,26 +204,13 @@ def monte_carlo(
 
     Returns a `MonteCarloResult`; `table` holds the chunks this process can see.
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_SAMPLES:
-        raise ValueError(f"n: allowed an integer 1 to {MAX_SAMPLES}, got {n!r}")
-    if (
-        isinstance(chunk_size, bool)
-        or not isinstance(chunk_size, (int, np.integer))
-        or chunk_size < 1
-    ):
-        raise ValueError(f"chunk size: allowed an integer >= 1, got {chunk_size!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed: allowed an integer >= 0, got {seed!r}")
-    if sampler not in SAMPLERS:
-        raise ValueError(f"sampler: allowed {', '.join(SAMPLERS)}, got {sampler!r}")
+    check_run_arguments(n, chunk_size, seed, sampler)
     params = Params() if params is None else params
     study = _study(study, params)
     scenario = horizon_scenario(study, horizon)
     config = batch_config(scenario, horizon) if config is None else config
-    inputs = resolve_inputs(params, scenario, vary)
+    inputs, values = sample_inputs(params, scenario, vary, n, seed, sampler)
     pitch = float(sy.pitch(params.synchroniser))
-    values = draw(inputs, int(n), int(seed), sampler, pitch)
-    check_samples(params, scenario, inputs, values)
     n_dev = len(jax.local_devices())
     chunk = int(math.ceil(min(chunk_size, n) / n_dev) * n_dev)
     n_chunks = math.ceil(n / chunk)

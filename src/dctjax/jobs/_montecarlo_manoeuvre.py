@@ -36,20 +36,10 @@ from ..analysis._metrics import (
     shuffle_measures,
     torque_level,
 )
-from ..components import _synchroniser as sy
 from ..dct._params import Params
 from ..hybrid import NEVER, Status, status_code
 from ._montecarlo_batch import apply_inputs
-from ._montecarlo_sampling import (
-    MAX_SAMPLES,
-    SAMPLERS,
-    AbstractDistribution,
-    Input,
-    check_samples,
-    draw,
-    parse_distribution,
-    resolve_inputs,
-)
+from ._montecarlo_sampling import check_run_arguments, sample_inputs
 from ._montecarlo_summary import CONFIDENCE, wilson_interval
 from ._optimise_manoeuvre import with_clutch_friction
 
@@ -183,34 +173,15 @@ def manoeuvre_monte_carlo(
         raise ValueError(
             f"study: a manoeuvre is one of {', '.join(MANOEUVRE_SCENARIOS)}, got {study!r}"
         )
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_SAMPLES:
-        raise ValueError(f"n: allowed an integer 1 to {MAX_SAMPLES}, got {n!r}")
-    if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)):
-        raise ValueError(f"chunk size: allowed an integer >= 1, got {chunk_size!r}")
-    if chunk_size < 1:
-        raise ValueError(f"chunk size: allowed an integer >= 1, got {chunk_size!r}")
-    if sampler not in SAMPLERS:
-        raise ValueError(f"sampler: allowed {', '.join(SAMPLERS)}, got {sampler!r}")
+    check_run_arguments(n, chunk_size, seed, sampler)
     params = Params() if params is None else params
     scenario = SCENARIOS[study]()
-    vary = dict(vary or {})
-    friction = vary.pop(FRICTION, None)
-    inputs = resolve_inputs(params, scenario, vary)
-    if friction is not None:
-        if isinstance(friction, str):
-            try:
-                friction = parse_distribution(friction)
-            except ValueError as e:
-                raise ValueError(f"--vary {FRICTION}: {e}") from None
-        if not isinstance(friction, AbstractDistribution):
-            raise ValueError(f"--vary {FRICTION}: expected a distribution, got {friction!r}")
-        inputs = inputs + [Input("derived", (FRICTION,), FRICTION, "-", FRICTION_BOUNDS, friction)]
-    pitch = float(sy.pitch(params.synchroniser))
-    values = draw(inputs, int(n), int(seed), sampler, pitch)
+    inputs, values = sample_inputs(
+        params, scenario, vary, n, seed, sampler, {FRICTION: ("-", FRICTION_BOUNDS)}
+    )
     model = [i for i in inputs if i.where != "derived"]
-    check_samples(params, scenario, model, values[:, : len(model)])
     keys = tuple((i.where, i.path) for i in model)
-    factor = values[:, len(model)] if friction is not None else np.ones(n)
+    factor = values[:, len(model)] if len(inputs) > len(model) else np.ones(n)
     chunk = int(min(chunk_size, n))
     work = None
     if out is not None:

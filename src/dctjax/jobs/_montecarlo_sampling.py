@@ -17,12 +17,31 @@ import numpy as np
 import scipy.stats
 
 from .._overrides import OverrideNames, is_setting, with_overrides
+from ..components import _synchroniser as sy
 
 MAX_SAMPLES = 10_000_000
 """The most samples `monte_carlo` accepts (estimate: ~50 sims/s on 2 cores is 2 days; more is
 more likely a typo than a study)."""
 
 SAMPLERS = ("sobol", "kronecker", "random")
+
+
+def check_run_arguments(n: Any, chunk_size: Any, seed: Any, sampler: Any) -> None:
+    """ValueError naming the argument and its allowed values unless `n` is an integer 1 to
+    `MAX_SAMPLES`, `chunk_size` an integer >= 1, `seed` an integer >= 0 and `sampler` one of
+    `SAMPLERS` (the arguments every Monte-Carlo job takes)."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_SAMPLES:
+        raise ValueError(f"n: allowed an integer 1 to {MAX_SAMPLES}, got {n!r}")
+    if (
+        isinstance(chunk_size, bool)
+        or not isinstance(chunk_size, (int, np.integer))
+        or chunk_size < 1
+    ):
+        raise ValueError(f"chunk size: allowed an integer >= 1, got {chunk_size!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed: allowed an integer >= 0, got {seed!r}")
+    if sampler not in SAMPLERS:
+        raise ValueError(f"sampler: allowed {', '.join(SAMPLERS)}, got {sampler!r}")
 
 
 # --- distributions -------------------------------------------------------------------------
@@ -99,6 +118,19 @@ def parse_distribution(text: str) -> AbstractDistribution:
     return _DISTRIBUTIONS[m.group(1)](*args)
 
 
+def as_distribution(name: str, dist: Any) -> AbstractDistribution:
+    """`dist` of the input `name` of `--vary`: a distribution, or its text parsed; ValueError
+    naming `--vary name` for anything else."""
+    if isinstance(dist, str):
+        try:
+            dist = parse_distribution(dist)
+        except ValueError as e:
+            raise ValueError(f"--vary {name}: {e}") from None
+    if not isinstance(dist, AbstractDistribution):
+        raise ValueError(f"--vary {name}: expected a distribution, got {dist!r}")
+    return dist
+
+
 def parse_vary(items: Sequence[str]) -> dict[str, AbstractDistribution]:
     """CLI `--vary name=distribution` items into `{name: distribution}`."""
     out = {}
@@ -135,10 +167,18 @@ class Input:
         return self.name
 
 
-def resolve_inputs(params, scenario, vary: Mapping[str, Any] | None) -> list[Input]:
+def resolve_inputs(
+    params,
+    scenario,
+    vary: Mapping[str, Any] | None,
+    derived: Mapping[str, tuple[str, tuple]] | None = None,
+) -> list[Input]:
     """The chamfer alignment (uniform over one pitch unless `vary` names it) then each input
     of `vary` ({name: distribution or its text}), resolved like `--set` names; settings
-    (static) and non-scalar parameters are refused."""
+    (static) and non-scalar parameters are refused. A name of `derived` ({name: (unit,
+    bounds)}: a quantity the job applies itself, not a field of the model) is an input
+    `where="derived"`, placed after the model's inputs."""
+    derived = derived or {}
     names = OverrideNames(params, scenario)
     inputs = [
         Input(
@@ -151,13 +191,9 @@ def resolve_inputs(params, scenario, vary: Mapping[str, Any] | None) -> list[Inp
         )
     ]
     for name, dist in (vary or {}).items():
-        if isinstance(dist, str):
-            try:
-                dist = parse_distribution(dist)
-            except ValueError as e:
-                raise ValueError(f"--vary {name}: {e}") from None
-        if not isinstance(dist, AbstractDistribution):
-            raise ValueError(f"--vary {name}: expected a distribution, got {dist!r}")
+        if name in derived:
+            continue
+        dist = as_distribution(name, dist)
         leaf = names.resolve(name, None)
         if is_setting(leaf):
             raise ValueError(
@@ -176,7 +212,11 @@ def resolve_inputs(params, scenario, vary: Mapping[str, Any] | None) -> list[Inp
             raise ValueError(f"--vary {name}: {full} is given twice")
         else:
             inputs.append(inp)
-    return inputs
+    return inputs + [
+        Input("derived", (name,), name, *derived[name], as_distribution(name, dist))
+        for name, dist in (vary or {}).items()
+        if name in derived
+    ]
 
 
 def _check_bounds(inp: Input, x: np.ndarray) -> None:
@@ -247,3 +287,22 @@ def draw(inputs: Sequence[Input], n: int, seed: int, sampler: str, pitch: float)
         _check_bounds(inp, x)
         cols.append(np.asarray(x, np.float64))
     return np.stack(cols, axis=1)
+
+
+def sample_inputs(
+    params,
+    scenario,
+    vary: Mapping[str, Any] | None,
+    n: int,
+    seed: int,
+    sampler: str,
+    derived: Mapping[str, tuple[str, tuple]] | None = None,
+) -> tuple[list[Input], np.ndarray]:
+    """The inputs of `vary` (`resolve_inputs`, with the job's `derived` quantities) and their
+    (n, len(inputs)) samples (`draw`: the alignment over one pitch of `params`' synchroniser),
+    the model's inputs validated at their extremes (`check_samples`)."""
+    inputs = resolve_inputs(params, scenario, vary, derived)
+    values = draw(inputs, int(n), int(seed), sampler, float(sy.pitch(params.synchroniser)))
+    model = [i for i in inputs if i.where != "derived"]
+    check_samples(params, scenario, model, values[:, : len(model)])
+    return inputs, values
