@@ -211,32 +211,46 @@ def locked_couplings(gb: Gearbox, clutches, engaged) -> tuple[int, ...]:
     return tuple(int(i) for i in np.flatnonzero(np.asarray(lock_flags(gb, clutches, engaged))))
 
 
+def paper_shafts(
+    d: Driveline, final_drive_ratios: tuple, hub_inertia=0.0
+) -> tuple[tuple[InputShaft, InputShaft], tuple[OutputShaft, OutputShaft]]:
+    """(input shafts, output shafts) of the paper's layout (Figure 1) with the values of `d`:
+    the clutch plates I4 and I7 on input shafts 1 and 2; output shafts 1 and 2 with the
+    stiffnesses, pinions and final-drive losses of Table 3 (K4, I10A, C5; K6, I10C, C6), the
+    final-drive ratios `final_drive_ratios` (-, shafts 1 and 2) and output shaft 1's
+    `hub_inertia` (kg m^2: the paper's I6 where gear 3 is always engaged; 0 on shaft 2)."""
+    inputs = (InputShaft(plates_inertia=d.I4), InputShaft(plates_inertia=d.I7))
+    outputs = (
+        OutputShaft(
+            stiffness=d.K4,
+            final_drive_ratio=final_drive_ratios[0],
+            pinion_inertia=d.I10A,
+            final_drive_damping=d.C5,
+            hub_inertia=hub_inertia,
+        ),
+        OutputShaft(
+            stiffness=d.K6,
+            final_drive_ratio=final_drive_ratios[1],
+            pinion_inertia=d.I10C,
+            final_drive_damping=d.C6,
+            hub_inertia=0.0,
+        ),
+    )
+    return inputs, outputs
+
+
 def paper_gearbox(d: Driveline | None = None, synchroniser: Synchroniser | None = None) -> Gearbox:
     """The paper's layout (Figure 1) as a gearbox, with the values of `d` (Tables 2-3) and S2's
     `synchroniser` (Table 1): gear 3 on input shaft 1 always engaged (S1 closed; its I6 on
     output shaft 1), gear 4 on input shaft 2 engaged by the sleeve S2 (hub I9)."""
     d = Driveline() if d is None else d
     synchroniser = Synchroniser() if synchroniser is None else synchroniser
+    input_shafts, output_shafts = paper_shafts(d, (d.gamma3, d.gamma4), d.I6)
     return Gearbox(
         name="paper",
         driveline=d,
-        input_shafts=(InputShaft(plates_inertia=d.I4), InputShaft(plates_inertia=d.I7)),
-        output_shafts=(
-            OutputShaft(
-                stiffness=d.K4,
-                final_drive_ratio=d.gamma3,
-                pinion_inertia=d.I10A,
-                final_drive_damping=d.C5,
-                hub_inertia=d.I6,
-            ),
-            OutputShaft(
-                stiffness=d.K6,
-                final_drive_ratio=d.gamma4,
-                pinion_inertia=d.I10C,
-                final_drive_damping=d.C6,
-                hub_inertia=0.0,
-            ),
-        ),
+        input_shafts=input_shafts,
+        output_shafts=output_shafts,
         gears=(
             Gear(
                 name="3",

@@ -17,8 +17,8 @@ from ..components._clutch import WetClutch
 from ..components._synchroniser import Synchroniser
 from ..components._vehicle import Vehicle
 from ._driveline import Driveline
-from ._gearbox import Gear, Gearbox, InputShaft, OutputShaft, Sleeve, load_gearbox
-from ._gearbox_network import paper_gearbox
+from ._gearbox import Gear, Gearbox, Sleeve, load_gearbox
+from ._gearbox_network import paper_gearbox, paper_shafts
 from ._params import Params
 
 _MW = "MathWorks Simscape dual-clutch example, DCT_Model_PARAM.m (manoeuvres.md)"
@@ -89,24 +89,12 @@ def six_speed_gearbox(data: SixSpeedData | None = None) -> Gearbox:
             loss_damping=s.odd_loss_damping if odd else s.even_loss_damping,
         )
 
+    input_shafts, output_shafts = paper_shafts(d0, (s.final_drive_ratio, s.final_drive_ratio))
     return Gearbox(
         name="six-speed",
         driveline=driveline,
-        input_shafts=(InputShaft(plates_inertia=d0.I4), InputShaft(plates_inertia=d0.I7)),
-        output_shafts=(
-            OutputShaft(
-                stiffness=d0.K4,
-                final_drive_ratio=s.final_drive_ratio,
-                pinion_inertia=d0.I10A,
-                final_drive_damping=d0.C5,
-            ),
-            OutputShaft(
-                stiffness=d0.K6,
-                final_drive_ratio=s.final_drive_ratio,
-                pinion_inertia=d0.I10C,
-                final_drive_damping=d0.C6,
-            ),
-        ),
+        input_shafts=input_shafts,
+        output_shafts=output_shafts,
         gears=tuple(gear(n, sl) for n, sl in zip(range(1, 7), SIX_SPEED_SLEEVES, strict=True)),
         sleeves=tuple(
             Sleeve(name=n, hub_inertia=s.hub_inertia, synchroniser=Synchroniser())
