@@ -17,87 +17,69 @@ HELP = (
 )
 
 
-def run_manoeuvre(args, error: Callable[..., int]) -> int:
-    """`dctjax montecarlo --study MANOEUVRE`: the whole run of each sample, its comfort
-    metrics (`_montecarlo_manoeuvre`)."""
-    if args.horizon != "engagement" or args.cold_start:
+def _manoeuvre_brief(s: dict) -> dict:
+    """The printed part of a manoeuvre Monte-Carlo's summary `s`."""
+    brief = {k: s[k] for k in ("n", "solver_ok", "stalled", "clash")}
+    brief["metrics"] = {
+        k: {q: v.get(q) for q in ("mean", "q05", "q95", "max")} for k, v in s["metrics"].items()
+    }
+    return brief
+
+
+def _study_brief(s: dict) -> dict:
+    """The printed part of a synchroniser study Monte-Carlo's summary `s`."""
+    return {
+        "n": s["n"],
+        "solver_ok": s["solver_ok"],
+        "non_finite_metric_values": s["non_finite"]["total"],
+        "samples_with_non_finite_metrics": s["non_finite"]["samples"],
+        "sync_engagement_s": s["metrics"].get("sync_engagement_s", {}),
+        "probabilities": {k: round(v["p"], 6) for k, v in s["probabilities"].items()},
+    }
+
+
+def run(args, error: Callable[..., int]) -> int:
+    """`dctjax montecarlo`: a synchroniser study (`_montecarlo`), or with `--study MANOEUVRE`
+    the whole run of each sample and its comfort metrics (`_montecarlo_manoeuvre`)."""
+    manoeuvre = args.study in MANOEUVRE_SCENARIOS
+    if manoeuvre and (args.horizon != "engagement" or args.cold_start):
         return error(
             f"--horizon and --cold-start apply to the synchroniser studies; a manoeuvre "
             f"({args.study}) always runs whole from t = 0"
         )
     try:
-        vary = mc.parse_vary(args.vary or [])
-        params = parameter_set(args.params or "default")
-        _, s = manoeuvre_monte_carlo(
-            args.study,
-            args.n,
-            vary=vary,
-            seed=args.seed,
-            chunk_size=args.chunk,
-            sampler=args.sampler,
-            params=params,
-            out=args.out,
-            progress=not args.no_progress,
-        )
+        given = {
+            "vary": mc.parse_vary(args.vary or []),
+            "seed": args.seed,
+            "chunk_size": args.chunk,
+            "sampler": args.sampler,
+            "params": parameter_set(args.params or "default"),
+            "out": args.out,
+            "progress": not args.no_progress,
+        }
+        if manoeuvre:
+            _, s = manoeuvre_monte_carlo(args.study, args.n, **given)
+        else:
+            result = mc.monte_carlo(
+                args.study,
+                args.n,
+                horizon=args.horizon,
+                warm_start=not args.cold_start,
+                **given,
+            )
     except (OutputError, ValueError) as e:
         return error(e)
     except OSError as e:
         return error(f"writing {args.out} failed: {e}", 1)
-    brief = {k: s[k] for k in ("n", "solver_ok", "stalled", "clash")}
-    brief["metrics"] = {
-        k: {q: v.get(q) for q in ("mean", "q05", "q95", "max")} for k, v in s["metrics"].items()
-    }
-    print(json.dumps(brief, indent=2))
-    if s["solver_ok"] < s["n"]:
-        return error(
-            f"{s['n'] - s['solver_ok']} of {s['n']} solves did not finish "
-            f"(column status in {args.out}/samples.csv)",
-            1,
-        )
-    return 0
-
-
-def run(args, error: Callable[..., int]) -> int:
-    if args.study in MANOEUVRE_SCENARIOS:
-        return run_manoeuvre(args, error)
-    try:
-        vary = mc.parse_vary(args.vary or [])
-        params = parameter_set(args.params or "default")
-        result = mc.monte_carlo(
-            args.study,
-            args.n,
-            vary=vary,
-            seed=args.seed,
-            chunk_size=args.chunk,
-            sampler=args.sampler,
-            horizon=args.horizon,
-            params=params,
-            out=args.out,
-            progress=not args.no_progress,
-            warm_start=not args.cold_start,
-        )
-    except (OutputError, ValueError) as e:
-        return error(e)
-    except OSError as e:
-        return error(f"writing {args.out} failed: {e}", 1)
-    if not result.complete:
+    if manoeuvre:
+        brief = _manoeuvre_brief(s)
+    elif not result.complete:
         print(f"this process finished its chunks; {args.out} waits for the others")
         return 0
-    s = result.summary
-    eng = s["metrics"].get("sync_engagement_s", {})
-    print(
-        json.dumps(
-            {
-                "n": s["n"],
-                "solver_ok": s["solver_ok"],
-                "non_finite_metric_values": s["non_finite"]["total"],
-                "samples_with_non_finite_metrics": s["non_finite"]["samples"],
-                "sync_engagement_s": eng,
-                "probabilities": {k: round(v["p"], 6) for k, v in s["probabilities"].items()},
-            },
-            indent=2,
-        )
-    )
+    else:
+        s = result.summary
+        brief = _study_brief(s)
+    print(json.dumps(brief, indent=2))
     if s["solver_ok"] < s["n"]:
         return error(
             f"{s['n'] - s['solver_ok']} of {s['n']} solves did not finish "
