@@ -170,6 +170,23 @@ def _parameter_set(args):
         return None
 
 
+def _print_modes(as_json: bool, record: dict, heading: str, freq, zeta) -> int:
+    """Print the modes `freq` (Hz) and `zeta` (damping ratios, NaN for none) of a model: one
+    JSON line of `record` with `frequencies_hz` and `damping_ratios` (null for none), or
+    `heading` and a table of the modes. Returns 0."""
+    freq = [float(f) for f in freq]
+    zeta = [None if not np.isfinite(z) else float(z) for z in zeta]
+    if as_json:
+        print(json.dumps(record | {"frequencies_hz": freq, "damping_ratios": zeta}))
+        return 0
+    print(heading)
+    print(f"{'mode':>4}  {'frequency (Hz)':>14}  {'damping ratio':>13}")
+    for i, (f, z) in enumerate(zip(freq, zeta, strict=True), 1):
+        shown = "-" if z is None else f"{z:.4f}"
+        print(f"{i:>4}  {f:>14.3f}  {shown:>13}" + ("  (rigid body)" if f == 0 else ""))
+    return 0
+
+
 def _gearbox_modes(args) -> int:
     if args.state is not None:
         print("error: --state: not with --gearbox (give --engaged and --clutch)", file=sys.stderr)
@@ -181,31 +198,14 @@ def _gearbox_modes(args) -> int:
         freq, zeta, dof = gearbox_modes(gb, clutches, engaged)
     except ValueError as e:
         return _error(f"--gearbox {args.gearbox}: {e}")
-    freq = [float(f) for f in freq]
-    zeta = [None if not np.isfinite(z) else float(z) for z in zeta]
-    if args.json:
-        print(
-            json.dumps(
-                {
-                    "gearbox": gb.name,
-                    "clutches": list(clutches),
-                    "engaged": list(engaged),
-                    "dof": dof,
-                    "frequencies_hz": freq,
-                    "damping_ratios": zeta,
-                }
-            )
-        )
-        return 0
-    print(
+    return _print_modes(
+        args.json,
+        {"gearbox": gb.name, "clutches": list(clutches), "engaged": list(engaged), "dof": dof},
         f"gearbox {gb.name}, clutches locked {list(clutches)}, gears engaged {list(engaged)}"
-        f" (and those always engaged: {list(gb.fixed)}): {dof} degrees of freedom"
+        f" (and those always engaged: {list(gb.fixed)}): {dof} degrees of freedom",
+        freq,
+        zeta,
     )
-    print(f"{'mode':>4}  {'frequency (Hz)':>14}  {'damping ratio':>13}")
-    for i, (f, z) in enumerate(zip(freq, zeta, strict=True), 1):
-        shown = "-" if z is None else f"{z:.4f}"
-        print(f"{i:>4}  {f:>14.3f}  {shown:>13}" + ("  (rigid body)" if f == 0 else ""))
-    return 0
 
 
 def _modes(args) -> int:
@@ -220,30 +220,14 @@ def _modes(args) -> int:
     if params is None:
         return 2
     freq, _ = natural_frequencies(params, args.state)
-    freq = [float(f) for f in np.asarray(freq)]
-    zeta = [None if not np.isfinite(z) else float(z) for z in damping_ratios(params, args.state)]
-    if args.json:
-        print(
-            json.dumps(
-                {
-                    "state": args.state,
-                    "parameter_set": args.params or "default",
-                    "dof": len(freq),
-                    "frequencies_hz": freq,
-                    "damping_ratios": zeta,
-                }
-            )
-        )
-    else:
-        print(
-            f"State {args.state} ({args.params or 'default'} parameters): {len(freq)} "
-            "degrees of freedom"
-        )
-        print(f"{'mode':>4}  {'frequency (Hz)':>14}  {'damping ratio':>13}")
-        for i, (f, z) in enumerate(zip(freq, zeta, strict=True), 1):
-            shown = "-" if z is None else f"{z:.4f}"
-            print(f"{i:>4}  {f:>14.3f}  {shown:>13}" + ("  (rigid body)" if f == 0 else ""))
-    return 0
+    dof, name = len(freq), args.params or "default"
+    return _print_modes(
+        args.json,
+        {"state": args.state, "parameter_set": name, "dof": dof},
+        f"State {args.state} ({name} parameters): {dof} degrees of freedom",
+        np.asarray(freq),
+        damping_ratios(params, args.state),
+    )
 
 
 def _params(args) -> int:
