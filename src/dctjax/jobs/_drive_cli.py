@@ -26,6 +26,7 @@ from ..analysis._gearbox_drive import (
 from ..analysis._plots import save_figure
 from ..dct._shift_map import ShiftMap, load_shift_map
 from ..dct._six_speed import six_speed_gearbox, six_speed_parameters
+from ._manoeuvres import markdown_table, metric_cells
 
 JOB = "drive"
 
@@ -53,10 +54,7 @@ TABLE = (
 
 def table_markdown(shifts: list[dict], run: dict) -> str:
     """The per-shift table and the run's metrics as Markdown."""
-    lines = ["| " + " | ".join(h for _, h, _ in TABLE) + " |", "|" + "---|" * len(TABLE)]
-    for m in shifts:
-        cells = [fmt.format(m[k]) if k in m else "-" for k, _, fmt in TABLE]
-        lines.append("| " + " | ".join(cells) + " |")
+    lines = markdown_table([h for _, h, _ in TABLE], [metric_cells(TABLE, m) for m in shifts])
     lines.append("")
     lines += [f"- {k}: {v:.6g}" if isinstance(v, float) else f"- {k}: {v}" for k, v in run.items()]
     return "\n".join(lines) + "\n"

@@ -118,14 +118,24 @@ def _slot_names(metrics: dict) -> tuple[str, str]:
     return tuple(metrics.get("slot_clutches", "CL1, CL2").split(", "))
 
 
+def metric_cells(columns, metrics: dict) -> list[str]:
+    """The cells of `metrics` in `columns` ((key, header, format) each, as `TABLE`): each
+    value formatted, "-" for a key `metrics` lacks."""
+    return [fmt.format(metrics[k]) if k in metrics else "-" for k, _, fmt in columns]
+
+
+def markdown_table(headers, rows) -> list[str]:
+    """The lines of a Markdown table: the row of `headers`, the rule, a line per row of
+    `rows` (cells as text)."""
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    return lines + ["| " + " | ".join(cells) + " |" for cells in rows]
+
+
 def table_markdown(runs: dict) -> str:
     """The metrics table (`TABLE`) of `runs` as Markdown."""
-    header = "| manoeuvre | " + " | ".join(h for _, h, _ in TABLE) + " | status |"
-    lines = [header, "|" + "---|" * (len(TABLE) + 2)]
-    for name, (_, _, m, _) in runs.items():
-        cells = [fmt.format(m[k]) if k in m else "-" for k, _, fmt in TABLE]
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {m['status']} |")
-    return "\n".join(lines) + "\n"
+    headers = ["manoeuvre", *(h for _, h, _ in TABLE), "status"]
+    rows = [[name, *metric_cells(TABLE, m), m["status"]] for name, (_, _, m, _) in runs.items()]
+    return "\n".join(markdown_table(headers, rows)) + "\n"
 
 
 def write_manoeuvres(out: str, names=SHIFT_SCENARIOS, params: Params | None = None) -> dict:
