@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 
 import equinox as eqx
 import jax
 
 import dctjax  # noqa: F401  (float64)
+from benchmarks.common import write_results
 from benchmarks.reduction import compare
 from benchmarks.solvers import _alternate
 from dctjax._simulate import SCENARIOS, simulate
@@ -69,8 +69,7 @@ def main(argv=None) -> dict:
             f"  worst {worst_t * 1e3:.3f} ms, {worst_r * 100:.3f} %",
             flush=True,
         )
-    with open(args.out, "w") as f:
-        json.dump(res, f, indent=1)
+    write_results(args.out, res)
     return res
 
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 
 import equinox as eqx
@@ -28,6 +27,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 import dctjax  # noqa: F401  (float64)
+from benchmarks.common import best_time, write_results
 from dctjax._simulate import clutch_shift_scenario, simulate
 from dctjax.analysis._metrics import cost_window, shift_cost
 from dctjax.dct._params import Params
@@ -36,16 +36,6 @@ from dctjax.hybrid import SOLVER_PRESETS, Smoothed
 SCALE = 0.01
 """rad/s: the smoothed law's speed scale here (the smallest of `compare-friction`'s default
 scales that the smoothed preset solves in seconds)."""
-
-
-def _timed(f, *args, repeat=2):
-    """Best of `repeat` runs (s) of `f`, which has already run once (its compile run)."""
-    best = np.inf
-    for _ in range(repeat):
-        t = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 class ShiftCostPrograms:
@@ -132,13 +122,13 @@ def _law_figures(programs, repeat=2, forward=True):
     figures = {"forward_s": None, "compile_s": None}
     if forward:
         _, first = programs.first_call("forward", x0)
-        t_fwd = _timed(programs.forward, x0, repeat=repeat)
+        t_fwd = best_time(programs.forward, x0, repeat=repeat)
         figures = {"forward_s": t_fwd, "compile_s": first - t_fwd}
     # The cost and its gradient in one pass (reverse mode computes the cost anyway); the sweep
     # reuses this compiled function.
     shared = programs.called("value_grad")
     ((c, steps), _), first_grad = programs.first_call("value_grad", x0)
-    t_grad = _timed(programs.value_grad, x0, repeat=1)
+    t_grad = best_time(programs.value_grad, x0, repeat=1)
     return figures | {
         "cost": float(c),
         "steps": int(steps),
@@ -253,8 +243,7 @@ def main(argv=None):
     res = friction_cost(args.quick, args.scale, args.points)
     print(report(res))
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(res, f, indent=1)
+        write_results(args.out, res)
     return res
 
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 
 import equinox as eqx
@@ -26,6 +25,7 @@ import numpy as np
 from tests._finite_differences import richardson_fd, schedule_vector
 
 import dctjax  # noqa: F401  (float64)
+from benchmarks.common import write_results
 from dctjax._simulate import clutch_shift_scenario, simulate
 from dctjax.analysis._metrics import cost_window, shift_cost, shift_times
 from dctjax.dct._params import Params
@@ -112,8 +112,7 @@ def main(argv=None):
         print(f"{r['parameter']:24s} grad {r['grad']:+.8e}  fd {r['fd']:+.8e}  rel {r['rel']:.1e}")
     print(f"largest relative difference {max(r['rel'] for r in out['rows']):.1e}")
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=1)
+        write_results(args.json, out)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 import dctjax  # noqa: F401  (float64)
+from benchmarks.common import write_results
 from dctjax._simulate import clutch_shift_scenario, simulate
 from dctjax.analysis._metrics import scenario_metrics
 from dctjax.dct._params import Params
@@ -77,8 +78,7 @@ def main(argv=None):
     for solver in args.solvers.split(","):
         rows += measure(solver, scales)
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(rows, f, indent=1)
+        write_results(args.out, rows)
 
 
 if __name__ == "__main__":

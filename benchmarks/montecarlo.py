@@ -39,6 +39,7 @@ import jax
 import numpy as np
 
 import dctjax  # noqa: F401  (float64)
+from benchmarks.common import write_results
 from dctjax._simulate import SCENARIOS, simulate
 from dctjax.dct._params import Params
 from dctjax.jobs import _montecarlo as mc
@@ -208,8 +209,7 @@ def main(argv=None) -> dict:
     }
     print(json.dumps(res, indent=2))
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(res, f, indent=2)
+        write_results(args.out, res, indent=2)
     return res
 
 

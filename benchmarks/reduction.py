@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import time
 
@@ -24,6 +23,7 @@ import equinox as eqx
 import jax
 
 import dctjax  # noqa: F401  (float64)
+from benchmarks.common import write_results
 from dctjax._simulate import SCENARIOS, STUDIES, simulate
 from dctjax.analysis._metrics import scenario_metrics
 from dctjax.dct._params import Params
@@ -184,8 +184,8 @@ def main(argv=None) -> dict:
                 flush=True,
             )
         res["settings"][setting["label"]] = entry
-        with open(args.out, "w") as f:  # after each setting: a long run keeps what it did
-            json.dump(res, f, indent=1, default=float)
+        # After each setting: a long run keeps what it did.
+        write_results(args.out, res, default=float)
     return res
 
 

@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import resource
 import time
@@ -55,6 +54,7 @@ from jax.flatten_util import ravel_pytree
 from scipy.integrate import solve_ivp
 
 import dctjax  # noqa: F401  (float64)
+from benchmarks.common import best_time, write_results
 from benchmarks.drive import drive_section
 from benchmarks.friction_cost import shift_cost_programs
 from dctjax._simulate import (
@@ -64,7 +64,6 @@ from dctjax._simulate import (
     simulate,
     synchroniser_study,
 )
-from dctjax.analysis._report import replace_file
 from dctjax.dct._params import Params
 from dctjax.dct._powertrain import initial_state, make_powertrain
 from dctjax.hybrid import (
@@ -95,15 +94,6 @@ def _rel_to_max(g, ref):
     return float(np.max(np.abs(np.asarray(g) - ref)) / np.max(np.abs(ref)))
 
 
-def _time(f, *args, repeat=3):
-    best = np.inf
-    for _ in range(repeat):
-        t = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        best = min(best, time.perf_counter() - t)
-    return best
-
-
 def _first_call(f, *args):
     """`f(*args)` and the seconds it took: compile plus one run, on the first call of a jit."""
     t = time.perf_counter()
@@ -116,8 +106,8 @@ def _time_against(forward, f, *args, repeat=3):
     stretch of a machine whose speed drifts (+-30 % over minutes on the 2-core CI box)."""
     best_forward = best_f = np.inf
     for _ in range(repeat):
-        best_forward = min(best_forward, _time(forward, *args, repeat=1))
-        best_f = min(best_f, _time(f, *args, repeat=1))
+        best_forward = min(best_forward, best_time(forward, *args, repeat=1))
+        best_f = min(best_f, best_time(f, *args, repeat=1))
     return best_forward, best_f
 
 
@@ -220,7 +210,7 @@ def forward_section(res, params, quick, out):
     # the integral controller below runs the same compiled solve.
     fwd = eqx.filter_jit(lambda p, s, c: simulate(s, p, c))
     r, first = _first_call(fwd, params, scenario, config)
-    t_fwd = _time(fwd, params, scenario, config)
+    t_fwd = best_time(fwd, params, scenario, config)
     res["forward_s"] = t_fwd
     res["forward_compile_s"] = first - t_fwd
     res["forward_steps"] = int(np.sum(np.asarray(r.hybrid.num_steps)))
@@ -260,7 +250,7 @@ def forward_section(res, params, quick, out):
         lambda p, s: simulate(s, p, SolverConfig(n_phases=study.max_phases, solver="UnrolledBosh3"))
     )
     r_alt, first = _first_call(fwd_alt, params, scenario)
-    t_alt = _time(fwd_alt, params, scenario)
+    t_alt = best_time(fwd_alt, params, scenario)
     res["forward_unrolled_bosh3"] = {
         "time_s": t_alt,
         "compile_s": first - t_alt,
@@ -426,7 +416,7 @@ def monte_carlo_section(res, params, quick, out):
 
     single = jax.jit(one)
     jax.block_until_ready(single(0.1 * pitch))
-    t_single = _time(single, 0.1 * pitch)
+    t_single = best_time(single, 0.1 * pitch)
     mc = {
         "config": {
             "max_steps": MC_CONFIG.max_steps,
@@ -438,7 +428,7 @@ def monte_carlo_section(res, params, quick, out):
         batch = jax.jit(jax.vmap(lambda a: one(a, MC_CONFIG)))
         xs = jnp.linspace(-0.5, 0.5, n, endpoint=False) * pitch
         status = np.asarray(jax.block_until_ready(batch(xs))[2])  # compile run
-        t_b = _time(batch, xs, repeat=2 if n >= 64 else 3)
+        t_b = best_time(batch, xs, repeat=2 if n >= 64 else 3)
         mc[str(n)] = {
             "vmap_s": t_b,
             "vmap_sims_per_s": n / t_b,
@@ -475,7 +465,7 @@ def work_precision_section(res, params, quick, out):
         wp.append(
             {
                 "rtol": tol,
-                "time_s": _time(f, params, scenario, cfg),
+                "time_s": best_time(f, params, scenario, cfg),
                 "steps": int(np.sum(np.asarray(rr.hybrid.num_steps))),
                 "max_speed_error_radps": err,
                 "status": int(status_code(rr.hybrid.status)),
@@ -541,12 +531,7 @@ def main(argv=None):
     res["peak_rss_MiB"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS {res['peak_rss_MiB']:.0f} MiB")
 
-    # Atomic: an interrupted run leaves the previous results file intact.
-    def write(path):
-        with open(path, "w") as f:
-            json.dump(res, f, indent=2)
-
-    replace_file(args.out, write)
+    write_results(args.out, res, indent=2)
     return res
 
 

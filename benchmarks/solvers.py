@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import time
 
@@ -28,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import dctjax  # noqa: F401  (float64)
+from benchmarks.common import write_results
 from dctjax._simulate import PITCH, SCENARIOS, simulate
 from dctjax.dct._params import Params
 from dctjax.dct._reduction import ModelReduction, reduction
@@ -107,8 +107,7 @@ def main(argv=None) -> dict:
             f"{m['vmap_ratio_bosh3_over_unrolled']:.2f}; all ok {m['vmap_all_ok']}",
             flush=True,
         )
-    with open(args.out, "w") as f:
-        json.dump(res, f, indent=1)
+    write_results(args.out, res)
     return res
 
 
