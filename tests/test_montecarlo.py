@@ -664,6 +664,9 @@ def test_full_horizon_runs_the_shift():
         (["--vary", "nope=uniform(0, 1)"], "nope"),
         (["--vary", "friction=uniform(-1, 1)"], "--vary friction: .* outside the allowed range"),
         (["--horizon", "full"], "--horizon and --cold-start apply to the synchroniser studies"),
+        (["--seed", "-1"], "seed: allowed an integer >= 0, got -1"),
+        (["--chunk", "0"], "chunk size: allowed an integer >= 1"),
+        (["--vary", "friction=normal(1"], "--vary friction: distribution 'normal\\(1'"),
     ],
 )
 def test_manoeuvre_refuses_what_does_not_apply_exit_2(argv, message, tmp_path, capsys):
