@@ -26,7 +26,8 @@ import dctjax
 
 ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
-README_MAX_LINES = 120
+README_MAX_LINES = 70
+"""A landing page: one screen of a laptop (the rest is on the documentation site)."""
 FENCE = re.compile(r"^```(\w*)\n(.*?)^```\s*$", re.M | re.S)
 
 CHEAP: set[str] = set()
