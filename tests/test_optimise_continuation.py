@@ -2,12 +2,14 @@
 their refusals, and its stages on a stand-in problem whose kink a speed scale smooths (no
 solve is compiled); in the slow set, a short continuation of the baseline study."""
 
+import json
+
 import numpy as np
 import pytest
 
 from dctjax._cli import main
 from dctjax.hybrid import NEVER, Status, status_code
-from dctjax.jobs._optimise_algorithm import optimise, read_checkpoint
+from dctjax.jobs._optimise_algorithm import CHECKPOINT, optimise, read_checkpoint
 from dctjax.jobs._optimise_study import load_study, study_from_dict, study_toml
 
 
@@ -184,10 +186,6 @@ def test_the_stage_is_in_the_checkpoint_and_a_resumed_run_ends_as_an_uninterrupt
 
 
 def test_a_checkpoint_with_a_stage_outside_the_study_is_refused(tmp_path):
-    import json
-
-    from dctjax.jobs._optimise_algorithm import CHECKPOINT
-
     study = _study([0.3])
     optimise(SmoothedKink(study), folder=str(tmp_path), progress=False, stop_after=2)
     path = tmp_path / CHECKPOINT
