@@ -39,6 +39,7 @@ downshift lines are never crossed).
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import equinox as eqx
 import jax
@@ -74,14 +75,20 @@ def _traced(x) -> bool:
 
 CL1, CL2, S2 = (LOCKS.index(n) for n in ("CL1", "CL2", "S2"))
 
-_PAPER_SCHEDULE = ShiftSchedule()
-_PAPER_TORQUE = float(engine_torque(EngineMap(), 300.0, 0.2))  # N m, the paper's shift
 
-
-def _paper_level(pressure) -> float:
-    """The paper's on-coming clutch torque at `pressure` over the paper's engine torque (72 N m at
-    300 rad/s and 20 % throttle)."""
-    return float(dynamic_torque(WetClutch(), pressure)) / _PAPER_TORQUE
+@functools.cache
+def _paper_levels() -> tuple[float, float]:
+    """The paper's on-coming clutch torques in its torque and inertia phases (Figure 5's CL2
+    pressures) over the paper's engine torque (72 N m at 300 rad/s and 20 % throttle)."""
+    # Evaluated at the first DriveOptions, not at import: run eagerly, the engine map and
+    # clutch law are a few hundred small XLA compiles (seconds for every interpreter that
+    # imports dctjax, a CLI call or a test worker, most of which never drive).
+    schedule = ShiftSchedule()
+    engine = float(engine_torque(EngineMap(), 300.0, 0.2))
+    return tuple(
+        float(dynamic_torque(WetClutch(), p)) / engine
+        for p in (schedule.cl2_torque_pressure, schedule.cl2_inertia_pressure)
+    )
 
 
 class DriveOptions(eqx.Module):
@@ -108,8 +115,8 @@ class DriveOptions(eqx.Module):
     sync_delay: float = 0.05
     fill_lead: float = 0.05
     torque_lead: float = 0.15
-    torque_level: float = _paper_level(_PAPER_SCHEDULE.cl2_torque_pressure)
-    inertia_level: float = _paper_level(_PAPER_SCHEDULE.cl2_inertia_pressure)
+    torque_level: float = eqx.field(default_factory=lambda: _paper_levels()[0])
+    inertia_level: float = eqx.field(default_factory=lambda: _paper_levels()[1])
     alignment: float = 0.125 * PITCH
 
     def __check_init__(self):

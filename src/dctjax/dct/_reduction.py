@@ -146,7 +146,13 @@ class ModelReduction(eqx.Module):
 
 @functools.cache
 def _spring_names_default() -> tuple[str, ...]:
-    return _spring_names(Driveline())
+    # The names are static: traced abstractly (~20 ms) rather than built eagerly, which is a
+    # compile of each small op (seconds at import, where `REDUCTIONS` is checked).
+    return jax.eval_shape(_network_of, Driveline()).spring_names
+
+
+def _network_of(d: Driveline):
+    return dct_network(driveline_of(d))
 
 
 REDUCTIONS: dict[str, ModelReduction] = {
