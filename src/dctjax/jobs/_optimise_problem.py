@@ -615,9 +615,10 @@ class Problem:
             )
         return terms
 
-    def _evaluate(self, u, cl2_speed_scale=None, lanes=None):
+    def _evaluate(self, u, lanes=None, cl2_speed_scale=None):
         """(terms, constraints g, lanes) at u under CL2's law at `cl2_speed_scale` (None:
-        exact); `lanes` if already simulated."""
+        exact); `lanes` if already simulated (second, as in every study's problem: the
+        derivative-free comparison calls `_evaluate(u, lanes)` on either)."""
         lanes = self._lanes(u, self.windows, cl2_speed_scale) if lanes is None else lanes
         # A smoothed CL2 has no lock: stuck, it creeps (`CREEP_SCALE`), so "locked by the
         # budget time" is a slip there no larger than its creep.
@@ -661,7 +662,7 @@ class Problem:
         return sum(w * terms[k] / ref[k] for k, w in self.weights().items() if w > 0)
 
     def _lagrangian(self, u, multipliers, penalty, cl2_speed_scale=None, lanes=None):
-        terms, g, lanes = self._evaluate(u, cl2_speed_scale, lanes)
+        terms, g, lanes = self._evaluate(u, lanes, cl2_speed_scale)
         f = self.objective(terms)
         al = f
         for k in CONSTRAINTS:
