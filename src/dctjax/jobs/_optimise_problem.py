@@ -62,12 +62,6 @@ SMOOTHED_CL2_STEPS = 6.2e3
 law and 11.7 k, 16.6 k, 32.0 k under `Smoothed(v, 20)` on CL2 at v = 3, 1, 0.3 rad/s: the
 stuck contact's stiffness T_st / v sets the step after the lock-up), for sizing the phases of
 a continuation's runs."""
-CREEP_SCALE = 1.0
-"""-: the CL2 slip (in units of its speed scale v) up to which a smoothed CL2 counts as
-locked in the duration constraint (measured: stuck after the lock-up, the baseline's CL2
-creeps at 0.1 v to 0.25 v under `Smoothed(v, 20)` for v = 0.3 to 3 rad/s; at 1 v its torque
-is already tanh(1) = 76 % of the static capacity)."""
-
 PROJECTION_INTERVAL = 5e-4
 """s: the grid on which the ramp schedule is sampled for its least-squares projection onto the
 knot profile (the studies' output interval)."""
@@ -620,9 +614,13 @@ class Problem:
         exact); `lanes` if already simulated (second, as in every study's problem: the
         derivative-free comparison calls `_evaluate(u, lanes)` on either)."""
         lanes = self._lanes(u, self.windows, cl2_speed_scale) if lanes is None else lanes
-        # A smoothed CL2 has no lock: stuck, it creeps (`CREEP_SCALE`), so "locked by the
-        # budget time" is a slip there no larger than its creep.
-        creep = 0.0 if cl2_speed_scale is None else CREEP_SCALE * cl2_speed_scale
+        # A smoothed CL2 has no lock: stuck, it creeps, so "locked by the budget time" is a
+        # slip there no larger than its creep (`Continuation.creep_allowance`).
+        creep = (
+            0.0
+            if cl2_speed_scale is None
+            else self.study.continuation.creep_allowance * cl2_speed_scale
+        )
         terms = self._aggregate(lanes)
         sched = self.design.schedule(u)
         c = self.study.constraints

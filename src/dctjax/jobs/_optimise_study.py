@@ -254,6 +254,14 @@ class Continuation(Parameters):
         (1, 100000, True),
         kind=int,
     )
+    creep_allowance: float = setting(
+        1.0,
+        "-",
+        "the CL2 slip at the budget time, in units of v, up to which a smoothed CL2 counts as "
+        "locked in the duration constraint (measured: a stuck smoothed CL2 creeps at 0.1 v to "
+        "0.25 v; 1: the tanh(1) = 76 % of its static capacity)",
+        (0.0, 10.0, True),
+    )
     static_width: float = setting(
         20.0,
         "-",
@@ -336,7 +344,7 @@ STUDY_CHOICES = tuple(
 SCHEDULE_ONLY_KEYS = {
     "design": ("window_start", "window_length", "placement", "throttle", "t_sync"),
     "constraints": ("pressure_rate_limit", "sync_margin", "cl1_fall"),
-    "continuation": ("cl2_speed_scales", "stage_steps", "static_width"),
+    "continuation": ("cl2_speed_scales", "stage_steps", "creep_allowance", "static_width"),
 }
 """Keys that shape the open-loop schedule's design and have no meaning for a manoeuvre (its
 feedforward knots span the planned inertia phase, its pressure rate is the controller's own
