@@ -360,8 +360,11 @@ def _kink_problem(f, grad):
     return SimpleNamespace(
         study=SimpleNamespace(optimiser=opt),
         project=lambda u: np.asarray(u, float),
-        lagrangian=lambda u, mult, penalty: (f(np.asarray(u)), None),
-        value_and_grad=lambda u, mult, penalty: ((f(np.asarray(u)), None), grad(np.asarray(u))),
+        lagrangian=lambda u, mult, penalty, v=None: (f(np.asarray(u)), None),
+        value_and_grad=lambda u, mult, penalty, v=None: (
+            (f(np.asarray(u)), None),
+            grad(np.asarray(u)),
+        ),
     )
 
 
@@ -406,7 +409,7 @@ def test_a_failed_check_in_the_compiled_gradient_is_a_clear_error():
         "cannot determine a\nsolution.\n\nThis means that you have a bug upstream"
     )
 
-    def failing(u, mult, penalty):
+    def failing(u, mult, penalty, cl2_speed_scale=None):
         raise jax.errors.JaxRuntimeError(message)
 
     problem = SimpleNamespace(
@@ -605,15 +608,13 @@ def test_a_continuation_polishes_from_the_smoothed_stage_and_checkpoints_it(smal
     e = np.zeros_like(u0)
     e[i] = 1e-4
 
-    def value(u):
-        return float(other.value_and_grad(u, mult, 10.0)[0][0])
+    def value(u, v=None):
+        return float(other.value_and_grad(u, mult, 10.0, v)[0][0])
 
-    other.set_cl2_speed_scale(3.0)
-    (al_s, _), grad = other.value_and_grad(u0, mult, 10.0)
-    fd = (value(u0 + e) - value(u0 - e)) / 2e-4
+    (al_s, _), grad = other.value_and_grad(u0, mult, 10.0, 3.0)
+    fd = (value(u0 + e, 3.0) - value(u0 - e, 3.0)) / 2e-4
     print(f"smoothed: grad {float(grad[i]):+.6e} fd {fd:+.6e}")
     assert abs(float(grad[i]) - fd) <= 1e-3 * abs(fd) + 1e-6
-    other.set_cl2_speed_scale(None)
     assert value(u0) != float(al_s)
     record = optimise(other, steps=2, folder=str(tmp_path), progress=False)
     h = record["history"]

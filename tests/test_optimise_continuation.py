@@ -76,24 +76,20 @@ class SmoothedKink:
         self.c = np.array([1.0, -0.5, 0.25])
         self.u0 = np.zeros(3)
         self.design = _Design(3)
-        self.cl2_speed_scale = None
         self.laws = []
-
-    def set_cl2_speed_scale(self, v):
-        self.cl2_speed_scale = None if v is None else float(v)
+        self.trial_laws = []
 
     def project(self, u):
         return np.clip(np.asarray(u, float), -2.0, 2.0)
 
-    def _parts(self, u):
-        v = self.cl2_speed_scale
+    def _parts(self, u, v):
         d = np.asarray(u, float) - self.c
         f = np.sum(np.abs(d)) if v is None else np.sum(np.sqrt(d**2 + v**2))
         df = np.sign(d) if v is None else d / np.sqrt(d**2 + v**2)
         return f, df, {"c": np.asarray(u[0] - 0.6)}
 
-    def _al(self, u, mult, penalty):
-        f, df, g = self._parts(u)
+    def _al(self, u, mult, penalty, v):
+        f, df, g = self._parts(u, v)
         lam, gk = float(mult["c"]), float(g["c"]) / 0.1
         active = max(0.0, lam + penalty * gk)
         al = f + (active**2 - lam**2) / (2.0 * penalty)
@@ -106,13 +102,14 @@ class SmoothedKink:
         }
         return al, (f, {"rms_jerk": f}, g, lanes), grad
 
-    def value_and_grad(self, u, mult, penalty):
-        self.laws.append(self.cl2_speed_scale)
-        al, aux, grad = self._al(u, mult, penalty)
+    def value_and_grad(self, u, mult, penalty, cl2_speed_scale=None):
+        self.laws.append(cl2_speed_scale)
+        al, aux, grad = self._al(u, mult, penalty, cl2_speed_scale)
         return (al, aux), grad
 
-    def lagrangian(self, u, mult, penalty):
-        return self._al(u, mult, penalty)[:2]
+    def lagrangian(self, u, mult, penalty, cl2_speed_scale=None):
+        self.trial_laws.append(cl2_speed_scale)
+        return self._al(u, mult, penalty, cl2_speed_scale)[:2]
 
     def initial_multipliers(self):
         return {"c": np.zeros(())}
@@ -147,9 +144,12 @@ def test_stages_run_in_order_and_the_polish_starts_where_the_last_ended(tmp_path
         assert a["last_step"] - a["first_step"] <= 6
         assert b["first_step"] == a["last_step"] + 1
         assert h[b["first_step"]]["x"] == h[a["last_step"]]["x"]
-    # Every gradient ran under its stage's law, in order, and the problem is left exact.
+    # Every gradient ran under its stage's law, in order, and so did every line-search trial.
     assert problem.laws == [r["cl2_speed_scale"] for r in h]
-    assert problem.cl2_speed_scale is None
+    order = [
+        v for i, v in enumerate(problem.trial_laws) if i == 0 or v != problem.trial_laws[i - 1]
+    ]
+    assert order == [0.3, 0.1, None][: len(order)] and len(order) >= 2
     # The result is a point of the exact law: the best record is an exact-stage one.
     assert record["best"]["cl2_speed_scale"] is None
     assert record["best"]["objective"] == min(

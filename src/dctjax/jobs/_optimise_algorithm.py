@@ -127,7 +127,7 @@ class LbfgsState(eqx.Module):
     pair_valid: bool = False
 
 
-def _sampled_gradient(problem, u, grad, mult, step: int):
+def _sampled_gradient(problem, u, grad, mult, step: int, cl2_speed_scale=None):
     """The min-norm element of the hull of `grad` and the Lagrangian's gradients at `SAMPLES`
     points drawn uniformly in the box of half-width `SAMPLE_RADIUS` around u (projected),
     and how many gradients that took. The draw is seeded by the step, so a resumed run draws
@@ -138,7 +138,7 @@ def _sampled_gradient(problem, u, grad, mult, step: int):
     for _ in range(SAMPLES):
         x = problem.project(u + SAMPLE_RADIUS * rng.uniform(-1.0, 1.0, np.shape(u)))
         try:
-            gx = np.asarray(problem.value_and_grad(x, mult, opt.penalty)[1])
+            gx = np.asarray(problem.value_and_grad(x, mult, opt.penalty, cl2_speed_scale)[1])
         except jax.errors.JaxRuntimeError:
             continue  # a run-time check failed at the sample: leave it out
         if np.all(np.isfinite(gx)):
@@ -146,7 +146,7 @@ def _sampled_gradient(problem, u, grad, mult, step: int):
     return min_norm_element(np.stack(gradients)), len(gradients) - 1
 
 
-def _lbfgs_step(problem, u, al, grad, mult, state: LbfgsState, step: int = 0):
+def _lbfgs_step(problem, u, al, grad, mult, state: LbfgsState, step: int = 0, cl2_speed_scale=None):
     """One projected L-BFGS step from u (Lagrangian `al`, gradient `grad`) at step `step`:
     the direction from the kept pairs (steepest descent scaled to `initial_step` if none),
     trials P(u + a d) for a = 1, 1/2, ... accepted on sufficient decrease (Armijo, on the
@@ -155,7 +155,8 @@ def _lbfgs_step(problem, u, al, grad, mult, state: LbfgsState, step: int = 0):
     direction (`_sampled_gradient`: the min-norm element of the gradients around u, which
     points downhill across a kink where the gradient at u alone does not), with Armijo on the
     decrease that element predicts. Returns (new u, new `LbfgsState`, line-search record);
-    the new u is u itself when no trial decreased the Lagrangian."""
+    the new u is u itself when no trial decreased the Lagrangian. Every run is under CL2's
+    law at `cl2_speed_scale` (None: exact; `Problem.value_and_grad`)."""
     opt = problem.study.optimiser
     pairs = list(state.pairs)
 
@@ -171,7 +172,7 @@ def _lbfgs_step(problem, u, al, grad, mult, state: LbfgsState, step: int = 0):
             pairs, d = [], scaled(grad)
         if attempt == "sampled":
             pairs = []
-            slope, gradients = _sampled_gradient(problem, u, grad, mult, step)
+            slope, gradients = _sampled_gradient(problem, u, grad, mult, step, cl2_speed_scale)
             d = scaled(slope)
         a = 1.0
         for _ in range(opt.backtracks + 1):
@@ -180,7 +181,7 @@ def _lbfgs_step(problem, u, al, grad, mult, state: LbfgsState, step: int = 0):
             if not predicted < 0.0:
                 break  # not a descent direction once projected: no smaller step helps
             try:
-                value = float(problem.lagrangian(trial, mult, opt.penalty)[0])
+                value = float(problem.lagrangian(trial, mult, opt.penalty, cl2_speed_scale)[0])
             except jax.errors.JaxRuntimeError:
                 value = np.nan  # a run-time check failed at the trial: reject it
             forwards += 1
@@ -526,8 +527,6 @@ def optimise(
         u, state = problem.u0.copy(), fresh_state()
         mult, history, k0, elapsed = problem.initial_multipliers(), [], 0, 0.0
         stage, stage_start = 0, 0
-    if scales:
-        problem.set_cl2_speed_scale(stage_scale(stage))
     bar = None
     if progress:
         bar = tqdm(total=steps, initial=min(k0, steps), desc="optimise", unit="step")
@@ -537,7 +536,9 @@ def optimise(
     done = 0
     while True:
         try:
-            (al, (f, terms, g, lanes)), grad = problem.value_and_grad(u, mult, opt.penalty)
+            (al, (f, terms, g, lanes)), grad = problem.value_and_grad(
+                u, mult, opt.penalty, stage_scale(stage)
+            )
         except jax.errors.JaxRuntimeError as e:
             raise FloatingPointError(
                 f"optimise: the value and gradient at step {k} failed inside the compiled "
@@ -601,7 +602,9 @@ def optimise(
             updates, state = adam.update(jnp.asarray(grad), state, jnp.asarray(u))
             u = problem.project(np.asarray(optax.apply_updates(jnp.asarray(u), updates)))
         elif end is None:
-            u, state, search = _lbfgs_step(problem, np.asarray(u), al, grad, mult, state, k)
+            u, state, search = _lbfgs_step(
+                problem, np.asarray(u), al, grad, mult, state, k, stage_scale(stage)
+            )
             rec["line_search"] = search
             rec["forward_evaluations"] = search["forward_evaluations"]
             if search["kind"] == "none":
@@ -623,7 +626,6 @@ def optimise(
             stage = exact if end == "step cap" else stage + 1
             stage_start = k + 1
             state = fresh_state()
-            problem.set_cl2_speed_scale(stage_scale(stage))
         k += 1
         if update_now or k % opt.multiplier_interval == 0:
             mult = problem.update_multipliers(mult, g, opt.penalty)
@@ -654,8 +656,6 @@ def optimise(
             break
     if bar is not None:
         bar.close()
-    if scales:
-        problem.set_cl2_speed_scale(None)
     # The result is a point under the exact law: the smoothed stages' objectives are of
     # another model (records of earlier versions have no stage: exact).
     pool = [h for h in history if h.get("cl2_speed_scale") is None] or history

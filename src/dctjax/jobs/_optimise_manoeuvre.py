@@ -162,6 +162,14 @@ class ManoeuvreDesign(eqx.Module):
         return np.asarray(lo) / self.scales(), np.asarray(hi) / self.scales()
 
 
+def _exact_only(cl2_speed_scale) -> None:
+    if cl2_speed_scale is not None:
+        raise ValueError(
+            "a closed-loop manoeuvre's study has no [continuation]: its CL2 law is the exact "
+            f"one (cl2_speed_scale None), got {cl2_speed_scale!r}"
+        )
+
+
 def _windows(t_start: float, budget: float, t_end: float, lockup_ramp: float, delay: float):
     """The fixed windows of one manoeuvre optimisation (values, traced): cost, reference,
     shuffle, start and budget time (s)."""
@@ -372,11 +380,15 @@ class ManoeuvreProblem:
             al = al + jnp.sum((jnp.maximum(0.0, lam + penalty * gk) ** 2 - lam**2) / (2 * penalty))
         return al, (f, terms, g, lanes)
 
-    def value_and_grad(self, u, multipliers, penalty):
+    def value_and_grad(self, u, multipliers, penalty, cl2_speed_scale=None):
+        """As `Problem.value_and_grad`; a manoeuvre has no continuation (its study refuses
+        the table), so its law is the exact one."""
+        _exact_only(cl2_speed_scale)
         mult = {k: jnp.asarray(v) for k, v in multipliers.items()}
         return self._vg(jnp.asarray(u), mult, jnp.asarray(penalty))
 
-    def lagrangian(self, u, multipliers, penalty):
+    def lagrangian(self, u, multipliers, penalty, cl2_speed_scale=None):
+        _exact_only(cl2_speed_scale)
         lanes = self._lanes_jit(jnp.asarray(u), self.windows)
         mult = {k: jnp.asarray(v) for k, v in multipliers.items()}
         return self._lagrangian(jnp.asarray(u), mult, jnp.asarray(penalty), lanes)

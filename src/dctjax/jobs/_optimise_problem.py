@@ -464,7 +464,6 @@ class Problem:
         self._lanes_jit = lambda u, windows, cl2_speed_scale=None: compiled(
             u, windows, cl2_speed_scale
         )
-        self.cl2_speed_scale: float | None = None
         self.duration_budget = self._duration_budget()
         self.windows = self._windows(self.duration_budget)
         # The start's metrics on the final windows, which scale the objective and constraints.
@@ -576,15 +575,10 @@ class Problem:
             return FrictionLaws()
         return FrictionLaws(cl2=Smoothed(cl2_speed_scale, self.study.continuation.static_width))
 
-    def set_cl2_speed_scale(self, cl2_speed_scale: float | None) -> None:
-        """The friction law of CL2 under which `value_and_grad` and `lagrangian` run from
-        now on: `Smoothed` at this speed scale (rad/s, a continuation stage) or, for None,
-        the exact law. `evaluate` and the reference stay exact."""
-        self.cl2_speed_scale = None if cl2_speed_scale is None else float(cl2_speed_scale)
-
-    def _scale(self):
-        v = self.cl2_speed_scale
-        return None if v is None else jnp.asarray(v, jnp.float64)
+    @staticmethod
+    def _traced(cl2_speed_scale):
+        # A leaf, not a Python float: every speed scale shares the one smoothed compile.
+        return None if cl2_speed_scale is None else jnp.asarray(cl2_speed_scale, jnp.float64)
 
     def _lanes(self, u, windows: Windows, cl2_speed_scale=None):
         sched = self.design.schedule(u)
@@ -671,17 +665,19 @@ class Problem:
             )
         return al, (f, terms, g, lanes)
 
-    def value_and_grad(self, u, multipliers, penalty):
+    def value_and_grad(self, u, multipliers, penalty, cl2_speed_scale=None):
         """(Lagrangian, (objective, terms, constraints, lanes)), gradient with respect to u,
-        under CL2's current law (`set_cl2_speed_scale`: the exact law and the smoothed one
-        are two compiles, every smoothed scale shares its one)."""
+        under CL2's exact law (`cl2_speed_scale` None) or `Smoothed` at that speed scale
+        (rad/s, a continuation stage): two compiles, every smoothed scale shares its one."""
         mult = {k: jnp.asarray(v) for k, v in multipliers.items()}
-        return self._vg(jnp.asarray(u), mult, jnp.asarray(penalty), self._scale())
+        scale = self._traced(cl2_speed_scale)
+        return self._vg(jnp.asarray(u), mult, jnp.asarray(penalty), scale)
 
-    def lagrangian(self, u, multipliers, penalty):
+    def lagrangian(self, u, multipliers, penalty, cl2_speed_scale=None):
         """(Lagrangian, (objective, terms, constraints, lanes)) at u, forward only (the
-        compiled run of `evaluate`, then the cheap algebra eagerly), under CL2's current law."""
-        scale = self._scale()
+        compiled run of `evaluate`, then the cheap algebra eagerly), under CL2's law as in
+        `value_and_grad`."""
+        scale = self._traced(cl2_speed_scale)
         lanes = self._lanes_jit(jnp.asarray(u), self.windows, scale)
         mult = {k: jnp.asarray(v) for k, v in multipliers.items()}
         return self._lagrangian(jnp.asarray(u), mult, jnp.asarray(penalty), scale, lanes)
