@@ -47,7 +47,7 @@ from dctjax.jobs._optimise_algorithm import (
     min_norm_element,
     read_checkpoint,
 )
-from dctjax.jobs._optimise_study import Continuation
+from dctjax.jobs._optimise_study import Constraints, Continuation
 
 # --- study validation (no solve) -----------------------------------------------------------
 
@@ -505,6 +505,38 @@ def test_gradient_matches_central_differences(small):
     assert np.isfinite(float(al))
     for name, g, fd in checked:
         assert abs(g - fd) <= 2e-3 * abs(fd) + 1e-6, (name, g, fd)
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("optimise-small")
+def test_the_cl1_energy_limit_reads_the_lanes_cl1_friction_energy(small):
+    """`[constraints] cl1_energy_limit` L (J) is g = max over lanes of CL1's friction energy
+    / L - 1, priced in units of 10 % of L; with L = 0 (no limit) it is -1 and leaves the
+    Lagrangian as it was."""
+    lanes = small.evaluate(small.u0)
+    e1 = float(np.max(lanes["cl1_energy"]))
+    assert e1 > 0.0  # the clutch shift's CL1 slips as it hands over
+    mult = {k: np.ones_like(v) for k, v in small.initial_multipliers().items()}
+    mult["cl1_energy"] = np.zeros(())
+
+    def with_limit(limit):
+        other = copy.copy(small)
+        c = dataclasses.replace(small.study.constraints, cl1_energy_limit=limit)
+        other.study = eqx.tree_at(lambda s: s.constraints, small.study, c)
+        _, g, _ = other._evaluate(jnp.asarray(small.u0), lanes)
+        al = other._lagrangian(jnp.asarray(small.u0), mult, 10.0, None, lanes)[0]
+        return float(g["cl1_energy"]), float(al)
+
+    g_off, al_off = with_limit(0.0)
+    g_loose, al_loose = with_limit(2.0 * e1)
+    g_tight, al_tight = with_limit(0.5 * e1)
+    assert g_off == -1.0
+    assert g_loose == pytest.approx(-0.5, rel=1e-12)
+    assert g_tight == pytest.approx(1.0, rel=1e-12)
+    assert al_loose == al_off  # inactive and unpriced: no term
+    # violated by g = 1 (10 units of 10 % of L) with multiplier 0: rho (g/0.1)^2 / 2
+    assert al_tight - al_off == pytest.approx(10.0 * (1.0 / 0.1) ** 2 / 2.0, rel=1e-9)
+    assert Constraints().cl1_energy_limit == 0.0
 
 
 def _with_method(problem, method):

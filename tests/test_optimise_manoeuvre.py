@@ -55,6 +55,10 @@ def test_the_four_shift_types_are_the_manoeuvre_studies():
             r"\[constraints\] sync_margin: does not apply",
         ),
         (
+            {"study": "upshift-power-on", "constraints": {"cl1_energy_limit": 1.0}},
+            r"\[constraints\] cl1_energy_limit: does not apply",
+        ),
+        (
             {"study": "baseline", "design": {"gains": False}},
             r"\[design\] gains: does not apply to the open-loop study 'baseline'",
         ),

@@ -177,6 +177,7 @@ VERIFY_KEYS = (
     "vdv",
     "shift_duration_s",
     "clutch2_energy_J",
+    "clutch1_energy_J",
     "post_shift_amplitude_radps",
     "cl1_stick_slip_s",
 )

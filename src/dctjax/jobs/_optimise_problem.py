@@ -239,7 +239,7 @@ TERM_UNITS = {
     "torque_hole_depth": "N m",
     "shuffle": "N m",
 }
-CONSTRAINTS = ("shift_duration", "cl2_energy", "pressure_rate", "sync_before_cl1")
+CONSTRAINTS = ("shift_duration", "cl2_energy", "cl1_energy", "pressure_rate", "sync_before_cl1")
 
 
 class Windows(NamedTuple):
@@ -283,6 +283,7 @@ def run_metrics(
     resid = (tq - coef[0] - coef[1] * tc) * sw
     t_s2 = stage_time(result, sy.LOCKED, after=0.0)
     energy = result.work[:, list(result.work_names).index("dissipated_CL2")]
+    energy_cl1 = result.work[:, list(result.work_names).index("dissipated_CL1")]
     last = jnp.max(jnp.where(result.valid, jnp.arange(ts.shape[0]), 0))
     # The slip (rad/s) and the friction energy (J) of CL2 at the budget time, linear on the
     # output grid: both move continuously with the design where the lock-up time jumps (the
@@ -299,6 +300,7 @@ def run_metrics(
         "t_s2_lock": t_s2,
         "t_cl1_fall": cl1_fall_time(schedule, cl1_fall),
         "cl2_energy": energy[last],
+        "cl1_energy": energy_cl1[last],
         "cl2_slip_budget": jnp.interp(windows.budget_end, ts, slip),
         "cl2_energy_budget": jnp.interp(windows.budget_end, ts, energy),
         "status": status_code(result.hybrid.status),
@@ -626,6 +628,11 @@ class Problem:
             "shift_duration": jnp.max(lanes["cl2_slip_budget"]) - creep,
             # The CL2 energy up to the budget time (the fixed window) against the start's.
             "cl2_energy": jnp.max(lanes["cl2_energy_budget"]) / e0 - (1.0 + c.cl2_energy_allowance),
+            # CL1's energy over the run: continuous where a stick-slip of CL1 starts (its
+            # slip starts from zero), unlike the stick-slip's count or time.
+            "cl1_energy": jnp.max(lanes["cl1_energy"]) / c.cl1_energy_limit - 1.0
+            if c.cl1_energy_limit > 0
+            else jnp.asarray(-1.0),
             "pressure_rate": pressure_rates(sched) / c.pressure_rate_limit - 1.0,
             # (a study that starts with S2 engaged, State 2, has nothing to wait for)
             "sync_before_cl1": (
@@ -639,11 +646,13 @@ class Problem:
     CONSTRAINT_SCALES = {
         "shift_duration": SLIP_SCALE,
         "cl2_energy": 0.01,
+        "cl1_energy": 0.1,
         "pressure_rate": 0.1,
         "sync_before_cl1": 0.01,
     }
-    """Units in which the augmented Lagrangian sees each constraint (rad/s, -, -, s):
-    `SLIP_SCALE`, 1 % of the start's energy, 10 % of the rate limit, 10 ms (estimates: a violation of one unit
+    """Units in which the augmented Lagrangian sees each constraint (rad/s, -, -, -, s):
+    `SLIP_SCALE`, 1 % of the start's energy, 10 % of the CL1 energy limit, 10 % of the rate
+    limit, 10 ms (estimates: a violation of one unit
     matters as much as one unit of the normalised objective)."""
 
     def weights(self) -> dict[str, float]:

@@ -100,6 +100,15 @@ class Constraints(Parameters):
         "estimate: thermal load, CL2 friction energy at most +5 % of the start",
         (0.0, 10.0, True),
     )
+    cl1_energy_limit: float = setting(
+        0.0,
+        "J",
+        "0: no limit; else the CL1 friction energy over the run at most this (the off-going "
+        "clutch of a power-on upshift unloads without slipping: a stick-slip of CL1, a mode "
+        "switch the optimiser may fall into, dissipates ~10 J on the baseline, the start "
+        "0.1 J)",
+        (0.0, 1e6, True),
+    )
     pressure_rate_limit: float = setting(
         500.0,
         "bar/s",
@@ -343,7 +352,7 @@ STUDY_CHOICES = tuple(
 )
 SCHEDULE_ONLY_KEYS = {
     "design": ("window_start", "window_length", "placement", "throttle", "t_sync"),
-    "constraints": ("pressure_rate_limit", "sync_margin", "cl1_fall"),
+    "constraints": ("cl1_energy_limit", "pressure_rate_limit", "sync_margin", "cl1_fall"),
     "continuation": ("cl2_speed_scales", "stage_steps", "creep_allowance", "static_width"),
 }
 """Keys that shape the open-loop schedule's design and have no meaning for a manoeuvre (its
