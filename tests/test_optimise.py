@@ -516,8 +516,8 @@ def test_the_cl1_energy_limit_reads_the_lanes_cl1_friction_energy(small):
     lanes = small.evaluate(small.u0)
     e1 = float(np.max(lanes["cl1_energy"]))
     assert e1 > 0.0  # the clutch shift's CL1 slips as it hands over
-    mult = {k: np.ones_like(v) for k, v in small.initial_multipliers().items()}
-    mult["cl1_energy"] = np.zeros(())
+    mult = small.initial_multipliers()
+    assert set(mult) >= {"cl1_energy"} and float(mult["cl1_energy"]) == 0.0
 
     def with_limit(limit):
         other = copy.copy(small)

@@ -702,6 +702,7 @@ class Problem:
         return {
             "shift_duration": np.zeros(()),
             "cl2_energy": np.zeros(()),
+            "cl1_energy": np.zeros(()),
             "pressure_rate": np.zeros(n),
             "sync_before_cl1": np.zeros(()),
         }
