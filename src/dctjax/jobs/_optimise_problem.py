@@ -652,8 +652,8 @@ class Problem:
     }
     """Units in which the augmented Lagrangian sees each constraint (rad/s, -, -, -, s):
     `SLIP_SCALE`, 1 % of the start's energy, 10 % of the CL1 energy limit, 10 % of the rate
-    limit, 10 ms (estimates: a violation of one unit
-    matters as much as one unit of the normalised objective)."""
+    limit, 10 ms (estimates: a violation of one unit matters as much as one unit of the
+    normalised objective)."""
 
     def weights(self) -> dict[str, float]:
         return {k: float(getattr(self.study.objective, k)) for k in TERMS}
