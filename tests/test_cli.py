@@ -69,6 +69,9 @@ def test_simulate_profile_prints_the_step_profile(tmp_path, _cli):
     assert "accepted" in r.stdout and "end of run" in r.stdout and "estimate" in r.stdout
 
 
+# In the slow set: a subprocess that compiles the reduced model (~25 s) for the option's path
+# through the command line; the reduction itself is checked in the default set (tests/test_speed.py).
+@pytest.mark.slow
 def test_simulate_reduced_model_records_its_rigid_shafts(tmp_path, _cli):
     out = tmp_path / "c"
     r = _cli(

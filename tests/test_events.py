@@ -129,6 +129,10 @@ def test_event_kinds_carry_their_messages():
     }
 
 
+# In the slow set: a compile of its own (the Table-3 engagement under the batch settings, ~27 s)
+# for a run that no longer meets the tie (docstring); engagements that lock stay in the default
+# set (the paper's studies, tests/test_findings.py).
+@pytest.mark.slow
 def test_engagement_at_the_coincident_alignment_engages(coincident):
     """The 0.125-pitch engagement with the batch settings ends ok and locks; its events are
     recorded in time order. (The exact coincidence of the S2 break-away and the ring re-seat
@@ -311,6 +315,9 @@ def test_random_alignments_single_equals_batched(exact, config, lanes):
     np.testing.assert_allclose(batched, single, rtol=0, atol=LOCK_TIME_TOLERANCE)
 
 
+# In the slow set: a compile of its own (the dense output grid, ~10 s); the rig's events stay
+# in the default set (test_coupled_clutches_never_restart_from_a_cut_off_segment).
+@pytest.mark.slow
 def test_coupled_clutches_dense_grid_equals_the_1ms_grid():
     """On a 0.1 ms grid (15001 points, 59 save windows) the phases are sized from the grid:
     the run ends ok and matches the 1 ms grid where they share points."""

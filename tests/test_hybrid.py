@@ -124,6 +124,9 @@ def _van_der_pol(solver, mu, saveat):
     )
 
 
+# In the slow set: two solvers and their gradients compiled (~12 s) for a check that changes
+# only with diffrax (pinned: test_diffrax_is_the_tested_minor_version) or `UnrolledBosh3`.
+@pytest.mark.slow
 def test_unrolled_bosh3_is_diffrax_bosh3():
     """The unrolled stages are the same method as `diffrax.Bosh3`: the same accepted steps on a
     stiffish Van der Pol oscillator (mu = 3), the same dense output to round-off amplified

@@ -419,6 +419,9 @@ def test_forward_and_reverse_mode_gradients_agree_with_constant_steps(fixed_step
     assert np.all(np.abs(forward - reverse) <= 1e-8 * scale)
 
 
+# In the slow set: a compile of its own (n_phases is static, ~21 s); the default set keeps a
+# real failed run in tests/test_events.py (the stuck guard, in Python and on the command line).
+@pytest.mark.slow
 def test_run_out_of_phases_keeps_what_it_did(shift, params):
     """Too few phases stop the run early: `simulate` raises; with check=False the status says
     where, and the result holds the run up to there (equal to the full run) and NaN after."""
