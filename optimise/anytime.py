@@ -9,7 +9,10 @@ alternately by this one script on each study.
 Each run builds its own `Problem` (so each pays its compiles, counted in its curve), the
 gradient run stopped by its own rules or by the budget, CMA-ES by the budget. Writes
 `comparison.json` (every curve, and at each whole minute of the budget dctjax's best, CMA-ES's
-median and best over the seeds) and `comparison.png` in `--out`.
+median and best over the seeds) and `comparison.png` in `--out` (a new folder, or this script's earlier output: the package's
+output mechanism, `dctjax._output.OutputFolder`), and after every run the runs so far in
+`.NAME.partial.json` beside it, so that a stopped comparison keeps the runs it finished. The gradient run's curve counts only
+records under the exact law (the continuation's smoothed stages are another model).
 """
 
 from __future__ import annotations
@@ -21,9 +24,12 @@ import time
 import numpy as np
 
 import dctjax
-from dctjax._output import write_json
+from dctjax._output import OutputError, OutputFolder, write_json
 from dctjax.jobs._compare import CMA_SIGMA, run_cmaes
 from dctjax.jobs._optimise import Problem, optimise
+
+JOB = "anytime-comparison"
+"""The job name in the output folder's marker (`dctjax._output.MARKER`)."""
 
 STUDIES = {"baseline": "baseline.toml", "robust": "robust.toml"}
 
@@ -43,7 +49,10 @@ def gradient_run(study, seconds: float) -> dict:
     tol = study.optimiser.feasibility_tol
     curve, best = [], float("inf")
     for h in record["history"]:
-        if h["violation"] <= tol and not h["clash"]:
+        # A smoothed stage's objective is of another model (`optimise`'s result is a point
+        # under the exact law): only exact-law records count, as for the run's own best.
+        exact = h.get("cl2_speed_scale") is None
+        if exact and h["violation"] <= tol and not h["clash"]:
             best = min(best, h["objective"])
         curve.append((setup + h["seconds"], best))
     return {"curve": curve, "stop_reason": record["stop_reason"], "setup_seconds": setup}
@@ -99,34 +108,54 @@ def main(argv=None) -> int:
     bad = [n for n in names if n not in STUDIES]
     if bad or a.minutes <= 0 or a.seeds < 1:
         p.error(f"--studies from {sorted(STUDIES)}, --minutes > 0, --seeds >= 1 (got {a})")
-    os.makedirs(a.out, exist_ok=True)
+    try:
+        # Refuses a folder that is not this script's earlier output before anything runs.
+        staged = OutputFolder(a.out, JOB)
+    except OutputError as e:
+        p.error(str(e))
+    partial = os.path.join(
+        os.path.dirname(staged.target), f".{os.path.basename(staged.target)}.partial.json"
+    )
     seconds = 60.0 * a.minutes
     here = os.path.dirname(os.path.abspath(__file__))
     results = {}
+    meta = {"minutes": a.minutes, "seeds": a.seeds, "population": a.population}
+    meta["sigma"] = a.sigma
+    grid = np.arange(60.0, seconds + 1e-9, 60.0)
+
+    def summarise(runs):
+        ours = [best_at(runs["dctjax"]["curve"], t) for t in grid]
+        out = {"runs": runs, "grid_s": grid.tolist(), "dctjax": ours}
+        if runs["cmaes"]:
+            theirs = np.array([[best_at(r["curve"], t) for t in grid] for r in runs["cmaes"]])
+            out["cmaes_median"] = np.median(theirs, axis=0).tolist()
+            out["cmaes_best"] = theirs.min(axis=0).tolist()
+        return out
+
+    def write():
+        # The runs so far, beside the output (the output folder appears only when all ran).
+        write_json(partial, {"settings": meta, "studies": results})
+
     for name in names:
         study = dctjax.load_study(os.path.join(here, STUDIES[name]))
         runs = {"dctjax": None, "cmaes": []}
         # Alternately, so that a change of the machine's load falls on both methods.
         runs["dctjax"] = gradient_run(study, seconds)
+        results[name] = summarise(runs)
+        write()
         for seed in range(a.seeds):
             runs["cmaes"].append(cmaes_run(study, seconds, seed, a.population, a.sigma))
-        grid = np.arange(60.0, seconds + 1e-9, 60.0)
-        ours = [best_at(runs["dctjax"]["curve"], t) for t in grid]
-        theirs = np.array([[best_at(r["curve"], t) for t in grid] for r in runs["cmaes"]])
-        results[name] = {
-            "runs": runs,
-            "grid_s": grid.tolist(),
-            "dctjax": ours,
-            "cmaes_median": np.median(theirs, axis=0).tolist(),
-            "cmaes_best": theirs.min(axis=0).tolist(),
-        }
-        median, lowest = np.median(theirs, axis=0), theirs.min(axis=0)
-        for t, o, m, b in zip(grid, ours, median, lowest, strict=True):
+            results[name] = summarise(runs)
+            write()
+        r = results[name]
+        for t, o, m, b in zip(grid, r["dctjax"], r["cmaes_median"], r["cmaes_best"], strict=True):
             print(f"{name} {t / 60:4.0f} min: dctjax {o:.4f}  CMA-ES median {m:.4f} best {b:.4f}")
-    meta = {"minutes": a.minutes, "seeds": a.seeds, "population": a.population}
-    meta["sigma"] = a.sigma
-    write_json(os.path.join(a.out, "comparison.json"), {"settings": meta, "studies": results})
-    plot(os.path.join(a.out, "comparison.png"), results)
+    with staged:
+        write_json(
+            os.path.join(staged.path, "comparison.json"), {"settings": meta, "studies": results}
+        )
+        plot(os.path.join(staged.path, "comparison.png"), results)
+    os.remove(partial)
     return 0
 
 
