@@ -41,20 +41,28 @@ def best_at(curve: list[tuple[float, float]], t: float) -> float:
     return min(best) if best else float("inf")
 
 
+def exact_feasible_curve(
+    history: list[dict], setup: float, tol: float
+) -> list[tuple[float, float]]:
+    """(seconds, best feasible objective so far) after each record of an `optimise` history,
+    `setup` (s) added to its clock. A smoothed stage's objective is of another model
+    (`optimise`'s result is a point under the exact law): only exact-law records count, as
+    for the run's own best; feasible: violation at most `tol` and no clash."""
+    curve, best = [], float("inf")
+    for h in history:
+        exact = h.get("cl2_speed_scale") is None
+        if exact and h["violation"] <= tol and not h["clash"]:
+            best = min(best, h["objective"])
+        curve.append((setup + h["seconds"], best))
+    return curve
+
+
 def gradient_run(study, seconds: float) -> dict:
     t0 = time.perf_counter()
     problem = Problem(study)
     setup = time.perf_counter() - t0
     record = optimise(problem, steps=10**6, progress=False, seconds=max(seconds - setup, 0.0))
-    tol = study.optimiser.feasibility_tol
-    curve, best = [], float("inf")
-    for h in record["history"]:
-        # A smoothed stage's objective is of another model (`optimise`'s result is a point
-        # under the exact law): only exact-law records count, as for the run's own best.
-        exact = h.get("cl2_speed_scale") is None
-        if exact and h["violation"] <= tol and not h["clash"]:
-            best = min(best, h["objective"])
-        curve.append((setup + h["seconds"], best))
+    curve = exact_feasible_curve(record["history"], setup, study.optimiser.feasibility_tol)
     return {"curve": curve, "stop_reason": record["stop_reason"], "setup_seconds": setup}
 
 
