@@ -63,7 +63,14 @@ def gradient_run(study, seconds: float) -> dict:
     setup = time.perf_counter() - t0
     record = optimise(problem, steps=10**6, progress=False, seconds=max(seconds - setup, 0.0))
     curve = exact_feasible_curve(record["history"], setup, study.optimiser.feasibility_tol)
-    return {"curve": curve, "stop_reason": record["stop_reason"], "setup_seconds": setup}
+    return {
+        "curve": curve,
+        "stop_reason": record["stop_reason"],
+        "setup_seconds": setup,
+        "steps": record["steps"],
+        "best_x": record["best"]["x"],
+        "design_variables": problem.design.names(),
+    }
 
 
 def cmaes_run(study, seconds: float, seed: int, population, sigma: float) -> dict:
@@ -80,7 +87,14 @@ def cmaes_run(study, seconds: float, seed: int, population, sigma: float) -> dic
         sigma=sigma,
     )
     curve = [(setup + t, b) for t, (_, b) in zip(run["times"], run["curve"], strict=True)]
-    return {"curve": curve, "simulations": run["simulations"], "setup_seconds": setup}
+    # The best feasible design in the design's units, as the gradient run's (`best_x`).
+    best_x = (np.asarray(run["best_x"]) * problem.design.scales()).tolist()
+    return {
+        "curve": curve,
+        "simulations": run["simulations"],
+        "setup_seconds": setup,
+        "best_x": best_x,
+    }
 
 
 def plot(path: str, results: dict) -> None:

@@ -1,12 +1,15 @@
 """optimise/anytime.py, the anytime comparison's script: its curves (the best feasible
 objective by wall-clock second, the gradient run's counting only records under the exact law)
 and its output folder (a folder that is not its output is refused before anything runs, and
-left as it was). No test here compiles a solve."""
+left as it was), and what it writes (the curves and each method's best design), with stand-ins
+for the compiled problem and the two methods: no test here compiles a solve."""
 
 import pathlib
 
+import numpy as np
 import pytest
 
+from dctjax._output import read_json, read_marker
 from optimise import anytime
 
 
@@ -68,3 +71,52 @@ def test_bad_settings_are_refused(tmp_path, argv, capsys):
     assert e.value.code == 2
     assert "--studies from" in capsys.readouterr().err
     assert not pathlib.Path(tmp_path / "new").exists()
+
+
+class _Design:
+    def names(self):
+        return ["cl1_knots[1]", "t_sync"]
+
+    def scales(self):
+        return np.array([10.0, 0.1])
+
+
+class _Problem:
+    """Stands in for the compiled `Problem`: the script's bookkeeping, no solve."""
+
+    def __init__(self, study):
+        self.design = _Design()
+
+
+def _optimise(problem, steps, progress, seconds):
+    history = [
+        _record(1.0, 1.5, scale=1.0),
+        _record(2.0, 0.9) | {"x": [9.0, 0.09]},
+        _record(3.0, 0.7) | {"x": [8.0, 0.08]},
+    ]
+    return {"history": history, "stop_reason": "no progress", "steps": 2, "best": history[2]}
+
+
+def _run_cmaes(problem, simulations, seed, population, progress, seconds, sigma):
+    return {
+        "times": [1.0, 2.0],
+        "curve": [(8, 1.2), (16, 0.8 - 0.1 * seed)],
+        "simulations": 16,
+        "best_x": [0.5, 2.0],
+    }
+
+
+def test_the_comparison_writes_every_curve_and_the_best_designs(tmp_path, monkeypatch):
+    monkeypatch.setattr(anytime, "Problem", _Problem)
+    monkeypatch.setattr(anytime, "optimise", _optimise)
+    monkeypatch.setattr(anytime, "run_cmaes", _run_cmaes)
+    out = tmp_path / "any"
+    assert anytime.main(["--out", str(out), "--studies", "baseline", "--minutes", "1"]) == 0
+    assert read_marker(str(out))["job"] == anytime.JOB
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["any"]  # the partial file is gone
+    r = read_json(str(out / "comparison.json"))["studies"]["baseline"]
+    assert r["dctjax"] == [0.7]  # the smoothed record's 1.5 is not counted
+    assert r["cmaes_median"] == pytest.approx([0.7]) and r["cmaes_best"] == pytest.approx([0.6])
+    assert r["runs"]["dctjax"]["best_x"] == [8.0, 0.08]
+    assert r["runs"]["cmaes"][0]["best_x"] == [5.0, 0.2]  # in the design's units
+    assert (out / "comparison.png").stat().st_size > 0
