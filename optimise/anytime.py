@@ -9,10 +9,11 @@ alternately by this one script on each study.
 Each run builds its own `Problem` (so each pays its compiles, counted in its curve), the
 gradient run stopped by its own rules or by the budget, CMA-ES by the budget. Writes
 `comparison.json` (every curve, and at each whole minute of the budget dctjax's best, CMA-ES's
-median and best over the seeds) and `comparison.png` in `--out` (a new folder, or this script's earlier output: the package's
-output mechanism, `dctjax._output.OutputFolder`), and after every run the runs so far in
-`.NAME.partial.json` beside it, so that a stopped comparison keeps the runs it finished. The gradient run's curve counts only
-records under the exact law (the continuation's smoothed stages are another model).
+median and best over the seeds) and `comparison.png` in `--out` (a new folder, or this
+script's earlier output: `dctjax._output.OutputFolder`), and after every run the runs so far
+in `.NAME.partial.json` beside it, so that a stopped comparison keeps the runs it finished.
+The gradient run's curve counts only records under the exact law (the continuation's
+smoothed stages are another model).
 """
 
 from __future__ import annotations
@@ -141,8 +142,7 @@ def main(argv=None) -> int:
     seconds = 60.0 * a.minutes
     here = os.path.dirname(os.path.abspath(__file__))
     results = {}
-    meta = {"minutes": a.minutes, "seeds": a.seeds, "population": a.population}
-    meta["sigma"] = a.sigma
+    meta = {"minutes": a.minutes, "seeds": a.seeds, "population": a.population, "sigma": a.sigma}
     grid = np.arange(60.0, seconds + 1e-9, 60.0)
 
     def summarise(runs):
