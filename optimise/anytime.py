@@ -158,21 +158,24 @@ def main(argv=None) -> int:
         # The runs so far, beside the output (the output folder appears only when all ran).
         write_json(partial, {"settings": meta, "studies": results})
 
-    for name in names:
-        study = dctjax.load_study(os.path.join(here, STUDIES[name]))
-        runs = {"dctjax": None, "cmaes": []}
-        # Alternately, so that a change of the machine's load falls on both methods.
-        runs["dctjax"] = gradient_run(study, seconds)
-        results[name] = summarise(runs)
-        write()
-        for seed in range(a.seeds):
-            runs["cmaes"].append(cmaes_run(study, seconds, seed, a.population, a.sigma))
+    # The runs inside the staged folder: a run that raises (or Ctrl-C) removes it, and the
+    # partial file keeps the runs that finished.
+    with staged:
+        for name in names:
+            study = dctjax.load_study(os.path.join(here, STUDIES[name]))
+            runs = {"dctjax": None, "cmaes": []}
+            # Alternately, so that a change of the machine's load falls on both methods.
+            runs["dctjax"] = gradient_run(study, seconds)
             results[name] = summarise(runs)
             write()
-        r = results[name]
-        for t, o, m, b in zip(grid, r["dctjax"], r["cmaes_median"], r["cmaes_best"], strict=True):
-            print(f"{name} {t / 60:4.0f} min: dctjax {o:.4f}  CMA-ES median {m:.4f} best {b:.4f}")
-    with staged:
+            for seed in range(a.seeds):
+                runs["cmaes"].append(cmaes_run(study, seconds, seed, a.population, a.sigma))
+                results[name] = summarise(runs)
+                write()
+            r = results[name]
+            rows = zip(grid / 60, r["dctjax"], r["cmaes_median"], r["cmaes_best"], strict=True)
+            for t, o, m, b in rows:
+                print(f"{name} {t:4.0f} min: dctjax {o:.4f}  CMA-ES median {m:.4f} best {b:.4f}")
         write_json(
             os.path.join(staged.path, "comparison.json"), {"settings": meta, "studies": results}
         )

@@ -120,3 +120,25 @@ def test_the_comparison_writes_every_curve_and_the_best_designs(tmp_path, monkey
     assert r["runs"]["dctjax"]["best_x"] == [8.0, 0.08]
     assert r["runs"]["cmaes"][0]["best_x"] == [5.0, 0.2]  # in the design's units
     assert (out / "comparison.png").stat().st_size > 0
+
+
+def test_a_run_that_fails_keeps_the_finished_runs_and_leaves_no_temporary_folder(
+    tmp_path, monkeypatch
+):
+    """The second CMA-ES seed raises: the gradient run and the first seed stay in the partial
+    file beside --out; no output folder and no staged temporary folder are left."""
+
+    def failing(problem, simulations, seed, population, progress, seconds, sigma):
+        if seed == 1:
+            raise FloatingPointError("a stand-in failure")
+        return _run_cmaes(problem, simulations, seed, population, progress, seconds, sigma)
+
+    monkeypatch.setattr(anytime, "Problem", _Problem)
+    monkeypatch.setattr(anytime, "optimise", _optimise)
+    monkeypatch.setattr(anytime, "run_cmaes", failing)
+    out = tmp_path / "any"
+    with pytest.raises(FloatingPointError, match="stand-in"):
+        anytime.main(["--out", str(out), "--studies", "baseline", "--minutes", "1"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".any.partial.json"]
+    runs = read_json(str(tmp_path / ".any.partial.json"))["studies"]["baseline"]["runs"]
+    assert runs["dctjax"]["best_x"] == [8.0, 0.08] and len(runs["cmaes"]) == 1
