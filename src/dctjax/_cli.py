@@ -1,5 +1,5 @@
-"""Command line: `dctjax simulate | reproduce | montecarlo | calibrate | optimise | modes | params |
-demo`."""
+"""Command line of dctjax: one subcommand a job (`dctjax --help` lists them, `dctjax COMMAND
+--help` gives a job's options)."""
 
 from __future__ import annotations
 
@@ -300,7 +300,11 @@ FRICTION_HELP = (
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="dctjax", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="dctjax",
+        description="Simulate, optimise, calibrate and Monte-Carlo the gear shifts of a dual-"
+        "clutch transmission; `dctjax COMMAND --help` gives a command's options.",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("simulate", help="simulate a scenario, write metrics.json, CSV and PNGs")
     p.add_argument("--scenario", default="cruise")
