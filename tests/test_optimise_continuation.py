@@ -3,7 +3,6 @@ their refusals, and its stages on a stand-in problem whose kink a speed scale sm
 solve is compiled); in the slow set, a short continuation of the baseline study."""
 
 import json
-import threading
 
 import numpy as np
 import pytest
@@ -79,7 +78,6 @@ class SmoothedKink:
         self.design = _Design(3)
         self.laws = []
         self.trial_laws = []
-        self.prepared = []
 
     def project(self, u):
         return np.clip(np.asarray(u, float), -2.0, 2.0)
@@ -108,9 +106,6 @@ class SmoothedKink:
         self.laws.append(cl2_speed_scale)
         al, aux, grad = self._al(u, mult, penalty, cl2_speed_scale)
         return (al, aux), grad
-
-    def prepare_gradient(self, u, mult, penalty, cl2_speed_scale=None):
-        self.prepared.append((cl2_speed_scale, threading.current_thread().name, len(self.laws)))
 
     def lagrangian(self, u, mult, penalty, cl2_speed_scale=None):
         self.trial_laws.append(cl2_speed_scale)
@@ -165,29 +160,10 @@ def test_stages_run_in_order_and_the_polish_starts_where_the_last_ended(tmp_path
     assert first_exact["multipliers"]["c"] > 0.0
 
 
-def test_the_exact_gradient_is_prepared_beside_the_smoothed_stage_once():
-    """Under a continuation the exact law's gradient is compiled once, in another thread, and
-    not by the loop's thread; without one nothing is prepared (the first step compiles)."""
-    problem = SmoothedKink(_study([0.3, 0.1]))
-    optimise(problem, progress=False)
-    assert [(law, name) for law, name, _ in problem.prepared] == [(None, "dctjax-compile")]
-    assert problem.prepared[0][2] <= problem.laws.index(None)  # before the first exact step
-
-
-def test_an_error_beside_the_loop_reaches_the_caller():
-    class Broken(SmoothedKink):
-        def prepare_gradient(self, *args):
-            raise TypeError("a stand-in bug")
-
-    with pytest.raises(TypeError, match="stand-in bug"):
-        optimise(Broken(_study([0.3])), progress=False)
-
-
 def test_without_a_continuation_every_record_is_exact():
     problem = SmoothedKink(_study([], steps=5))
     record = optimise(problem, progress=False)
     assert set(problem.laws) == {None}
-    assert problem.prepared == []
     assert [s["cl2_speed_scale"] for s in record["stages"]] == [None]
 
 

@@ -12,7 +12,6 @@ import io
 import json
 import os
 import re
-import threading
 import time
 import zipfile
 
@@ -477,32 +476,6 @@ make no step possible, the point is a kink of the Lagrangian, measured on the ro
 2026-12-24, not a matter of weight)."""
 
 
-class _Beside:
-    """`fn(*args)` run in a thread beside the optimisation loop (`optimise` compiles the exact
-    law's gradient there while a smoothed stage runs). `join` waits for it and re-raises its
-    error, except a failure inside the compiled run: the loop's own call under that law runs
-    at its own point and reports it."""
-
-    def __init__(self, fn, *args):
-        self.error = None
-
-        def run():
-            try:
-                fn(*args)
-            except jax.errors.JaxRuntimeError:
-                pass
-            except BaseException as e:  # re-raised in the loop's thread by `join`
-                self.error = e
-
-        self.thread = threading.Thread(target=run, name="dctjax-compile", daemon=True)
-        self.thread.start()
-
-    def join(self) -> None:
-        self.thread.join()
-        if self.error is not None:
-            raise self.error
-
-
 def optimise(
     problem: Problem,
     steps: int | None = None,
@@ -525,10 +498,7 @@ def optimise(
     search (`forward_evaluations` in its record). If no trial decreases the Lagrangian, not
     even along the steepest descent, the multipliers are updated at once while a constraint
     is violated, and the run stops ("line search failed") once every constraint holds, or
-    after `FAILED_SEARCHES` failed line searches in a row.
-
-    Under a continuation the exact law's gradient is compiled in a thread while the smoothed
-    stages run (`Problem.prepare_gradient`), and the first exact step waits for it."""
+    after `FAILED_SEARCHES` failed line searches in a row."""
     t_call = time.perf_counter()
     opt = problem.study.optimiser
     steps = opt.max_steps if steps is None else steps
@@ -557,12 +527,6 @@ def optimise(
         u, state = problem.u0.copy(), fresh_state()
         mult, history, k0, elapsed = problem.initial_multipliers(), [], 0, 0.0
         stage, stage_start = 0, 0
-    # Under a smoothed stage, the exact law's gradient (the polish's, another program) is
-    # compiled in a thread beside it (~90 s on the 2-core CPU, while the stage's runs use
-    # the other core), so the polish's first step does not wait for it.
-    beside = None
-    if stage < exact:
-        beside = _Beside(problem.prepare_gradient, np.array(u), dict(mult), opt.penalty, None)
     bar = None
     if progress:
         bar = tqdm(total=steps, initial=min(k0, steps), desc="optimise", unit="step")
@@ -570,143 +534,128 @@ def optimise(
     reason = "step cap"
     k = k0
     done = 0
-    try:
-        while True:
-            if beside is not None and stage == exact:
-                beside.join()  # the program it compiled is the one this call runs
-                beside = None
-            try:
-                (al, (f, terms, g, lanes)), grad = problem.value_and_grad(
-                    u, mult, opt.penalty, stage_scale(stage)
+    while True:
+        try:
+            (al, (f, terms, g, lanes)), grad = problem.value_and_grad(
+                u, mult, opt.penalty, stage_scale(stage)
+            )
+        except jax.errors.JaxRuntimeError as e:
+            raise FloatingPointError(
+                f"optimise: the value and gradient at step {k} failed inside the compiled "
+                f"solve ({_runtime_reason(e)}); "
+                + (
+                    f"the checkpoint keeps the {k} steps before it"
+                    if folder is not None and k > 0
+                    else "no step was taken"
                 )
-            except jax.errors.JaxRuntimeError as e:
-                raise FloatingPointError(
-                    f"optimise: the value and gradient at step {k} failed inside the compiled "
-                    f"solve ({_runtime_reason(e)}); "
-                    + (
-                        f"the checkpoint keeps the {k} steps before it"
-                        if folder is not None and k > 0
-                        else "no step was taken"
-                    )
-                ) from None
-            grad = np.asarray(grad)
-            if not (np.isfinite(float(al)) and np.all(np.isfinite(grad))):
-                raise FloatingPointError(f"optimise: Lagrangian or gradient not finite at step {k}")
+            ) from None
+        grad = np.asarray(grad)
+        if not (np.isfinite(float(al)) and np.all(np.isfinite(grad))):
+            raise FloatingPointError(f"optimise: Lagrangian or gradient not finite at step {k}")
+        if opt.method == "lbfgs":
+            state = _add_pair(state, u, grad, opt.memory)
+        pg = _projected_gradient(np.asarray(u), grad, problem.project)
+        rec = _record(
+            k,
+            f,
+            al,
+            terms,
+            g,
+            float(np.linalg.norm(grad)),
+            pg,
+            mult,
+            u,
+            problem,
+            time.perf_counter() - t_start,
+            lanes,
+        )
+        rec["stage"], rec["cl2_speed_scale"] = stage, stage_scale(stage)
+        if len(history) > k:  # resumed exactly at a recorded step
+            history = history[:k]
+        history.append(rec)
+        if bar is not None:
+            bar.set_postfix(cost=f"{rec['objective']:.4f}", violation=f"{rec['violation']:.2e}")
+        # Each stage is judged on its own records: its law is another function.
+        own = history[stage_start:]
+        prev = own[-2]["lagrangian"] if len(own) > 1 else None
+        converged = (
+            prev is not None
+            and abs(prev - rec["lagrangian"]) <= opt.rtol * abs(prev)
+            and pg <= opt.gtol
+            and rec["violation"] <= opt.feasibility_tol
+            and not rec["clash"]
+        )
+        end = None
+        if converged:
+            end = "converged"
+        elif stalled(own, opt.window, opt.progress, opt.feasibility_tol):
+            end = "no progress"
+        elif k >= steps:
+            end = "step cap"
+        elif stage < exact and k - stage_start >= cont.stage_steps:
+            end = "stage steps"
+        if seconds is not None and time.perf_counter() - t_call >= seconds and end is None:
+            reason = "time budget"
+            break
+        update_now = False
+        if end is None and opt.method == "adam":
+            updates, state = adam.update(jnp.asarray(grad), state, jnp.asarray(u))
+            u = problem.project(np.asarray(optax.apply_updates(jnp.asarray(u), updates)))
+        elif end is None:
+            u, state, search = _lbfgs_step(
+                problem, np.asarray(u), al, grad, mult, state, k, stage_scale(stage)
+            )
+            rec["line_search"] = search
+            rec["forward_evaluations"] = search["forward_evaluations"]
+            if search["kind"] == "none":
+                failed = [h.get("line_search", {}).get("kind") for h in own[-FAILED_SEARCHES:]]
+                if rec["violation"] <= opt.feasibility_tol or failed == ["none"] * FAILED_SEARCHES:
+                    end = "line search failed"
+                else:
+                    update_now = True
+        if end is not None and stage == exact:
+            reason = end
+            break
+        if end is not None:
+            # The stage ends at u: the next law starts there. The multipliers carry over
+            # (they price constraints that stay the same; reset, the next stage would first
+            # fall back into the violations they had removed); the L-BFGS pairs do not (the
+            # curvature of the Lagrangian near the lock-up grows like 1/v, so the last
+            # stage's pairs describe another function). A step cap goes to the exact law.
+            rec["stage_end"] = end
+            stage = exact if end == "step cap" else stage + 1
+            stage_start = k + 1
+            state = fresh_state()
+        k += 1
+        if update_now or k % opt.multiplier_interval == 0:
+            mult = problem.update_multipliers(mult, g, opt.penalty)
             if opt.method == "lbfgs":
-                state = _add_pair(state, u, grad, opt.memory)
-            pg = _projected_gradient(np.asarray(u), grad, problem.project)
-            rec = _record(
-                k,
-                f,
-                al,
-                terms,
-                g,
-                float(np.linalg.norm(grad)),
-                pg,
-                mult,
-                u,
-                problem,
-                time.perf_counter() - t_start,
-                lanes,
+                # The Lagrangian changed: a pair across the update would mix two functions.
+                state = dataclasses.replace(state, pair_valid=False)
+        if bar is not None:
+            bar.update(1)
+        if folder is not None:
+            _save_checkpoint(
+                folder,
+                {
+                    "u": u,
+                    "state": jax.device_get(state),
+                    "multipliers": mult,
+                    "history": history,
+                    "step": k,
+                    "seconds": time.perf_counter() - t_start,
+                    "u0": problem.u0,
+                    "study": json.loads(json.dumps(study_dict(problem.study))),
+                    "stage": stage,
+                    "stage_start": stage_start,
+                },
             )
-            rec["stage"], rec["cl2_speed_scale"] = stage, stage_scale(stage)
-            if len(history) > k:  # resumed exactly at a recorded step
-                history = history[:k]
-            history.append(rec)
-            if bar is not None:
-                bar.set_postfix(cost=f"{rec['objective']:.4f}", violation=f"{rec['violation']:.2e}")
-            # Each stage is judged on its own records: its law is another function.
-            own = history[stage_start:]
-            prev = own[-2]["lagrangian"] if len(own) > 1 else None
-            converged = (
-                prev is not None
-                and abs(prev - rec["lagrangian"]) <= opt.rtol * abs(prev)
-                and pg <= opt.gtol
-                and rec["violation"] <= opt.feasibility_tol
-                and not rec["clash"]
-            )
-            end = None
-            if converged:
-                end = "converged"
-            elif stalled(own, opt.window, opt.progress, opt.feasibility_tol):
-                end = "no progress"
-            elif k >= steps:
-                end = "step cap"
-            elif stage < exact and k - stage_start >= cont.stage_steps:
-                end = "stage steps"
-            if seconds is not None and time.perf_counter() - t_call >= seconds and end is None:
-                reason = "time budget"
-                break
-            update_now = False
-            if end is None and opt.method == "adam":
-                updates, state = adam.update(jnp.asarray(grad), state, jnp.asarray(u))
-                u = problem.project(np.asarray(optax.apply_updates(jnp.asarray(u), updates)))
-            elif end is None:
-                u, state, search = _lbfgs_step(
-                    problem, np.asarray(u), al, grad, mult, state, k, stage_scale(stage)
-                )
-                rec["line_search"] = search
-                rec["forward_evaluations"] = search["forward_evaluations"]
-                if search["kind"] == "none":
-                    failed = [h.get("line_search", {}).get("kind") for h in own[-FAILED_SEARCHES:]]
-                    if (
-                        rec["violation"] <= opt.feasibility_tol
-                        or failed == ["none"] * FAILED_SEARCHES
-                    ):
-                        end = "line search failed"
-                    else:
-                        update_now = True
-            if end is not None and stage == exact:
-                reason = end
-                break
-            if end is not None:
-                # The stage ends at u: the next law starts there. The multipliers carry over
-                # (they price constraints that stay the same; reset, the next stage would first
-                # fall back into the violations they had removed); the L-BFGS pairs do not (the
-                # curvature of the Lagrangian near the lock-up grows like 1/v, so the last
-                # stage's pairs describe another function). A step cap goes to the exact law.
-                rec["stage_end"] = end
-                stage = exact if end == "step cap" else stage + 1
-                stage_start = k + 1
-                state = fresh_state()
-            k += 1
-            if update_now or k % opt.multiplier_interval == 0:
-                mult = problem.update_multipliers(mult, g, opt.penalty)
-                if opt.method == "lbfgs":
-                    # The Lagrangian changed: a pair across the update would mix two functions.
-                    state = dataclasses.replace(state, pair_valid=False)
-            if bar is not None:
-                bar.update(1)
-            if folder is not None:
-                _save_checkpoint(
-                    folder,
-                    {
-                        "u": u,
-                        "state": jax.device_get(state),
-                        "multipliers": mult,
-                        "history": history,
-                        "step": k,
-                        "seconds": time.perf_counter() - t_start,
-                        "u0": problem.u0,
-                        "study": json.loads(json.dumps(study_dict(problem.study))),
-                        "stage": stage,
-                        "stage_start": stage_start,
-                    },
-                )
-            done += 1
-            if stop_after is not None and done >= stop_after:
-                reason = "interrupted"
-                break
-    except Exception:
-        # A failed run: the compile beside it ends first, so that the process does not exit
-        # with a thread inside XLA (an interrupt does not wait for it).
-        if beside is not None:
-            beside.thread.join()
-        raise
+        done += 1
+        if stop_after is not None and done >= stop_after:
+            reason = "interrupted"
+            break
     if bar is not None:
         bar.close()
-    if beside is not None:  # the run ended inside a smoothed stage
-        beside.join()
     # The result is a point under the exact law: the smoothed stages' objectives are of
     # another model (records of earlier versions have no stage: exact).
     pool = [h for h in history if h.get("cl2_speed_scale") is None] or history

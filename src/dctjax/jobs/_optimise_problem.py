@@ -682,12 +682,6 @@ class Problem:
         scale = self._traced(cl2_speed_scale)
         return self._vg(jnp.asarray(u), mult, jnp.asarray(penalty), scale)
 
-    def prepare_gradient(self, u, multipliers, penalty, cl2_speed_scale=None) -> None:
-        """Compile `value_and_grad` under CL2's law `cl2_speed_scale` (one call at u, its
-        result dropped), so that a later call under that law runs without compiling; the
-        continuation calls it in a thread for the exact law while a smoothed stage runs."""
-        jax.block_until_ready(self.value_and_grad(u, multipliers, penalty, cl2_speed_scale))
-
     def lagrangian(self, u, multipliers, penalty, cl2_speed_scale=None):
         """(Lagrangian, (objective, terms, constraints, lanes)) at u, forward only (the
         compiled run of `evaluate`, then the cheap algebra eagerly), under CL2's law as in
