@@ -118,6 +118,30 @@ def plot(path: str, results: dict) -> None:
     plt.close(fig)
 
 
+def summarise(runs: dict, grid: np.ndarray) -> dict:
+    """The runs of one study and, at each time of `grid` (s), dctjax's best and CMA-ES's
+    median and best over the seeds run so far."""
+    out = {"runs": runs, "grid_s": grid.tolist()}
+    out["dctjax"] = [best_at(runs["dctjax"]["curve"], t) for t in grid]
+    if runs["cmaes"]:
+        theirs = np.array([[best_at(r["curve"], t) for t in grid] for r in runs["cmaes"]])
+        out["cmaes_median"] = np.median(theirs, axis=0).tolist()
+        out["cmaes_best"] = theirs.min(axis=0).tolist()
+    return out
+
+
+def compare(study, seconds, grid, seeds, population, sigma, record) -> None:
+    """The gradient run, then CMA-ES at each seed, on `study`; after each run
+    `record(summarise(...))` with the runs so far."""
+    runs = {"dctjax": None, "cmaes": []}
+    # Alternately, so that a change of the machine's load falls on both methods.
+    runs["dctjax"] = gradient_run(study, seconds)
+    record(summarise(runs, grid))
+    for seed in range(seeds):
+        runs["cmaes"].append(cmaes_run(study, seconds, seed, population, sigma))
+        record(summarise(runs, grid))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True)
@@ -145,15 +169,6 @@ def main(argv=None) -> int:
     meta = {"minutes": a.minutes, "seeds": a.seeds, "population": a.population, "sigma": a.sigma}
     grid = np.arange(60.0, seconds + 1e-9, 60.0)
 
-    def summarise(runs):
-        ours = [best_at(runs["dctjax"]["curve"], t) for t in grid]
-        out = {"runs": runs, "grid_s": grid.tolist(), "dctjax": ours}
-        if runs["cmaes"]:
-            theirs = np.array([[best_at(r["curve"], t) for t in grid] for r in runs["cmaes"]])
-            out["cmaes_median"] = np.median(theirs, axis=0).tolist()
-            out["cmaes_best"] = theirs.min(axis=0).tolist()
-        return out
-
     def write():
         # The runs so far, beside the output (the output folder appears only when all ran).
         write_json(partial, {"settings": meta, "studies": results})
@@ -163,15 +178,12 @@ def main(argv=None) -> int:
     with staged:
         for name in names:
             study = dctjax.load_study(os.path.join(here, STUDIES[name]))
-            runs = {"dctjax": None, "cmaes": []}
-            # Alternately, so that a change of the machine's load falls on both methods.
-            runs["dctjax"] = gradient_run(study, seconds)
-            results[name] = summarise(runs)
-            write()
-            for seed in range(a.seeds):
-                runs["cmaes"].append(cmaes_run(study, seconds, seed, a.population, a.sigma))
-                results[name] = summarise(runs)
+
+            def record(summary, name=name):
+                results[name] = summary
                 write()
+
+            compare(study, seconds, grid, a.seeds, a.population, a.sigma, record)
             r = results[name]
             rows = zip(grid / 60, r["dctjax"], r["cmaes_median"], r["cmaes_best"], strict=True)
             for t, o, m, b in rows:
